@@ -1,0 +1,32 @@
+"""``scape run``: run a scenario end to end (resumable), write metrics.json and report.html."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from scape_sim.cli import command
+
+
+@command("run")
+def run(
+    scenario: Path = typer.Argument(..., help="Scenario TOML file (see scenarios/)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: stages/, metrics.json, report.html, run.log."),
+    force: bool = typer.Option(False, "--force", help="Rerun every stage even if it is cached."),
+) -> None:
+    """Run a scenario's stages in order; finished stages are reused, an interrupted run resumes."""
+    from scape_sim.runner import run_scenario
+    from scape_sim.scenario import load_scenario
+
+    scn = load_scenario(scenario)  # validated before any work starts
+    t0 = time.time()
+
+    def show(name: str, state: str) -> None:
+        typer.echo(f"[{time.time() - t0:7.1f}s] {name}: {state}", err=True)
+
+    metrics = run_scenario(scn, out, force=force, on_stage=show)
+    typer.echo(f"done in {time.time() - t0:.1f} s: {out / 'report.html'} and {out / 'metrics.json'}")
+    for name, st in metrics["stages"].items():
+        typer.echo(f"  {name:<12} {st['seconds']:8.1f} s")

@@ -1,0 +1,38 @@
+"""``scape subjects``: write the ground-truth pose and body data sets."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from scape_sim.cli import command
+from scape_sim.progress import progress_bar
+
+
+@command("subjects")
+def subjects(
+    out: Path = typer.Option(..., "--out", help="Output folder (pose/, body/, truth/, manifest.json)."),
+    poses: int = typer.Option(70, "--poses", help="Poses of the pose data set (>= 1; the template pose is first)."),
+    bodies: int = typer.Option(37, "--bodies", help="People of the body data set (>= 0)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (same seed, byte-identical files)."),
+    tissue: float = typer.Option(1.0, "--tissue", help="Soft-tissue amplitude (0 = plain dual-quaternion skinning)."),
+) -> None:
+    """Generate GT people: one person in N poses and M people in a similar stance (anny body model)."""
+    from scape_sim.subjects import generate_datasets
+
+    t0 = time.time()
+    with progress_bar() as bar:
+        tasks: dict[str, int] = {}
+
+        def report(kind: str, done: int, total: int) -> None:
+            if kind not in tasks:
+                tasks[kind] = bar.add_task(f"{kind} meshes", total=total)
+            bar.update(tasks[kind], completed=done)
+
+        manifest = generate_datasets(out, n_poses=poses, n_bodies=bodies, seed=seed, tissue=tissue, progress=report)
+    typer.echo(
+        f"wrote {len(manifest['pose']['meshes'])} pose + {len(manifest['body']['meshes'])} body meshes "
+        f"({manifest['n_vertices']} vertices each) to {out} in {time.time() - t0:.1f} s"
+    )

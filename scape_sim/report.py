@@ -1,0 +1,171 @@
+"""The static HTML report of a run: ``DIR/report.html`` with images under ``DIR/report/``.
+
+Made headless (mitsuba or matplotlib renders, matplotlib plots). Every name and string
+shown comes from data and is HTML-escaped. Each stage contributes a section through
+:data:`SECTIONS` (stage name -> function returning HTML); stages without one get a
+metrics table.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from scape_core.io import atomic_write_text, read_json
+from scape_sim.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;background:#f5f6f8;color:#1d2330}
+header{background:#1d2330;color:#fff;padding:18px 32px}header h1{margin:0;font-size:22px}
+header p{margin:6px 0 0;color:#c8cdd8}main{padding:12px 32px 40px;max-width:1400px}
+section{background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);padding:16px 22px;margin:18px 0}
+h2{font-size:18px;margin:4px 0 12px}h3{font-size:15px;margin:14px 0 8px}
+table{border-collapse:collapse;font-size:13px;margin:6px 0}th,td{border-bottom:1px solid #e3e6ec;padding:4px 10px;text-align:right}
+th{background:#f0f2f6}td.l,th.l{text-align:left}figure{margin:8px 0}figcaption{font-size:12px;color:#5a6272}
+img{max-width:100%;border-radius:4px}.muted{color:#6b7384;font-size:12px}code{background:#f0f2f6;padding:1px 4px;border-radius:3px}
+"""
+
+
+def esc(x: object) -> str:
+    """HTML-escape any value's string form."""
+    return html.escape(str(x), quote=True)
+
+
+def fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def table(rows: list[dict], columns: list[str] | None = None, left: tuple[str, ...] = ()) -> str:
+    """An HTML table of dict rows (values escaped)."""
+    if not rows:
+        return "<p class='muted'>(none)</p>"
+    columns = columns or list(rows[0])
+    head = "".join(f"<th class='{'l' if c in left else ''}'>{esc(c)}</th>" for c in columns)
+    body = "".join(
+        "<tr>" + "".join(f"<td class='{'l' if c in left else ''}'>{esc(fmt(r.get(c, '')))}</td>" for c in columns) + "</tr>"
+        for r in rows
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def kv_table(d: dict) -> str:
+    """Two-column table of a flat metrics dict."""
+    rows = [{"figure": k, "value": v if not isinstance(v, (list, dict)) else str(v)} for k, v in d.items()]
+    return table(rows, ["figure", "value"], left=("figure", "value"))
+
+
+def figure(img_dir: Path, name: str, caption: str) -> str:
+    rel = f"{img_dir.name}/{name}"
+    return f"<figure><img src='{esc(rel)}' alt='{esc(caption)}'><figcaption>{esc(caption)}</figcaption></figure>"
+
+
+# ------------------------------------------------------------------------------------------------
+# Sections
+# ------------------------------------------------------------------------------------------------
+
+
+def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    from scape_core.mesh_io import load_mesh
+    from scape_sim import render
+    from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
+
+    sdir = run_dir / "stages" / "subjects"
+    manifest = read_json(sdir / "manifest.json")
+    cfg = scn.report
+    size = (cfg.image_width, cfg.image_height)
+    parts_html = ""
+    out = []
+    for kind in ("pose", "body"):
+        meshes = manifest[kind]["meshes"][: cfg.renders]
+        if not meshes:
+            continue
+        loaded = [load_mesh(sdir / rel) for rel in meshes]
+        lo = np.min([V.min(0) for V, _ in loaded], axis=0)
+        hi = np.max([V.max(0) for V, _ in loaded], axis=0)
+        imgs = [render.render_mesh(V, F, view="front", size=size, spp=cfg.spp, bounds=(lo, hi)) for V, F in loaded]
+        name = f"subjects_{kind}.png"
+        _save_png(img_dir / name, render.montage(imgs))
+        label = "pose data set (one person)" if kind == "pose" else "body data set (different people)"
+        out.append(figure(img_dir, name, f"GT {label}: the first {len(meshes)} meshes, front view, one scale"))
+    truth_path = sdir / "truth" / "pose.npz"
+    if truth_path.exists() and cfg.renders:
+        truth = DatasetTruth.load(truth_path)
+        V, F = load_mesh(sdir / manifest["template"])
+        colors = render.part_colors(vertex_parts(F, truth.face_parts, len(V)))
+        imgs = [render.render_mesh(V, F, colors, view=v, size=size, spp=cfg.spp) for v in ("front", "back", "left")]
+        _save_png(img_dir / "subjects_parts.png", render.montage(imgs))
+        counts = np.bincount(truth.face_parts, minlength=len(PARTS))
+        parts_html = figure(img_dir, "subjects_parts.png",
+                            "GT 16-part segmentation of the template (front, back, left); evaluation only") + table(
+            [{"part": p, "triangles": int(c)} for p, c in zip(PARTS, counts)], ["part", "triangles"], left=("part",))
+    rows = []
+    for i, ph in enumerate(manifest["body"]["phenotypes"]):
+        rows.append({"body": f"body_{i:03d}", **{k: round(v, 3) if isinstance(v, float) else v for k, v in ph.items()}})
+    poses = manifest["pose"]["pose_names"]
+    m = metrics["stages"]["subjects"]["metrics"]
+    return (
+        kv_table(m)
+        + "".join(out)
+        + "<h3>Poses</h3><p>" + esc(", ".join(f"{i}: {p}" for i, p in enumerate(poses))) + "</p>"
+        + "<h3>Body data set phenotypes</h3>" + table(rows, left=("body",))
+        + "<h3>Ground truth kept for evaluation</h3>" + parts_html
+    )
+
+
+#: stage name -> section renderer. Later stages register theirs here.
+SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
+    "subjects": _section_subjects,
+}
+TITLES: dict[str, str] = {"subjects": "Ground-truth people"}
+
+
+def _save_png(path: Path, img: np.ndarray) -> None:
+    import imageio.v3 as iio
+
+    from scape_core.io import atomic_path
+
+    with atomic_path(path, suffix=".png") as tmp:
+        iio.imwrite(tmp, img, extension=".png")
+
+
+def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
+    """Write ``run_dir/report.html`` (and its images) from the run's metrics and stage outputs."""
+    run_dir = Path(run_dir)
+    img_dir = run_dir / "report"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    sections = []
+    timing_rows = []
+    for name, st in metrics["stages"].items():
+        timing_rows.append({"stage": name, "seconds": st["seconds"]})
+        fn = SECTIONS.get(name)
+        try:
+            body = fn(scn, run_dir, metrics, img_dir) if fn else kv_table(st["metrics"])
+        except Exception as exc:  # a broken section must not lose the rest of the report
+            log.exception("report section %s failed", name)
+            body = f"<p class='muted'>section failed: {esc(type(exc).__name__)}: {esc(exc)}</p>" + kv_table(st["metrics"])
+        sections.append(f"<section id='{esc(name)}'><h2>{esc(TITLES.get(name, name))}</h2>{body}</section>")
+    versions = metrics.get("versions", {})
+    summary = (
+        "<section id='summary'><h2>Run</h2>"
+        + kv_table({"scenario": scn.name, "file": scn.source, "seed": scn.seed})
+        + "<h3>Stage timings</h3>" + table(timing_rows, ["stage", "seconds"], left=("stage",))
+        + "<h3>Software</h3>" + kv_table(versions) + "</section>"
+    )
+    page = (
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+        f"<title>{esc(scn.name)} - scape-testbed report</title><style>{CSS}</style></head><body>"
+        f"<header><h1>scape-testbed: {esc(scn.name)}</h1><p>{esc(scn.description)}</p></header><main>"
+        + summary + "".join(sections)
+        + "<p class='muted'>Generated by scape-testbed. Figures: metrics.json beside this page.</p></main></body></html>\n"
+    )
+    path = run_dir / "report.html"
+    atomic_write_text(path, page)
+    return path

@@ -1,0 +1,213 @@
+"""The scenario runner: enabled stages in order, each cached on disk, resumable.
+
+Layout of a run folder ``DIR``::
+
+    DIR/run.log                     log of every run into this folder
+    DIR/stages/NAME/...             each stage's outputs
+    DIR/stages/NAME/stage.json      written last (atomically): the stage's key, metrics, time
+    DIR/metrics.json                every figure, software versions, seeds
+    DIR/report.html, DIR/report/    the static report and its images
+
+A stage is *done* when its ``stage.json`` exists and its key matches: the key hashes the
+stage's configuration, the master seed and the keys of the stages it reads from. A done
+stage is not redone; a stage that was interrupted (no ``stage.json``) or whose
+configuration changed is cleared and rerun, and so is everything after it. Every file
+is written atomically, so no half-written file is ever read back.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import platform
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from scape_core.io import InputError, read_json, write_json
+from scape_sim.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StageContext:
+    """What a stage function gets: the scenario, its own folder, and its inputs' folders."""
+
+    scenario: Scenario
+    run_dir: Path
+    stage_dir: Path
+    inputs: dict[str, Path]
+    seed: int
+
+    def input(self, name: str) -> Path:
+        if name not in self.inputs:
+            raise InputError(f"stage needs the output of stage {name!r}, which is not enabled in the scenario")
+        return self.inputs[name]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A named step: ``run(ctx) -> metrics dict``; ``config(scn)`` is hashed into its key."""
+
+    name: str
+    run: Callable[[StageContext], dict]
+    config: Callable[[Scenario], Any]
+    enabled: Callable[[Scenario], bool]
+    needs: tuple[str, ...] = ()
+
+
+def _stage_subjects(ctx: StageContext) -> dict:
+    import numpy as np
+    import trimesh
+
+    from scape_core.mesh_io import load_mesh
+    from scape_sim.subjects import generate_datasets
+
+    cfg = ctx.scenario.subjects
+    t0 = time.time()
+    manifest = generate_datasets(ctx.stage_dir, n_poses=cfg.poses, n_bodies=cfg.bodies, seed=ctx.seed,
+                                 tissue=cfg.tissue, stance_jitter=cfg.stance_jitter)
+    seconds = time.time() - t0
+    heights, watertight = {}, True
+    for kind in ("pose", "body"):
+        hs = []
+        for rel in manifest[kind]["meshes"]:
+            V, F = load_mesh(ctx.stage_dir / rel)
+            hs.append(float(V[:, 2].max()))
+            if rel == manifest[kind]["meshes"][0] or kind == "body":
+                watertight &= bool(trimesh.Trimesh(V, F, process=False).is_watertight)
+        heights[kind] = hs
+    out = {
+        "n_poses": len(manifest["pose"]["meshes"]), "n_bodies": len(manifest["body"]["meshes"]),
+        "n_vertices": manifest["n_vertices"], "n_faces": manifest["n_faces"],
+        "generation_seconds": round(seconds, 3), "watertight": watertight,
+        "pose_subject_height_m": round(heights["pose"][0], 4),
+    }
+    if heights["body"]:
+        hb = np.array(heights["body"])
+        out.update(body_height_min_m=round(float(hb.min()), 4), body_height_max_m=round(float(hb.max()), 4),
+                   body_height_mean_m=round(float(hb.mean()), 4))
+    return out
+
+
+#: The stages, in order. Later issues append theirs (scan, register, learn, complete, ...).
+STAGES: list[Stage] = [
+    Stage("subjects", _stage_subjects, lambda s: s.subjects, lambda s: s.subjects is not None),
+]
+
+
+def _key(stage: Stage, scn: Scenario, upstream: dict[str, str]) -> str:
+    from scape_sim.config import to_dict
+
+    payload = {"stage": stage.name, "config": to_dict(stage.config(scn)), "seed": scn.seed,
+               "upstream": {k: upstream[k] for k in sorted(upstream)}, "format": 1}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of Python and the libraries whose behaviour shapes the figures."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("scape-testbed", "numpy", "scipy", "trimesh", "open3d", "mitsuba", "drjit", "embreex", "anny",
+                "torch", "scikit-sparse"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _attach_log(run_dir: Path) -> logging.Handler:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / "run.log", encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setLevel(logging.INFO)
+    logging.getLogger().addHandler(handler)
+    if logging.getLogger().level > logging.INFO or logging.getLogger().level == logging.NOTSET:
+        logging.getLogger().setLevel(logging.INFO)
+    return handler
+
+
+def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
+                 on_stage: Callable[[str, str], None] | None = None) -> dict:
+    """Run every enabled stage of ``scn`` into ``out_dir`` (resuming), then metrics and report.
+
+    ``force`` reruns every stage. ``on_stage(name, state)`` is told 'cached', 'running' or
+    'done' for each stage (the CLI shows it). Returns the metrics dict.
+    """
+    out_dir = Path(out_dir).resolve()
+    handler = _attach_log(out_dir)
+    try:
+        log.info("scenario %s -> %s", scn.name, out_dir)
+        keys: dict[str, str] = {}
+        stage_metrics: dict[str, dict] = {}
+        dirty = force
+        t_run = time.time()
+        for stage in STAGES:
+            if not stage.enabled(scn):
+                continue
+            missing = [n for n in stage.needs if n not in keys]
+            if missing:
+                raise InputError(f"{scn.source or 'scenario'}: stage {stage.name!r} needs stage(s) "
+                                 f"{', '.join(missing)}, which the scenario does not enable")
+            key = _key(stage, scn, {n: keys[n] for n in stage.needs})
+            sdir = out_dir / "stages" / stage.name
+            marker = sdir / "stage.json"
+            done = None
+            if marker.exists() and not dirty:
+                try:
+                    done = read_json(marker)
+                except InputError:
+                    done = None
+                if done is not None and done.get("key") != key:
+                    done = None
+            if done is not None:
+                log.info("stage %s: cached (key %s)", stage.name, key)
+                if on_stage:
+                    on_stage(stage.name, "cached")
+            else:
+                dirty = True  # everything after a rerun stage reruns too
+                if sdir.exists():
+                    shutil.rmtree(sdir)
+                sdir.mkdir(parents=True)
+                if on_stage:
+                    on_stage(stage.name, "running")
+                log.info("stage %s: running", stage.name)
+                t0 = time.time()
+                ctx = StageContext(scn, out_dir, sdir, {n: out_dir / "stages" / n for n in keys},
+                                   seed=_stage_seed(scn.seed, stage.name))
+                metrics = stage.run(ctx)
+                done = {"key": key, "stage": stage.name, "seconds": round(time.time() - t0, 3),
+                        "metrics": metrics, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+                write_json(marker, done)
+                log.info("stage %s: done in %.1f s", stage.name, done["seconds"])
+                if on_stage:
+                    on_stage(stage.name, "done")
+            keys[stage.name] = key
+            stage_metrics[stage.name] = {"seconds": done["seconds"], "metrics": done["metrics"]}
+        metrics = {
+            "scenario": scn.name, "scenario_file": scn.source, "seed": scn.seed,
+            "config": scn.to_dict(), "versions": software_versions(), "stages": stage_metrics,
+            "stage_seeds": {name: _stage_seed(scn.seed, name) for name in stage_metrics},
+        }
+        write_json(out_dir / "metrics.json", metrics)
+        from scape_sim.report import write_report
+
+        t0 = time.time()
+        write_report(scn, out_dir, metrics)
+        log.info("report written in %.1f s; run took %.1f s", time.time() - t0, time.time() - t_run)
+        return metrics
+    finally:
+        logging.getLogger().removeHandler(handler)
+        handler.close()
+
+
+def _stage_seed(master: int, name: str) -> int:
+    """A stage's own seed, derived from the master seed and the stage name (stable)."""
+    h = hashlib.sha256(f"{master}:{name}".encode()).digest()
+    return int.from_bytes(h[:8], "little") >> 1

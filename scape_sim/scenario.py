@@ -1,0 +1,75 @@
+"""Scenario files: what to generate, scan, learn, complete and measure (TOML, validated).
+
+A scenario is a TOML file whose top-level keys and tables map to :class:`Scenario`. A
+table that is present enables its stage; the runner (:mod:`scape_sim.runner`) runs the
+enabled stages in order. Unknown keys, wrong types and impossible values are rejected
+before any work starts, with the file, the key and the allowed values. Paths in a
+scenario resolve relative to the scenario file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from scape_sim.config import ConfigError, load_toml, spec, to_dict
+
+
+@dataclass(frozen=True)
+class SubjectsConfig:
+    """The ground-truth people (see :mod:`scape_sim.subjects`)."""
+
+    poses: int = field(default=12, metadata=spec(min=1, max=1000, doc="poses in the pose data set (template first)"))
+    bodies: int = field(default=8, metadata=spec(min=0, max=1000, doc="people in the body data set"))
+    tissue: float = field(default=1.0, metadata=spec(min=0.0, max=5.0, doc="soft-tissue amplitude; 0 = plain DQS"))
+    stance_jitter: float = field(default=5.0, metadata=spec(min=0.0, max=30.0,
+                                                            doc="body data set stance perturbation (deg)"))
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """The HTML report."""
+
+    renders: int = field(default=6, metadata=spec(min=0, max=40, doc="meshes rendered per data set"))
+    image_width: int = field(default=240, metadata=spec(min=64, max=2048, doc="render width (px)"))
+    image_height: int = field(default=360, metadata=spec(min=64, max=2048, doc="render height (px)"))
+    spp: int = field(default=32, metadata=spec(min=1, max=1024, doc="samples per pixel (mitsuba)"))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole run. ``seed`` seeds every stage (each derives its own stream from it)."""
+
+    name: str = field(default="scenario", metadata=spec(doc="shown in the report"))
+    description: str = field(default="", metadata=spec(doc="one paragraph for the report"))
+    seed: int = field(default=0, metadata=spec(min=0, max=2**63 - 1, doc="master random seed"))
+    subjects: SubjectsConfig = field(default_factory=SubjectsConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
+    source: str = field(default="", metadata=spec(doc="(set by the loader) the scenario file"))
+
+    def validate(self) -> None:
+        if not self.name.strip():
+            raise ConfigError("name: must not be empty")
+        if any(c in self.name for c in "/\\\0"):
+            raise ConfigError("name: must not contain path separators")
+
+    def to_dict(self) -> dict:
+        d = to_dict(self)
+        d.pop("source", None)
+        return d
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario file; ConfigError names the file and key on any problem."""
+    import dataclasses
+
+    path = Path(path)
+    scn = load_toml(path, Scenario)
+    return dataclasses.replace(scn, source=str(path.resolve()))
+
+
+def resolve_path(scn: Scenario, value: str) -> Path:
+    """A path from a scenario, relative to the scenario file's folder."""
+    base = Path(scn.source).parent if scn.source else Path.cwd()
+    p = Path(value)
+    return p if p.is_absolute() else (base / p).resolve()

@@ -1,0 +1,117 @@
+"""The CLI's one-line errors, scenario validation and the resumable runner."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from scape_core.io import InputError
+from scape_sim.config import ConfigError
+from scape_sim.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def scape(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "scape_sim", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=600)
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["subjects", "--out", "{tmp}/s", "--poses", "0"], "--poses must be >= 1, got 0"),
+        (["subjects", "--out", "{tmp}/s", "--bodies", "-1"], "--bodies must be >= 0"),
+        (["subjects", "--out", "{tmp}/s", "--tissue", "-2"], "--tissue must be >= 0"),
+        (["run", "{tmp}/missing.toml", "--out", "{tmp}/r"], "missing.toml: file not found"),
+    ],
+)
+def test_bad_cli_input_is_one_line_not_a_traceback(tmp_path, args, expected):
+    res = scape(*[a.format(tmp=tmp_path) for a in args])
+    assert res.returncode == 2
+    err = res.stderr.strip().splitlines()
+    assert err[-1].startswith("error: ") and expected in err[-1], res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("nmae = 'x'\n", r"s.toml: nmae: unknown key; allowed: name, description, seed"),
+        ("[subjects]\nposes = 0\n", r"subjects.poses: 0 is out of range; must be >= 1"),
+        ("[subjects]\nposes = 'many'\n", r"subjects.poses: expected an integer, got str 'many'"),
+        ("[subjects]\ntissue = true\n", r"subjects.tissue: expected a number"),
+        ("[subjects]\nlegs = 3\n", r"subjects.legs: unknown key; allowed: poses, bodies, tissue, stance_jitter"),
+        ("name = ''\n", r"name: must not be empty"),
+        ("name = 'a/b'\n", r"name: must not contain path separators"),
+        ("seed = = 1\n", r"not valid TOML"),
+    ],
+)
+def test_bad_scenarios_fail_before_any_work_naming_file_and_key(tmp_path, text, message):
+    with pytest.raises(ConfigError, match=message):
+        load_scenario(_write(tmp_path, text))
+
+
+def test_unknown_scenario_key_via_cli_is_one_line(tmp_path):
+    res = scape("run", str(_write(tmp_path, "[subjects]\nposes = 2\nfoo = 1\n")), "--out", str(tmp_path / "r"))
+    assert res.returncode == 2 and "subjects.foo: unknown key" in res.stderr
+    assert not (tmp_path / "r" / "stages").exists()  # nothing ran
+
+
+def test_shipped_scenarios_validate():
+    for path in sorted((REPO / "scenarios").glob("*.toml")):
+        load_scenario(path)
+
+
+def test_runner_caches_resumes_and_writes_metrics_and_report(tmp_path):
+    from scape_sim.runner import run_scenario
+
+    scn_path = _write(tmp_path, "name = 't'\nseed = 5\n[subjects]\nposes = 2\nbodies = 1\n"
+                                "[report]\nrenders = 1\nimage_width = 64\nimage_height = 96\nspp = 2\n")
+    out = tmp_path / "run"
+    states: list[tuple[str, str]] = []
+    m1 = run_scenario(load_scenario(scn_path), out, on_stage=lambda n, s: states.append((n, s)))
+    assert states == [("subjects", "running"), ("subjects", "done")]
+    assert m1["stages"]["subjects"]["metrics"]["n_poses"] == 2
+    assert json.loads((out / "metrics.json").read_text())["seed"] == 5
+    assert "numpy" in m1["versions"]
+    html = (out / "report.html").read_text()
+    assert "subjects_pose.png" in html and (out / "report" / "subjects_pose.png").stat().st_size > 1000
+    mesh = out / "stages" / "subjects" / "pose" / "pose_000.ply"
+    stamp = mesh.stat().st_mtime_ns
+    # a second run reuses the finished stage
+    states.clear()
+    run_scenario(load_scenario(scn_path), out, on_stage=lambda n, s: states.append((n, s)))
+    assert states == [("subjects", "cached")] and mesh.stat().st_mtime_ns == stamp
+    # an interrupted stage (no stage.json) is redone from scratch
+    (out / "stages" / "subjects" / "stage.json").unlink()
+    (out / "stages" / "subjects" / "half-written.part").write_text("x")
+    states.clear()
+    run_scenario(load_scenario(scn_path), out, on_stage=lambda n, s: states.append((n, s)))
+    assert states[-1] == ("subjects", "done")
+    assert not (out / "stages" / "subjects" / "half-written.part").exists()
+    # a changed configuration reruns the stage
+    scn_path.write_text(scn_path.read_text().replace("bodies = 1", "bodies = 2"))
+    m2 = run_scenario(load_scenario(scn_path), out)
+    assert m2["stages"]["subjects"]["metrics"]["n_bodies"] == 2
+
+
+def test_report_escapes_names_from_data(tmp_path):
+    from scape_sim.report import esc, table
+
+    assert esc("<script>alert(1)</script>") == "&lt;script&gt;alert(1)&lt;/script&gt;"
+    assert "<b>" not in table([{"name": "<b>x</b>"}])
+
+
+def test_input_error_is_a_value_error():
+    assert issubclass(ConfigError, InputError) and issubclass(InputError, ValueError)
