@@ -139,7 +139,8 @@ def validate_phenotype(ph: Phenotype, local_labels: list[str] | None = None, whe
             raise InputError(f"{where}: {k}={v!r} is outside its range [{lo}, {hi}]")
     for k, v in ph.local_changes.items():
         if local_labels is not None and k not in local_labels:
-            raise InputError(f"{where}: unknown local change {k!r} (see `scape subjects --list-local-changes`)")
+            raise InputError(f"{where}: unknown local change {k!r}; allowed: anny's {len(local_labels)} local "
+                             f"change labels, e.g. {', '.join(local_labels[:4])}")
         if not (np.isfinite(v) and -1.0 <= v <= 1.0):
             raise InputError(f"{where}: local change {k}={v!r} is outside its range [-1, 1]")
     return ph

@@ -1,0 +1,103 @@
+"""Sweeps: a grid of independent cases, run serially or on dask.distributed.
+
+A sweep case is a plain dict of parameters; a case function ``fn(case) -> dict`` computes
+its figures from the case alone (every random draw seeded from the case), so a case gives
+the same result wherever it runs. :func:`run_cases` runs the cases
+
+- serially (``scheduler="serial"``),
+- on a local dask cluster of worker processes (``scheduler="local"``, the default; the
+  cluster binds to 127.0.0.1 only), or
+- on an existing dask.distributed cluster (``scheduler="tcp://HOST:PORT"``). Start one with
+  ``dask scheduler --host 127.0.0.1`` and ``dask worker tcp://127.0.0.1:8786`` on each
+  machine (use the scheduler's real address across machines; the workers need this
+  package installed, and the case function's inputs must be readable where they run).
+
+Results come back in case order, identical to the serial run: every case runs with one
+BLAS/OpenMP thread and one torch thread wherever it runs (dask workers do so by default),
+so floating-point reductions happen in the same order.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+from typing import Any, Callable, Iterable
+
+log = logging.getLogger(__name__)
+
+
+def grid(**axes: Iterable[Any]) -> list[dict]:
+    """The Cartesian product of named axes as a list of case dicts (last axis fastest)."""
+    names = list(axes)
+    return [dict(zip(names, values)) for values in itertools.product(*(list(axes[n]) for n in names))]
+
+
+class _SingleThreaded:
+    """Picklable wrapper: call ``fn(case)`` with BLAS, OpenMP and torch limited to one thread."""
+
+    def __init__(self, fn: Callable[[dict], dict]) -> None:
+        self.fn = fn
+
+    def __call__(self, case: dict) -> dict:
+        from threadpoolctl import threadpool_limits
+
+        try:
+            import torch
+        except ImportError:  # pragma: no cover
+            torch = None
+        old = torch.get_num_threads() if torch is not None else None
+        try:
+            if torch is not None:
+                torch.set_num_threads(1)
+            with threadpool_limits(limits=1):
+                return self.fn(case)
+        finally:
+            if torch is not None:
+                torch.set_num_threads(old)
+
+
+def run_cases(fn: Callable[[dict], dict], cases: list[dict], scheduler: str = "local",
+              workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """Run ``fn`` on every case; returns the results in case order.
+
+    scheduler: "serial", "local" (a LocalCluster of ``workers`` processes, default the
+    number of cores, bound to 127.0.0.1) or a ``tcp://host:port`` address.
+    """
+    if not cases:
+        return []
+    fn = _SingleThreaded(fn)
+    if scheduler == "serial" or len(cases) == 1:
+        out = []
+        for i, case in enumerate(cases):
+            out.append(fn(case))
+            if progress:
+                progress(i + 1, len(cases))
+        return out
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler == "local":
+        n = workers or max(1, min(len(cases), os.cpu_count() or 1))
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=logging.WARNING)
+        client = Client(cluster)
+    elif scheduler.startswith("tcp://"):
+        client = Client(scheduler)
+    else:
+        from scape_core.io import InputError
+
+        raise InputError(f"--scheduler: {scheduler!r} is not allowed; allowed: serial, local, tcp://HOST:PORT")
+    try:
+        futures = [client.submit(fn, case, key=f"case-{i}", pure=False) for i, case in enumerate(cases)]
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: list[Any] = [None] * len(cases)
+        for done, fut in enumerate(as_completed(futures), start=1):
+            results[index[fut.key]] = fut.result()
+            if progress:
+                progress(done, len(cases))
+        return results
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
