@@ -267,8 +267,13 @@ class BodyModel:
             T[b] = local[b] if p < 0 else T[p] @ local[b]
         return T
 
-    def pose(self, rest: RestShape, pose: P.Pose, tissue: float = 1.0) -> PosedInstance:
-        """Pose a person: tissue offsets in the rest pose, DQS, then floor/centre placement."""
+    def pose(self, rest: RestShape, pose: P.Pose, tissue: float = 1.0, heading_deg: float = 0.0,
+             offset: tuple[float, float] = (0.0, 0.0)) -> PosedInstance:
+        """Pose a person: tissue offsets in the rest pose, DQS, then floor/centre placement.
+
+        ``heading_deg`` turns the placed body about the vertical axis through the origin and
+        ``offset`` (x, y, m) then moves it over the floor (motion sequences use both).
+        """
         torch = self._torch
         pose = P.validate_pose(pose)
         if not (np.isfinite(tissue) and tissue >= 0):
@@ -287,6 +292,14 @@ class BodyModel:
         Vp = Vp + t
         T = T.copy()
         T[:, :3, 3] += t
+        if heading_deg or offset[0] or offset[1]:
+            G = np.eye(4)
+            a = np.radians(heading_deg)
+            G[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+            G[:2, 3] = offset
+            Vp = Vp @ G[:3, :3].T + G[:3, 3]
+            T = G @ T
+            t = G[:3, :3] @ t + G[:3, 3]
         rots = np.stack([T[self._bone_index[PART_REP_BONE[p]], :3, :3] for p in PARTS])
         heads_h = np.c_[rest.bone_heads, np.ones(len(rest.bone_heads))]
         centres = np.stack([(T[self._bone_index[b]] @ heads_h[self._bone_index[b]])[:3]
@@ -303,20 +316,36 @@ class BodyModel:
     @functools.cached_property
     def landmark_vertices(self) -> np.ndarray:
         """(len(LANDMARK_NAMES),) vertex index of every named landmark."""
-        rest = self.rest_shape(Phenotype(**POSE_SUBJECT))
-        vparts = vertex_parts(self.faces, self.face_parts, self.n_vertices)
-        out = []
-        for name, (bone, d, allowed) in _LANDMARKS.items():
-            c = rest.bone_heads[self.bone(bone)]
-            d = np.asarray(d, dtype=np.float64)
-            d /= np.linalg.norm(d)
-            ok = np.isin(vparts, [PARTS.index(a) for a in allowed])
-            rel = rest.vertices - c
-            along = rel @ d
-            perp = np.linalg.norm(rel - along[:, None] * d, axis=1)
-            score = np.where(ok & (along > 0), along - 3.0 * perp, -np.inf)
-            out.append(int(np.argmax(score)))
-        return np.array(out, dtype=np.int64)
+        return np.array([self.surface_vertex(bone, d, allowed) for bone, d, allowed in _LANDMARKS.values()],
+                        dtype=np.int64)
+
+    @functools.cached_property
+    def _reference_rest(self) -> RestShape:
+        return self.rest_shape(Phenotype(**POSE_SUBJECT))
+
+    def surface_vertex(self, bone: str, direction, allowed_parts: tuple[str, ...], along: float = 0.0) -> int:
+        """The vertex a landmark or marker sits on, found on the reference rest shape.
+
+        From the centre (``bone``'s head, or ``along`` of the way to its segment end), the
+        vertex of ``allowed_parts`` furthest along ``direction`` and close to that ray
+        (score: distance along the ray minus 3x the distance from it).
+        """
+        rest = self._reference_rest
+        vparts = self._vertex_parts
+        b = self.bone(bone)
+        c = rest.bone_heads[b] + along * (rest.bone_tails[b] - rest.bone_heads[b])
+        d = np.asarray(direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        ok = np.isin(vparts, [PARTS.index(a) for a in allowed_parts])
+        rel = rest.vertices - c
+        dist = rel @ d
+        perp = np.linalg.norm(rel - dist[:, None] * d, axis=1)
+        score = np.where(ok & (dist > 0), dist - 3.0 * perp, -np.inf)
+        return int(np.argmax(score))
+
+    @functools.cached_property
+    def _vertex_parts(self) -> np.ndarray:
+        return vertex_parts(self.faces, self.face_parts, self.n_vertices)
 
 
 @functools.lru_cache(maxsize=1)
