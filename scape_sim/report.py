@@ -28,7 +28,9 @@ section{background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);p
 h2{font-size:18px;margin:4px 0 12px}h3{font-size:15px;margin:14px 0 8px}
 table{border-collapse:collapse;font-size:13px;margin:6px 0}th,td{border-bottom:1px solid #e3e6ec;padding:4px 10px;text-align:right}
 th{background:#f0f2f6}td.l,th.l{text-align:left}figure{margin:8px 0}figcaption{font-size:12px;color:#5a6272}
-img{max-width:100%;border-radius:4px}.muted{color:#6b7384;font-size:12px}code{background:#f0f2f6;padding:1px 4px;border-radius:3px}
+img{max-width:100%;border-radius:4px}.cards{display:flex;flex-wrap:wrap;gap:10px;margin:4px 0 12px}
+.card{background:#f0f4fb;border-radius:6px;padding:8px 14px;min-width:120px}.card .v{font-size:20px;font-weight:600}
+.card .k{font-size:11px;color:#5a6272}details{margin-top:10px}summary{cursor:pointer;font-weight:600}.muted{color:#6b7384;font-size:12px}code{background:#f0f2f6;padding:1px 4px;border-radius:3px}
 """
 
 
@@ -120,6 +122,22 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
     )
 
 
+#: stage name -> [(metric key, card label)] shown as headline cards at the top of the report.
+HEADLINES: dict[str, list[tuple[str, str]]] = {
+    "subjects": [("n_poses", "poses"), ("n_bodies", "bodies"), ("n_vertices", "vertices per mesh")],
+}
+
+
+def headline(metrics: dict) -> dict:
+    """The headline figures of a run, in stage order."""
+    out = {}
+    for name, st in metrics["stages"].items():
+        for key, label in HEADLINES.get(name, []):
+            if key in st["metrics"]:
+                out[label] = st["metrics"][key]
+    return out
+
+
 #: stage name -> section renderer. Later stages register theirs here.
 SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
     "subjects": _section_subjects,
@@ -153,11 +171,16 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
             body = f"<p class='muted'>section failed: {esc(type(exc).__name__)}: {esc(exc)}</p>" + kv_table(st["metrics"])
         sections.append(f"<section id='{esc(name)}'><h2>{esc(TITLES.get(name, name))}</h2>{body}</section>")
     versions = metrics.get("versions", {})
+    cards = "".join(
+        f"<div class='card'><div class='v'>{esc(fmt(v))}</div><div class='k'>{esc(k)}</div></div>"
+        for k, v in headline(metrics).items()
+    )
     summary = (
         "<section id='summary'><h2>Run</h2>"
+        + (f"<div class='cards'>{cards}</div>" if cards else "")
         + kv_table({"scenario": scn.name, "file": scn.source, "seed": scn.seed})
         + "<h3>Stage timings</h3>" + table(timing_rows, ["stage", "seconds"], left=("stage",))
-        + "<h3>Software</h3>" + kv_table(versions) + "</section>"
+        + "<details><summary>Software versions</summary>" + kv_table(versions) + "</details></section>"
     )
     page = (
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"

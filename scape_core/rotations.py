@@ -1,0 +1,117 @@
+"""Batched rotation algebra: twists (axis-angle), Rodrigues, nearest rotations, Procrustes.
+
+Every function works on stacks: a leading ``...`` of any shape. Rotations are proper
+(det = +1) 3x3 matrices acting on column vectors, ``y = R @ x``.
+
+The *twist* of a rotation M (the seed's "joint angle in twist coordinates") is
+
+    t = theta / (2 sin theta) * [m32 - m23, m13 - m31, m21 - m12],
+    theta = arccos((tr M - 1) / 2),
+
+i.e. the rotation axis scaled by the angle in radians (|t| = theta in [0, pi]).
+The formula is evaluated with a series near theta = 0 and, near theta = pi where
+the skew part vanishes, the axis is taken from the symmetric part of M.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Below this angle (rad) theta / (2 sin theta) uses its Taylor series.
+_SMALL = 1e-4
+#: Above pi - this angle (rad) the axis comes from the symmetric part of M.
+_NEAR_PI = 1e-3
+
+
+def skew(t: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors -> (..., 3, 3) cross-product matrices [t]x."""
+    t = np.asarray(t, dtype=np.float64)
+    K = np.zeros(t.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2] = -t[..., 2], t[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = t[..., 2], -t[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -t[..., 1], t[..., 0]
+    return K
+
+
+def rotation_from_twist(t: np.ndarray) -> np.ndarray:
+    """Rodrigues: (..., 3) twists (axis * angle, rad) -> (..., 3, 3) rotations.
+
+    Uses the series of sin(x)/x and (1 - cos x)/x^2 near 0, so t = 0 gives exactly I.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    th2 = np.einsum("...i,...i->...", t, t)
+    th = np.sqrt(th2)
+    small = th < _SMALL
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
+    K = skew(t)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def twist(M: np.ndarray) -> np.ndarray:
+    """The seed's twist of (..., 3, 3) rotations -> (..., 3), |t| = angle in [0, pi] rad.
+
+    Robust near 0 (series of theta / (2 sin theta)) and near pi (axis from the symmetric
+    part (M + M^T)/2 - cos(theta) I = (1 - cos theta) n n^T, signed by the skew part).
+    Inputs are assumed to be rotations (project with :func:`nearest_rotation` first if not).
+    """
+    M = np.asarray(M, dtype=np.float64)
+    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], axis=-1)
+    c = np.clip((np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    s = 0.5 * np.linalg.norm(w, axis=-1)  # = sin(theta) >= 0
+    th = np.arctan2(s, c)  # accurate over the whole range, unlike arccos near 0 and pi
+    small = th < _SMALL
+    ths = np.where(small, 1.0, th)
+    ss = np.where(small, 1.0, s)
+    f = np.where(small, 0.5 + th * th / 12.0, ths / (2.0 * np.where(ss == 0, 1.0, ss)))
+    t = f[..., None] * w
+    near_pi = th > np.pi - _NEAR_PI
+    if np.any(near_pi):
+        Mp = M[near_pi]
+        cp = c[near_pi]
+        B = 0.5 * (Mp + np.swapaxes(Mp, -1, -2)) - cp[:, None, None] * np.eye(3)  # (1-c) n n^T
+        col = np.argmax(np.einsum("kii->ki", B), axis=1)
+        n = B[np.arange(len(B)), :, col]
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        sign = np.sign(np.einsum("ki,ki->k", n, w[near_pi]))
+        sign[sign == 0] = 1.0
+        t[near_pi] = (sign * th[near_pi])[:, None] * n
+    return t
+
+
+def nearest_rotation(A: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) matrices -> the nearest proper rotations in Frobenius norm (polar factor, det +1)."""
+    U, _, Vt = np.linalg.svd(np.asarray(A, dtype=np.float64))
+    d = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def rotation_from_covariance(H: np.ndarray) -> np.ndarray:
+    """Kabsch: (..., 3, 3) cross-covariances H = sum_j (y_j - cy)(x_j - cx)^T -> R maximising tr(R^T H).
+
+    The minimiser of sum_j ||R (x_j - cx) - (y_j - cy)||^2 over proper rotations.
+    """
+    return nearest_rotation(H)
+
+
+def procrustes(X: np.ndarray, Y: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid fit of point sets: X, Y (..., p, 3) -> (R (..., 3, 3), t (..., 3)) minimising
+    sum_j w_j ||R x_j + t - y_j||^2 (proper rotation, no scale). Units of t follow X and Y."""
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    w = np.ones(X.shape[:-1]) if weights is None else np.broadcast_to(np.asarray(weights, np.float64), X.shape[:-1])
+    ws = w.sum(axis=-1, keepdims=True)
+    cx = np.einsum("...p,...pi->...i", w, X) / ws
+    cy = np.einsum("...p,...pi->...i", w, Y) / ws
+    H = np.einsum("...p,...pi,...pj->...ij", w, Y - cy[..., None, :], X - cx[..., None, :])
+    R = rotation_from_covariance(H)
+    t = cy - np.einsum("...ij,...j->...i", R, cx)
+    return R, t
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> angles in radians, [0, pi]."""
+    return np.linalg.norm(twist(R), axis=-1)

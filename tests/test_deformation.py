@@ -1,0 +1,133 @@
+"""The prefactored "vertices from triangle edges" solver (scape_core.deformation)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from scape_core.deformation import (
+    HAVE_CHOLMOD, DeformationSolver, edge_operator, edges_from_transforms, template_edges,
+)
+from scape_core.io import InputError
+from scape_core.rotations import rotation_from_twist
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def test_edge_operator_gives_the_template_edges(sphere):
+    V, F = sphere
+    G = edge_operator(F, len(V))
+    assert np.allclose((G @ V).reshape(-1, 2, 3), template_edges(V, F))
+
+
+@pytest.mark.parametrize("anchor", ["mean", "vertex"])
+def test_template_edges_reproduce_the_template(sphere, anchor):
+    V, F = sphere
+    s = DeformationSolver.build(V, F, anchor=anchor, anchor_vertex=5)
+    Y = s.solve(s.edges_hat)
+    assert np.abs(Y - V).max() < 1e-10
+
+
+def test_rigid_transform_of_every_triangle_gives_the_rigidly_moved_mesh(sphere):
+    V, F = sphere
+    R = rotation_from_twist(np.array([0.3, -1.2, 0.7]))
+    s = DeformationSolver.build(V, F, anchor="vertex", anchor_vertex=3)
+    target = V @ R.T + np.array([0.1, 0.2, -0.3])
+    Y = s.solve_transforms(np.broadcast_to(R, (len(F), 3, 3)), anchor_position=target[3])
+    assert np.abs(Y - target).max() < 1e-10
+    # mean anchor: the mean goes where asked
+    s2 = DeformationSolver.build(V, F, anchor="mean")
+    Y2 = s2.solve_transforms(np.broadcast_to(R, (len(F), 3, 3)), anchor_position=target.mean(axis=0))
+    assert np.abs(Y2 - target).max() < 1e-10
+
+
+def test_solution_is_the_least_squares_minimiser(sphere):
+    V, F = sphere
+    rng = np.random.default_rng(0)
+    s = DeformationSolver.build(V, F)
+    e = s.edges_hat + 0.01 * rng.normal(size=s.edges_hat.shape)
+    Y = s.solve(e)
+    G = edge_operator(F, len(V))
+    grad = G.T @ ((G @ Y).reshape(-1, 2, 3) - e).reshape(-1, 3)
+    assert np.abs(grad).max() < 1e-10          # normal equations hold
+    assert np.allclose(Y.mean(axis=0), V.mean(axis=0))
+    r0 = np.sum(s.edge_residual(Y, e) ** 2)
+    r1 = np.sum(s.edge_residual(Y + 1e-3 * rng.normal(size=Y.shape), e) ** 2)
+    assert r0 < r1
+
+
+def test_soft_point_constraints_and_factor_reuse(sphere):
+    V, F = sphere
+    ids = np.array([0, 10, 20, 30])
+    s = DeformationSolver.build(V, F).with_points(ids, 1.0)
+    # consistent data: template edges and template points moved by c -> the moved template exactly
+    c = np.array([0.5, -0.2, 1.0])
+    Y = s.solve(s.edges_hat, points=V[ids] + c)
+    assert np.abs(Y - (V + c)).max() < 1e-10
+    # inconsistent points with a large weight are (nearly) met; the same factorization is reused
+    Z = V[ids] + np.array([[0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.05], [0, 0, 0]])
+    strong = s.with_points(ids, 1e6)
+    Ys = strong.solve(strong.edges_hat, points=Z)
+    assert np.abs(Ys[ids] - Z).max() < 1e-4
+    for _ in range(2):
+        assert np.allclose(strong.solve(strong.edges_hat, points=Z), Ys)
+    with pytest.raises(ValueError):
+        s.solve(s.edges_hat)  # points are required
+
+
+def test_batch_and_backends_agree(sphere):
+    V, F = sphere
+    rng = np.random.default_rng(1)
+    e = template_edges(V, F)[None] + 0.01 * rng.normal(size=(3, len(F), 2, 3))
+    s = DeformationSolver.build(V, F, backend="splu")
+    assert s.backend == "splu"
+    B = s.solve(e)
+    assert B.shape == (3, len(V), 3)
+    assert np.allclose(B[1], s.solve(e[1]))
+    if HAVE_CHOLMOD:
+        c = DeformationSolver.build(V, F, backend="cholmod")
+        assert c.backend == "cholmod"
+        assert np.allclose(c.solve(e[2]), B[2], atol=1e-10)
+
+
+def test_several_components_keep_their_reference_offsets():
+    a = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
+    b = trimesh.creation.box(extents=(0.1, 0.2, 0.3))
+    V = np.vstack([a.vertices, np.asarray(b.vertices) + [1.0, 0, 0]])
+    F = np.vstack([a.faces, np.asarray(b.faces) + len(a.vertices)])
+    V = np.vstack([V, [[5.0, 5.0, 5.0]]])  # an unreferenced vertex
+    s = DeformationSolver.build(V, F)
+    assert np.abs(s.solve(s.edges_hat) - V).max() < 1e-10
+    shift = np.array([0.3, 0.0, -0.1])
+    assert np.abs(s.solve(s.edges_hat, anchor_position=V.mean(axis=0) + shift) - (V + shift)).max() < 1e-10
+
+
+def test_degenerate_triangles_and_bad_arguments_raise_input_error(sphere):
+    V, F = sphere
+    Fd = F.copy()
+    Fd[7] = [Fd[7, 0], Fd[7, 0], Fd[7, 1]]
+    with pytest.raises(InputError, match="my_template.*degenerate"):
+        DeformationSolver.build(V, Fd, where="my_template")
+    Vc = V.copy()
+    Vc[F[3, 1]] = Vc[F[3, 0]]  # collapse a vertex onto another: zero area
+    with pytest.raises(InputError, match="degenerate"):
+        DeformationSolver.build(Vc, F)
+    with pytest.raises(InputError, match="anchor"):
+        DeformationSolver.build(V, F, anchor="centroid")
+    with pytest.raises(InputError, match="out of range"):
+        DeformationSolver.build(V, F, point_indices=[len(V)])
+
+
+def test_edges_from_transforms_matches_a_loop(sphere):
+    V, F = sphere
+    rng = np.random.default_rng(2)
+    T = rng.normal(size=(len(F), 3, 3))
+    e = template_edges(V, F)
+    out = edges_from_transforms(T, e)
+    k = 17
+    assert np.allclose(out[k, 0], T[k] @ e[k, 0]) and np.allclose(out[k, 1], T[k] @ e[k, 1])
