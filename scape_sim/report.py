@@ -122,9 +122,115 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
     )
 
 
+def _section_scan(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    from scape_core.scan import Scan
+    from scape_sim import render
+
+    sdir = run_dir / "stages" / "scan"
+    cfg = scn.report
+    size = (cfg.image_width, cfg.image_height)
+    rng = np.random.default_rng(0)
+    figs = []
+    for kind in ("pose", "body"):
+        files = sorted((sdir / kind).glob("*.ply"))[: cfg.renders]
+        if not files:
+            continue
+        imgs = []
+        for f in files:
+            scan = Scan.load(f)
+            keep = rng.permutation(scan.n_points)[: min(scan.n_points, 60000)]
+            colors = render.part_colors(scan.head_id[keep].astype(int) * 2)
+            imgs.append(render.render_mesh(scan.points[keep], None, colors, view="three_quarter", size=size,
+                                           spp=max(4, cfg.spp // 4), point_radius=0.005))
+        name = f"scan_{kind}.png"
+        _save_png(img_dir / name, render.montage(imgs))
+        figs.append(figure(img_dir, name, f"Scans of the {kind} data set, coloured by scanner head (a 60k-point sample of each)"))
+    return kv_table(metrics["stages"]["scan"]["metrics"]) + "".join(figs)
+
+
+def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from scape_core.io import load_npz
+    from scape_core.model import ScapeModel
+    from scape_sim import render
+    from scape_sim.subjects import DatasetTruth, vertex_parts
+
+    sdir = run_dir / "stages" / "pose_model"
+    rep = read_json(sdir / "evaluation.json")
+    he = rep["heldout_error"]
+    labels = {"scape": "SCAPE", "rigid": "rigid parts (Q = I)", "lbs": "LBS, weights fitted to training poses",
+              "lbs_oracle_t": "LBS given every part's true translation (more than a pose)"}
+    rows = [{"method": labels.get(k, k), "mean mm": v["mean_mm"], "p95 mm": v["p95_mm"], "max mm": v["max_mm"]}
+            for k, v in he.items()]
+    tr = rep["train_error"]["scape"]
+    rows.append({"method": "SCAPE on its training poses", "mean mm": tr["mean_mm"], "p95 mm": tr["p95_mm"],
+                 "max mm": tr["max_mm"]})
+    out = [kv_table(metrics["stages"]["pose_model"]["metrics"]),
+           f"<h3>Held-out poses ({len(rep['heldout'])}): per-vertex error</h3>",
+           table(rows, ["method", "mean mm", "p95 mm", "max mm"], left=("method",))]
+    # per-part bars
+    parts = list(he["scape"]["per_part_mean_mm"])
+    fig, ax = plt.subplots(figsize=(10, 3.2), dpi=100)
+    w = 0.27
+    for j, k in enumerate(("scape", "lbs", "rigid")):
+        if k in he:
+            ax.bar(np.arange(len(parts)) + (j - 1) * w, [he[k]["per_part_mean_mm"][p] for p in parts], w,
+                   label=labels[k].split(",")[0])
+    ax.set_xticks(np.arange(len(parts)), parts, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel("mean error (mm)")
+    ax.legend(fontsize=8)
+    ax.set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(img_dir / "pose_model_parts.png")
+    plt.close(fig)
+    out.append(figure(img_dir, "pose_model_parts.png", "Held-out mean error per GT part (log scale)"))
+    # heat maps of one held-out pose
+    ex = load_npz(sdir / "heldout_example.npz")
+    model = ScapeModel.load(sdir / "pose_model.npz")
+    F = model.faces
+    size = (scn.report.image_width, scn.report.image_height)
+    vmax = 0.03
+    imgs = [render.render_mesh(ex["target"], F, view="front", size=size, spp=scn.report.spp)]
+    for k in ("scape", "rigid"):
+        imgs.append(render.render_mesh(ex[f"{k}_vertices"], F, render.error_colors(ex[f"{k}_errors"], vmax),
+                                       view="front", size=size, spp=scn.report.spp))
+    # recovered parts vs GT parts on the template
+    truth_path = run_dir / "stages" / "subjects" / "truth" / "pose.npz"
+    X = model.template_vertices
+    imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, model.face_parts, len(X))), view="front",
+                                   size=size, spp=scn.report.spp))
+    if truth_path.exists():
+        gt = DatasetTruth.load(truth_path)
+        if len(gt.face_parts) == len(F):
+            mapping = rep["skeleton"]["mapping"]
+            from scape_sim.subjects import PARTS
+
+            inv = {v: PARTS.index(k) for k, v in mapping.items() if v >= 0 and k in PARTS}
+            recolored = np.array([inv.get(int(p), 99) for p in model.face_parts])
+            imgs[-1] = render.render_mesh(X, F, render.part_colors(vertex_parts(F, recolored, len(X))), view="front",
+                                          size=size, spp=scn.report.spp)
+            imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, gt.face_parts, len(X))),
+                                           view="front", size=size, spp=scn.report.spp))
+    _save_png(img_dir / "pose_model_heatmaps.png", render.montage(imgs))
+    out.append(figure(img_dir, "pose_model_heatmaps.png",
+                      f"Held-out pose {ex['name']}: target; SCAPE and rigid-parts fits coloured by error "
+                      f"(0 to {vmax * 1000:.0f} mm, turbo); recovered skeleton parts and the GT parts"))
+    sk = rep["skeleton"]
+    out.append("<h3>Skeleton agreement with the GT parts, per part</h3>" + table(
+        [{"part": k, "share": round(v, 4)} for k, v in sk["per_part"].items()], ["part", "share"], left=("part",)))
+    return "".join(out)
+
+
 #: stage name -> [(metric key, card label)] shown as headline cards at the top of the report.
 HEADLINES: dict[str, list[tuple[str, str]]] = {
     "subjects": [("n_poses", "poses"), ("n_bodies", "bodies"), ("n_vertices", "vertices per mesh")],
+    "scan": [("coverage_mean", "scan coverage (mean)"), ("seconds_per_scan", "s per scan")],
+    "pose_model": [("skeleton_agreement", "skeleton agreement"), ("heldout_scape_mean_mm", "held-out SCAPE mm"),
+                   ("heldout_lbs_mean_mm", "held-out LBS mm")],
 }
 
 
@@ -141,8 +247,11 @@ def headline(metrics: dict) -> dict:
 #: stage name -> section renderer. Later stages register theirs here.
 SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
     "subjects": _section_subjects,
+    "scan": _section_scan,
+    "pose_model": _section_pose_model,
 }
-TITLES: dict[str, str] = {"subjects": "Ground-truth people"}
+TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual scans",
+                          "pose_model": "Skeleton and pose deformation model"}
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:

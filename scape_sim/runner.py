@@ -60,44 +60,13 @@ class Stage:
     needs: tuple[str, ...] = ()
 
 
-def _stage_subjects(ctx: StageContext) -> dict:
-    import numpy as np
-    import trimesh
+def __getattr__(name: str):
+    # the stage list lives in scape_sim.stages (imported lazily: it imports the heavy modules)
+    if name == "STAGES":
+        from scape_sim.stages import STAGES
 
-    from scape_core.mesh_io import load_mesh
-    from scape_sim.subjects import generate_datasets
-
-    cfg = ctx.scenario.subjects
-    t0 = time.time()
-    manifest = generate_datasets(ctx.stage_dir, n_poses=cfg.poses, n_bodies=cfg.bodies, seed=ctx.seed,
-                                 tissue=cfg.tissue, stance_jitter=cfg.stance_jitter)
-    seconds = time.time() - t0
-    heights, watertight = {}, True
-    for kind in ("pose", "body"):
-        hs = []
-        for rel in manifest[kind]["meshes"]:
-            V, F = load_mesh(ctx.stage_dir / rel)
-            hs.append(float(V[:, 2].max()))
-            if rel == manifest[kind]["meshes"][0] or kind == "body":
-                watertight &= bool(trimesh.Trimesh(V, F, process=False).is_watertight)
-        heights[kind] = hs
-    out = {
-        "n_poses": len(manifest["pose"]["meshes"]), "n_bodies": len(manifest["body"]["meshes"]),
-        "n_vertices": manifest["n_vertices"], "n_faces": manifest["n_faces"],
-        "generation_seconds": round(seconds, 3), "watertight": watertight,
-        "pose_subject_height_m": round(heights["pose"][0], 4),
-    }
-    if heights["body"]:
-        hb = np.array(heights["body"])
-        out.update(body_height_min_m=round(float(hb.min()), 4), body_height_max_m=round(float(hb.max()), 4),
-                   body_height_mean_m=round(float(hb.mean()), 4))
-    return out
-
-
-#: The stages, in order. Later issues append theirs (scan, register, learn, complete, ...).
-STAGES: list[Stage] = [
-    Stage("subjects", _stage_subjects, lambda s: s.subjects, lambda s: s.subjects is not None),
-]
+        return STAGES
+    raise AttributeError(name)
 
 
 def _key(stage: Stage, scn: Scenario, upstream: dict[str, str]) -> str:
@@ -148,6 +117,8 @@ def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
         stage_metrics: dict[str, dict] = {}
         dirty = force
         t_run = time.time()
+        from scape_sim.stages import STAGES
+
         for stage in STAGES:
             if not stage.enabled(scn):
                 continue

@@ -27,6 +27,30 @@ class SubjectsConfig:
 
 
 @dataclass(frozen=True)
+class ScanConfig:
+    """The virtual scanner (scape_sim.scanner): which rig scans which data sets."""
+
+    rig: str = field(default="cyberware_wbx", metadata=spec(
+        doc="a rig name of scanner_rigs/ (cyberware_wbx, kinect_v1_front, wbx_single_head, front_back) "
+            "or a .toml file relative to the scenario"))
+    backend: str | None = field(default=None, metadata=spec(choices=("mitsuba", "open3d", "embreex"),
+                                                            doc="ray caster; default: the fastest available"))
+    noise: bool = field(default=True, metadata=spec(doc="false switches dropout, noise, mixed pixels, outliers off"))
+    datasets: tuple[str, ...] = field(default=("pose", "body"), metadata=spec(choices=("pose", "body"),
+                                                                             doc="which data sets to scan"))
+
+
+@dataclass(frozen=True)
+class PoseModelConfig:
+    """Skeleton and SCAPE pose model (scape_core.skeleton, pose_model), evaluated on held-out poses."""
+
+    meshes: str = field(default="ground_truth", metadata=spec(
+        choices=("ground_truth",), doc="learn from the GT meshes (oracle registration)"))
+    parts: int = field(default=16, metadata=spec(min=2, max=40, doc="rigid parts of the skeleton"))
+    heldout: int = field(default=4, metadata=spec(min=1, max=100, doc="poses held out for evaluation"))
+
+
+@dataclass(frozen=True)
 class ReportConfig:
     """The HTML report."""
 
@@ -44,10 +68,16 @@ class Scenario:
     description: str = field(default="", metadata=spec(doc="one paragraph for the report"))
     seed: int = field(default=0, metadata=spec(min=0, max=2**63 - 1, doc="master random seed"))
     subjects: SubjectsConfig = field(default_factory=SubjectsConfig)
+    scan: ScanConfig | None = None
+    pose_model: PoseModelConfig | None = None
     report: ReportConfig = field(default_factory=ReportConfig)
     source: str = field(default="", metadata=spec(doc="(set by the loader) the scenario file"))
 
     def validate(self) -> None:
+        if self.pose_model is not None and self.subjects.poses - self.pose_model.heldout < 7:
+            raise ConfigError(f"pose_model.heldout: {self.pose_model.heldout} leaves fewer than 7 training poses "
+                              f"of subjects.poses = {self.subjects.poses}; the regression has 7 coefficients "
+                              f"per entry and needs at least 7")
         if not self.name.strip():
             raise ConfigError("name: must not be empty")
         if any(c in self.name for c in "/\\\0"):
@@ -66,6 +96,11 @@ def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     scn = load_toml(path, Scenario)
     return dataclasses.replace(scn, source=str(path.resolve()))
+
+
+def resolve_rig(scn: Scenario, value: str) -> str:
+    """A rig name stays a name; a value ending in .toml is a path relative to the scenario."""
+    return str(resolve_path(scn, value)) if value.endswith(".toml") else value
 
 
 def resolve_path(scn: Scenario, value: str) -> Path:
