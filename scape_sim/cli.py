@@ -66,6 +66,7 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
 from scape_sim.commands import subjects as _subjects_cmd  # noqa: E402,F401
 from scape_sim.commands import run as _run_cmd  # noqa: E402,F401
 from scape_sim.commands import mocap as _mocap_cmd  # noqa: E402,F401
+from scape_sim.commands import check as _check_cmd  # noqa: E402,F401
 from scape_sim.commands import scan as _scan_cmd  # noqa: E402,F401
 from scape_sim.commands import pose_model as _pose_model_cmd  # noqa: E402,F401
 

@@ -1,0 +1,61 @@
+"""Accuracy regression: the quickstart's metrics against the thresholds in tests/regression/.
+
+The quickstart scenario runs end to end here (as `make demo` runs it); a figure that moved
+past its threshold fails the build with its name, value and bound. To update the
+thresholds after an intended change, see README.md ("Accuracy regression thresholds").
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from scape_core.io import InputError
+from scape_sim.regression import check, load_thresholds, suggest
+
+REPO = Path(__file__).resolve().parents[1]
+THRESHOLDS = REPO / "tests" / "regression" / "quickstart.toml"
+
+
+def _metrics(**figs):
+    stages: dict = {}
+    for k, v in figs.items():
+        stage, name = k.split("__")
+        stages.setdefault(stage, {"metrics": {}})["metrics"][name] = v
+    return {"stages": stages}
+
+
+def test_check_names_the_figure_that_moved():
+    th = {"a.err_mm": {"max": 5.0}, "a.share": {"min": 0.9}, "b.gone": {"max": 1.0}}
+    rows = check(_metrics(a__err_mm=6.5, a__share=0.95), th)
+    assert [r.ok for r in rows] == [False, True, False]
+    assert rows[0].message == "a.err_mm = 6.5 rose above its maximum 5"
+    assert rows[2].message == "b.gone: missing from the metrics"
+    assert "fell below its minimum 0.9" in check(_metrics(a__share=0.5), {"a.share": {"min": 0.9}})[0].message
+
+
+def test_suggest_recentres_bounds_and_round_trips(tmp_path):
+    th = {"a.err_mm": {"max": 5.0}, "a.share": {"min": 0.9}}
+    text = suggest(_metrics(a__err_mm=4.0, a__share=0.95), th)
+    p = tmp_path / "t.toml"
+    p.write_text(text)
+    back = load_thresholds(p)
+    assert back["a.err_mm"]["max"] == pytest.approx(5.0) and back["a.share"]["min"] == pytest.approx(0.9025)
+
+
+def test_bad_thresholds_file_is_a_clear_error(tmp_path):
+    p = tmp_path / "t.toml"
+    p.write_text('["a.b"]\nmaximum = 3\n')
+    with pytest.raises(InputError, match=r"a.b: unknown key\(s\) maximum; allowed: min, max"):
+        load_thresholds(p)
+
+
+def test_quickstart_metrics_are_within_the_stored_thresholds(tmp_path):
+    from scape_sim.runner import run_scenario
+    from scape_sim.scenario import load_scenario
+
+    metrics = run_scenario(load_scenario(REPO / "scenarios" / "quickstart.toml"), tmp_path / "quickstart")
+    rows = check(metrics, load_thresholds(THRESHOLDS))
+    bad = [r.message for r in rows if not r.ok]
+    assert not bad, "accuracy regression: " + "; ".join(bad)
