@@ -225,6 +225,39 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
     return "".join(out)
 
 
+def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = read_json(run_dir / "stages" / "sweep" / "results.json")
+    cases = res["cases"]
+    levels = list(dict.fromkeys(c["level"] for c in cases))
+    completed = any("mean_error_mm" in c for c in cases)
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=100)
+    for lv in levels:
+        rows = [c for c in cases if c["level"] == lv]
+        x = [100 * c["missing"] for c in rows]
+        y = [c["mean_error_mm"] for c in rows] if completed else [c["points"] / 1000 for c in rows]
+        ax.scatter(x, y, label=lv, s=28)
+    ax.set_xlabel("GT surface missing from the scan (%)")
+    ax.set_ylabel("completion mean error (mm)" if completed else "scan points (thousands)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    name = "sweep.png"
+    fig.savefig(img_dir / name)
+    plt.close(fig)
+    cols = ["level", "subject", "pose", "missing", "points"] + (
+        ["mean_error_mm", "p95_error_mm", "seen_mean_mm", "unseen_mean_mm"] if completed else [])
+    caption = ("Completion error against the missing surface, one point per case" if completed else
+               "Scan size against the missing surface, one point per case (no SCAPE model in this run: "
+               "enable the shape_model stage to complete the scans)")
+    return (kv_table(metrics["stages"]["sweep"]["metrics"]) + figure(img_dir, name, caption)
+            + table([{k: c.get(k, "") for k in cols} for c in cases], cols, left=("level", "pose")))
+
+
 #: stage name -> [(metric key, card label)] shown as headline cards at the top of the report.
 HEADLINES: dict[str, list[tuple[str, str]]] = {
     "subjects": [("n_poses", "poses"), ("n_bodies", "bodies"), ("n_vertices", "vertices per mesh")],
@@ -249,9 +282,10 @@ SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
     "subjects": _section_subjects,
     "scan": _section_scan,
     "pose_model": _section_pose_model,
+    "sweep": _section_sweep,
 }
 TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual scans",
-                          "pose_model": "Skeleton and pose deformation model"}
+                          "pose_model": "Skeleton and pose deformation model", "sweep": "Sweep"}
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:

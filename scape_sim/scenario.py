@@ -51,6 +51,62 @@ class PoseModelConfig:
 
 
 @dataclass(frozen=True)
+class OccluderConfig:
+    """An object placed in the scan volume (m)."""
+
+    kind: str = field(default="box", metadata=spec(choices=("box", "cylinder", "pole")))
+    center: tuple[float, ...] = field(default=(0.0, -0.45, 1.0), metadata=spec(doc="x, y, z (m)"))
+    size: tuple[float, ...] = field(default=(0.1, 0.1, 0.1), metadata=spec(min=0.0, doc="box extents (m)"))
+    radius: float = field(default=0.02, metadata=spec(min=0.0, doc="cylinder/pole radius (m)"))
+    height: float = field(default=2.0, metadata=spec(min=0.0, doc="cylinder/pole height (m)"))
+
+    def validate(self) -> None:
+        if len(self.center) != 3 or len(self.size) != 3:
+            raise ConfigError("center and size need 3 values (x, y, z)")
+
+
+@dataclass(frozen=True)
+class SweepLevel:
+    """One level of a sweep: a rig variation."""
+
+    name: str = field(default="level", metadata=spec(doc="shown in tables and plots"))
+    rig: str = field(default="cyberware_wbx", metadata=spec(doc="rig name or .toml file"))
+    heads: tuple[str, ...] | None = field(default=None, metadata=spec(doc="heads left on (default: all)"))
+    fov: float = field(default=1.0, metadata=spec(min=0.0, max=1.0, min_exclusive=True,
+                                                   doc="central fraction of each head's field of view"))
+    occluders: tuple[OccluderConfig, ...] = field(default=(), metadata=spec(doc="objects in the scene"))
+    noise_sigma: float | None = field(default=None, metadata=spec(min=0.0, doc="range noise sigma (m); default rig's"))
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """A grid of independent cases (levels x subjects x poses), run in parallel on dask."""
+
+    kind: str = field(default="occlusion", metadata=spec(choices=("occlusion", "noise")))
+    levels: tuple[SweepLevel, ...] = field(default=(SweepLevel(),), metadata=spec(doc="the sweep's levels"))
+    subjects: int = field(default=2, metadata=spec(min=1, max=100, doc="held-out people per level"))
+    poses: tuple[str, ...] = field(default=("heldout_0", "heldout_1"), metadata=spec(
+        doc="heldout_K (a pose sampled apart from every data set) or a library pose name"))
+    scheduler: str = field(default="local", metadata=spec(doc="serial, local or tcp://HOST:PORT"))
+    workers: int = field(default=2, metadata=spec(min=1, max=256, doc="local dask worker processes"))
+    complete: bool = field(default=True, metadata=spec(
+        doc="complete every scan with the run's SCAPE model (needs the shape_model stage)"))
+
+    def validate(self) -> None:
+        if not (self.scheduler in ("serial", "local") or self.scheduler.startswith("tcp://")):
+            raise ConfigError(f"scheduler: {self.scheduler!r} is not allowed; allowed: serial, local, tcp://HOST:PORT")
+        names = [lv.name for lv in self.levels]
+        if len(set(names)) != len(names):
+            raise ConfigError("levels: every level needs its own name")
+        from scape_sim.poses import POSE_LIBRARY
+
+        bad = [p for p in self.poses if p not in POSE_LIBRARY and not (p.startswith("heldout_") and p[8:].isdigit())]
+        if bad:
+            raise ConfigError(f"poses: unknown pose(s) {', '.join(bad)}; allowed: heldout_K or "
+                              f"{', '.join(sorted(POSE_LIBRARY))}")
+
+
+@dataclass(frozen=True)
 class ReportConfig:
     """The HTML report."""
 
@@ -70,6 +126,7 @@ class Scenario:
     subjects: SubjectsConfig = field(default_factory=SubjectsConfig)
     scan: ScanConfig | None = None
     pose_model: PoseModelConfig | None = None
+    sweep: SweepConfig | None = None
     report: ReportConfig = field(default_factory=ReportConfig)
     source: str = field(default="", metadata=spec(doc="(set by the loader) the scenario file"))
 

@@ -119,10 +119,46 @@ def stage_pose_model(ctx: StageContext) -> dict:
     }
 
 
+def stage_sweep(ctx: StageContext) -> dict:
+    """A grid of held-out scans (levels x subjects x poses) on dask; with a SCAPE model from
+    the run, each scan is completed and its error measured (scape_sim.cases.scan_case)."""
+    from scape_sim.cases import scan_case
+    from scape_sim.config import to_dict
+    from scape_sim.scenario import resolve_rig
+    from scape_sim.sweep import run_cases
+
+    cfg = ctx.scenario.sweep
+    model = ctx.run_dir / "stages" / "shape_model" / "model.npz"
+    cases = []
+    for lv in cfg.levels:
+        for subj in range(cfg.subjects):
+            for pose in cfg.poses:
+                cases.append({"level": lv.name, "rig": resolve_rig(ctx.scenario, lv.rig),
+                              "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
+                              "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
+                              "subject": subj, "pose": pose, "seed": ctx.seed % (2**31),
+                              "tissue": ctx.scenario.subjects.tissue,
+                              "model": str(model) if cfg.complete and model.exists() else None})
+    t0 = time.time()
+    results = run_cases(scan_case, cases, scheduler=cfg.scheduler, workers=cfg.workers)
+    write_json(ctx.stage_dir / "results.json", {"kind": cfg.kind, "cases": results})
+    out = {"kind": cfg.kind, "n_cases": len(results), "scheduler": cfg.scheduler,
+           "seconds_per_case": round((time.time() - t0) / max(1, len(results)), 2),
+           "completed": bool(cases and cases[0]["model"])}
+    for lv in cfg.levels:
+        rows = [r for r in results if r["level"] == lv.name]
+        out[f"{lv.name}.missing_mean"] = round(float(np.mean([r["missing"] for r in rows])), 4)
+        errs = [r["mean_error_mm"] for r in rows if "mean_error_mm" in r]
+        if errs:
+            out[f"{lv.name}.completion_mean_mm"] = round(float(np.mean(errs)), 3)
+    return out
+
+
 #: The stages, in order.
 STAGES: list[Stage] = [
     Stage("subjects", stage_subjects, lambda s: s.subjects, lambda s: s.subjects is not None),
     Stage("scan", stage_scan, lambda s: s.scan, lambda s: s.scan is not None, needs=("subjects",)),
     Stage("pose_model", stage_pose_model, lambda s: s.pose_model, lambda s: s.pose_model is not None,
           needs=("subjects",)),
+    Stage("sweep", stage_sweep, lambda s: s.sweep, lambda s: s.sweep is not None),
 ]
