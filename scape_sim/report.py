@@ -305,7 +305,7 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
     sections = []
     timing_rows = []
     for name, st in metrics["stages"].items():
-        timing_rows.append({"stage": name, "seconds": st["seconds"]})
+        timing_rows.append({"stage": name, "seconds": st["seconds"], "peak memory MiB": st.get("peak_rss_mb", "")})
         fn = SECTIONS.get(name)
         try:
             body = fn(scn, run_dir, metrics, img_dir) if fn else kv_table(st["metrics"])
@@ -322,7 +322,9 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
         "<section id='summary'><h2>Run</h2>"
         + (f"<div class='cards'>{cards}</div>" if cards else "")
         + kv_table({"scenario": scn.name, "file": scn.source, "seed": scn.seed})
-        + "<h3>Stage timings</h3>" + table(timing_rows, ["stage", "seconds"], left=("stage",))
+        + "<h3>Stage timings</h3>" + table(timing_rows, ["stage", "seconds", "peak memory MiB"], left=("stage",))
+        + "<p class='muted'>Peak memory: the run process's high-water mark when the stage finished "
+          "(a cached stage shows the figure of the run that computed it).</p>"
         + "<details><summary>Software versions</summary>" + kv_table(versions) + "</details></section>"
     )
     page = (

@@ -154,13 +154,15 @@ def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
                                    seed=_stage_seed(scn.seed, stage.name))
                 metrics = stage.run(ctx)
                 done = {"key": key, "stage": stage.name, "seconds": round(time.time() - t0, 3),
+                        "peak_rss_mb": _peak_rss_mb(),
                         "metrics": metrics, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
                 write_json(marker, done)
                 log.info("stage %s: done in %.1f s", stage.name, done["seconds"])
                 if on_stage:
                     on_stage(stage.name, "done")
             keys[stage.name] = key
-            stage_metrics[stage.name] = {"seconds": done["seconds"], "metrics": done["metrics"]}
+            stage_metrics[stage.name] = {"seconds": done["seconds"], "peak_rss_mb": done.get("peak_rss_mb"),
+                                         "metrics": done["metrics"]}
         metrics = {
             "scenario": scn.name, "scenario_file": scn.source, "seed": scn.seed,
             "config": scn.to_dict(), "versions": software_versions(), "stages": stage_metrics,
@@ -176,6 +178,13 @@ def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
     finally:
         logging.getLogger().removeHandler(handler)
         handler.close()
+
+
+def _peak_rss_mb() -> float:
+    """The process's resident-memory high-water mark so far (MiB; Linux ru_maxrss is KiB)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
 def _stage_seed(master: int, name: str) -> int:
