@@ -1,0 +1,169 @@
+"""Registration benchmark: ours (hand markers + Correlated Correspondence + ARAP non-rigid ICP),
+ours without CC, and trimesh.registration.nricp_amberg, on the same template, markers and scans,
+in the same run. Prints one table per scanner condition and the targets of ISSUE 4.
+
+    python -m benchmarks.bench_registration [--data /tmp/scape_data_default] [--scans 1,10,23,30]
+                                            [--no-amberg] [--template-cache /tmp/bench_T.ply]
+
+The template is built from the WBX scan of pose_000 (screened Poisson + decimation to 12.5k
+vertices) unless cached. Errors are per-vertex correspondence errors against the dense GT
+correspondence (scape_sim.evaluate.registration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="/tmp/scape_data_default")
+    ap.add_argument("--scans", default="1,10,23,30")
+    ap.add_argument("--conditions", default="noise_free,default")
+    ap.add_argument("--no-amberg", action="store_true")
+    ap.add_argument("--amberg-points", type=int, default=60000, help="scan subsample given to nricp_amberg")
+    ap.add_argument("--template-cache", default="/tmp/bench_registration_T.ply")
+    ap.add_argument("--vertices", type=int, default=12500)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--config", default="{}", help="JSON overrides of RegistrationConfig (lists for tuples)")
+    ap.add_argument("--cc-config", default="{}", help="JSON overrides of CCConfig")
+    ap.add_argument("--no-baseline-no-cc", action="store_true", help="skip the 'ours without CC' row")
+    a = ap.parse_args(argv)
+
+    import trimesh
+
+    from scape_core.mesh_io import load_mesh, save_ply
+    from scape_core.registration import bind_markers, register, register_scan
+    from scape_core.template import build_template
+    from scape_sim import markers as SM
+    from scape_sim.evaluate import registration as EV
+    from scape_sim.scanner import load_rig, scan_mesh
+    from scape_sim.subjects import PARTS, DatasetTruth
+
+    from scape_core.correspondence import CCConfig
+    from scape_core.registration import RegistrationConfig
+
+    cfg = RegistrationConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()})
+    cccfg = CCConfig(**json.loads(a.cc_config))
+    data = Path(a.data)
+    ids = [int(x) for x in a.scans.split(",")]
+    if not (data / "truth" / "pose.npz").exists():
+        from scape_sim.subjects import generate_datasets
+
+        print(f"{data}: no data set, generating {max(ids) + 1} poses (seed 0)")
+        generate_datasets(data, n_poses=max(ids) + 1, n_bodies=0, seed=0)
+    truth = DatasetTruth.load(data / "truth" / "pose.npz")
+    gtV0, gtF = load_mesh(data / "pose" / "pose_000.ply")
+    rig_default = load_rig("cyberware_wbx")
+    cache = Path(a.template_cache)
+    if cache.exists():
+        TV, TF = load_mesh(cache)
+        tdiag = {"cached": str(cache)}
+    else:
+        s0, _ = scan_mesh(gtV0, gtF, rig_default, seed=0, compute_coverage=False)
+        t0 = time.perf_counter()
+        tr = build_template(s0.points, s0.normals, a.vertices)
+        TV, TF = tr.vertices, tr.faces
+        tdiag = {**tr.diagnostics, "build_s": time.perf_counter() - t0}
+        save_ply(cache, TV, TF)
+    terr = EV.evaluate_template(TV, TF, gtV0, gtF)
+    print(f"template: {len(TV)} vertices, {len(TF)} faces; surface error template->GT mean "
+          f"{terr['template_to_gt_mean_mm']:.2f} mm (p95 {terr['template_to_gt_p95_mm']:.2f}), GT->template mean "
+          f"{terr['gt_to_template_mean_mm']:.2f} mm (p95 {terr['gt_to_template_p95_mm']:.2f})")
+    face, bary, _ = EV.dense_correspondence(TV, gtV0, gtF)
+    tm_true = SM.true_landmarks(truth, gtV0)
+    results = {"template": {**terr, **{k: v for k, v in tdiag.items() if not isinstance(v, dict)}}, "conditions": {}}
+    for cond in a.conditions.split(","):
+        rig = rig_default.noise_free() if cond == "noise_free" else rig_default
+        click = 0.0 if cond == "noise_free" else 0.01
+        tmk = SM.markers_for_template(TV, TF, truth, gtV0, click_noise=click, seed=1000)
+        rows = []
+        for k in ids:
+            gtV, _ = load_mesh(data / "pose" / f"pose_{k:03d}.ply")
+            scan, _ = scan_mesh(gtV, gtF, rig, seed=k, compute_coverage=False)
+            smk = SM.markers_for_scan(scan.points, truth, gtV, click_noise=click, seed=k)
+            row = {"scan": f"pose_{k:03d}", "pose": truth.pose_names[k]}
+            # ours, full
+            t0 = time.perf_counter()
+            res, cc = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=True, config=cfg, cc_config=cccfg)
+            t_ours = time.perf_counter() - t0
+            m = EV.evaluate_registration(res.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals, truth.face_parts, PARTS)
+            mc = EV.evaluate_cc(cc, face, bary, gtV, gtF)
+            row["ours"] = {**m, **mc, "time_s": t_ours, "converged": res.converged}
+            # ours, hand markers only
+            if not a.no_baseline_no_cc:
+                t0 = time.perf_counter()
+                res2, _ = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=False, config=cfg)
+                t2 = time.perf_counter() - t0
+                m2 = EV.evaluate_registration(res2.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals)
+                row["ours_no_cc"] = {**m2, "time_s": t2, "converged": res2.converged}
+            if not a.no_amberg:
+                hand = bind_markers(TV, TF, tmk, smk)
+                rng = np.random.default_rng(k)
+                sub = rng.choice(len(scan.points), size=min(a.amberg_points, len(scan.points)), replace=False)
+                t0 = time.perf_counter()
+                Vb = trimesh.registration.nricp_amberg(
+                    trimesh.Trimesh(TV, TF, process=False), trimesh.PointCloud(scan.points[sub]),
+                    source_landmarks=(hand.faces, hand.bary), target_positions=hand.targets,
+                    distance_threshold=0.05, use_faces=False)
+                tb = time.perf_counter() - t0
+                mb = EV.evaluate_registration(np.asarray(Vb), TF, face, bary, gtV, gtF, scan.points, scan.normals)
+                row["amberg"] = {**mb, "time_s": tb}
+            rows.append(row)
+            line = f"  {row['scan']} {row['pose']:<16}"
+            for meth in ("ours", "ours_no_cc", "amberg"):
+                if meth in row:
+                    r = row[meth]
+                    line += (f" | {meth}: corr {r['corr_mean_mm']:.1f}/{r['corr_median_mm']:.1f}/{r['corr_p95_mm']:.1f} mm"
+                             f" m2s {r['mesh_to_scan_mean_mm']:.2f} t {r['time_s']:.1f}s")
+            line += (f" | CC {row['ours']['cc_markers']} med {row['ours']['cc_median_mm']:.1f} p95 "
+                     f"{row['ours']['cc_p95_mm']:.1f} out {row['ours']['cc_outlier_rate']:.2f}")
+            print(line, flush=True)
+        results["conditions"][cond] = rows
+        print(f"\n== {cond} (click noise {click * 1000:.0f} mm), {len(rows)} scans, template {len(TV)} vertices ==")
+        hdr = f"{'method':<12}{'corr mean':>10}{'median':>8}{'p95':>8}{'<5mm':>7}{'<10mm':>7}{'m2scan':>8}{'scan2m':>8}{'m2gt':>8}{'time s':>8}"
+        print(hdr)
+        summ = {}
+        for meth in ("ours", "ours_no_cc", "amberg"):
+            rr = [r[meth] for r in rows if meth in r]
+            if not rr:
+                continue
+            mean = lambda key: float(np.mean([r[key] for r in rr]))  # noqa: E731
+            summ[meth] = {k: mean(k) for k in ("corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_5mm",
+                                                "corr_within_10mm", "mesh_to_scan_mean_mm", "scan_to_mesh_mean_mm",
+                                                "mesh_to_gt_mean_mm", "time_s")}
+            s = summ[meth]
+            print(f"{meth:<12}{s['corr_mean_mm']:>10.2f}{s['corr_median_mm']:>8.2f}{s['corr_p95_mm']:>8.2f}"
+                  f"{s['corr_within_5mm']:>7.2f}{s['corr_within_10mm']:>7.2f}{s['mesh_to_scan_mean_mm']:>8.2f}"
+                  f"{s['scan_to_mesh_mean_mm']:>8.2f}{s['mesh_to_gt_mean_mm']:>8.2f}{s['time_s']:>8.1f}")
+        cc_rows = [r["ours"] for r in rows]
+        print(f"CC markers: {np.mean([r['cc_markers'] for r in cc_rows]):.0f} per scan, median "
+              f"{np.mean([r['cc_median_mm'] for r in cc_rows]):.1f} mm, p95 {np.mean([r['cc_p95_mm'] for r in cc_rows]):.1f} mm, "
+              f"outlier rate (>30 mm) {np.mean([r['cc_outlier_rate'] for r in cc_rows]):.2f}")
+        tgt = 5.0 if cond == "noise_free" else 8.0
+        o = summ["ours"]
+        print(f"targets: corr mean < {tgt:.0f} mm: {'PASS' if o['corr_mean_mm'] < tgt else 'FAIL'} ({o['corr_mean_mm']:.1f})"
+              + (f"; mesh-to-scan < 1 mm: {'PASS' if o['mesh_to_scan_mean_mm'] < 1 else 'FAIL'} "
+                 f"({o['mesh_to_scan_mean_mm']:.2f})" if cond == "noise_free" else "")
+              + f"; < 20 s/scan: {'PASS' if o['time_s'] < 20 else 'FAIL'} ({o['time_s']:.1f})")
+        if "amberg" in summ:
+            b = summ["amberg"]
+            print(f"vs nricp_amberg: corr {o['corr_mean_mm']:.1f} vs {b['corr_mean_mm']:.1f} mm "
+                  f"({'better' if o['corr_mean_mm'] < b['corr_mean_mm'] else 'WORSE'}); speed-up "
+                  f"{b['time_s'] / o['time_s']:.1f}x ({'PASS' if b['time_s'] / o['time_s'] >= 3 else 'FAIL'} >= 3x)")
+        results["conditions"][cond + "_summary"] = summ
+        print()
+    if a.json:
+        from scape_core.io import write_json
+
+        write_json(a.json, results)
+
+
+if __name__ == "__main__":
+    main()

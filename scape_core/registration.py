@@ -1,0 +1,806 @@
+"""Non-rigid registration of the template mesh to a scan (Hähnel et al. 2003 / non-rigid ICP family).
+
+The template ``(X0, F)`` is deformed into close alignment with a scan (points, optional
+normals) while a set of markers (hand-placed and/or Correlated Correspondence markers,
+each a point on the template surface paired with a position on the scan) is aligned.
+The output has the template's topology.
+
+Energy (solved for the deformed vertices ``X`` (n, 3) by alternating a local step, the
+best rotation ``R_i`` per vertex, and a global sparse linear solve)::
+
+    E(X) = ws * sum_{(i,j) in edges} w_ij ||(x_i - x_j) - (R_i + R_j)/2 (x0_i - x0_j)||^2   (as-rigid-as-possible)
+         + sum_i  wd_i ||x_i - t_i||^2                                                  (data: closest scan point,
+                                                                                          projected on its tangent plane)
+         + wm * sum_k c_k ||sum_a b_ka x_{f_k,a} - z_k||^2                                (markers)
+
+Coarse to fine: ``ws`` starts stiff (the template moves almost rigidly per region, driven by
+the markers) and is relaxed level by level, so detail is fitted last. Robustness: a data
+pair is kept only where the scan is *under* the vertex (small tangential offset, so no vertex
+is pulled across a hole's rim into a void), the normals agree, the distance is within the
+level's threshold, and isolated points (outliers) are removed up front; weights are
+Geman-McClure in the normal distance. Vertices with no data (holes) are carried by the
+ARAP term, i.e. they follow their neighbours smoothly and keep the template's local shape.
+
+The system matrix keeps one sparsity pattern for the whole run, so CHOLMOD (scikit-sparse,
+when installed) analyses it once and refactors numerically per ICP iteration; the inner
+ARAP iterations of one ICP step reuse one factor (back-substitution only). Without
+scikit-sparse, ``scipy.sparse.linalg.splu`` is used.
+
+Shapes: template ``V`` (n, 3) float64 metres, ``F`` (m, 3) int; scan points (p, 3).
+Never imports scape_sim; knows nothing about ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from scape_core.io import InputError
+
+log = logging.getLogger(__name__)
+
+MIN_SCAN_POINTS = 100
+
+
+# ----------------------------------------------------------------------------------- solver
+class SparseSPD:
+    """Factor a symmetric positive definite sparse matrix; refactor with the same pattern.
+
+    CHOLMOD (scikit-sparse) when importable: symbolic analysis once, numeric refactor per
+    call to :meth:`refactor`. Otherwise ``scipy.sparse.linalg.splu``.
+    """
+
+    def __init__(self, A: sp.spmatrix, backend: str | None = None):
+        self.backend = backend or ("cholmod" if _have_cholmod() else "splu")
+        self.n_factor = 0
+        self._factor = None
+        self.refactor(A)
+
+    def refactor(self, A: sp.spmatrix) -> None:
+        A = sp.csc_matrix(A)
+        if self.backend == "cholmod":
+            from sksparse.cholmod import cholesky
+
+            if self._factor is None:
+                self._factor = cholesky(A)
+            else:
+                self._factor.cholesky_inplace(A)
+        else:
+            from scipy.sparse.linalg import splu
+
+            self._factor = splu(A, permc_spec="MMD_AT_PLUS_A")
+        self.n_factor += 1
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        if self.backend == "cholmod":
+            return self._factor(b)
+        return self._factor.solve(b)
+
+
+_CHOLMOD: bool | None = None
+
+
+def _have_cholmod() -> bool:
+    global _CHOLMOD
+    if _CHOLMOD is None:
+        try:
+            from sksparse.cholmod import cholesky  # noqa: F401
+
+            _CHOLMOD = True
+        except Exception:  # pragma: no cover - optional dependency
+            _CHOLMOD = False
+    return _CHOLMOD
+
+
+# ----------------------------------------------------------------------------- mesh helpers
+def check_template(V: np.ndarray, F: np.ndarray, where: str = "template") -> None:
+    """Raise InputError unless (V, F) is a finite, edge-manifold triangle mesh without unused vertices."""
+    V = np.asarray(V)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3 or V.shape[0] < 4:
+        raise InputError(f"{where}: expected (n>=4, 3) vertices, got shape {V.shape}")
+    if not np.isfinite(V).all():
+        raise InputError(f"{where}: {int((~np.isfinite(V).all(1)).sum())} vertices are NaN or infinite")
+    if F.ndim != 2 or F.shape[1] != 3 or F.shape[0] == 0:
+        raise InputError(f"{where}: expected a triangle mesh, got faces of shape {F.shape}")
+    if F.min() < 0 or F.max() >= V.shape[0]:
+        raise InputError(f"{where}: face indices out of range [0, {V.shape[0]})")
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    if (counts > 2).any():
+        raise InputError(f"{where}: not manifold ({int((counts > 2).sum())} edges shared by more than 2 triangles)")
+    used = np.zeros(V.shape[0], bool)
+    used[F.ravel()] = True
+    if not used.all():
+        raise InputError(f"{where}: not a clean mesh ({int((~used).sum())} vertices belong to no triangle)")
+    if (np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1) <= 0).any():
+        raise InputError(f"{where}: has zero-area triangles")
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3)."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N = np.zeros_like(V)
+    for a in range(3):
+        np.add.at(N, F[:, a], fn)
+    nrm = np.linalg.norm(N, axis=1, keepdims=True)
+    return N / np.maximum(nrm, 1e-20)
+
+
+def cotangent_edges(V: np.ndarray, F: np.ndarray, floor: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges (E, 2) and their cotangent weights (E,), clamped below at ``floor``*mean."""
+    n = V.shape[0]
+    I, J, W = [], [], []
+    for a in range(3):
+        b, c = (a + 1) % 3, (a + 2) % 3
+        u = V[F[:, b]] - V[F[:, a]]
+        v = V[F[:, c]] - V[F[:, a]]
+        cot = np.einsum("ij,ij->i", u, v) / np.maximum(np.linalg.norm(np.cross(u, v), axis=1), 1e-20)
+        I.append(F[:, b]); J.append(F[:, c]); W.append(0.5 * cot)  # angle at a weights edge (b, c)
+    I = np.concatenate(I); J = np.concatenate(J); W = np.concatenate(W)
+    lo, hi = np.minimum(I, J), np.maximum(I, J)
+    M = sp.coo_matrix((W, (lo, hi)), shape=(n, n)).tocsr()
+    M.sum_duplicates()
+    M = M.tocoo()
+    edges = np.column_stack([M.row, M.col]).astype(np.int64)
+    w = np.asarray(M.data, dtype=np.float64)
+    w = np.maximum(w, floor * max(np.abs(w).mean(), 1e-12))
+    return edges, w
+
+
+def closest_surface_points(V: np.ndarray, F: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest point on the mesh surface for each query point.
+
+    Returns ``face`` (k,) int, ``bary`` (k, 3) barycentric coordinates, ``dist`` (k,) metres.
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(V, F, process=False)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    closest, dist, tri = trimesh.proximity.closest_point(mesh, P)
+    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], closest)
+    bary = np.clip(bary, 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return np.asarray(tri, dtype=np.int64), bary, np.asarray(dist)
+
+
+def similarity_transform(A: np.ndarray, B: np.ndarray, weights: np.ndarray | None = None,
+                         allow_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama: ``s, R, t`` minimising sum w ||s R a + t - b||^2 (A, B (k, 3))."""
+    w = np.ones(len(A)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    ma, mb = w @ A, w @ B
+    A0, B0 = A - ma, B - mb
+    S = (B0 * w[:, None]).T @ A0
+    U, sig, Vt = np.linalg.svd(S)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    D = np.diag([1.0, 1.0, d])
+    R = U @ D @ Vt
+    var_a = (w * (A0 ** 2).sum(1)).sum()
+    s = float((sig * np.diag(D)).sum() / var_a) if (allow_scale and var_a > 0) else 1.0
+    t = mb - s * R @ ma
+    return s, R, t
+
+
+# ------------------------------------------------------------------------------- markers
+@dataclass(frozen=True)
+class MarkerPairs:
+    """Markers as template surface points paired with scan positions.
+
+    faces (k,) int template triangle; bary (k, 3) barycentric coordinates in it;
+    targets (k, 3) scan positions (m); weights (k,) confidence in (0, 1]; names (k,) str.
+    """
+
+    faces: np.ndarray
+    bary: np.ndarray
+    targets: np.ndarray
+    weights: np.ndarray
+    names: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return int(len(self.faces))
+
+    def positions(self, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """(k, 3) marker positions on a mesh with the template's topology."""
+        return np.einsum("ka,kad->kd", self.bary, V[F[self.faces]])
+
+    def matrix(self, F: np.ndarray, n: int) -> sp.csr_matrix:
+        """(k, n) sparse matrix B with B @ V = positions(V)."""
+        k = len(self)
+        rows = np.repeat(np.arange(k), 3)
+        return sp.csr_matrix((self.bary.ravel(), (rows, F[self.faces].ravel())), shape=(k, n))
+
+    @staticmethod
+    def concat(*items: "MarkerPairs") -> "MarkerPairs":
+        items = [m for m in items if m is not None and len(m)]
+        if not items:
+            return MarkerPairs(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), ())
+        return MarkerPairs(np.concatenate([m.faces for m in items]), np.concatenate([m.bary for m in items]),
+                           np.concatenate([m.targets for m in items]), np.concatenate([m.weights for m in items]),
+                           tuple(n for m in items for n in m.names))
+
+    @staticmethod
+    def from_vertices(F: np.ndarray, vertex_ids: np.ndarray, targets: np.ndarray,
+                      weights: np.ndarray | None = None, names: tuple[str, ...] | None = None) -> "MarkerPairs":
+        """Markers on template vertices (e.g. Correlated Correspondence output)."""
+        vertex_ids = np.asarray(vertex_ids, dtype=np.int64)
+        # a face containing each vertex, with the barycentric weight on that corner
+        n = int(F.max()) + 1
+        face_of = np.full(n, -1, np.int64)
+        corner_of = np.zeros(n, np.int64)
+        for a in (2, 1, 0):
+            face_of[F[:, a]] = np.arange(len(F))
+            corner_of[F[:, a]] = a
+        faces = face_of[vertex_ids]
+        bary = np.zeros((len(vertex_ids), 3))
+        bary[np.arange(len(vertex_ids)), corner_of[vertex_ids]] = 1.0
+        w = np.ones(len(vertex_ids)) if weights is None else np.asarray(weights, float)
+        nm = names if names is not None else tuple(f"cc_{int(v)}" for v in vertex_ids)
+        return MarkerPairs(faces, bary, np.asarray(targets, float).reshape(-1, 3), w, tuple(nm))
+
+
+def bind_markers(V: np.ndarray, F: np.ndarray, template_markers: dict[str, Any], scan_markers: dict[str, Any],
+                 where: str = "scan markers") -> MarkerPairs:
+    """Pair named template markers (positions on/near the template) with the scan's markers of the same name.
+
+    Every scan marker must name a template marker (InputError otherwise); template markers
+    the scan lacks are ignored. Template positions are snapped to the closest surface point.
+    """
+    unknown = sorted(set(scan_markers) - set(template_markers))
+    if unknown:
+        raise InputError(f"{where}: marker(s) {', '.join(unknown)} not among the template markers "
+                         f"({', '.join(sorted(template_markers))})")
+    names = tuple(n for n in template_markers if n in scan_markers)
+    if not names:
+        return MarkerPairs.concat()
+    tp = np.array([np.asarray(template_markers[n], float) for n in names])
+    sp_ = np.array([np.asarray(scan_markers[n], float) for n in names])
+    if not (np.isfinite(tp).all() and np.isfinite(sp_).all()):
+        raise InputError(f"{where}: NaN or infinite marker coordinates")
+    face, bary, _ = closest_surface_points(V, F, tp)
+    return MarkerPairs(face, bary, sp_, np.ones(len(names)), names)
+
+
+# ------------------------------------------------------------------------------- scan prep
+def remove_outliers(points: np.ndarray, k: int = 8, ratio: float = 4.0) -> np.ndarray:
+    """Boolean (p,) mask of inliers: mean distance to the k nearest neighbours within
+    ``ratio`` x the median of that statistic (isolated returns and small floating clusters fail)."""
+    tree = cKDTree(points)
+    d, _ = tree.query(points, k=k + 1, workers=-1)
+    md = d[:, 1:].mean(1)
+    return md <= ratio * np.median(md)
+
+
+def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
+    """Unoriented unit normals by local PCA (open3d); orientation is fixed later against the template."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=k))
+    return np.asarray(pc.normals).copy()
+
+
+def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "scan",
+                  min_points: int = MIN_SCAN_POINTS) -> tuple[np.ndarray, np.ndarray | None]:
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InputError(f"{where}: expected (p, 3) points, got shape {P.shape}")
+    if not np.isfinite(P).all():
+        raise InputError(f"{where}: {int((~np.isfinite(P).all(1)).sum())} points are NaN or infinite")
+    if P.shape[0] < min_points:
+        raise InputError(f"{where}: only {P.shape[0]} points, need at least {min_points}")
+    N = None
+    if normals is not None:
+        N = np.asarray(normals, dtype=np.float64)
+        if N.shape != P.shape:
+            raise InputError(f"{where}: normals shape {N.shape} does not match points {P.shape}")
+        if not np.isfinite(N).all():
+            raise InputError(f"{where}: {int((~np.isfinite(N).all(1)).sum())} normals are NaN or infinite")
+        nrm = np.linalg.norm(N, axis=1, keepdims=True)
+        if (nrm < 1e-9).any():
+            raise InputError(f"{where}: {int((nrm < 1e-9).sum())} zero-length normals")
+        N = N / nrm
+    return P, N
+
+
+# ------------------------------------------------------------------------------- initial guess
+def mesh_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
+    """(n, n) symmetric sparse matrix of edge lengths (for Dijkstra geodesics)."""
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    e = np.unique(e, axis=0)
+    w = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
+    n = V.shape[0]
+    G = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+    return G.tocsr()
+
+
+def geodesic_from(V: np.ndarray, F: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
+    """(k, n) approximate geodesic distances (shortest edge paths) from vertex ``sources`` (k,)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    return dijkstra(mesh_graph(V, F), directed=False, indices=np.asarray(sources), limit=limit)
+
+
+def mls_rigid_deform(X0: np.ndarray, F: np.ndarray, markers: "MarkerPairs", power: float = 3.0,
+                     scale: float = 1.0, h: float = 0.02) -> np.ndarray:
+    """Moving-least-squares rigid deformation (Schaefer et al. 2006) of the template by the markers,
+    with *geodesic* weights: each vertex gets the rotation + translation that best maps the
+    template markers near it (along the surface) onto their scan positions. Articulation is
+    captured when there are markers on every limb segment. Returns (n, 3)."""
+    n = X0.shape[0]
+    src_pts = markers.positions(X0, F)                          # (k, 3)
+    corner = F[markers.faces, np.argmax(markers.bary, axis=1)]   # nearest vertex of each marker
+    G = geodesic_from(X0, F, corner)                            # (k, n)
+    G = np.where(np.isfinite(G), G, G[np.isfinite(G)].max() * 10 if np.isfinite(G).any() else 1.0)
+    W = markers.weights[:, None] / (G + h) ** power             # (k, n)
+    W = W / W.sum(0, keepdims=True)
+    p_star = W.T @ src_pts                                      # (n, 3)
+    q_star = W.T @ markers.targets
+    # weighted covariance per vertex: sum_k w_k (q_k - q*) (p_k - p*)^T
+    Sq = np.einsum("kn,kd,ke->nde", W, markers.targets, src_pts) - np.einsum("nd,ne->nde", q_star, p_star)
+    U, _, Vt = np.linalg.svd(Sq)
+    det = np.linalg.det(U @ Vt)
+    U[:, :, 2] *= np.where(det < 0, -1.0, 1.0)[:, None]
+    R = U @ Vt                                                  # (n, 3, 3)
+    return np.einsum("nde,ne->nd", R, scale * (X0 - p_star)) + q_star
+
+
+# ------------------------------------------------------------------------------- config / result
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Knobs of :func:`register`. Lengths in metres; one entry per level in the tuples.
+
+    stiffness        ARAP weight per level (coarse -> fine), relative to a data weight of 1
+    marker_weight    marker weight per level (multiplies each marker's confidence)
+    max_distance     data pairs further than this are rejected, per level
+    iterations       ICP iterations per level (early exit when the largest vertex move < tol)
+    marker_only_iterations  ARAP iterations driven by markers alone before any data is used
+    inner            ARAP local/global iterations per ICP iteration (one factorisation)
+    normal_angle_deg reject pairs whose normals differ by more than this
+    tangential_factor  reject pairs whose tangential offset exceeds this x the scan spacing
+                     (the nearest scan point is beside, not under, the vertex: a hole)
+    robust_scale     Geman-McClure scale (m) on the normal distance
+    point_to_point   blend of point-to-point into the point-to-plane target (0 = pure plane)
+    tol              convergence: largest vertex move (m) within a level
+    fail_residual    the run fails (converged=False) when the median data residual exceeds this (m)
+    fail_coverage    ... or when fewer than this fraction of vertices have data at the end
+    allow_scale      the initial marker alignment may scale the template
+    mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
+    rest_update      the ARAP rest shape is the start of each level (regularise the change per level)
+    coarse_marker_fade  per-level factor on the coarse (CC) markers' weights
+    coarse_marker_tau   per-level Geman-McClure scale (m) on the coarse markers' residuals (0 = off)
+    mls_smoothing    MLS weights are 1 / (geodesic + this)^3 (m)
+    mls_coarse       the MLS start uses the coarse (CC) markers too (else the hand markers only)
+    mls_hand_weight  weight of the (fine) hand markers relative to the coarse ones in the MLS start
+    voxel            the scan is averaged on this voxel grid first (0 = off): less noise, faster search
+    remove_outliers  drop isolated scan points first
+    """
+
+    stiffness: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3)
+    marker_weight: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
+    max_distance: tuple[float, ...] = (0.08, 0.04, 0.02, 0.015, 0.01)
+    iterations: int = 6
+    marker_only_iterations: int = 8
+    inner: int = 2
+    normal_angle_deg: float = 60.0
+    tangential_factor: float = 3.0
+    robust_scale: float = 0.01
+    point_to_point: float = 0.1
+    tol: float = 2e-4
+    fail_residual: float = 0.005
+    fail_coverage: float = 0.3
+    allow_scale: bool = True
+    remove_outliers: bool = True
+    mls_init: bool = True
+    rest_update: bool = True
+    coarse_marker_fade: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.0)
+    coarse_marker_tau: tuple[float, ...] = (0.0, 0.03, 0.02, 0.015, 0.01)
+    mls_smoothing: float = 0.02
+    mls_coarse: bool = True
+    mls_hand_weight: float = 1.0
+    voxel: float = 0.003
+
+    def __post_init__(self):
+        L = len(self.stiffness)
+        if L == 0 or len(self.marker_weight) != L or len(self.max_distance) != L:
+            raise InputError("registration config: stiffness, marker_weight and max_distance need one entry per level")
+        if min(self.stiffness) <= 0 or min(self.max_distance) <= 0 or min(self.marker_weight) < 0:
+            raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
+        if self.iterations < 1 or self.inner < 1:
+            raise InputError("registration config: iterations and inner must be >= 1")
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """Output of :func:`register`.
+
+    vertices (n, 3) the deformed template (the template's topology); converged; message;
+    residual_median / residual_p95 (m): |normal distance| of the accepted data pairs at the end;
+    coverage: fraction of vertices with an accepted data pair at the end; marker_rms (m);
+    levels: per-level diagnostics; times (s); iterations (total ICP iterations).
+    """
+
+    vertices: np.ndarray
+    converged: bool
+    message: str
+    iterations: int
+    residual_median: float
+    residual_p95: float
+    coverage: float
+    marker_rms: float
+    levels: tuple[dict, ...] = ()
+    times: dict = field(default_factory=dict)
+    solver: str = ""
+
+    def diagnostics(self) -> dict:
+        """JSON-able summary (no arrays)."""
+        return {
+            "converged": self.converged, "message": self.message, "iterations": self.iterations,
+            "residual_median_m": self.residual_median, "residual_p95_m": self.residual_p95,
+            "coverage": self.coverage, "marker_rms_m": self.marker_rms, "levels": list(self.levels),
+            "times_s": dict(self.times), "solver": self.solver, "n_vertices": int(len(self.vertices)),
+        }
+
+
+# ------------------------------------------------------------------------------- the solver core
+class _ARAP:
+    """Sparse ARAP + soft constraints; one pattern for every matrix it builds."""
+
+    def __init__(self, X0: np.ndarray, F: np.ndarray, B: sp.csr_matrix | None):
+        self.X0 = X0
+        self.n = n = X0.shape[0]
+        self.edges, w = cotangent_edges(X0, F)
+        self.w2 = 2.0 * w
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        E = len(i)
+        self.D = sp.csr_matrix((np.r_[np.ones(E), -np.ones(E)], (np.r_[np.arange(E), np.arange(E)], np.r_[i, j])),
+                               shape=(E, n))
+        self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
+        self.e0 = X0[i] - X0[j]                      # (E, 3) rest edge vectors
+        self.B = B
+        self.BtB = (B.T @ B).tocsc() if B is not None and B.shape[0] else sp.csc_matrix((n, n))
+        self.eye = sp.identity(n, format="csc")
+        self.solver: SparseSPD | None = None
+
+    def matrix(self, ws: float, wd: np.ndarray, wm: np.ndarray | float, Bw: sp.spmatrix | None) -> sp.csc_matrix:
+        # identity * 0 keeps the diagonal in the pattern whatever wd is
+        A = ws * self.L + sp.diags(wd + 1e-6) + (Bw if Bw is not None else 0 * self.BtB) + 0.0 * self.eye
+        return sp.csc_matrix(A)
+
+    def rotations(self, X: np.ndarray) -> np.ndarray:
+        """Local step: per-vertex best rotations (n, 3, 3) mapping rest edges onto current edges."""
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        d = X[i] - X[j]
+        outer = (self.w2 / 2)[:, None, None] * self.e0[:, :, None] * d[:, None, :]     # (E, 3, 3)
+        S = np.zeros((self.n, 3, 3))
+        flat = outer.reshape(-1, 9)
+        Sf = S.reshape(-1, 9)
+        for c in range(9):
+            Sf[:, c] = np.bincount(i, flat[:, c], minlength=self.n) + np.bincount(j, flat[:, c], minlength=self.n)
+        U, _, Vt = np.linalg.svd(Sf.reshape(-1, 3, 3))
+        R = np.einsum("nji,nkj->nik", Vt, U)          # V U^T
+        det = np.linalg.det(R)
+        bad = det < 0
+        if bad.any():
+            U2 = U[bad].copy()
+            U2[:, :, 2] *= -1
+            R[bad] = np.einsum("nji,nkj->nik", Vt[bad], U2)
+        return R
+
+    def rhs_arap(self, R: np.ndarray) -> np.ndarray:
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        r = 0.5 * np.einsum("eab,eb->ea", R[i] + R[j], self.e0)       # (E, 3)
+        return self.D.T @ (self.w2[:, None] * r)
+
+
+def register(
+    template_V: np.ndarray,
+    template_F: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    markers: MarkerPairs | None = None,
+    config: RegistrationConfig = RegistrationConfig(),
+    coarse_markers: MarkerPairs | None = None,
+    initial_vertices: np.ndarray | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> RegistrationResult:
+    """Deform the template onto a scan.
+
+    template_V (n, 3), template_F (m, 3): the template (checked manifold).
+    points (p, 3), normals (p, 3) or None (estimated and oriented against the template).
+    markers: template surface points paired with scan positions (>= 3 for the initial
+    similarity alignment; without markers the template must already be roughly aligned).
+    initial_vertices (n, 3): start from this instead of the marker-aligned template.
+    coarse_markers: approximate markers (e.g. Correlated Correspondence) that guide the coarse
+    levels and fade out (``config.coarse_marker_fade`` per level) so the data decides the fine fit.
+    Returns a :class:`RegistrationResult`; ``converged`` is False (with the residual
+    recorded) when the final fit is poor.
+    """
+    t_start = time.perf_counter()
+    times: dict[str, float] = {}
+    X0 = np.asarray(template_V, dtype=np.float64)
+    F = np.asarray(template_F, dtype=np.int64)
+    check_template(X0, F)
+    P, N = validate_scan(points, normals)
+    n = X0.shape[0]
+    cfg = config
+    n_fine = len(markers) if markers is not None else 0
+    if coarse_markers is not None and len(coarse_markers):
+        markers = MarkerPairs.concat(markers, coarse_markers)
+    if markers is not None and len(markers) and not np.isfinite(markers.targets).all():
+        raise InputError("markers: NaN or infinite target positions")
+
+    t0 = time.perf_counter()
+    if cfg.remove_outliers:
+        keep = remove_outliers(P)
+        P = P[keep]
+        N = N[keep] if N is not None else None
+    n_removed = int(len(points) - len(P))
+    if cfg.voxel > 0:
+        from scape_core.correspondence import voxel_downsample
+
+        P, N = voxel_downsample(P, N, cfg.voxel)
+    normals_given = N is not None
+    if N is None:
+        N = estimate_normals(P)
+    tree = cKDTree(P)
+    dnn, _ = tree.query(P[:: max(1, len(P) // 5000)], k=2, workers=-1)
+    spacing = float(np.median(dnn[:, 1]))
+    times["scan_prep"] = time.perf_counter() - t0
+
+    # ---- initial alignment from markers (similarity)
+    B = markers.matrix(F, n) if markers is not None and len(markers) else None
+    scale = 1.0
+    if initial_vertices is not None:
+        X = np.asarray(initial_vertices, dtype=np.float64).copy()
+        if X.shape != X0.shape:
+            raise InputError(f"initial_vertices: shape {X.shape}, expected {X0.shape}")
+    elif B is not None and len(markers) >= 3:
+        scale, Rg, tg = similarity_transform(B @ X0, markers.targets, markers.weights, cfg.allow_scale)
+        X = scale * X0 @ Rg.T + tg
+        if cfg.mls_init and len(markers) >= 4:
+            mls_m = markers
+            if not cfg.mls_coarse and n_fine >= 4:
+                mls_m = MarkerPairs(markers.faces[:n_fine], markers.bary[:n_fine], markers.targets[:n_fine],
+                                    markers.weights[:n_fine], markers.names[:n_fine])
+            if len(mls_m) > n_fine:
+                w_mls = mls_m.weights.copy()
+                w_mls[:n_fine] *= cfg.mls_hand_weight
+                mls_m = MarkerPairs(mls_m.faces, mls_m.bary, mls_m.targets, w_mls, mls_m.names)
+            X = mls_rigid_deform(X0, F, mls_m, scale=scale, h=cfg.mls_smoothing)
+    else:
+        X = X0.copy()
+    # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
+    solver_A = _ARAP(X0 * scale if not cfg.rest_update else X, F, B)
+    k_m = len(markers) if markers is not None else 0
+
+    def solve_level(ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
+                     factor: SparseSPD | None) -> tuple[np.ndarray, SparseSPD]:
+        if B is not None:
+            cw = wm * markers.weights * fade_vec
+            Bw = (B.T @ sp.diags(cw) @ B)
+            rhs_m = B.T @ (cw[:, None] * markers.targets)
+        else:
+            Bw, rhs_m = None, 0.0
+        A = solver_A.matrix(ws, wd, wm, Bw)
+        if factor is None:
+            factor = SparseSPD(A)
+        else:
+            factor.refactor(A)
+        base = wd[:, None] * T + rhs_m + 1e-6 * X     # tiny pull to the start: SPD even with no data
+        for _ in range(inner):
+            R = solver_A.rotations(X)
+            X = factor.solve(ws * solver_A.rhs_arap(R) + base)
+        return X, factor
+
+    factor: SparseSPD | None = None
+    fade_vec = np.ones(k_m)
+    levels: list[dict] = []
+    t0 = time.perf_counter()
+    # ---- marker-only ARAP (pose), stiff
+    if B is not None and k_m >= 3 and cfg.marker_only_iterations > 0 and initial_vertices is None:
+        wd = np.zeros(n)
+        X, factor = solve_level(cfg.stiffness[0], wd, np.zeros_like(X), cfg.marker_weight[0] * 10, X,
+                                 cfg.marker_only_iterations, factor)
+    times["marker_arap"] = time.perf_counter() - t0
+
+    # ---- coarse-to-fine ICP
+    t0 = time.perf_counter()
+    cos_max = np.cos(np.radians(cfg.normal_angle_deg))
+    tang_max = max(cfg.tangential_factor * spacing, 0.003)
+    total_it = 0
+    acc = np.zeros(n, bool)
+    res = np.zeros(0)
+    n_levels = len(cfg.stiffness)
+    for lev, (ws, wm, dmax) in enumerate(zip(cfg.stiffness, cfg.marker_weight, cfg.max_distance)):
+        fade_vec = np.ones(k_m)
+        fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)]
+        tau = cfg.coarse_marker_tau[min(lev, len(cfg.coarse_marker_tau) - 1)]
+        if cfg.rest_update and lev > 0:
+            # the ARAP rest shape becomes the previous level's fit: each level regularises the
+            # *change* it makes, so stiffness never pulls back toward the template's pose
+            solver_A = _ARAP(X, F, B)
+            factor = None
+        moved = np.inf
+        it = 0
+        for it in range(cfg.iterations):
+            Nx = vertex_normals(X, F)
+            d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=dmax)
+            ok = np.isfinite(d)
+            idx_c = np.where(ok, idx, 0)
+            p = P[idx_c]
+            nq = N[idx_c]
+            if not normals_given:
+                nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
+            diff = X - p
+            dn = np.einsum("ij,ij->i", diff, nq)
+            tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
+            cosang = np.einsum("ij,ij->i", nq, Nx)
+            ok &= (cosang >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
+            T = X - dn[:, None] * nq                              # foot on the scan's tangent plane
+            T = (1 - cfg.point_to_point) * T + cfg.point_to_point * p
+            rs = cfg.robust_scale
+            wd = np.where(ok, rs ** 2 / (rs ** 2 + dn ** 2) ** 1, 0.0)
+            if k_m > n_fine and tau > 0:
+                # IRLS: approximate (CC) markers far from where the fit puts them lose weight
+                rm = np.linalg.norm(B[n_fine:] @ X - markers.targets[n_fine:], axis=1)
+                fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)] * \
+                    tau ** 2 / (tau ** 2 + rm ** 2)
+            Xn, factor = solve_level(ws, wd, T, wm, X, cfg.inner, factor)
+            moved = float(np.sqrt(((Xn - X) ** 2).sum(1)).max())
+            X = Xn
+            total_it += 1
+            acc = ok
+            res = np.abs(dn[ok])
+            if progress:
+                progress("register", lev * cfg.iterations + it + 1, n_levels * cfg.iterations)
+            if moved < cfg.tol:
+                break
+        levels.append({"level": lev, "stiffness": ws, "marker_weight": wm, "max_distance_m": dmax,
+                       "iterations": it + 1, "last_move_m": moved, "coverage": float(acc.mean()),
+                       "residual_median_m": float(np.median(res)) if len(res) else float("nan")})
+    times["icp"] = time.perf_counter() - t0
+
+    # ---- final diagnostics: exact point-to-plane residual of the final mesh
+    Nx = vertex_normals(X, F)
+    d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=cfg.max_distance[-1])
+    ok = np.isfinite(d)
+    idx_c = np.where(ok, idx, 0)
+    nq = N[idx_c]
+    if not normals_given:
+        nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
+    diff = X - P[idx_c]
+    dn = np.einsum("ij,ij->i", diff, nq)
+    tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
+    ok &= (np.einsum("ij,ij->i", nq, Nx) >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
+    res = np.abs(dn[ok])
+    coverage = float(ok.mean())
+    r_med = float(np.median(res)) if len(res) else float("inf")
+    r_p95 = float(np.percentile(res, 95)) if len(res) else float("inf")
+    m_rms = float(np.sqrt(((markers.positions(X, F) - markers.targets) ** 2).sum(1).mean())) if k_m else float("nan")
+    problems = []
+    if not np.isfinite(X).all():
+        problems.append("non-finite vertices")
+    if r_med > cfg.fail_residual:
+        problems.append(f"median residual {r_med * 1000:.1f} mm > {cfg.fail_residual * 1000:.1f} mm")
+    if coverage < cfg.fail_coverage:
+        problems.append(f"only {coverage:.0%} of vertices near the scan (< {cfg.fail_coverage:.0%})")
+    converged = not problems
+    msg = ("converged" if converged else "did not converge: " + "; ".join(problems)) + \
+        f" (median residual {r_med * 1000:.2f} mm, coverage {coverage:.0%}, {total_it} ICP iterations)"
+    times["total"] = time.perf_counter() - t_start
+    return RegistrationResult(
+        vertices=X, converged=converged, message=msg, iterations=total_it, residual_median=r_med,
+        residual_p95=r_p95, coverage=coverage, marker_rms=m_rms,
+        levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
+                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0},),
+        times=times, solver=factor.backend if factor else "")
+
+
+# ------------------------------------------------------------------------------- scan adapters
+def scan_arrays(scan: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """(points, normals or None) from a ``scape_core.scan.Scan``, a (points, normals) pair or an array."""
+    if hasattr(scan, "points") and hasattr(scan, "normals"):
+        return np.asarray(scan.points, float), np.asarray(scan.normals, float)
+    if isinstance(scan, tuple) and len(scan) == 2:
+        return np.asarray(scan[0], float), (None if scan[1] is None else np.asarray(scan[1], float))
+    return np.asarray(scan, float), None
+
+
+def load_scan_file(path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points and normals (or None) from any scan file.
+
+    A ``scape-scan/1`` PLY (with its JSON sidecar) loads as a :class:`~scape_core.scan.Scan`;
+    any other PLY/OBJ/OFF/STL point cloud or mesh gives its vertices, with ``nx ny nz``
+    properties (PLY) or the mesh's vertex normals where present.
+    """
+    from pathlib import Path
+
+    from scape_core.mesh_io import load_mesh, read_ply_vertex_attributes
+
+    path = Path(path)
+    side = path.with_suffix(".json")
+    if path.suffix.lower() == ".ply" and side.exists():
+        try:
+            from scape_core.scan import Scan
+
+            return scan_arrays(Scan.load(path))
+        except InputError:
+            pass
+        except ImportError:  # pragma: no cover
+            pass
+    V, F = load_mesh(path, require_faces=False)
+    Nrm = None
+    if path.suffix.lower() == ".ply":
+        a = read_ply_vertex_attributes(path)
+        if all(k in a for k in ("nx", "ny", "nz")):
+            Nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(float)
+    if Nrm is None and len(F):
+        Nrm = vertex_normals(V, F)
+        # unreferenced vertices of a mesh get no normal: estimate instead
+        if not np.isfinite(Nrm).all() or (np.linalg.norm(Nrm, axis=1) < 0.5).any():
+            Nrm = None
+    return V, Nrm
+
+
+# ------------------------------------------------------------------------------- the stage
+def register_scan(
+    template_V: np.ndarray,
+    template_F: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    template_markers: dict[str, Any],
+    scan_markers: dict[str, Any],
+    use_cc: bool = True,
+    cc_weight: float = 1.0,
+    config: RegistrationConfig = RegistrationConfig(),
+    cc_config=None,
+) -> tuple[RegistrationResult, Any]:
+    """Scenario stage "register one scan": hand markers -> Correlated Correspondence markers ->
+    non-rigid registration. Returns (RegistrationResult, CCResult or None).
+
+    template_markers / scan_markers: name -> (3,) positions (scan names must be template names).
+    cc_weight scales the CC markers' confidences relative to the hand markers (weight 1).
+    """
+    points, normals = validate_scan(points, normals)
+    if config.remove_outliers:                  # once, for CC and registration
+        keep = remove_outliers(points)
+        points = points[keep]
+        normals = normals[keep] if normals is not None else None
+    hand = bind_markers(template_V, template_F, template_markers, scan_markers)
+    if len(hand) < 3:
+        raise InputError(f"scan markers: {len(hand)} usable markers, need at least 3")
+    cc = None
+    if use_cc:
+        from scape_core.correspondence import CCConfig, correlated_correspondence
+
+        cc = correlated_correspondence(template_V, template_F, points, normals, hand,
+                                       replace(cc_config or CCConfig(), remove_outliers=False))
+        ccm = cc.markers
+        ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * cc_weight, ccm.names)
+    res = register(template_V, template_F, points, normals, hand, replace(config, remove_outliers=False),
+                   coarse_markers=None if cc is None else ccm)
+    return res, cc
+
+
+def register_one_scan(template_V: np.ndarray, template_F: np.ndarray, scan: Any, template_markers: dict[str, Any],
+                      scan_markers: dict[str, Any], use_cc: bool = True,
+                      config: RegistrationConfig = RegistrationConfig()) -> tuple[np.ndarray, dict]:
+    """Scenario-runner stage: register one scan (a ``Scan``, a (points, normals) pair or points).
+
+    Returns (V (n, 3) in the template's topology, diagnostics dict for metrics.json; its
+    ``converged`` says whether V may be used, its ``correlated_correspondence`` entry holds
+    the CC summary)."""
+    P, N = scan_arrays(scan)
+    res, cc = register_scan(template_V, template_F, P, N, template_markers, scan_markers, use_cc=use_cc,
+                            config=config)
+    diag = res.diagnostics()
+    if cc is not None:
+        diag["correlated_correspondence"] = cc.diagnostics
+    return res.vertices, diag

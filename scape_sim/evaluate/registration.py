@@ -1,0 +1,105 @@
+"""Evaluation of registration and Correlated Correspondence against ground truth (simulation only).
+
+Frames: a scan made by ``scape scan`` (placement on) lives in the scanner frame; map the GT
+vertices into it first with ``scape_sim.markers.apply_transform(V, scan.transform)``.
+
+Dense GT correspondence for a template that is not the GT mesh: each template vertex is mapped
+to its closest point on the GT surface in the template pose (face + barycentric coordinates) and
+carried to every instance (same GT topology), giving where that template vertex *should* land.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from scape_core.registration import closest_surface_points, vertex_normals
+
+
+def dense_correspondence(template_V: np.ndarray, gt_template_V: np.ndarray, gt_F: np.ndarray):
+    """(face (n,), bary (n, 3), dist (n,)): each template vertex's closest point on the GT template-pose mesh."""
+    return closest_surface_points(gt_template_V, gt_F, template_V)
+
+
+def carry(face: np.ndarray, bary: np.ndarray, gt_V: np.ndarray, gt_F: np.ndarray) -> np.ndarray:
+    """(n, 3) GT positions of the template vertices on an instance with GT vertices gt_V."""
+    return np.einsum("ka,kad->kd", bary, gt_V[gt_F[face]])
+
+
+def per_vertex_error(reg_V: np.ndarray, face, bary, gt_V, gt_F) -> np.ndarray:
+    """(n,) correspondence error (m) of a registered mesh; for heat maps (render.error_colors)."""
+    return np.linalg.norm(reg_V - carry(face, bary, gt_V, gt_F), axis=1)
+
+
+def _stats(x: np.ndarray, prefix: str) -> dict:
+    x = np.asarray(x, float)
+    if len(x) == 0:
+        return {f"{prefix}_mean_mm": float("nan")}
+    return {f"{prefix}_mean_mm": float(x.mean() * 1e3), f"{prefix}_median_mm": float(np.median(x) * 1e3),
+            f"{prefix}_p95_mm": float(np.percentile(x, 95) * 1e3)}
+
+
+def evaluate_registration(reg_V: np.ndarray, reg_F: np.ndarray, face, bary, gt_V: np.ndarray, gt_F: np.ndarray,
+                          scan_points: np.ndarray | None = None, scan_normals: np.ndarray | None = None,
+                          face_parts: np.ndarray | None = None, part_names=None,
+                          n_scan_samples: int = 20000, seed: int = 0) -> dict:
+    """Metrics of one registered scan, ready for metrics.json.
+
+    correspondence error (mean / median / p95, per GT part), fraction within 5 and 10 mm;
+    mesh_to_gt: registered vertices to the GT instance surface; scan_to_mesh: scan points
+    (a seeded subsample) to the registered surface (exact point-to-triangle); mesh_to_scan:
+    |point-to-plane distance| of each registered vertex to its nearest scan point, over the
+    vertices with a scan point within 1 cm (the others lie over holes; their share is reported).
+    """
+    err = per_vertex_error(reg_V, face, bary, gt_V, gt_F)
+    out = {"n_vertices": int(len(reg_V)), **_stats(err, "corr"),
+           "corr_within_5mm": float((err <= 0.005).mean()), "corr_within_10mm": float((err <= 0.010).mean())}
+    if face_parts is not None:
+        vp = np.asarray(face_parts)[face]
+        names = part_names or [str(i) for i in range(int(vp.max()) + 1)]
+        out["corr_mean_mm_per_part"] = {str(names[p]): float(err[vp == p].mean() * 1e3)
+                                         for p in range(len(names)) if (vp == p).any()}
+    gt_mesh = trimesh.Trimesh(gt_V, gt_F, process=False)
+    _, d_gt, _ = trimesh.proximity.closest_point(gt_mesh, reg_V)
+    out.update(_stats(d_gt, "mesh_to_gt"))
+    if scan_points is not None:
+        P = np.asarray(scan_points, float)
+        rng = np.random.default_rng(seed)
+        sub = rng.choice(len(P), size=min(n_scan_samples, len(P)), replace=False)
+        reg_mesh = trimesh.Trimesh(reg_V, reg_F, process=False)
+        _, d_s, _ = trimesh.proximity.closest_point(reg_mesh, P[sub])
+        out.update(_stats(d_s, "scan_to_mesh"))
+        d, i = cKDTree(P).query(reg_V, workers=-1)
+        Nq = scan_normals[i] if scan_normals is not None else vertex_normals(reg_V, reg_F)
+        dn = np.abs(np.einsum("ij,ij->i", reg_V - P[i], Nq))
+        near = d <= 0.01
+        out.update(_stats(dn[near], "mesh_to_scan"))
+        out["mesh_to_scan_supported_fraction"] = float(near.mean())
+    return out
+
+
+def evaluate_cc(cc_result, face, bary, gt_V, gt_F, template_V=None, outlier_mm: float = 30.0) -> dict:
+    """CC marker accuracy: error of each accepted marker's scan position against where its
+    template vertex truly lands. Median / p95 (mm) and the outlier rate (> outlier_mm)."""
+    truth = carry(face[cc_result.node_vertices], bary[cc_result.node_vertices], gt_V, gt_F)
+    e = np.linalg.norm(cc_result.labels_xyz - truth, axis=1)
+    a = cc_result.accepted
+    ea = e[a]
+    return {"cc_nodes": int(len(e)), "cc_markers": int(a.sum()),
+            "cc_median_mm": float(np.median(ea) * 1e3) if len(ea) else float("nan"),
+            "cc_p95_mm": float(np.percentile(ea, 95) * 1e3) if len(ea) else float("nan"),
+            "cc_outlier_rate": float((ea > outlier_mm / 1e3).mean()) if len(ea) else float("nan"),
+            "cc_all_nodes_median_mm": float(np.median(e) * 1e3)}
+
+
+def evaluate_template(template_V: np.ndarray, template_F: np.ndarray, gt_V: np.ndarray, gt_F: np.ndarray,
+                      n_samples: int = 50000, seed: int = 0) -> dict:
+    """Two-sided surface error of a template against the GT template-pose mesh (mm)."""
+    gt_mesh = trimesh.Trimesh(gt_V, gt_F, process=False)
+    t_mesh = trimesh.Trimesh(template_V, template_F, process=False)
+    _, d1, _ = trimesh.proximity.closest_point(gt_mesh, template_V)
+    pts, _ = trimesh.sample.sample_surface(gt_mesh, n_samples, seed=seed)
+    _, d2, _ = trimesh.proximity.closest_point(t_mesh, pts)
+    return {**_stats(d1, "template_to_gt"), **_stats(d2, "gt_to_template"),
+            "template_vertices": int(len(template_V)), "template_faces": int(len(template_F))}

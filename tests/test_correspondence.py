@@ -1,0 +1,74 @@
+"""Correlated Correspondence: loopy BP finds the joint optimum; CC markers land near the truth."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from scape_core.correspondence import CCConfig, _loopy_bp, correlated_correspondence, farthest_point_sampling
+from scape_core.io import InputError
+from scape_core.registration import MarkerPairs
+from tests.test_registration import deform, marker_vertices, samples, small_body
+
+
+def test_loopy_bp_exact_on_a_tree():
+    rng = np.random.default_rng(0)
+    k, C = 5, 4
+    U = rng.uniform(0, 3, (k, C))
+    edges = np.array([[0, 1], [1, 2], [1, 3], [3, 4]])
+    Pw = rng.uniform(0, 3, (len(edges), C, C))
+    _, lab, _ = _loopy_bp(U, edges, Pw, iterations=50, damping=0.0)
+
+    def energy(l):
+        return U[np.arange(k), l].sum() + sum(Pw[e, l[a], l[b]] for e, (a, b) in enumerate(edges))
+
+    best = min(itertools.product(range(C), repeat=k), key=lambda l: energy(np.array(l)))
+    assert np.isclose(energy(lab), energy(np.array(best)))
+
+
+def test_pairwise_terms_change_the_answer():
+    # unaries prefer label 0 for node 1 weakly; a strong pairwise term prefers agreement with node 0 (label 1)
+    U = np.array([[5.0, 0.0], [0.0, 0.5]])
+    Pw = np.array([[[0.0, 10.0], [10.0, 0.0]]])
+    _, lab, _ = _loopy_bp(U, np.array([[0, 1]]), Pw, 20, 0.0)
+    assert list(lab) == [1, 1]
+
+
+def test_fps_spreads_points():
+    X = np.random.default_rng(1).uniform(size=(2000, 3))
+    idx = farthest_point_sampling(X, 50, seed=0)
+    assert len(set(idx.tolist())) == 50
+    from scipy.spatial.distance import pdist
+
+    assert pdist(X[idx]).min() > 0.05
+
+
+@pytest.fixture(scope="module")
+def cc_case():
+    V, F = small_body()
+    X = deform(V)
+    P, N = samples(X, F, n=80000, seed=11)
+    ids = marker_vertices(V, 8, seed=3)
+    hand = MarkerPairs.from_vertices(F, ids, X[ids])
+    return V, F, X, P, N, hand
+
+
+def test_cc_markers_are_accurate(cc_case):
+    V, F, X, P, N, hand = cc_case
+    r = correlated_correspondence(V, F, P, N, hand, CCConfig(n_nodes=150, seed=0))
+    assert len(r.node_vertices) == 150
+    assert r.accepted.sum() >= 60
+    err = np.linalg.norm(r.labels_xyz - X[r.node_vertices], axis=1)[r.accepted]
+    assert np.median(err) < 0.02
+    assert (err > 0.05).mean() < 0.15
+    assert len(r.markers) == r.accepted.sum()
+    assert r.diagnostics["bp_iterations"] >= 1
+
+
+def test_cc_needs_hand_markers(cc_case):
+    V, F, X, P, N, hand = cc_case
+    two = MarkerPairs(hand.faces[:2], hand.bary[:2], hand.targets[:2], hand.weights[:2], hand.names[:2])
+    with pytest.raises(InputError, match="at least 3 hand markers"):
+        correlated_correspondence(V, F, P, N, two)

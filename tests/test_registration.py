@@ -1,0 +1,191 @@
+"""Non-rigid registration: recovers a deformed copy, bridges holes, ignores outliers, reports failure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scape_core.io import InputError
+from scape_core.registration import (MarkerPairs, RegistrationConfig, bind_markers, check_template, register,
+                                     register_scan)
+import functools
+
+
+# ---- shared helpers (also used by test_correspondence.py and test_template.py)
+
+
+@functools.lru_cache(maxsize=1)
+def small_body(n_vertices: int = 2500):
+    from scape_core.template import decimate
+    from scape_sim.subjects import template_body
+
+    V, F = template_body()
+    return decimate(V, F, n_vertices)
+
+
+def deform(V: np.ndarray) -> np.ndarray:
+    """A smooth non-rigid deformation: a twist about z growing with height, a 3 % scale and a bulge."""
+    z = V[:, 2]
+    ang = np.radians(10.0) * (z - z.min()) / np.ptp(z)
+    c, s = np.cos(ang), np.sin(ang)
+    X = np.column_stack([c * V[:, 0] - s * V[:, 1], s * V[:, 0] + c * V[:, 1], z]) * 1.03
+    X[:, 1] += 0.01 * np.sin(6.0 * z)
+    return X + np.array([0.05, -0.02, 0.0])
+
+
+def samples(V, F, n=60000, seed=0, noise=0.0):
+    import trimesh
+
+    m = trimesh.Trimesh(V, F, process=False)
+    P, fid = trimesh.sample.sample_surface(m, n, seed=seed)
+    N = m.face_normals[fid]
+    if noise:
+        P = P + np.random.default_rng(seed).normal(0, noise, P.shape)
+    return P, N
+
+
+def marker_vertices(V, k=10, seed=0):
+    from scape_core.correspondence import farthest_point_sampling
+
+    return farthest_point_sampling(V, k, seed)
+
+
+@pytest.fixture(scope="module")
+def body():
+    V, F = small_body()
+    X = deform(V)
+    ids = marker_vertices(V, 10)
+    return V, F, X, ids
+
+
+def _markers(F, ids, X):
+    return MarkerPairs.from_vertices(F, ids, X[ids])
+
+
+def test_recovers_deformed_copy(body):
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=1)
+    r = register(V, F, P, N, _markers(F, ids, X))
+    err = np.linalg.norm(r.vertices - X, axis=1)
+    assert r.converged, r.message
+    assert r.vertices.shape == V.shape
+    assert err.mean() < 0.004 and np.median(err) < 0.003
+    assert r.residual_median < 0.001
+    assert r.iterations >= len(RegistrationConfig().stiffness)
+
+
+def test_without_normals_same_quality(body):
+    V, F, X, ids = body
+    P, _ = samples(X, F, seed=2)
+    r = register(V, F, P, None, _markers(F, ids, X))
+    err = np.linalg.norm(r.vertices - X, axis=1)
+    assert r.converged and err.mean() < 0.005
+
+
+def test_hole_is_bridged_smoothly(body):
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=3)
+    centre = X[np.argmin(np.abs(X[:, 2] - np.median(X[:, 2])) + np.abs(X[:, 1] - X[:, 1].min()))]  # front of the torso
+    hole = np.linalg.norm(P - centre, axis=1) < 0.08
+    r = register(V, F, P[~hole], N[~hole], _markers(F, ids, X))
+    in_hole = np.linalg.norm(X - centre, axis=1) < 0.06
+    assert in_hole.sum() >= 5
+    err = np.linalg.norm(r.vertices - X, axis=1)
+    assert err[in_hole].max() < 0.015          # follows its neighbours, not pulled to the rim
+    # smooth: each hole vertex near the mean of its neighbours (no spikes)
+    import trimesh
+
+    m = trimesh.Trimesh(r.vertices, F, process=False)
+    nb = m.vertex_neighbors
+    lap = np.array([np.linalg.norm(r.vertices[i] - r.vertices[nb[i]].mean(0)) for i in np.flatnonzero(in_hole)])
+    lap0 = np.array([np.linalg.norm(X[i] - X[nb[i]].mean(0)) for i in np.flatnonzero(in_hole)])
+    assert lap.max() < 2.0 * lap0.max() + 0.002
+
+
+def test_outliers_do_not_pull_vertices(body):
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=4, noise=0.001)
+    rng = np.random.default_rng(0)
+    lo, hi = X.min(0) - 0.1, X.max(0) + 0.1
+    far = rng.uniform(lo, hi, (1500, 3))
+    # a dense clump 4 cm in front of the chest (a mixed-pixel / stray-object cluster)
+    c = X[np.argmin(X[:, 1])] + np.array([0.0, -0.04, 0.0])
+    clump = c + rng.normal(0, 0.004, (300, 3))
+    PP = np.vstack([P, far, clump])
+    NN = np.vstack([N, np.tile([0.0, 0.0, 1.0], (len(far) + len(clump), 1))])
+    r = register(V, F, PP, NN, _markers(F, ids, X))
+    err = np.linalg.norm(r.vertices - X, axis=1)
+    assert r.converged
+    assert err.mean() < 0.005
+    assert err.max() < 0.03
+
+
+def test_unconverged_is_reported(body):
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=5)
+    part = P[:, 2] > np.percentile(P[:, 2], 93)          # only the head: most of the body has no data
+    mk = _markers(F, ids, X)
+    bad = MarkerPairs(mk.faces, mk.bary, mk.targets + np.array([0.0, 0.0, 0.5]), mk.weights, mk.names)
+    r = register(V, F, P[part], N[part], bad)
+    assert not r.converged
+    assert "did not converge" in r.message
+    assert np.isfinite(r.residual_median) or r.coverage < 0.3
+    assert r.diagnostics()["converged"] is False
+
+
+def test_bad_inputs(body):
+    V, F, X, ids = body
+    P, N = samples(X, F, n=2000, seed=6)
+    with pytest.raises(InputError, match="only 10 points"):
+        register(V, F, P[:10], N[:10], _markers(F, ids, X))
+    Pn = P.copy()
+    Pn[3] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        register(V, F, Pn, N, _markers(F, ids, X))
+    F2 = np.vstack([F, [[F[0, 0], F[0, 1], F[5, 2]], [F[0, 0], F[0, 1], F[9, 2]]]])
+    with pytest.raises(InputError, match="not manifold"):
+        check_template(V, F2)
+    with pytest.raises(InputError, match="not among the template markers"):
+        bind_markers(V, F, {"wrist_l": V[0], "knee_l": V[1]}, {"wrist_l": X[0], "nose": X[1]})
+    with pytest.raises(InputError, match="shape"):
+        register(V, F, P, N[:5], _markers(F, ids, X))
+
+
+def test_register_scan_stage_with_named_markers(body):
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=7)
+    tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
+    sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
+    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False)
+    assert cc is None and r.converged
+    assert np.linalg.norm(r.vertices - X, axis=1).mean() < 0.005
+
+
+def test_cli_register_end_to_end(tmp_path, body):
+    from typer.testing import CliRunner
+
+    from scape_core.markers_io import write_markers
+    from scape_core.mesh_io import load_mesh, save_ply
+    from scape_sim.cli import app
+
+    V, F, X, ids = body
+    P, N = samples(X, F, n=40000, seed=8)
+    save_ply(tmp_path / "T.ply", V, F)
+    save_ply(tmp_path / "scans" / "s1.ply", P, None, vertex_attributes={"nx": N[:, 0], "ny": N[:, 1], "nz": N[:, 2]})
+    write_markers(tmp_path / "TM.json", {f"m{i}": V[j] for i, j in enumerate(ids)})
+    write_markers(tmp_path / "mk" / "s1.json", {f"m{i}": X[j] for i, j in enumerate(ids)})
+    runner = CliRunner()
+    res = runner.invoke(app, ["register", "--template", str(tmp_path / "T.ply"), "--template-markers",
+                              str(tmp_path / "TM.json"), str(tmp_path / "scans" / "s1.ply"), "--scan-markers",
+                              str(tmp_path / "mk"), "--out", str(tmp_path / "out"), "--no-cc"])
+    assert res.exit_code == 0, res.output
+    Vr, Fr = load_mesh(tmp_path / "out" / "s1.ply")
+    assert np.array_equal(Fr, F)
+    assert np.linalg.norm(Vr - X, axis=1).mean() < 0.005
+    # a scan marker naming a landmark the template lacks: one-line error, exit 2
+    write_markers(tmp_path / "mk" / "s1.json", {"nose": X[0], "m1": X[ids[1]], "m2": X[ids[2]]})
+    res = runner.invoke(app, ["register", "--template", str(tmp_path / "T.ply"), "--template-markers",
+                              str(tmp_path / "TM.json"), str(tmp_path / "scans" / "s1.ply"), "--scan-markers",
+                              str(tmp_path / "mk"), "--out", str(tmp_path / "out2")])
+    assert res.exit_code == 2
+    assert "not among the template markers" in res.output
