@@ -148,6 +148,34 @@ def _section_scan(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) ->
     return kv_table(metrics["stages"]["scan"]["metrics"]) + "".join(figs)
 
 
+def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    from scape_core.io import load_npz
+    from scape_core.mesh_io import load_mesh
+    from scape_sim import render
+
+    sdir = run_dir / "stages" / "register"
+    rep = read_json(sdir / "registrations.json")
+    size = (scn.report.image_width, scn.report.image_height)
+    out = [kv_table(metrics["stages"]["register"]["metrics"])]
+    TV, TF = load_mesh(sdir / "template.ply")
+    imgs = [render.render_mesh(TV, TF, view="front", size=size, spp=scn.report.spp)]
+    cap = "The template (from the template-pose scan, hole-filled and remeshed)"
+    if (sdir / "heat_example.npz").exists():
+        ex = load_npz(sdir / "heat_example.npz")
+        vmax = 0.03
+        imgs.append(render.render_mesh(ex["vertices"], ex["faces"], render.error_colors(ex["errors"], vmax),
+                                       view="front", size=size, spp=scn.report.spp))
+        imgs.append(render.render_mesh(ex["vertices"], ex["faces"], render.error_colors(ex["errors"], vmax),
+                                       view="back", size=size, spp=scn.report.spp))
+        cap += f"; the registration of {ex['name']} coloured by correspondence error (0 to {vmax * 1000:.0f} mm), front and back"
+    _save_png(img_dir / "register.png", render.montage(imgs))
+    out.append(figure(img_dir, "register.png", cap))
+    cols = ["scan", "converged", "seconds", "corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_10mm",
+            "mesh_to_scan_mean_mm", "mesh_to_gt_mean_mm"]
+    out.append("<h3>Per scan</h3>" + table(rep["scans"], cols, left=("scan",)))
+    return "".join(out)
+
+
 def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
     import matplotlib
 
@@ -262,6 +290,7 @@ def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -
 HEADLINES: dict[str, list[tuple[str, str]]] = {
     "subjects": [("n_poses", "poses"), ("n_bodies", "bodies"), ("n_vertices", "vertices per mesh")],
     "scan": [("coverage_mean", "scan coverage (mean)"), ("seconds_per_scan", "s per scan")],
+    "register": [("corr_mean_mm", "registration corr. error mm"), ("mesh_to_scan_mean_mm", "mesh-to-scan mm")],
     "pose_model": [("skeleton_agreement", "skeleton agreement"), ("heldout_scape_mean_mm", "held-out SCAPE mm"),
                    ("heldout_lbs_mean_mm", "held-out LBS mm")],
 }
@@ -282,10 +311,12 @@ SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
     "subjects": _section_subjects,
     "scan": _section_scan,
     "pose_model": _section_pose_model,
+    "register": _section_register,
     "sweep": _section_sweep,
 }
 TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual scans",
-                          "pose_model": "Skeleton and pose deformation model", "sweep": "Sweep"}
+                          "pose_model": "Skeleton and pose deformation model", "sweep": "Sweep",
+                          "register": "Template and non-rigid registration"}
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:

@@ -41,6 +41,19 @@ class ScanConfig:
 
 
 @dataclass(frozen=True)
+class RegisterConfig:
+    """Template, hand markers, Correlated Correspondence, non-rigid registration (issue 4)."""
+
+    template: str = field(default="scan", metadata=spec(
+        choices=("scan", "oracle"), doc="scan: from the template-pose scan; oracle: the GT mesh (ablation)"))
+    template_vertices: int = field(default=12500, metadata=spec(min=500, max=200000, doc="template size"))
+    click_noise: float = field(default=0.01, metadata=spec(min=0.0, max=0.1, doc="hand-click noise RMS (m)"))
+    cc: bool = field(default=True, metadata=spec(doc="Correlated Correspondence markers (else hand markers only)"))
+    datasets: tuple[str, ...] = field(default=("pose",), metadata=spec(choices=("pose", "body")))
+    max_scans: int = field(default=0, metadata=spec(min=0, doc="register only the first N scans (0 = all)"))
+
+
+@dataclass(frozen=True)
 class PoseModelConfig:
     """Skeleton and SCAPE pose model (scape_core.skeleton, pose_model), evaluated on held-out poses."""
 
@@ -125,12 +138,15 @@ class Scenario:
     seed: int = field(default=0, metadata=spec(min=0, max=2**63 - 1, doc="master random seed"))
     subjects: SubjectsConfig = field(default_factory=SubjectsConfig)
     scan: ScanConfig | None = None
+    register: RegisterConfig | None = None
     pose_model: PoseModelConfig | None = None
     sweep: SweepConfig | None = None
     report: ReportConfig = field(default_factory=ReportConfig)
     source: str = field(default="", metadata=spec(doc="(set by the loader) the scenario file"))
 
     def validate(self) -> None:
+        if self.register is not None and self.scan is None:
+            raise ConfigError("register: needs the [scan] stage (it registers the scans)")
         if self.pose_model is not None and self.subjects.poses - self.pose_model.heldout < 7:
             raise ConfigError(f"pose_model.heldout: {self.pose_model.heldout} leaves fewer than 7 training poses "
                               f"of subjects.poses = {self.subjects.poses}; the regression has 7 coefficients "

@@ -84,6 +84,72 @@ def stage_scan(ctx: StageContext) -> dict:
             "points_mean": int(np.mean(npts)), "seconds_per_scan": round(float(np.mean(secs)), 3)}
 
 
+def stage_register(ctx: StageContext) -> dict:
+    """Template from the template-pose scan, simulated hand clicks, Correlated Correspondence
+    and non-rigid registration of the template to scans, evaluated against GT
+    (scape_core.template/correspondence/registration; scape_sim.markers, evaluate.registration)."""
+    from scape_core.markers_io import write_markers
+    from scape_core.mesh_io import load_mesh, save_ply
+    from scape_core.registration import register_one_scan
+    from scape_core.scan import Scan
+    from scape_core.template import template_from_mesh, template_from_scan
+    from scape_sim.evaluate.registration import (dense_correspondence, evaluate_registration, evaluate_template,
+                                                 per_vertex_error)
+    from scape_sim.markers import markers_for_scan, markers_for_template
+    from scape_sim.subjects import PARTS, DatasetTruth
+
+    cfg = ctx.scenario.register
+    subj, scans = ctx.input("subjects"), ctx.input("scan")
+    truth = DatasetTruth.load(subj / "truth" / "pose.npz")
+    gt0, gtF = load_mesh(subj / "pose" / "pose_000.ply")
+    t0 = time.time()
+    if cfg.template == "oracle":
+        tres = template_from_mesh(gt0, gtF, n_vertices=cfg.template_vertices)
+    else:
+        tres = template_from_scan(Scan.load(scans / "pose" / "pose_000.ply"), n_vertices=cfg.template_vertices)
+    TV, TF = tres.vertices, tres.faces
+    t_template = time.time() - t0
+    save_ply(ctx.stage_dir / "template.ply", TV, TF)
+    tmpl_eval = evaluate_template(TV, TF, gt0, gtF)
+    tm = markers_for_template(TV, TF, truth, gt0, click_noise=cfg.click_noise, seed=ctx.seed % (2**32))
+    write_markers(ctx.stage_dir / "template_markers.json", tm, comment="simulated clicks on the template")
+    face, bary, _ = dense_correspondence(TV, gt0, gtF)
+    rows, heat = [], None
+    files = [f for kind in cfg.datasets for f in sorted((scans / kind).glob("*.ply"))]
+    files = files[: cfg.max_scans] if cfg.max_scans else files
+    for k, f in enumerate(files):
+        kind = f.parent.name
+        t = truth if kind == "pose" else DatasetTruth.load(subj / "truth" / f"{kind}.npz")
+        gtV, _ = load_mesh(subj / kind / f.name)
+        scan = Scan.load(f)
+        sm = markers_for_scan(scan.points, t, gtV, click_noise=cfg.click_noise, seed=(ctx.seed + k) % (2**32),
+                              transform=scan.transform)
+        write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
+        t1 = time.time()
+        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc)
+        secs = time.time() - t1
+        save_ply(ctx.stage_dir / kind / f.name, V, TF)
+        ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
+                                   truth.face_parts, list(PARTS))
+        rows.append({"scan": f"{kind}/{f.stem}", "seconds": round(secs, 2), "converged": bool(diag.get("converged")),
+                     **{k2: v for k2, v in ev.items() if not isinstance(v, dict)}})
+        if heat is None:
+            heat = (V, per_vertex_error(V, face, bary, gtV, gtF), f"{kind}/{f.stem}")
+    write_json(ctx.stage_dir / "registrations.json", {"template": tres.diagnostics, "template_error": tmpl_eval,
+                                                      "scans": rows})
+    if heat is not None:
+        save_npz(ctx.stage_dir / "heat_example.npz", vertices=heat[0], errors=heat[1], faces=TF, name=np.array(heat[2]))
+    def mean(key):
+        vals = [r[key] for r in rows if key in r and r[key] == r[key]]
+        return round(float(np.mean(vals)), 3) if vals else None
+    return {"template": cfg.template, "template_vertices": int(len(TV)), "template_seconds": round(t_template, 1),
+            **{f"template_{k}": round(v, 3) for k, v in tmpl_eval.items() if isinstance(v, float)},
+            "n_registered": len(rows), "n_converged": int(sum(r["converged"] for r in rows)),
+            "corr_mean_mm": mean("corr_mean_mm"), "corr_median_mm": mean("corr_median_mm"),
+            "corr_p95_mm": mean("corr_p95_mm"), "corr_within_10mm": mean("corr_within_10mm"),
+            "mesh_to_scan_mean_mm": mean("mesh_to_scan_mean_mm"), "seconds_per_scan": mean("seconds")}
+
+
 def stage_pose_model(ctx: StageContext) -> dict:
     """Skeleton + SCAPE pose model learned on the pose data set minus held-out poses, with
     rigid-parts and fitted-LBS baselines on the held-out poses (scape_sim.evaluate.pose_model)."""
@@ -158,6 +224,8 @@ def stage_sweep(ctx: StageContext) -> dict:
 STAGES: list[Stage] = [
     Stage("subjects", stage_subjects, lambda s: s.subjects, lambda s: s.subjects is not None),
     Stage("scan", stage_scan, lambda s: s.scan, lambda s: s.scan is not None, needs=("subjects",)),
+    Stage("register", stage_register, lambda s: s.register, lambda s: s.register is not None,
+          needs=("subjects", "scan")),
     Stage("pose_model", stage_pose_model, lambda s: s.pose_model, lambda s: s.pose_model is not None,
           needs=("subjects",)),
     Stage("sweep", stage_sweep, lambda s: s.sweep, lambda s: s.sweep is not None),
