@@ -1,0 +1,170 @@
+"""Benchmark: SCAPE shape completion from markers and partial scans vs the baselines.
+
+    python -m benchmarks.bench_completion [--data DIR] [--cases 3] [--components 10]
+        [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
+
+Learns the pose model from every pose of the data set (default /tmp/scape_data_default, else a
+generated default one) and the shape model from every body, then completes held-out people
+(phenotypes from an independent seed) in held-out random poses (an independent pose seed) from
+
+- ``markers``: the 52-marker mocap layout with 1 cm Gaussian noise per axis;
+- ``kinect`` / ``wbx``: a kinect_v1_front (single front depth image) / cyberware_wbx scan with the
+  rig's default noise and occlusion, without markers (automatic initialisation);
+- ``kinect+markers`` / ``wbx+markers``: the same scans plus the noisy markers.
+
+For each it prints per-vertex error mean / p95 overall and on the GT vertices the scan saw and
+did not see, side by side with the baselines (screened Poisson, nricp_amberg template, SCAPE
+with the mean shape; for markers the template deformed to the markers), with ratios to SCAPE,
+and the completion time. Writes ``report.json`` and error renders (PNG) under ``--out``.
+
+Targets (issue 6): kinect < 10 mm, WBX < 5 mm, markers < 12 mm mean; SCAPE beats every baseline;
+< 10 s per scan completion on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+SCENARIOS = ("markers", "kinect", "kinect+markers", "wbx", "wbx+markers")
+RIGS = {"kinect": "kinect_v1_front", "wbx": "cyberware_wbx"}
+
+
+def _dataset(arg: str | None, tmp: str) -> Path:
+    if arg:
+        return Path(arg)
+    default = Path("/tmp/scape_data_default")
+    if (default / "truth" / "body.npz").exists() and (default / "pose" / "pose_000.ply").exists():
+        return default
+    from scape_sim.subjects import generate_datasets
+
+    generate_datasets(tmp, n_poses=70, n_bodies=37, seed=0, tissue=1.0)
+    return Path(tmp)
+
+
+def learn_models(data: Path, components: int):
+    """Pose model (all poses), shape model (all bodies), the mocap marker map and pose candidates."""
+    from scape_core.completion import select_pose_candidates, with_marker_map
+    from scape_core.model import learn_pose_model, load_registered_meshes
+    from scape_core.shape_model import learn_shape_model
+    from scape_core.skeleton import part_motions
+    from scape_sim.mocap import MARKER_NAMES, marker_vertices
+
+    t0 = time.perf_counter()
+    X, F, Ys, _ = load_registered_meshes(data / "pose")
+    pm = learn_pose_model(X, F, Ys)
+    t1 = time.perf_counter()
+    _, _, B, _ = load_registered_meshes(data / "body", template=data / "pose" / "pose_000.ply")
+    model, stats = learn_shape_model(pm, X, F, B[1:], components)
+    t2 = time.perf_counter()
+    mm = {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())}
+    model = with_marker_map(model, mm)
+    R, _ = part_motions(X, Ys, F, model.face_parts, model.n_parts)
+    pc = select_pose_candidates(model, model.skeleton.joint_twists(R), 24)
+    model = replace(model, settings={**model.settings, "pose_candidates": pc.tolist()})
+    return model, stats, mm, {"pose_model_s": t1 - t0, "shape_model_s": t2 - t1}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=None)
+    ap.add_argument("--cases", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=1234)
+    ap.add_argument("--components", type=int, default=10)
+    ap.add_argument("--out", default="/tmp/scape_completion_bench")
+    ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--no-render", action="store_true")
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--model", default=None, help="Use this model file (with shape model and marker map) instead of learning.")
+    args = ap.parse_args(argv)
+
+    from scape_core.model import ScapeModel
+    from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
+    from scape_sim.scanner import load_rig, scan_mesh
+    from scape_sim.subjects import PARTS, body_model
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scen = [s for s in args.scenarios.split(",") if s]
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.model:
+            model = ScapeModel.load(args.model)
+            from scape_core.completion import marker_map_from_model
+
+            mm, stats, learn_s = marker_map_from_model(model), None, {}
+        else:
+            data = _dataset(args.data, tmp)
+            model, stats, mm, learn_s = learn_models(data, args.components)
+            model.save(out / "model.npz")
+    bm = body_model()
+    F, gt_parts = bm.faces, bm.face_parts
+    if stats is not None:
+        print(f"shape model: {stats.n_components} components from {stats.n_instances} people explain "
+              f"{100 * stats.cumulative_explained[-1]:.1f} % of the variance "
+              f"(per component: {', '.join(f'{100 * v:.1f}' for v in stats.variance_explained)} %); "
+              f"re-synthesis from own coefficients {stats.pca_error_mm.mean():.2f} mm; learning {learn_s}")
+    cases = make_heldout_cases(args.cases, seed=args.seed)
+    names = list(mm)
+    ids = np.array([mm[n] for n in names])
+    rows: list[dict] = []
+    report: dict = {"cases": [], "learning": learn_s,
+                    "shape": None if stats is None else stats.to_dict()}
+    for ci, case in enumerate(cases):
+        V = case["vertices"]
+        Z = noisy_markers(V, names, ids, 0.01, np.random.default_rng(args.seed + 100 + ci))
+        scans = {}
+        for sc in scen:
+            rig_key = sc.split("+")[0]
+            if rig_key in RIGS and rig_key not in scans:
+                scans[rig_key] = scan_mesh(V, F, load_rig(RIGS[rig_key]), seed=ci, compute_coverage=False)
+        for sc in scen:
+            rig_key = sc.split("+")[0]
+            use_markers = sc == "markers" or sc.endswith("+markers")
+            scan, truth = scans.get(rig_key, (None, None))
+            t = time.perf_counter()
+            res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm,
+                           scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines,
+                           render_dir=None if args.no_render else out / "renders", tag=f"{case['name']}_{sc}")
+            comp = res.pop("_completion")
+            entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,
+                     "wall_s": time.perf_counter() - t, "warnings": comp.warnings,
+                     "iterations": comp.diagnostics["iterations"], "methods": {}}
+            for meth, r in res.items():
+                met = r["metrics"]
+                entry["methods"][meth] = {"metrics": met, "seconds": r["seconds"]}
+                rows.append({"case": case["name"], "scenario": sc, "method": meth, "mean": met.get("mean_mm"),
+                             "p95": met.get("p95_mm"), "seen": met.get("seen", {}).get("mean_mm", float("nan")),
+                             "unseen": met.get("unseen", {}).get("mean_mm", float("nan")), "s": r["seconds"]})
+            report["cases"].append(entry)
+            sm = res["scape"]["metrics"]
+            print(f"{case['name']} {case['pose_name']:>10} {sc:>15}: SCAPE mean {sm['mean_mm']:.1f} p95 {sm['p95_mm']:.1f} mm "
+                  f"in {res['scape']['seconds']:.2f} s" + (f"  [{'; '.join(comp.warnings)}]" if comp.warnings else ""),
+                  flush=True)
+
+    # summary table: mean over cases
+    print("\nmean over %d held-out cases (mm; ratio = method / SCAPE mean error)" % len(cases))
+    print(f"{'scenario':>15} {'method':>17} {'mean':>7} {'p95':>7} {'seen':>7} {'unseen':>7} {'ratio':>6} {'time s':>7}")
+    summary = {}
+    for sc in scen:
+        meths = sorted({r["method"] for r in rows if r["scenario"] == sc}, key=lambda m: (m != "scape", m))
+        base = np.mean([r["mean"] for r in rows if r["scenario"] == sc and r["method"] == "scape"])
+        for meth in meths:
+            rr = [r for r in rows if r["scenario"] == sc and r["method"] == meth]
+            agg = {k: float(np.nanmean([r[k] for r in rr])) if rr else float("nan") for k in ("mean", "p95", "seen", "unseen", "s")}
+            summary.setdefault(sc, {})[meth] = agg
+            print(f"{sc:>15} {meth:>17} {agg['mean']:7.1f} {agg['p95']:7.1f} {agg['seen']:7.1f} {agg['unseen']:7.1f} "
+                  f"{agg['mean'] / base:6.2f} {agg['s']:7.2f}")
+    report["summary"] = summary
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    print(f"\nwrote {out / 'report.json'} and renders under {out / 'renders'}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,804 @@
+"""SCAPE shape completion from markers and/or a partial scan (the seed's "Shape Completion").
+
+Given sparse information about a person -- named markers Z (3D points on known template
+vertices) and/or a scan (points with normals, possibly a single occluded view) -- find the full
+mesh Y, its part rotations R and shape coefficients beta minimising
+
+    E_H[Y] + w_Z sum_l ||y_l - z_l||^2 + w_C sum_c ||n_c . (y_c - p_c)||^2 + lambda ||beta||^2,
+
+    E_H[Y] = sum_k sum_{j=2,3} ||R_l[k] S_k(beta) Q_k(R) v_hat_kj - (y_kj - y_k1)||^2,
+
+(S_k(beta) = mu_k + sum_c beta_c U_ck, beta ~ N(0, I) in the model's units; lambda = the
+``shape_prior`` in m^2) by alternating:
+
+(a) **R given Y**: for each part the rotation that best maps the model's unrotated edges
+    S_k Q_k v_hat_kj onto Y's edges (orthogonal Procrustes on edge vectors, the exact minimiser
+    of E_H over R_l for fixed S and Q; Q is then re-predicted from the new twists);
+(b) **Y and beta given R**: one *joint* linear least-squares solve. Edges are affine in beta,
+    ``e(beta) = e_0 + sum_c beta_c e_c``, so ``Y(beta) = Y_0 + sum_c beta_c Y_c`` where
+    ``Y_c = A^{-1}(G^T e_c)`` with the prefactored normal matrix A of the
+    :class:`~scape_core.deformation.DeformationSolver` (d + 1 back-substitutions, three
+    right-hand sides each); the remaining energy is a d x d dense quadratic in beta (Schur
+    complement), solved exactly. No alternation between Y and beta is needed;
+(c) **correspondences** (scans): every model vertex takes its closest scan point if it lies
+    within ``max_distance`` (shrunk to ``outlier_factor`` x the median accepted distance each
+    round, never below ``min_distance``) and the normals agree (cos > ``normal_cos``); every
+    scan point (subsampled) also pulls its closest model vertex (normal test likewise). The
+    targets are point-to-plane: ``z = y - ((y - p) . n_p) n_p`` re-projected every inner
+    iteration, so the solver's factorization (which depends only on which vertices are
+    constrained and their weights) is built once per correspondence set and reused.
+    Markers stay in the point set with their own weight.
+
+Initialisation: with markers, a rigid Procrustes of the template's marker vertices onto Z, then
+per part Procrustes where a part carries >= 3 well-spread markers (others inherit the parent's
+rotation). Without markers (a single depth image usually has none): the up axis is the world z
+(the scanner's convention), the heading is searched over ``headings`` angles about it (yaw-only
+trimmed ICP of the template's sensor-facing vertices), then the model's stored pose candidates
+(training poses, ``settings["pose_candidates"]``) at the best two headings; the best two-sided
+truncated distance wins, and the alternation refines pose and shape from there. This fails on
+poses far from every candidate (measured: docs/completion.md) and then says so (low confidence).
+
+All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
+initialisation (animation: the previous frame); ``fixed_shape`` (d,) holds beta fixed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from scape_core.deformation import DeformationSolver, template_edges
+from scape_core.io import InputError
+from scape_core.rotations import nearest_rotation, procrustes, rotation_from_twist
+
+log = logging.getLogger(__name__)
+
+# ---------------------------------------------------------------------------------------------
+# Containers
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CompletionSettings:
+    """Weights (dimensionless relative to an edge row of weight 1), distances (m), iteration caps.
+
+    marker_weight w_Z; scan_weight w_C (per correspondence); shape_prior lambda (m^2: the cost of
+    one unit-variance coefficient, compare to the squared edge residuals); max_iterations of
+    (a)+(b) in total; tolerance: stop when the relative energy change is below it;
+    correspondence_rounds / inner_iterations: scan loop (c) rounds and (a)(b) steps per round;
+    max_distance / min_distance / outlier_factor / normal_cos: correspondence gating;
+    scan_subsample: at most this many scan points pull the model (scan -> model direction);
+    headings: coarse heading search without markers; min_markers: fewer raise InputError;
+    min_coverage: fraction of model vertices matched below which the result is flagged."""
+
+    marker_weight: float = 3.0
+    pose_marker_weight: float = 30.0
+    pose_iterations: int = 30
+    scan_weight: float = 0.1
+    plane_blend: float = 1.0
+    shape_prior: float = 1e-4
+    pose_prior: float = 0.0
+    max_iterations: int = 15
+    tolerance: float = 1e-4
+    correspondence_rounds: int = 8
+    inner_iterations: int = 3
+    max_distance: float = 0.10
+    min_distance: float = 0.01
+    outlier_factor: float = 3.0
+    normal_cos: float = 0.3
+    scan_subsample: int = 20000
+    headings: int = 8
+    limb_search: bool = False
+    init_score_warn: float = 0.04
+    min_markers: int = 3
+    min_coverage: float = 0.05
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class CompletionState:
+    """Pose and shape of a completion (the optional ``init`` of the next one).
+
+    part_rotations (L, 3, 3); shape (d,) PCA coefficients or None (template shape); translation
+    (3,) m: the vertex mean of the mesh."""
+
+    part_rotations: np.ndarray
+    shape: np.ndarray | None
+    translation: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Completion:
+    """The result of :func:`complete`.
+
+    vertices (n, 3) m the completed mesh (the model template's topology); part_rotations
+    (L, 3, 3); joint_twists (J, 3) rad; shape (d,) or None; translation (3,) m (vertex mean);
+    diagnostics: dict (energies, residuals in mm, coverage, timings, warnings, low_confidence);
+    log: one dict per iteration (iteration, stage, energy, marker/scan residual mm, seconds)."""
+
+    vertices: np.ndarray
+    part_rotations: np.ndarray
+    joint_twists: np.ndarray
+    shape: np.ndarray | None
+    translation: np.ndarray
+    diagnostics: dict
+    log: tuple = field(default_factory=tuple)
+
+    @property
+    def state(self) -> CompletionState:
+        return CompletionState(self.part_rotations, self.shape, self.translation)
+
+    @property
+    def low_confidence(self) -> bool:
+        return bool(self.diagnostics.get("low_confidence", False))
+
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.diagnostics.get("warnings", []))
+
+
+# ---------------------------------------------------------------------------------------------
+# Marker maps
+# ---------------------------------------------------------------------------------------------
+
+
+def marker_map_from_model(model: Any) -> dict[str, int]:
+    """The model's stored marker map (name -> template vertex id), ``{}`` if none."""
+    mm = model.settings.get("marker_map") if isinstance(model.settings, dict) else None
+    return {str(k): int(v) for k, v in (mm or {}).items()}
+
+
+def with_marker_map(model: Any, marker_map: Mapping[str, int]) -> Any:
+    """A copy of ``model`` storing ``marker_map`` (name -> template vertex id) in its settings."""
+    mm = validate_marker_map(marker_map, model.n_vertices)
+    return replace(model, settings={**model.settings, "marker_map": mm})
+
+
+def validate_marker_map(marker_map: Any, n_vertices: int, where: str = "marker map") -> dict[str, int]:
+    """Check name -> vertex id (ints in [0, n)); InputError naming ``where``."""
+    if not isinstance(marker_map, Mapping) or not marker_map:
+        raise InputError(f"{where}: expected a non-empty JSON object mapping marker names to template vertex ids")
+    out = {}
+    for k, v in marker_map.items():
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not (0 <= int(v) < n_vertices):
+            raise InputError(f"{where}: marker {k!r} -> {v!r} is not a vertex id in [0, {n_vertices})")
+        out[str(k)] = int(v)
+    return out
+
+
+def _marker_arrays(markers: Mapping[str, Any] | None, marker_map: Mapping[str, int], n: int
+                   ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    if not markers:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), []
+    if not marker_map:
+        raise InputError("markers given but no marker map (name -> template vertex): store one in the model "
+                         "(scape learn-shape --marker-map) or pass --marker-map")
+    unknown = [k for k in markers if k not in marker_map]
+    if unknown:
+        raise InputError(f"unknown marker name(s) {', '.join(sorted(unknown)[:8])}: not in the marker map "
+                         f"({len(marker_map)} names, e.g. {', '.join(sorted(marker_map)[:5])})")
+    names = list(markers)
+    Z = np.asarray([np.asarray(markers[k], np.float64).reshape(3) for k in names])
+    bad = [names[i] for i in np.flatnonzero(~np.isfinite(Z).all(axis=1))]
+    if bad:
+        raise InputError(f"marker(s) {', '.join(bad[:8])} have NaN or infinite coordinates")
+    ids = np.array([marker_map[k] for k in names], np.int64)
+    if ids.max() >= n:
+        raise InputError(f"marker map refers to vertex {ids.max()}, the template has {n}")
+    return ids, Z, names
+
+
+# ---------------------------------------------------------------------------------------------
+# Model pieces
+# ---------------------------------------------------------------------------------------------
+
+
+class _Model:
+    """Per-completion cache of the model arrays used in every iteration."""
+
+    def __init__(self, model: Any, fixed_shape: np.ndarray | None):
+        self.m = model
+        self.F = model.faces
+        self.parts = model.face_parts
+        self.L = model.n_parts
+        self.vh = model.solver.edges_hat                                   # (m, 2, 3)
+        if model.has_shape_model:
+            self.mu = model.shape_mean.reshape(-1, 3, 3)
+            self.B = model.shape_basis.reshape(len(model.shape_basis), -1, 3, 3)
+        else:
+            self.mu = None
+            self.B = np.zeros((0, model.n_faces, 3, 3))
+        self.fixed = fixed_shape
+        self.d = len(self.B)
+
+    def S(self, beta: np.ndarray | None) -> np.ndarray | None:
+        if self.mu is None:
+            return None
+        if beta is None or len(beta) == 0:
+            return self.mu
+        return self.mu + np.einsum("c,ckab->kab", beta, self.B)
+
+    def unrotated(self, R: np.ndarray) -> np.ndarray:
+        """u = Q(R) v_hat (m, 2, 3)."""
+        Q = self.m.pose_deformations(R)
+        return np.einsum("kab,kjb->kja", Q, self.vh)
+
+    def edges_affine(self, R: np.ndarray, u: np.ndarray, free_shape: bool,
+                     beta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(e0 (m, 2, 3), ec (d, m, 2, 3)) with edges R S(beta) u = e0 + sum_c beta_c ec."""
+        Rk = R[self.parts]
+        if self.mu is None:
+            return np.einsum("kab,kjb->kja", Rk, u), np.zeros((0,) + u.shape)
+        if not free_shape:
+            S = self.S(self.fixed if beta is None else beta)
+            return np.einsum("kab,kjb->kja", Rk @ S, u), np.zeros((0,) + u.shape)
+        e0 = np.einsum("kab,kjb->kja", Rk @ self.mu, u)
+        ut = np.ascontiguousarray(np.swapaxes(u, 1, 2))                   # (m, 3, 2)
+        ec = np.matmul(Rk, np.matmul(self.B, ut))                          # (d, m, 3, 2)
+        return e0, np.swapaxes(ec, 2, 3)
+
+
+def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, parts: np.ndarray, L: int,
+                               order: list[int] | None = None, parent: np.ndarray | None = None,
+                               prior: float = 0.0) -> np.ndarray:
+    """(a): per part the nearest rotation of H_l = sum_kj b_kj a_kj^T (b = Y's edges, a (m, 2, 3)
+    the unrotated model edges), i.e. argmin_R sum ||R a - b||^2. With ``prior`` > 0 each part
+    (in tree ``order``) also pays ``prior * |part| ||R_l - R_parent||_F^2`` (|part| = its sum of
+    ||a||^2), a weak pull of each joint toward the template's relative pose that fixes the
+    rotations the data leave free (a hand's twist about the line through its two markers)."""
+    b = template_edges(Y, F)
+    H = np.einsum("kja,kjb->kab", b, a).reshape(-1, 9)
+    Hs = np.stack([np.bincount(parts, weights=H[:, i], minlength=L) for i in range(9)], axis=1).reshape(L, 3, 3)
+    if prior <= 0 or order is None:
+        return nearest_rotation(Hs)
+    size = np.bincount(parts, weights=np.einsum("kja,kja->k", a, a), minlength=L)
+    R = np.empty((L, 3, 3))
+    for l in order:  # root first: each part sees its parent's new rotation (L ~ 16)
+        p = int(parent[l])
+        if p < 0 or p == l:
+            R[l] = nearest_rotation(Hs[l])
+        else:
+            R[l] = nearest_rotation(Hs[l] + prior * size[l] * R[p])
+    return R
+
+
+def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N = np.zeros_like(V)
+    for a in range(3):
+        N[:, a] = np.bincount(F.ravel(), weights=np.repeat(fn[:, a], 3), minlength=len(V))
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-20)
+
+
+# ---------------------------------------------------------------------------------------------
+# The alternation for a fixed constraint set
+# ---------------------------------------------------------------------------------------------
+
+
+class _Problem:
+    def __init__(self, mdl: _Model, shape_prior: float, free_shape: bool):
+        self.mdl = mdl
+        self.lam = shape_prior
+        self.free = free_shape and mdl.d > 0 and mdl.mu is not None
+
+    def solve_b(self, solver: DeformationSolver, R: np.ndarray, ids: np.ndarray, w: np.ndarray, Z: np.ndarray,
+                u: np.ndarray, beta_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """(b): joint Y, beta for fixed R. Returns (Y, beta, energy)."""
+        mdl = self.mdl
+        e0, ec = mdl.edges_affine(R, u, self.free, beta_prev)
+        Y0 = solver.solve(e0, points=Z)
+        r0 = (template_edges(Y0, mdl.F) - e0).reshape(-1)
+        p0 = (Y0[ids] - Z)
+        if not self.free:
+            E = float(r0 @ r0 + (w[:, None] * p0 * p0).sum())
+            return Y0, beta_prev, E
+        zeros = np.zeros_like(Z)
+        d = len(ec)
+        Yc = np.stack([solver.solve(ec[c], points=zeros) for c in range(d)])       # (d, n, 3)
+        rc = (np.stack([template_edges(Yc[c], mdl.F) for c in range(d)]) - ec).reshape(d, -1)
+        pc = Yc[:, ids] * np.sqrt(w)[None, :, None]
+        pcf = pc.reshape(d, -1)
+        p0w = (p0 * np.sqrt(w)[:, None]).reshape(-1)
+        M = rc @ rc.T + pcf @ pcf.T + self.lam * np.eye(d)
+        g = rc @ r0 + pcf @ p0w
+        beta = -np.linalg.solve(M, g)
+        Y = Y0 + np.einsum("c,cna->na", beta, Yc)
+        E = float(r0 @ r0 + p0w @ p0w + 2 * beta @ g + beta @ (M @ beta))
+        return Y, beta, E
+
+
+# ---------------------------------------------------------------------------------------------
+# Initialisation
+# ---------------------------------------------------------------------------------------------
+
+
+def _tree_order(model: Any) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for l, p in enumerate(model.part_parent):
+        children.setdefault(int(p), []).append(l)
+    order, stack = [], [int(model.root)]
+    while stack:
+        l = stack.pop(0)
+        order.append(l)
+        stack.extend(c for c in children.get(l, []) if c != l)
+    return order
+
+
+def _vertex_parts(model: Any) -> np.ndarray:
+    n, L = model.n_vertices, model.n_parts
+    counts = np.zeros((n, L))
+    np.add.at(counts, (model.faces.ravel(), np.repeat(model.face_parts, 3)), 1.0)
+    return counts.argmax(axis=1)
+
+
+def init_from_markers(model: Any, ids: np.ndarray, Z: np.ndarray, min_spread: float = 0.03) -> np.ndarray:
+    """Part rotations (L, 3, 3) from markers: global Procrustes, then per-part Procrustes for
+    parts with >= 3 markers spread over > ``min_spread`` m (others inherit the parent's)."""
+    X = model.template_vertices[ids]
+    Rg, _ = procrustes(X, Z)
+    R = np.tile(Rg, (model.n_parts, 1, 1))
+    vp = _vertex_parts(model)[ids]
+    own = np.zeros(model.n_parts, bool)
+    for l in range(model.n_parts):
+        sel = vp == l
+        if sel.sum() >= 3:
+            Xl = X[sel] - X[sel].mean(0)
+            if np.linalg.svd(Xl, compute_uv=False)[1] / np.sqrt(sel.sum()) > min_spread / 3:
+                R[l], _ = procrustes(X[sel], Z[sel])
+                own[l] = True
+    for l in _tree_order(model):
+        p = int(model.part_parent[l])
+        if not own[l] and p >= 0 and p != l:
+            R[l] = R[p]
+    return R
+
+
+def _yaw_procrustes(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid fit y ~ R x + t with R a rotation about the z axis only (the scanner's up axis)."""
+    cx, cy = X.mean(0), Y.mean(0)
+    A, B = X - cx, Y - cy
+    num = np.sum(A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0])
+    den = np.sum(A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1])
+    R = rotation_from_twist(np.array([0.0, 0.0, np.arctan2(num, den)]))
+    return R, cy - R @ cx
+
+
+def _rigid_icp(P: np.ndarray, tree: cKDTree, Q: np.ndarray, iters: int = 10,
+               yaw_only: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
+    """Trimmed rigid ICP of model points P (k, 3) to the scan (tree over Q): (R, t, trimmed mean
+    distance m). ``yaw_only``: rotations about z only (the body stands upright in the scanner frame)."""
+    R, t = np.eye(3), np.zeros(3)
+    fit = _yaw_procrustes if yaw_only else procrustes
+    for _ in range(iters):
+        X = P @ R.T + t
+        dist, j = tree.query(X, k=1)
+        keep = dist <= np.percentile(dist, 80)
+        dR, dt = fit(X[keep], Q[j[keep]])
+        R, t = dR @ R, dR @ t + dt
+    X = P @ R.T + t
+    dist, _ = tree.query(X, k=1)
+    return R, t, float(np.sort(dist)[: max(1, int(0.8 * len(dist)))].mean())
+
+
+def _two_sided_score(Y: np.ndarray, NY: np.ndarray, view: np.ndarray, tree: cKDTree, pts_sub: np.ndarray,
+                     rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """Rigidly ICP a posed model Y (n, 3) onto the scan; return (aligned Y, score m): the mean
+    distance (truncated at 0.15 m) model (sensor-facing vertices) -> scan plus scan (subsample) ->
+    model. Truncation rather than trimming, so that a misplaced limb still costs."""
+    facing = np.flatnonzero(NY @ view > 0.2)
+    if len(facing) > 3000:
+        facing = rng.choice(facing, 3000, replace=False)
+    P = Y[facing]
+    t0 = pts_sub.mean(0) - P.mean(0)
+    R1, t1, _ = _rigid_icp(P + t0, tree, tree.data, iters=8)
+    Ya = (Y + t0) @ R1.T + t1
+    d1, _ = tree.query(Ya[facing], k=1)
+    d2, _ = cKDTree(Ya).query(pts_sub, k=1)
+    tm = lambda d: float(np.minimum(d, 0.15).mean())  # noqa: E731  truncated, not trimmed: keep limb evidence
+    return Ya, tm(d1) + tm(d2)
+
+
+def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cKDTree, headings: int = 8,
+                   seed: int = 0, pose_candidates: np.ndarray | None = None,
+                   beta: np.ndarray | None = None, limb_search: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Global alignment and coarse pose of the model for a scan without markers.
+
+    The up axis is the world z (the scanner convention); the heading is searched over
+    ``headings`` angles about it with the template pose, then every pose of ``pose_candidates``
+    (K, J, 3) joint twists (rad; e.g. the pose data set's, stored in the model) is tried at the
+    best two headings. Each hypothesis is rigidly ICP-aligned (sensor-facing vertices, the sensor
+    direction being the mean scan normal) and scored by the two-sided trimmed distance; the best
+    wins. Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info)."""
+    rng = np.random.default_rng(seed)
+    view = normals.mean(0)
+    view = view / max(np.linalg.norm(view), 1e-12)
+    sub = rng.choice(len(points), min(3000, len(points)), replace=False)
+    pts_sub = points[sub]
+    F = model.faces
+    L = model.n_parts
+
+    def hypothesis(twists: np.ndarray | None, a: float):
+        Rz = rotation_from_twist(np.array([0.0, 0.0, a]))
+        R = np.tile(Rz, (L, 1, 1)) if twists is None else model.part_rotations(twists, Rz)
+        Y = model.synthesize(R, beta)
+        Ya, score = _two_sided_score(Y, _vertex_normals(Y, F), view, tree, pts_sub, rng)
+        # the rigid ICP rotation: recover it from the aligned vs unaligned vertices
+        Rg, _ = procrustes(Y, Ya)
+        return score, np.einsum("ab,lbc->lac", Rg, R), Ya
+
+    n_h = max(1, headings)
+    angles = [2 * np.pi * h / n_h for h in range(n_h)]
+    hs = [hypothesis(None, a) for a in angles]
+    scores = [h[0] for h in hs]
+    best = min(hs, key=lambda h: h[0])
+    tried = 1
+    if pose_candidates is not None and len(pose_candidates):
+        top = np.argsort(scores)[: min(2, n_h)]
+        for a in (angles[i] for i in top):
+            for tw in pose_candidates:
+                h = hypothesis(np.asarray(tw, np.float64), a)
+                tried += 1
+                if h[0] < best[0]:
+                    best = h
+    if pose_candidates is not None and len(pose_candidates) and limb_search:
+        best, n_more = _limb_search(model, best, pose_candidates, beta, view, tree, pts_sub, rng)
+        tried += n_more
+    score, R, Ya = best
+    return R, Ya, {"heading_scores_mm": [x * 1e3 for x in scores], "heading_deg": float(np.degrees(angles[int(np.argmin(scores))])),
+                   "rigid_score_mm": score * 1e3, "hypotheses": tried}
+
+
+def _joint_groups(model: Any) -> list[np.ndarray]:
+    """Joint index groups for the coarse pose search: the joints of the subtree below every part
+    that hangs off the root or off a branching part (trunk-and-legs, each leg, each arm, head),
+    larger groups first."""
+    L = model.n_parts
+    parent = np.asarray(model.part_parent)
+    children = {l: [c for c in range(L) if parent[c] == l and c != l] for l in range(L)}
+
+    def subtree(l):
+        out, stack = [], [l]
+        while stack:
+            x = stack.pop()
+            out.append(x)
+            stack.extend(children[x])
+        return out
+
+    heads = [c for l in range(L) for c in children[l] if l == model.root or len(children[l]) >= 2]
+    jc = np.asarray(model.joint_child)
+    groups = [np.flatnonzero(np.isin(jc, subtree(h))) for h in heads]
+    groups = [g for g in groups if len(g)]
+    groups.sort(key=len, reverse=True)
+    return groups
+
+
+def _limb_search(model, best, pose_candidates, beta, view, tree, pts_sub, rng):
+    """Coordinate descent over limb groups (:func:`_joint_groups`): each group's joint twists
+    are taken from every candidate pose in turn, kept when the two-sided score improves."""
+    F = model.faces
+    best_tw = model.skeleton.joint_twists(best[1])
+    tried = 0
+    for g in _joint_groups(model):
+        for tw in pose_candidates:
+            trial = best_tw.copy()
+            trial[g] = np.asarray(tw, np.float64)[g]
+            R = model.part_rotations(trial, best[1][model.root])
+            Y = model.synthesize(R, beta)
+            Ya, score = _two_sided_score(Y, _vertex_normals(Y, F), view, tree, pts_sub, rng)
+            tried += 1
+            if score < best[0]:
+                Rg, _ = procrustes(Y, Ya)
+                best = (score, np.einsum("ab,lbc->lac", Rg, R), Ya)
+                best_tw = trial
+    return best, tried
+
+
+def pose_candidates_from_model(model: Any) -> np.ndarray | None:
+    """(K, J, 3) joint twists stored in the model (``settings["pose_candidates"]``), or None."""
+    pc = model.settings.get("pose_candidates") if isinstance(model.settings, dict) else None
+    if not pc:
+        return None
+    arr = np.asarray(pc, np.float64)
+    if arr.ndim != 3 or arr.shape[1:] != (model.n_joints, 3):
+        return None
+    return arr
+
+
+def select_pose_candidates(model: Any, twists: np.ndarray, k: int = 24) -> np.ndarray:
+    """Up to ``k`` diverse poses (farthest-point sampling in joint-twist space) of twists (N, J, 3)."""
+    T = np.asarray(twists, np.float64).reshape(len(twists), -1)
+    chosen = [0]
+    d = np.linalg.norm(T - T[0], axis=1)
+    while len(chosen) < min(k, len(T)):
+        i = int(np.argmax(d))
+        if d[i] <= 1e-9:
+            break
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(T - T[i], axis=1))
+    return np.asarray(twists)[chosen]
+
+
+# ---------------------------------------------------------------------------------------------
+# Correspondences
+# ---------------------------------------------------------------------------------------------
+
+
+def _correspondences(Y: np.ndarray, NY: np.ndarray, pts: np.ndarray, nrm: np.ndarray, tree: cKDTree,
+                     sub: np.ndarray, max_d: float, cos_min: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Both directions, normal-compatible, within max_d. Returns (vertex ids, scan point
+    positions, scan normals, info); one entry per constrained vertex (scan->model pulls
+    averaged per vertex)."""
+    n = len(Y)
+    d1, j1 = tree.query(Y, k=1, distance_upper_bound=max_d)
+    ok1 = np.isfinite(d1)
+    j1c = np.where(ok1, j1, 0)
+    ok1 &= np.einsum("ij,ij->i", NY, nrm[j1c]) > cos_min
+    # scan -> model
+    ytree = cKDTree(Y)
+    d2, i2 = ytree.query(pts[sub], k=1, distance_upper_bound=max_d)
+    ok2 = np.isfinite(d2)
+    i2c = np.where(ok2, i2, 0)
+    ok2 &= np.einsum("ij,ij->i", NY[i2c], nrm[sub]) > cos_min
+    cnt = np.bincount(i2c[ok2], minlength=n).astype(float)
+    acc_p = np.stack([np.bincount(i2c[ok2], weights=pts[sub][ok2, a], minlength=n) for a in range(3)], 1)
+    acc_n = np.stack([np.bincount(i2c[ok2], weights=nrm[sub][ok2, a], minlength=n) for a in range(3)], 1)
+    # combine: model->scan target counts once, scan->model targets averaged
+    w1 = ok1.astype(float)
+    tot = w1 + cnt
+    has = tot > 0
+    P = np.zeros((n, 3))
+    Nn = np.zeros((n, 3))
+    P[ok1] = pts[j1c[ok1]]
+    Nn[ok1] = nrm[j1c[ok1]]
+    P = (P + acc_p) / np.maximum(tot, 1)[:, None]
+    Nn = Nn + acc_n
+    Nn /= np.maximum(np.linalg.norm(Nn, axis=1, keepdims=True), 1e-12)
+    ids = np.flatnonzero(has)
+    dist = np.concatenate([d1[ok1], d2[ok2]])
+    info = {"model_to_scan": int(ok1.sum()), "scan_to_model": int(ok2.sum()), "vertices": int(len(ids)),
+            "median_mm": float(np.median(dist) * 1e3) if len(dist) else float("nan")}
+    return ids, P[ids], Nn[ids], info
+
+
+def _plane_targets(Y: np.ndarray, ids: np.ndarray, P: np.ndarray, N: np.ndarray, blend: float = 1.0) -> np.ndarray:
+    """Targets between point-to-point (blend 0: the scan point) and point-to-plane (blend 1: the
+    vertex projected on the scan point's tangent plane)."""
+    y = Y[ids]
+    plane = y - np.einsum("ij,ij->i", y - P, N)[:, None] * N
+    return blend * plane + (1.0 - blend) * P
+
+
+# ---------------------------------------------------------------------------------------------
+# The entry point
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_scan(points: Any, normals: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    if points is None:
+        if normals is not None:
+            raise InputError("scan normals given without scan points")
+        return None
+    P = np.asarray(points, np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InputError(f"scan points must be (k, 3), got {P.shape}")
+    if not np.isfinite(P).all():
+        raise InputError(f"scan has {int((~np.isfinite(P).all(1)).sum())} point(s) with NaN or infinite coordinates")
+    if normals is None:
+        from scape_core.registration import estimate_normals
+
+        N = estimate_normals(P)
+    else:
+        N = np.asarray(normals, np.float64)
+        if N.shape != P.shape:
+            raise InputError(f"scan normals must match the points ({P.shape}), got {N.shape}")
+        if not np.isfinite(N).all():
+            raise InputError("scan normals contain NaN or infinite values")
+        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    return P, N
+
+
+def complete(
+    model: Any,
+    markers: Mapping[str, Any] | None = None,
+    scan_points: np.ndarray | None = None,
+    scan_normals: np.ndarray | None = None,
+    *,
+    marker_map: Mapping[str, int] | None = None,
+    init: CompletionState | None = None,
+    fixed_shape: np.ndarray | None = None,
+    pose_candidates: np.ndarray | None = None,
+    settings: CompletionSettings = CompletionSettings(),
+) -> Completion:
+    """Complete a full mesh from ``markers`` (name -> (3,) m) and/or a scan (``scan_points``
+    (k, 3) m, ``scan_normals`` (k, 3) unit, facing the sensor; estimated when None).
+
+    ``model``: a ScapeModel (with or without a shape model: without one, or with
+    ``fixed_shape``, the shape is not fitted). ``marker_map`` name -> template vertex id
+    (default: the model's stored map). ``init``: start from this state (skips the
+    initialisation). ``fixed_shape`` (d,): hold beta fixed (e.g. zeros = the mean shape; an
+    animation's subject). Raises InputError on unknown marker names, NaNs, too few markers or a
+    scan too small to use; weak data gives a completed mesh with ``low_confidence`` set and
+    ``warnings`` saying why (see the module docstring for the method).
+    """
+    t_start = time.perf_counter()
+    s = settings
+    n = model.n_vertices
+    warnings: list[str] = []
+    mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
+    if marker_map is not None:
+        mm = validate_marker_map(mm, n)
+    m_ids, Zm, m_names = _marker_arrays(markers, mm, n)
+    scan = _check_scan(scan_points, scan_normals)
+    if scan is None and len(m_ids) == 0:
+        raise InputError("nothing to complete from: give markers and/or a scan")
+    if scan is None and len(m_ids) < s.min_markers:
+        raise InputError(f"{len(m_ids)} marker(s): markers-only completion needs at least {s.min_markers}")
+    if scan is not None and len(scan[0]) < 100:
+        raise InputError(f"the scan has {len(scan[0])} points: too few to complete a body from (at least 100)")
+    if fixed_shape is not None:
+        fixed_shape = np.asarray(fixed_shape, np.float64).reshape(-1)
+        if not model.has_shape_model:
+            raise InputError("fixed_shape given but the model has no shape model")
+        if len(fixed_shape) != len(model.shape_basis) or not np.isfinite(fixed_shape).all():
+            raise InputError(f"fixed_shape must be {len(model.shape_basis)} finite coefficients")
+    if not model.has_shape_model:
+        warnings.append("the model has no shape space (learned from one person): the template's body shape is used")
+    mdl = _Model(model, fixed_shape)
+    free_shape = model.has_shape_model and fixed_shape is None
+    prob = _Problem(mdl, s.shape_prior, free_shape)
+    prob_fixed = _Problem(mdl, s.shape_prior, False)
+    beta = None if not model.has_shape_model else (fixed_shape.copy() if fixed_shape is not None
+                                                   else np.zeros(mdl.d))
+    diag: dict[str, Any] = {"n_markers": int(len(m_ids)), "n_scan_points": 0 if scan is None else int(len(scan[0])),
+                            "shape_fitted": bool(prob.free)}
+    it_log: list[dict] = []
+    base_solver = model.solver
+
+    # ---- initialisation --------------------------------------------------------------
+    t0 = time.perf_counter()
+    tree = None
+    if scan is not None:
+        P, N = scan
+        tree = cKDTree(P)
+        rng = np.random.default_rng(s.seed)
+        sub = np.arange(len(P)) if len(P) <= s.scan_subsample else np.sort(rng.choice(len(P), s.scan_subsample, replace=False))
+    if init is not None:
+        R = np.asarray(init.part_rotations, np.float64)
+        if R.shape != (model.n_parts, 3, 3):
+            raise InputError(f"init part rotations must be ({model.n_parts}, 3, 3), got {R.shape}")
+        if init.shape is not None and beta is not None and fixed_shape is None:
+            beta = np.asarray(init.shape, np.float64).copy()
+        Y = model.synthesize(R, beta if model.has_shape_model else None,
+                             translation=np.asarray(init.translation, np.float64))
+        diag["init"] = "given"
+    elif len(m_ids):
+        R = init_from_markers(model, m_ids, Zm)
+        Y = None
+        diag["init"] = "markers"
+    else:
+        pc = pose_candidates if pose_candidates is not None else pose_candidates_from_model(model)
+        R, Y, info = init_from_scan(model, P, N, tree, s.headings, s.seed, pc, beta, s.limb_search)
+        if info["rigid_score_mm"] > s.init_score_warn * 1e3:
+            warnings.append(f"the automatic initialisation found no pose that explains the scan well (score "
+                            f"{info['rigid_score_mm']:.0f} mm): the pose is likely wrong; give a few markers")
+        diag["init"] = "scan"
+        diag["init_info"] = info
+    diag["seconds_init"] = time.perf_counter() - t0
+
+    tree_order = _tree_order(model)
+
+    def step(solver, ids, w, Z, R, beta_prev, it, stage, free=True):
+        u = mdl.unrotated(R)
+        if free:
+            Y, b, E = prob.solve_b(solver, R, ids, w, Z, u, beta_prev)
+        else:
+            Y, _, E = prob_fixed.solve_b(solver, R, ids, w, Z, u, beta_prev)
+            b = beta_prev
+        S = mdl.S(b)
+        a = u if S is None else np.einsum("kab,kjb->kja", S, u)
+        R = _part_rotations_from_edges(Y, a, mdl.F, mdl.parts, mdl.L, tree_order, model.part_parent,
+                                       s.pose_prior)
+        res = np.linalg.norm(Y[ids] - Z, axis=1) if len(ids) else np.zeros(0)
+        it_log.append({"iteration": it, "stage": stage, "energy": E,
+                       "constraint_rms_mm": float(np.sqrt((res ** 2).mean()) * 1e3) if len(res) else 0.0,
+                       "seconds": time.perf_counter() - t_start})
+        return Y, b, R, E
+
+    it = 0
+    E_prev = np.inf
+    converged = False
+    if scan is None:
+        # markers only: pose phase (shape held, one solve per step, stiff markers), then the
+        # joint pose + shape phase with the marker weight w_Z; one factorization per phase
+        w = np.full(len(m_ids), s.pose_marker_weight)
+        solver = base_solver.with_points(m_ids, w)
+        for _ in range(s.pose_iterations):
+            Y, _, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers: pose", free=False)
+            it += 1
+            if abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30):
+                break
+            E_prev = E
+        w = np.full(len(m_ids), s.marker_weight)
+        solver = base_solver.with_points(m_ids, w) if s.marker_weight != s.pose_marker_weight else solver
+        E_prev = np.inf
+        for _ in range(s.max_iterations):
+            Y, b, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers: pose + shape")
+            it += 1
+            if b is not None:
+                beta = b
+            if abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30):
+                converged = True
+                break
+            E_prev = E
+    else:
+        if Y is None:  # markers + scan: first fit the markers alone
+            w = np.full(len(m_ids), s.marker_weight)
+            solver = base_solver.with_points(m_ids, w)
+            for _ in range(5):
+                Y, b, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers")
+                beta = b if b is not None else beta
+                it += 1
+        max_d = s.max_distance
+        info = {}
+        for rnd in range(s.correspondence_rounds):
+            NY = _vertex_normals(Y, mdl.F)
+            c_ids, cP, cN, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
+            if len(c_ids) < 30:
+                raise InputError(f"the scan matches only {len(c_ids)} model vertices: it covers almost nothing "
+                                 "of the body (or is far from where the model can reach)")
+            ids = np.concatenate([c_ids, m_ids])
+            w = np.concatenate([np.full(len(c_ids), s.scan_weight), np.full(len(m_ids), s.marker_weight)])
+            solver = base_solver.with_points(ids, w)
+            for inner in range(s.inner_iterations):
+                Z = np.concatenate([_plane_targets(Y, c_ids, cP, cN, s.plane_blend), Zm]) if len(m_ids) \
+                    else _plane_targets(Y, c_ids, cP, cN, s.plane_blend)
+                Y, b, R, E = step(solver, ids, w, Z, R, beta, it, f"scan round {rnd}")
+                beta = b if b is not None else beta
+                it += 1
+            it_log[-1]["correspondences"] = info
+            if rnd and abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30) * 10:
+                converged = True
+                break
+            E_prev = E
+            if np.isfinite(info["median_mm"]):
+                max_d = max(s.min_distance, min(max_d, s.outlier_factor * info["median_mm"] * 1e-3))
+        # final coverage and residual
+        NY = _vertex_normals(Y, mdl.F)
+        c_ids, _, _, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
+        cov = len(c_ids) / n
+        dist, _ = cKDTree(Y).query(P, k=1)
+        diag.update({"coverage": cov, "scan_to_model_median_mm": float(np.median(dist) * 1e3),
+                     "scan_to_model_p95_mm": float(np.percentile(dist, 95) * 1e3), "final_max_distance_m": max_d,
+                     "correspondences": info})
+        if cov < s.min_coverage:
+            warnings.append(f"the scan constrains only {100 * cov:.1f} % of the model's vertices: most of the body "
+                            "is the model's guess")
+        if np.median(dist) > 0.02:
+            warnings.append(f"the scan is poorly explained (median distance {np.median(dist) * 1e3:.0f} mm): "
+                            "pose or alignment may be wrong")
+    # final synthesis is Y itself; residuals
+    if len(m_ids):
+        r = np.linalg.norm(Y[m_ids] - Zm, axis=1)
+        diag["marker_residual_mm"] = {"mean": float(r.mean() * 1e3), "max": float(r.max() * 1e3)}
+        if r.mean() > 0.03:
+            warnings.append(f"markers are poorly explained (mean residual {r.mean() * 1e3:.0f} mm)")
+        vp = _vertex_parts(model)
+        seen = np.bincount(vp[m_ids], minlength=model.n_parts)
+        if scan is None and (seen == 0).any():
+            diag["parts_without_markers"] = [int(x) for x in np.flatnonzero(seen == 0)]
+    if scan is None and len(m_ids) < 10:
+        warnings.append(f"only {len(m_ids)} markers: the pose and shape are weakly determined")
+    if beta is not None and prob.free and np.abs(beta).max() > 4.0:
+        warnings.append(f"shape coefficients up to {np.abs(beta).max():.1f} standard deviations: unusual body or bad data")
+    diag.update({"iterations": len(it_log), "converged": converged, "energy": float(it_log[-1]["energy"]),
+                 "seconds": time.perf_counter() - t_start, "warnings": warnings,
+                 "low_confidence": bool(warnings and any(not w_.startswith("the model has no shape") for w_ in warnings))})
+    for w_ in warnings:
+        log.warning("completion: %s", w_)
+    return Completion(Y, R, model.skeleton.joint_twists(R), None if beta is None else np.asarray(beta),
+                      Y.mean(axis=0), diag, tuple(it_log))

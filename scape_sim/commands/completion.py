@@ -1,0 +1,136 @@
+"""``scape learn-shape``, ``scape complete`` and ``scape marker-map``: body shape and completion.
+
+* ``learn-shape MESH_DIR --model pose_model.npz --out model.npz``: the body-shape PCA from a folder
+  of registered body meshes (the model's topology), added to the model file; optionally a marker
+  map (``--marker-map``) and pose candidates for marker-free scans (``--pose-dir``: the pose data
+  set's meshes) are stored with it.
+* ``complete --model M (SCAN | --markers Z.json) --out OUT.ply``: shape completion; writes the
+  mesh and a JSON report beside it (pose, shape, diagnostics, iteration log).
+* ``marker-map OUT.json``: the simulated mocap layout's name -> template vertex map (anny topology).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from scape_sim.cli import command
+
+
+@command("learn-shape")
+def learn_shape(
+    mesh_dir: Path = typer.Argument(..., help="Folder of registered body meshes (one per person) in the model's topology."),
+    model: Path = typer.Option(..., "--model", help="Pose model file from `scape learn-pose`."),
+    out: Path = typer.Option(..., "--out", help="Model file to write (.npz; the pose model plus the shape model)."),
+    components: int = typer.Option(10, "--components", help="PCA components to keep (at most people - 1)."),
+    smoothness: float = typer.Option(0.1, "--smoothness", help="w_s of the S estimation in units of h^2."),
+    marker_map: Path = typer.Option(None, "--marker-map", help="JSON name -> template vertex id to store with the model."),
+    pose_dir: Path = typer.Option(None, "--pose-dir", help="Pose data set meshes: store up to 24 of their poses as "
+                                                          "candidates for marker-free scan completion."),
+) -> None:
+    """Learn the SCAPE body-shape model (S per triangle, PCA) and add it to the model file."""
+    from scape_core.completion import select_pose_candidates, with_marker_map
+    from scape_core.io import InputError, read_json
+    from scape_core.mesh_io import MESH_SUFFIXES, load_mesh
+    from scape_core.model import ScapeModel, load_registered_meshes
+    from scape_core.shape_model import ShapeLearningSettings, learn_shape_model
+    from scape_core.skeleton import part_motions
+
+    t0 = time.time()
+    m = ScapeModel.load(model)
+    mesh_dir = Path(mesh_dir)
+    if not mesh_dir.is_dir():
+        raise InputError(f"{mesh_dir}: not a folder of meshes")
+    files = sorted(p for p in mesh_dir.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise InputError(f"{mesh_dir}: no meshes ({', '.join(MESH_SUFFIXES)}) in the folder")
+    Ys = []
+    for f in files:
+        V, F = load_mesh(f)
+        if V.shape != m.template_vertices.shape:
+            raise InputError(f"{f}: {len(V)} vertices, the model's template has {m.n_vertices}")
+        if F.shape != m.faces.shape or not np.array_equal(F, m.faces):
+            raise InputError(f"{f}: faces differ from the model's template (meshes must share its topology)")
+        Ys.append(V)
+    typer.echo(f"read {len(Ys)} body meshes", err=True)
+    m2, stats = learn_shape_model(m, None, None, np.stack(Ys), components,
+                                  ShapeLearningSettings(n_components=components, smoothness=smoothness), where=str(mesh_dir))
+    if marker_map is not None:
+        mm = read_json(marker_map)
+        m2 = with_marker_map(m2, mm.get("markers", mm) if isinstance(mm, dict) else mm)
+    if pose_dir is not None:
+        _, _, P, _ = load_registered_meshes(pose_dir)
+        if P.shape[1:] != m.template_vertices.shape:
+            raise InputError(f"{pose_dir}: meshes are not in the model's topology")
+        R, _ = part_motions(m.template_vertices, P, m.faces, m.face_parts, m.n_parts)
+        pc = select_pose_candidates(m2, m2.skeleton.joint_twists(R), 24)
+        m2 = dataclasses.replace(m2, settings={**m2.settings, "pose_candidates": pc.tolist()})
+    m2.save(out)
+    ve = ", ".join(f"{100 * v:.1f}" for v in stats.variance_explained[:6])
+    typer.echo(f"wrote {out}: {stats.n_components} shape components from {stats.n_instances} people explain "
+               f"{100 * stats.cumulative_explained[-1]:.1f} % of the variance (first: {ve} %); re-synthesis "
+               f"error {stats.pca_error_mm.mean():.2f} mm (unprojected S {stats.fit_error_mm.mean():.2f} mm); "
+               f"{time.time() - t0:.1f} s")
+
+
+@command("complete")
+def complete_cmd(
+    scan: Path = typer.Argument(None, help="Scan (scape-scan PLY, or any point cloud / mesh with or without normals)."),
+    model: Path = typer.Option(..., "--model", help="Model file (pose model, ideally with a shape model)."),
+    out: Path = typer.Option(..., "--out", help="Completed mesh to write (.ply); a JSON report goes beside it."),
+    markers: Path = typer.Option(None, "--markers", help="Marker JSON (name -> [x, y, z] m)."),
+    marker_map: Path = typer.Option(None, "--marker-map", help="JSON name -> template vertex id (default: the model's)."),
+    mean_shape: bool = typer.Option(False, "--mean-shape", help="Hold the shape at the PCA mean."),
+) -> None:
+    """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
+    from scape_core.completion import complete
+    from scape_core.io import InputError, read_json, write_json
+    from scape_core.markers_io import read_markers
+    from scape_core.mesh_io import save_ply
+    from scape_core.model import ScapeModel
+    from scape_core.registration import load_scan_file
+
+    if scan is None and markers is None:
+        raise InputError("give a SCAN and/or --markers")
+    m = ScapeModel.load(model)
+    Z = read_markers(markers) if markers is not None else None
+    mm = None
+    if marker_map is not None:
+        obj = read_json(marker_map)
+        mm = obj.get("markers", obj) if isinstance(obj, dict) else obj
+    P = N = None
+    if scan is not None:
+        if not Path(scan).exists():
+            raise InputError(f"{scan}: file not found")
+        P, N = load_scan_file(scan)
+    fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
+    res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed)
+    save_ply(out, res.vertices, m.faces)
+    rep = {"pose": {"part_rotations": res.part_rotations, "joint_twists": res.joint_twists},
+           "shape": None if res.shape is None else res.shape, "translation": res.translation,
+           "diagnostics": res.diagnostics, "log": list(res.log)}
+    write_json(Path(out).with_suffix(".json"), rep)
+    d = res.diagnostics
+    msg = (f"wrote {out}: {d['iterations']} iterations in {d['seconds']:.2f} s"
+           + (f", marker residual {d['marker_residual_mm']['mean']:.1f} mm" if "marker_residual_mm" in d else "")
+           + (f", scan coverage {100 * d['coverage']:.0f} %" if "coverage" in d else ""))
+    typer.echo(msg)
+    for w in res.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    if res.low_confidence:
+        typer.echo("warning: LOW CONFIDENCE: the data do not pin the body down; see the report", err=True)
+
+
+@command("marker-map")
+def marker_map_cmd(out: Path = typer.Argument(..., help="JSON file to write (name -> template vertex id).")) -> None:
+    """Write the simulated mocap layout (52 markers) as a marker map on the anny template topology."""
+    from scape_core.io import write_json
+    from scape_sim.mocap import MARKER_NAMES, marker_vertices
+
+    ids = marker_vertices()
+    write_json(out, {n: int(i) for n, i in zip(MARKER_NAMES, ids)})
+    typer.echo(f"wrote {out}: {len(ids)} markers")

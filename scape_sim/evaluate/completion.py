@@ -1,0 +1,246 @@
+"""Evaluation of SCAPE shape completion against ground truth and the baselines a user would pick.
+
+Only the simulation knows the GT mesh of the person (same topology as the template, so the
+completed mesh's per-vertex error is ``||y_i - v_i||``) and which GT surface the scan saw
+(:class:`~scape_sim.scanner.truth.ScanTruth` ``gt_points``): a GT vertex is *seen* when a
+noise-free scan sample lies within ``seen_radius`` of it. Baselines:
+
+- ``poisson``: screened Poisson reconstruction of the scan (open3d, depth 9); it has no
+  correspondence, so its errors are surface distances: GT vertices -> reconstruction
+  (``err`` per GT vertex, split seen / unseen like the others) and reconstruction -> GT;
+- ``nricp``: the template, rigidly aligned (ICP), registered to the scan with
+  ``trimesh.registration.nricp_amberg`` (default steps; correspondence kept, per-vertex error);
+- ``scape_mean_shape``: SCAPE completion with the shape fixed to the PCA mean;
+- ``template_deform`` (markers only): the template deformed to the markers by the same edge
+  solver with the template's own edges (no pose or shape model: what mesh-deformation tools do).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def vertex_parts(F: np.ndarray, face_parts: np.ndarray, n: int) -> np.ndarray:
+    L = int(face_parts.max()) + 1
+    counts = np.zeros((n, L))
+    np.add.at(counts, (F.ravel(), np.repeat(face_parts, 3)), 1.0)
+    return counts.argmax(axis=1)
+
+
+def seen_mask(V_gt: np.ndarray, gt_points: np.ndarray, seen_radius: float = 0.015) -> np.ndarray:
+    """(n,) bool: GT vertices within ``seen_radius`` m of a noise-free scan sample."""
+    from scipy.spatial import cKDTree
+
+    if len(gt_points) == 0:
+        return np.zeros(len(V_gt), bool)
+    d, _ = cKDTree(gt_points).query(V_gt, k=1, distance_upper_bound=seen_radius)
+    return np.isfinite(d)
+
+
+def error_metrics(err: np.ndarray, seen: np.ndarray | None = None, vparts: np.ndarray | None = None,
+                  part_names: list[str] | None = None) -> dict:
+    """Metrics (mm) of per-vertex errors ``err`` (n,) m: mean, p95, max; on seen / unseen vertices;
+    per GT part (mean)."""
+    e = np.asarray(err, float) * 1e3
+
+    def st(x):
+        return {"mean_mm": float(x.mean()) if len(x) else float("nan"),
+                "p95_mm": float(np.percentile(x, 95)) if len(x) else float("nan")}
+
+    out = {**st(e), "max_mm": float(e.max())}
+    if seen is not None:
+        out["seen"] = st(e[seen])
+        out["unseen"] = st(e[~seen])
+        out["seen_fraction"] = float(seen.mean())
+    if vparts is not None:
+        names = part_names or [str(i) for i in range(int(vparts.max()) + 1)]
+        out["per_part_mean_mm"] = {names[l]: float(e[vparts == l].mean()) for l in range(len(names)) if (vparts == l).any()}
+    return out
+
+
+def surface_distances(V_from: np.ndarray, V_to: np.ndarray, F_to: np.ndarray) -> np.ndarray:
+    """(k,) distances (m) from points V_from to the triangle surface (V_to, F_to) (open3d)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(V_to, np.float32)), o3d.core.Tensor(np.asarray(F_to, np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(np.asarray(V_from, np.float32))).numpy().astype(np.float64)
+
+
+def poisson_baseline(points: np.ndarray, normals: np.ndarray, depth: int = 9,
+                     density_quantile: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Screened Poisson reconstruction (open3d) of an oriented point cloud; the lowest-density
+    ``density_quantile`` of vertices is trimmed. Returns (V, F)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.normals = o3d.utility.Vector3dVector(normals)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth)
+    dens = np.asarray(dens)
+    if density_quantile > 0:
+        mesh.remove_vertices_by_mask(dens < np.quantile(dens, density_quantile))
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+def nricp_baseline(X: np.ndarray, F: np.ndarray, points: np.ndarray, init_vertices: np.ndarray | None = None,
+                   steps: Any = None) -> np.ndarray:
+    """The template (or ``init_vertices``, a rigid alignment) registered non-rigidly to the scan
+    points with trimesh's nricp_amberg. Returns (n, 3) vertices in correspondence."""
+    import trimesh
+
+    src = trimesh.Trimesh(init_vertices if init_vertices is not None else X, F, process=False)
+    out = trimesh.registration.nricp_amberg(src, np.asarray(points), steps=steps, use_faces=False,
+                                            use_vertex_normals=True)
+    return np.asarray(out, np.float64)
+
+
+def rigid_template(model: Any, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The template rigidly aligned to a scan (heading 0, trimmed ICP): (n, 3)."""
+    from scipy.spatial import cKDTree
+
+    from scape_core.completion import init_from_scan
+
+    _, Y, _ = init_from_scan(model, points, normals, cKDTree(points), headings=1)
+    return Y
+
+
+def template_deform_markers(model: Any, ids: np.ndarray, Z: np.ndarray, weight: float = 3.0) -> np.ndarray:
+    """Baseline for markers: template rigidly aligned (Procrustes on the markers), then deformed to
+    them with the template's own edges (ARAP-free edge solve; no pose or shape model)."""
+    from scape_core.rotations import procrustes
+
+    X = model.template_vertices
+    R, t = procrustes(X[ids], Z)
+    solver = model.solver.with_points(ids, weight)
+    return solver.solve(np.einsum("ab,kjb->kja", R, solver.edges_hat), points=Z)
+
+
+def render_error_png(V: np.ndarray, F: np.ndarray | None, err: np.ndarray, path, vmax: float = 0.03,
+                     view: str = "front") -> None:
+    """Error heat map (per-vertex err m, clipped at vmax) rendered to PNG (mesh or point cloud)."""
+    from scape_sim.render import error_colors, render_mesh
+
+    render_mesh(V, F, error_colors(err, vmax), path, view=view, size=(240, 360), spp=8)
+
+
+def evaluate_completion(V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray, vertices: np.ndarray,
+                        seen: np.ndarray | None = None, part_names: list[str] | None = None) -> tuple[dict, np.ndarray]:
+    """Metrics dict and per-vertex errors (n,) m of a completed mesh in the GT topology."""
+    err = np.linalg.norm(np.asarray(vertices) - V_gt, axis=1)
+    vp = vertex_parts(F, gt_face_parts, len(V_gt))
+    return error_metrics(err, seen, vp, part_names), err
+
+
+def evaluate_surface(V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray, rV: np.ndarray, rF: np.ndarray,
+                     seen: np.ndarray | None = None, part_names: list[str] | None = None) -> tuple[dict, np.ndarray]:
+    """Metrics of a reconstruction without correspondence: GT vertices -> surface (per GT vertex,
+    the main figures) plus reconstruction -> GT (``to_gt``)."""
+    err = surface_distances(V_gt, rV, rF)
+    back = surface_distances(rV, V_gt, F)
+    vp = vertex_parts(F, gt_face_parts, len(V_gt))
+    met = error_metrics(err, seen, vp, part_names)
+    met["reconstruction_to_gt"] = {"mean_mm": float(back.mean() * 1e3), "p95_mm": float(np.percentile(back, 95) * 1e3)}
+    return met, err
+
+
+def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray, *,
+             markers: dict | None = None, marker_map: dict | None = None, scan: Any = None, truth: Any = None,
+             part_names: list[str] | None = None, baselines: bool = True, settings: Any = None,
+             render_dir=None, tag: str = "case") -> dict:
+    """SCAPE completion and the baselines on one case, side by side. Returns
+    ``{method: {"metrics": ..., "seconds": ..., "errors": (n,) m}}`` plus ``"_completion"``."""
+    from pathlib import Path
+
+    from scape_core.completion import CompletionSettings, complete
+
+    settings = settings or CompletionSettings()
+    P = N = None
+    seen = None
+    if scan is not None:
+        P, N = scan.points, scan.normals
+        seen = seen_mask(V_gt, truth.gt_points[truth.face_id >= 0]) if truth is not None else None
+    out: dict[str, Any] = {}
+    t = time.perf_counter()
+    comp = complete(model, markers, P, N, marker_map=marker_map, settings=settings)
+    dt = time.perf_counter() - t
+    met, err = evaluate_completion(V_gt, F, gt_face_parts, comp.vertices, seen, part_names)
+    out["scape"] = {"metrics": met, "seconds": dt, "errors": err, "vertices": comp.vertices}
+    out["_completion"] = comp
+    if baselines:
+        if model.has_shape_model:
+            t = time.perf_counter()
+            c0 = complete(model, markers, P, N, marker_map=marker_map, settings=settings,
+                          fixed_shape=np.zeros(len(model.shape_basis)))
+            met, err = evaluate_completion(V_gt, F, gt_face_parts, c0.vertices, seen, part_names)
+            out["scape_mean_shape"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
+                                       "vertices": c0.vertices}
+        if scan is None and markers:
+            names = list(markers)
+            ids = np.array([marker_map[k] for k in names])
+            Z = np.array([markers[k] for k in names])
+            t = time.perf_counter()
+            Vb = template_deform_markers(model, ids, Z)
+            met, err = evaluate_completion(V_gt, F, gt_face_parts, Vb, seen, part_names)
+            out["template_deform"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err, "vertices": Vb}
+        if scan is not None:
+            t = time.perf_counter()
+            rV, rF = poisson_baseline(P, N)
+            met, err = evaluate_surface(V_gt, F, gt_face_parts, rV, rF, seen, part_names)
+            out["poisson"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
+                              "mesh": (rV, rF)}
+            t = time.perf_counter()
+            try:
+                Vn = nricp_baseline(model.template_vertices, model.faces, P, rigid_template(model, P, N))
+                met, err = evaluate_completion(V_gt, F, gt_face_parts, Vn, seen, part_names)
+                out["nricp"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err, "vertices": Vn}
+            except Exception as exc:  # pragma: no cover - a baseline failing is a result, not a crash
+                log.warning("nricp baseline failed: %s", exc)
+                out["nricp"] = {"metrics": {"mean_mm": float("nan"), "error": str(exc)}, "seconds": time.perf_counter() - t}
+    if render_dir is not None:
+        rd = Path(render_dir)
+        for k, v in out.items():
+            if k.startswith("_") or "errors" not in v:
+                continue
+            try:
+                if "vertices" in v:
+                    render_error_png(v["vertices"], F, v["errors"], rd / f"{tag}_{k}.png")
+                else:
+                    render_error_png(V_gt, F, v["errors"], rd / f"{tag}_{k}.png")
+            except Exception as exc:  # pragma: no cover
+                log.warning("render of %s failed: %s", k, exc)
+        if scan is not None:
+            try:
+                render_error_png(P, None, np.zeros(len(P)), rd / f"{tag}_scan.png")
+            except Exception as exc:  # pragma: no cover
+                log.warning("render of the scan failed: %s", exc)
+    return out
+
+
+def make_heldout_cases(n: int, seed: int = 1234, tissue: float = 1.0) -> list[dict]:
+    """``n`` people never in the body data set (phenotypes from an independent seed) in random
+    poses never in the pose data set (sample_poses with an independent seed). Each case:
+    name, pose_name, vertices (n, 3) m."""
+    from scape_sim import poses as Pz
+    from scape_sim.subjects import body_model, sample_body_phenotypes
+
+    bm = body_model()
+    rng = np.random.default_rng(seed)
+    phs = sample_body_phenotypes(n, rng, bm.local_change_labels)
+    ps = Pz.sample_poses(n + 1, np.random.default_rng(seed + 1), library=False)[1:]
+    cases = []
+    for i, (ph, (pn, pose)) in enumerate(zip(phs, ps)):
+        inst = bm.pose(bm.rest_shape(ph), pose, tissue)
+        cases.append({"name": f"heldout_{i:02d}", "pose_name": pn, "vertices": inst.vertices})
+    return cases
+
+
+def noisy_markers(V: np.ndarray, names, vertex_ids, sigma: float, rng: np.random.Generator) -> dict:
+    """name -> (3,) marker positions: the GT vertices plus Gaussian noise ``sigma`` m per axis."""
+    Z = V[np.asarray(vertex_ids)] + rng.normal(scale=sigma, size=(len(vertex_ids), 3))
+    return {n: Z[i] for i, n in enumerate(names)}

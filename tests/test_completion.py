@@ -1,0 +1,182 @@
+"""SCAPE shape completion from markers and partial scans: behaviour and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from scape_core.completion import (Completion, CompletionSettings, CompletionState, complete, with_marker_map)
+from scape_core.io import InputError, write_json
+from scape_core.skeleton import part_motions
+from tests.test_shape_model import small_models
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from scape_sim.mocap import MARKER_NAMES, marker_vertices
+
+    sm = small_models()
+    model = sm["model"]
+    ids = marker_vertices()
+    mm = {n: int(i) for n, i in zip(MARKER_NAMES, ids)}
+    # a mesh the model represents exactly: a training pose, a shape inside the PCA space
+    R, _ = part_motions(model.template_vertices, sm["poses"][3], model.faces, model.face_parts, model.n_parts)
+    beta = np.array([1.0, -0.6, 0.4])
+    V = model.synthesize(R, beta, translation=np.array([0.1, -0.05, 1.0]))
+    return {**sm, "mm": mm, "ids": ids, "R": R, "beta": beta, "V": V}
+
+
+def _markers(V, mm, sigma=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    return {n: V[i] + rng.normal(scale=sigma, size=3) for n, i in mm.items()}
+
+
+def _front_scan(V, F, noise=0.001, seed=0):
+    """Stand-in partial scan: vertices visible from a camera on -y (ray cast), 1 mm noise."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(V, F, process=False)
+    cam = np.array([V[:, 0].mean(), -2.5, V[:, 2].mean()])
+    d = V - cam
+    dist = np.linalg.norm(d, axis=1)
+    d /= dist[:, None]
+    loc, ray, _ = mesh.ray.intersects_location(np.tile(cam, (len(V), 1)), d, multiple_hits=False)
+    hit = np.full(len(V), np.inf)
+    hit[ray] = np.linalg.norm(loc - cam, axis=1)
+    vis = np.abs(hit - dist) < 2e-3
+    rng = np.random.default_rng(seed)
+    P = V[vis] + rng.normal(scale=noise, size=(int(vis.sum()), 3))
+    N = np.asarray(mesh.vertex_normals)[vis]
+    return P, N, vis
+
+
+def test_markers_only_completion_recovers_a_representable_mesh(setup):
+    res = complete(setup["model"], _markers(setup["V"], setup["mm"]), marker_map=setup["mm"])
+    assert isinstance(res, Completion)
+    err = np.linalg.norm(res.vertices - setup["V"], axis=1)
+    assert err.mean() < 6e-3, err.mean()
+    assert res.vertices.shape == setup["V"].shape and res.shape.shape == (3,)
+    assert not res.low_confidence, res.warnings
+    assert len(res.log) >= 2 and all("energy" in r for r in res.log)
+    # the energy goes down over each phase
+    assert res.log[-1]["energy"] <= res.log[0]["energy"]
+
+
+def test_noisy_markers_still_give_a_close_mesh_and_beat_the_mean_shape(setup):
+    Z = _markers(setup["V"], setup["mm"], sigma=0.01, seed=1)
+    res = complete(setup["model"], Z, marker_map=setup["mm"])
+    res0 = complete(setup["model"], Z, marker_map=setup["mm"], fixed_shape=np.zeros(3))
+    e = np.linalg.norm(res.vertices - setup["V"], axis=1).mean()
+    e0 = np.linalg.norm(res0.vertices - setup["V"], axis=1).mean()
+    assert e < 0.015 and e < e0
+    assert np.allclose(res0.shape, 0.0)
+
+
+def test_init_state_and_fixed_shape_reuse_a_previous_frame(setup):
+    Z = _markers(setup["V"], setup["mm"])
+    first = complete(setup["model"], Z, marker_map=setup["mm"])
+    again = complete(setup["model"], Z, marker_map=setup["mm"], init=first.state, fixed_shape=first.shape)
+    assert np.allclose(again.shape, first.shape)
+    assert np.linalg.norm(again.vertices - first.vertices, axis=1).mean() < 2e-3
+    assert again.diagnostics["init"] == "given"
+    assert isinstance(first.state, CompletionState)
+
+
+def test_marker_map_stored_in_the_model_is_used(setup):
+    m = with_marker_map(setup["model"], setup["mm"])
+    res = complete(m, _markers(setup["V"], setup["mm"]))
+    assert np.linalg.norm(res.vertices - setup["V"], axis=1).mean() < 6e-3
+
+
+def test_unknown_marker_names_nans_and_too_few_markers_raise(setup):
+    m, mm = setup["model"], setup["mm"]
+    Z = _markers(setup["V"], mm)
+    with pytest.raises(InputError, match="unknown marker"):
+        complete(m, {**Z, "NOSE_TIP": np.zeros(3)}, marker_map=mm)
+    bad = dict(Z)
+    bad["LFHD"] = np.array([np.nan, 0.0, 1.0])
+    with pytest.raises(InputError, match="NaN"):
+        complete(m, bad, marker_map=mm)
+    with pytest.raises(InputError, match="at least"):
+        complete(m, {k: Z[k] for k in list(Z)[:2]}, marker_map=mm)
+    with pytest.raises(InputError, match="marker map"):
+        complete(m, Z)  # the model stores no map and none is given
+    with pytest.raises(InputError, match="nothing to complete"):
+        complete(m)
+
+
+def test_few_markers_complete_but_are_flagged_low_confidence(setup):
+    Z = _markers(setup["V"], setup["mm"])
+    few = {k: Z[k] for k in ("LFHD", "RFHD", "C7", "LASI", "RASI", "LKNE")}
+    res = complete(setup["model"], few, marker_map=setup["mm"])
+    assert res.low_confidence and any("markers" in w for w in res.warnings)
+
+
+def test_model_without_shape_space_completes_with_the_template_shape_and_says_so(setup):
+    pm = setup["pose_model"]
+    res = complete(pm, _markers(setup["V"], setup["mm"]), marker_map=setup["mm"])
+    assert res.shape is None and not res.diagnostics["shape_fitted"]
+    assert any("no shape space" in w for w in res.warnings)
+    assert np.isfinite(res.vertices).all()
+
+
+def test_partial_front_scan_completion_fits_the_seen_side_and_completes_the_back(setup):
+    V, F, m = setup["V"], setup["F"], setup["model"]
+    P, N, vis = _front_scan(V, F)
+    Z = _markers(V, setup["mm"], sigma=0.005)
+    res = complete(m, Z, P, N, marker_map=setup["mm"])
+    err = np.linalg.norm(res.vertices - V, axis=1)
+    assert err[vis].mean() < 0.012 and err[~vis].mean() < 0.02, (err[vis].mean(), err[~vis].mean())
+    assert 0.1 < res.diagnostics["coverage"] <= 1.0
+
+
+def test_scans_that_cover_almost_nothing_or_hold_nans_raise(setup):
+    m = setup["model"]
+    V = setup["V"]
+    with pytest.raises(InputError, match="too few"):
+        complete(m, scan_points=V[:50], scan_normals=np.tile([0, -1.0, 0], (50, 1)))
+    P = V[:500].copy()
+    P[3] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        complete(m, scan_points=P, scan_normals=np.tile([0, -1.0, 0], (500, 1)))
+    with pytest.raises(InputError, match="normals"):
+        complete(m, scan_points=V[:500], scan_normals=np.ones((10, 3)))
+
+
+def test_scan_far_from_any_body_raises_or_is_flagged(setup):
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(400, 3)) * 0.01 + [5.0, 5.0, 5.0]   # a small blob far away
+    N = np.tile([0, -1.0, 0], (400, 1))
+    try:
+        res = complete(setup["model"], scan_points=P, scan_normals=N,
+                       settings=CompletionSettings(headings=1, correspondence_rounds=2))
+    except InputError as exc:
+        assert "covers almost nothing" in str(exc)
+    else:
+        assert res.low_confidence
+
+
+def test_cli_complete_from_markers(setup, tmp_path):
+    from scape_core.markers_io import write_markers
+    from scape_core.mesh_io import load_mesh
+    from scape_sim.cli import app
+
+    mp = tmp_path / "model.npz"
+    setup["model"].save(mp)
+    mk = tmp_path / "z.json"
+    write_markers(mk, _markers(setup["V"], setup["mm"]))
+    mmap = tmp_path / "map.json"
+    write_json(mmap, setup["mm"])
+    out = tmp_path / "out.ply"
+    r = CliRunner().invoke(app, ["complete", "--model", str(mp), "--markers", str(mk), "--marker-map", str(mmap),
+                                 "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    V, _ = load_mesh(out)
+    assert np.linalg.norm(V - setup["V"], axis=1).mean() < 6e-3
+    assert (tmp_path / "out.json").exists()
+    # unknown marker name: one line, exit 2
+    write_markers(mk, {**_markers(setup["V"], setup["mm"]), "XYZ": [0.0, 0.0, 1.0]})
+    r = CliRunner().invoke(app, ["complete", "--model", str(mp), "--markers", str(mk), "--marker-map", str(mmap),
+                                 "--out", str(out)])
+    assert r.exit_code == 2 and "unknown marker" in r.output

@@ -1,0 +1,121 @@
+"""The SCAPE body-shape model: S estimation, PCA, the model file, ``scape learn-shape``."""
+
+from __future__ import annotations
+
+import functools
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from scape_core.io import InputError
+from scape_core.model import ScapeModel, learn_pose_model, load_registered_meshes
+from scape_core.shape_model import estimate_shape_deformations, learn_shape_model, project_shape
+from scape_core.skeleton import part_motions
+
+N_POSES, N_BODIES = 8, 5
+
+
+@functools.lru_cache(maxsize=1)
+def small_models():
+    """A small pose data set (8 poses) and body data set (5 people), a pose model and a shape
+    model learned from 4 of the people (the 5th held out). Built once per test session."""
+    from scape_sim.subjects import generate_datasets
+
+    out = Path(tempfile.mkdtemp(prefix="scape_shape_test_"))
+    generate_datasets(out, n_poses=N_POSES, n_bodies=N_BODIES, seed=5)
+    X, F, Ys, _ = load_registered_meshes(out / "pose")
+    pose_model = learn_pose_model(X, F, Ys)
+    _, _, B, _ = load_registered_meshes(out / "body", template=out / "pose" / "pose_000.ply")
+    bodies = B[1:]
+    model, stats = learn_shape_model(pose_model, X, F, bodies[:4], n_components=3)
+    return {"dir": out, "pose_model": pose_model, "model": model, "stats": stats, "bodies": bodies,
+            "poses": Ys, "X": X, "F": F}
+
+
+@pytest.fixture(scope="module")
+def sm():
+    return small_models()
+
+
+def test_shape_model_reproduces_a_training_body_from_its_own_coefficients(sm):
+    model, stats, bodies = sm["model"], sm["stats"], sm["bodies"]
+    for i in range(4):
+        R, _ = part_motions(model.template_vertices, bodies[i], model.faces, model.face_parts, model.n_parts)
+        V = model.synthesize(R, stats.coefficients[i], translation=bodies[i].mean(0))
+        err = np.linalg.norm(V - bodies[i], axis=1)
+        V0 = model.synthesize(R, np.zeros(3), translation=bodies[i].mean(0))
+        err0 = np.linalg.norm(V0 - bodies[i], axis=1)
+        # 3 components span the 4 centred people exactly: only the S estimation's residual remains
+        assert err.mean() < 2e-3, err.mean()
+        assert err.mean() < 0.3 * err0.mean()
+    assert np.all(stats.pca_error_mm < 2.0) and np.all(stats.fit_error_mm < 1.0)
+
+
+def test_variance_explained_is_reported_and_ordered(sm):
+    st = sm["stats"]
+    assert st.n_components == 3 and len(st.variance_explained) == 3
+    assert np.all(np.diff(st.variance_explained) <= 1e-12)
+    assert np.isclose(st.cumulative_explained[-1], 1.0, atol=1e-6)   # N - 1 components: all of it
+    s = sm["model"].settings["shape"]
+    assert s["n_components"] == 3 and len(s["variance_explained"]) == 3
+
+
+def test_fewer_components_explain_less_and_the_basis_has_unit_variance_coefficients(sm):
+    model, stats = learn_shape_model(sm["pose_model"], None, None, sm["bodies"][:4], n_components=1)
+    assert model.shape_basis.shape[0] == 1 and 0 < stats.cumulative_explained[-1] < 1
+    beta = sm["stats"].coefficients
+    assert np.allclose(beta.mean(axis=0), 0.0, atol=1e-9)
+    assert np.allclose(beta.std(axis=0, ddof=1), 1.0, atol=1e-6)
+
+
+def test_held_out_body_is_closer_with_its_projected_shape_than_with_the_mean(sm):
+    model, body = sm["model"], sm["bodies"][4]
+    S, R = estimate_shape_deformations(model, body[None])
+    beta = project_shape(model, S[0])
+    e = np.linalg.norm(model.synthesize(R[0], beta, translation=body.mean(0)) - body, axis=1).mean()
+    e0 = np.linalg.norm(model.synthesize(R[0], np.zeros(3), translation=body.mean(0)) - body, axis=1).mean()
+    assert e < e0
+
+
+def test_model_file_round_trip_keeps_the_shape_model(sm, tmp_path):
+    model = sm["model"]
+    p = tmp_path / "m.npz"
+    model.save(p)
+    back = ScapeModel.load(p)
+    assert back.has_shape_model and np.array_equal(back.shape_basis, model.shape_basis)
+    R = np.tile(np.eye(3), (model.n_parts, 1, 1))
+    b = np.array([0.5, -1.0, 0.2])
+    assert np.allclose(back.synthesize(R, b), model.synthesize(R, b))
+    assert back.settings["shape"]["n_components"] == 3
+
+
+def test_bad_body_sets_raise_input_error(sm):
+    pm = sm["pose_model"]
+    with pytest.raises(InputError, match="at least 2"):
+        learn_shape_model(pm, None, None, sm["bodies"][:1], 3)
+    with pytest.raises(InputError, match="faces differ"):
+        learn_shape_model(pm, None, sm["F"][::-1], sm["bodies"][:3], 3)
+    bad = sm["bodies"][:3].copy()
+    bad[1, 7] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        learn_shape_model(pm, None, None, bad, 3)
+
+
+def test_cli_learn_shape_adds_the_shape_model_to_the_model_file(sm, tmp_path):
+    from scape_sim.cli import app
+
+    pm_path = tmp_path / "pose.npz"
+    sm["pose_model"].save(pm_path)
+    out = tmp_path / "model.npz"
+    res = CliRunner().invoke(app, ["learn-shape", str(sm["dir"] / "body"), "--model", str(pm_path), "--out", str(out),
+                                   "--components", "3"])
+    assert res.exit_code == 0, res.output
+    m = ScapeModel.load(out)
+    assert m.has_shape_model and m.shape_basis.shape[0] == 3
+    assert "variance" in res.output
+    # a folder with meshes of another topology: one-line error, exit 2
+    res = CliRunner().invoke(app, ["learn-shape", str(tmp_path), "--model", str(pm_path), "--out", str(out)])
+    assert res.exit_code == 2 and "error:" in res.output
