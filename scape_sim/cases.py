@@ -91,5 +91,6 @@ def scan_case(case: dict) -> dict:
     if case.get("model"):
         from scape_sim.evaluate.completion import complete_and_evaluate  # issue 6
 
-        out.update(complete_and_evaluate(case["model"], scan, truth, V, F))
+        out.update(complete_and_evaluate(case["model"], scan, truth, V, F,
+                                         seed=int(case["seed"]) + 101 * int(case["subject"])))
     return out

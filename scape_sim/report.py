@@ -176,6 +176,39 @@ def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
     return "".join(out)
 
 
+def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    import imageio.v3 as iio
+
+    from scape_sim import render
+
+    sdir = run_dir / "stages" / "completion"
+    rep = read_json(sdir / "completions.json")
+    rows = rep["rows"]
+    out = [kv_table(metrics["stages"]["completion"]["metrics"]),
+           "<h3>Held-out people in held-out poses: per-vertex error against GT (mm)</h3>",
+           "<p class='muted'>scape: full SCAPE completion; scape_mean_shape: SCAPE with the shape fixed to the mean; "
+           "template_deform: the template deformed to the markers; poisson: screened Poisson reconstruction "
+           "of the scan (distance from each GT vertex to its surface: no correspondence); nricp: the template "
+           "registered to the scan with nricp_amberg. Seen/unseen: GT vertices within 15 mm of a scan "
+           "sample or not.</p>",
+           table(rows, ["case", "input", "method", "mean_mm", "p95_mm", "seen_mean_mm", "unseen_mean_mm", "seconds",
+                        "low_confidence"], left=("case", "input", "method"))]
+    rd = sdir / "renders"
+    if rd.exists():
+        imgs, caps = [], []
+        for f in sorted(rd.glob("*.png"))[:12]:
+            im = iio.imread(f)[..., :3]
+            imgs.append(im)
+            caps.append(f.stem)
+        if imgs:
+            h = min(i.shape[0] for i in imgs)
+            w = min(i.shape[1] for i in imgs)
+            _save_png(img_dir / "completion.png", render.montage([i[:h, :w] for i in imgs], cols=6))
+            out.append(figure(img_dir, "completion.png", "Completions and baselines coloured by error (0-30 mm): "
+                              + ", ".join(caps)))
+    return "".join(out)
+
+
 def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
     import matplotlib
 
@@ -290,6 +323,8 @@ def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -
 HEADLINES: dict[str, list[tuple[str, str]]] = {
     "subjects": [("n_poses", "poses"), ("n_bodies", "bodies"), ("n_vertices", "vertices per mesh")],
     "scan": [("coverage_mean", "scan coverage (mean)"), ("seconds_per_scan", "s per scan")],
+    "completion": [("markers.scape_mean_mm", "completion from markers mm"),
+                   ("wbx+markers.scape_mean_mm", "completion WBX+markers mm")],
     "register": [("corr_mean_mm", "registration corr. error mm"), ("mesh_to_scan_mean_mm", "mesh-to-scan mm")],
     "pose_model": [("skeleton_agreement", "skeleton agreement"), ("heldout_scape_mean_mm", "held-out SCAPE mm"),
                    ("heldout_lbs_mean_mm", "held-out LBS mm")],
@@ -312,11 +347,13 @@ SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
     "scan": _section_scan,
     "pose_model": _section_pose_model,
     "register": _section_register,
+    "completion": _section_completion,
     "sweep": _section_sweep,
 }
 TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual scans",
                           "pose_model": "Skeleton and pose deformation model", "sweep": "Sweep",
-                          "register": "Template and non-rigid registration"}
+                          "register": "Template and non-rigid registration",
+                          "completion": "Body-shape model and shape completion"}
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:

@@ -64,6 +64,19 @@ class PoseModelConfig:
 
 
 @dataclass(frozen=True)
+class CompletionConfig:
+    """Body-shape model + shape completion of held-out people in held-out poses (issue 6)."""
+
+    components: int = field(default=10, metadata=spec(min=1, max=100, doc="PCA components of the shape space"))
+    cases: int = field(default=1, metadata=spec(min=1, max=100, doc="held-out people (each in a held-out pose)"))
+    inputs: tuple[str, ...] = field(default=("markers", "wbx+markers"), metadata=spec(
+        choices=("markers", "wbx", "wbx+markers", "kinect", "kinect+markers"),
+        doc="what completion gets: the 52 markers, a scan (WBX or Kinect front), or both"))
+    marker_noise: float = field(default=0.01, metadata=spec(min=0.0, max=0.1, doc="marker noise sigma (m)"))
+    baselines: bool = field(default=True, metadata=spec(doc="mean shape, screened Poisson, nricp_amberg"))
+
+
+@dataclass(frozen=True)
 class OccluderConfig:
     """An object placed in the scan volume (m)."""
 
@@ -140,11 +153,17 @@ class Scenario:
     scan: ScanConfig | None = None
     register: RegisterConfig | None = None
     pose_model: PoseModelConfig | None = None
+    completion: CompletionConfig | None = None
     sweep: SweepConfig | None = None
     report: ReportConfig = field(default_factory=ReportConfig)
     source: str = field(default="", metadata=spec(doc="(set by the loader) the scenario file"))
 
     def validate(self) -> None:
+        if self.completion is not None and (self.pose_model is None or self.subjects.bodies < 2):
+            raise ConfigError("completion: needs the [pose_model] stage and subjects.bodies >= 2 (the shape space)")
+        if self.sweep is not None and self.sweep.complete and self.completion is None:
+            raise ConfigError("sweep.complete: needs the [completion] stage (its SCAPE model); "
+                              "add [completion] or set complete = false")
         if self.register is not None and self.scan is None:
             raise ConfigError("register: needs the [scan] stage (it registers the scans)")
         if self.pose_model is not None and self.subjects.poses - self.pose_model.heldout < 7:

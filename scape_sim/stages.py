@@ -194,7 +194,7 @@ def stage_sweep(ctx: StageContext) -> dict:
     from scape_sim.sweep import run_cases
 
     cfg = ctx.scenario.sweep
-    model = ctx.run_dir / "stages" / "shape_model" / "model.npz"
+    model = ctx.run_dir / "stages" / "completion" / "model.npz"
     cases = []
     for lv in cfg.levels:
         for subj in range(cfg.subjects):
@@ -220,6 +220,69 @@ def stage_sweep(ctx: StageContext) -> dict:
     return out
 
 
+def stage_completion(ctx: StageContext) -> dict:
+    """Body-shape model (PCA over the body data set) on top of the run's pose model, then
+    completion of held-out people in held-out poses from markers and/or scans, against GT and
+    the baselines (scape_core.shape_model/completion, scape_sim.evaluate.completion)."""
+    from scape_core.completion import with_marker_map
+    from scape_core.model import ScapeModel, load_registered_meshes
+    from scape_core.shape_model import learn_shape_model
+    from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
+    from scape_sim.mocap import MARKER_NAMES, marker_vertices
+    from scape_sim.scanner import load_rig, scan_mesh
+    from scape_sim.subjects import PARTS, body_model
+
+    cfg = ctx.scenario.completion
+    subj = ctx.input("subjects")
+    model = ScapeModel.load(ctx.input("pose_model") / "pose_model.npz")
+    X, F, B, _ = load_registered_meshes(subj / "body", template=subj / "pose" / "pose_000.ply")
+    t0 = time.time()
+    model, stats = learn_shape_model(model, X, F, B, min(cfg.components, len(B) - 1))
+    t_shape = time.time() - t0
+    mm = {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())}
+    model = with_marker_map(model, mm)
+    model.save(ctx.stage_dir / "model.npz")
+    write_json(ctx.stage_dir / "shape_stats.json", stats.to_dict())
+    names = list(mm)
+    ids = np.array([mm[n] for n in names])
+    gt_parts = body_model().face_parts
+    cases = make_heldout_cases(cfg.cases, seed=ctx.seed % (2**31), tissue=ctx.scenario.subjects.tissue)
+    rigs = {"wbx": "cyberware_wbx", "kinect": "kinect_v1_front"}
+    rows = []
+    for ci, case in enumerate(cases):
+        V = case["vertices"]
+        Z = noisy_markers(V, names, ids, cfg.marker_noise, np.random.default_rng(ctx.seed % (2**31) + ci))
+        for inp in cfg.inputs:
+            rig_key = inp.split("+")[0]
+            scan = truth = None
+            if rig_key in rigs:
+                scan, truth = scan_mesh(V, F, load_rig(rigs[rig_key]), seed=ci, compute_coverage=False)
+            use_markers = inp == "markers" or inp.endswith("+markers")
+            res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm, scan=scan,
+                           truth=truth, part_names=list(PARTS), baselines=cfg.baselines,
+                           render_dir=ctx.stage_dir / "renders", tag=f"{case['name']}_{inp.replace('+', '_')}")
+            comp = res.pop("_completion")
+            for meth, r in res.items():
+                m = r["metrics"]
+                rows.append({"case": case["name"], "input": inp, "method": meth, "mean_mm": m.get("mean_mm"),
+                             "p95_mm": m.get("p95_mm"), "seen_mean_mm": m.get("seen", {}).get("mean_mm"),
+                             "unseen_mean_mm": m.get("unseen", {}).get("mean_mm"), "seconds": round(r["seconds"], 2),
+                             "low_confidence": bool(comp.low_confidence) if meth == "scape" else None})
+    write_json(ctx.stage_dir / "completions.json", {"rows": rows, "marker_noise": cfg.marker_noise})
+    out = {"shape_components": int(stats.n_components),
+           "shape_variance_explained": round(float(stats.cumulative_explained[-1]), 4),
+           "shape_seconds": round(t_shape, 1), "n_cases": len(cases)}
+    for inp in cfg.inputs:
+        for meth in sorted({r["method"] for r in rows if r["input"] == inp}):
+            vals = [r["mean_mm"] for r in rows if r["input"] == inp and r["method"] == meth
+                    and r["mean_mm"] is not None and r["mean_mm"] == r["mean_mm"]]
+            if vals:
+                out[f"{inp}.{meth}_mean_mm"] = round(float(np.mean(vals)), 2)
+        secs = [r["seconds"] for r in rows if r["input"] == inp and r["method"] == "scape"]
+        out[f"{inp}.scape_seconds"] = round(float(np.mean(secs)), 2)
+    return out
+
+
 #: The stages, in order.
 STAGES: list[Stage] = [
     Stage("subjects", stage_subjects, lambda s: s.subjects, lambda s: s.subjects is not None),
@@ -228,5 +291,9 @@ STAGES: list[Stage] = [
           needs=("subjects", "scan")),
     Stage("pose_model", stage_pose_model, lambda s: s.pose_model, lambda s: s.pose_model is not None,
           needs=("subjects",)),
+    Stage("completion", stage_completion, lambda s: s.completion, lambda s: s.completion is not None,
+          needs=("subjects", "pose_model")),
+    # the sweep reads the completion stage's model when there is one (a rerun of any earlier
+    # stage reruns the sweep too, so its results never outlive the model they used)
     Stage("sweep", stage_sweep, lambda s: s.sweep, lambda s: s.sweep is not None),
 ]

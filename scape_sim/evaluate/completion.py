@@ -244,3 +244,34 @@ def noisy_markers(V: np.ndarray, names, vertex_ids, sigma: float, rng: np.random
     """name -> (3,) marker positions: the GT vertices plus Gaussian noise ``sigma`` m per axis."""
     Z = V[np.asarray(vertex_ids)] + rng.normal(scale=sigma, size=(len(vertex_ids), 3))
     return {n: Z[i] for i, n in enumerate(names)}
+
+
+_MODEL_CACHE: dict[str, Any] = {}
+
+
+def complete_and_evaluate(model_path: str, scan: Any, truth: Any, V_gt: np.ndarray, F: np.ndarray,
+                          marker_sigma: float = 0.01, seed: int = 0) -> dict:
+    """Sweep case helper: complete one scan (plus noisy markers from the model's marker map)
+    with the SCAPE model at ``model_path`` and return flat error figures (mm, seconds).
+
+    The markers are what a person or a mocap system gives: the GT marker vertices plus
+    ``marker_sigma`` m Gaussian noise. The model is loaded once per process."""
+    from scape_core.completion import marker_map_from_model
+    from scape_core.model import ScapeModel
+    from scape_sim.subjects import PARTS, body_model
+
+    model = _MODEL_CACHE.get(model_path)
+    if model is None:
+        model = _MODEL_CACHE.setdefault(model_path, ScapeModel.load(model_path))
+    mm = marker_map_from_model(model)
+    names = list(mm)
+    ids = np.array([mm[n] for n in names])
+    Z = noisy_markers(V_gt, names, ids, marker_sigma, np.random.default_rng(seed))
+    res = run_case(model, V_gt, F, body_model().face_parts, markers=Z, marker_map=mm, scan=scan, truth=truth,
+                   part_names=list(PARTS), baselines=False)
+    comp = res.pop("_completion")
+    met = res["scape"]["metrics"]
+    return {"mean_error_mm": met["mean_mm"], "p95_error_mm": met["p95_mm"],
+            "seen_mean_mm": met.get("seen", {}).get("mean_mm", float("nan")),
+            "unseen_mean_mm": met.get("unseen", {}).get("mean_mm", float("nan")),
+            "completion_seconds": res["scape"]["seconds"], "low_confidence": bool(comp.low_confidence)}
