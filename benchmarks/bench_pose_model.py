@@ -97,16 +97,31 @@ def main(argv: list[str] | None = None) -> dict:
                 solver.solve(E)
             t_solve = (time.perf_counter() - t0) / args.synth_reps
             rows.append((be, t_fac, t_syn, t_solve))
+        # linear blend skinning of the same poses, as the baseline measured in the same run
+        from scape_sim.evaluate.pose_model import chain_translations, fit_lbs_weights, lbs_candidates, lbs_vertices
+
+        Rtr, ttr = part_motions(X, Ys, F, model.face_parts, model.n_parts)
+        cand = lbs_candidates(model)
+        W = fit_lbs_weights(X, Ys, Rtr, chain_translations(model, Rtr, ttr[:, model.root]), cand)
+        tch = chain_translations(model, Rtr, ttr[:, model.root])
+        lbs_vertices(X, Rtr[1], tch[1], cand, W)
+        t0 = time.perf_counter()
+        for r in range(args.synth_reps):
+            i = 1 + r % (len(Ys) - 1)
+            lbs_vertices(X, Rtr[i], tch[i], cand, W)
+        t_lbs = (time.perf_counter() - t0) / args.synth_reps
+        rows.append(("lbs", 0.0, t_lbs, float("nan")))
         print(f"\ntimings ({len(X)} vertices, {len(F)} triangles)")
         print(f"  learn from {len(Ys)} poses: {t_full:.1f} s (skeleton {s['skeleton']:.1f}, Q {s['deformations']:.1f}, "
               f"regression {s['regression']:.1f})   target < 120 s on 2 cores")
         print(f"  {'backend':<9} {'factor s':>9} {'synth ms':>9} {'solve ms':>9} {'synth/splu':>11}")
         for be, tf, ts, tv in rows:
             print(f"  {be:<9} {tf:>9.3f} {ts * 1e3:>9.2f} {tv * 1e3:>9.2f} {ts / rows[0][2]:>11.2f}")
-        print("  synth = predict Q + edges + solve; solve = sparse product + back-substitution (3 right-hand sides)")
+        print("  synth = predict Q + edges + solve; solve = sparse product + back-substitution (3 right-hand sides);")
+        print("  lbs = linear blend skinning of the template with fitted weights (the baseline, same poses)")
         print("  target: synthesis < 20 ms per mesh after factorization")
         rep["seconds"]["learn_all"] = t_full
-        rep["synthesis_ms"] = {be: ts * 1e3 for be, _, ts, _ in rows}
+        rep["synthesis_ms"] = {be: ts * 1e3 for be, _, ts, _ in rows}  # includes "lbs"
         return rep
 
 

@@ -72,6 +72,7 @@ from scape_sim.commands import pose_model as _pose_model_cmd  # noqa: E402,F401
 from scape_sim.commands import template as _template_cmd  # noqa: E402,F401
 from scape_sim.commands import register as _register_cmd  # noqa: E402,F401
 from scape_sim.commands import completion as _completion_cmd  # noqa: E402,F401
+from scape_sim.commands import animate as _animate_cmd  # noqa: E402,F401
 
 
 def main() -> None:  # pragma: no cover - console entry point
