@@ -209,6 +209,28 @@ def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
     return "".join(out)
 
 
+def _section_animation(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    import shutil
+
+    sdir = run_dir / "stages" / "animation"
+    m = metrics["stages"]["animation"]["metrics"]
+    motions = sorted({k.split(".")[0] for k in m})
+    rows = [{"motion": mo, "frames": m.get(f"{mo}.frames"), "SCAPE mean mm": m.get(f"{mo}.scape_mean_mm"),
+             "SCAPE p95 mm": m.get(f"{mo}.scape_p95_mm"), "LBS mean mm": m.get(f"{mo}.lbs_mean_mm"),
+             "missing markers": m.get(f"{mo}.missing_fraction"),
+             "max jump / GT jump at dropouts": m.get(f"{mo}.dropout_max_jump_ratio"),
+             "frames/s": m.get(f"{mo}.frames_per_second")} for mo in motions]
+    out = ["<p class='muted'>A person in neither training set, captured with 52 simulated skin markers "
+           "(noise, skin sliding, dropouts); SCAPE animated from the markers against linear blend skinning "
+           "driven by the same markers.</p>", table(rows, list(rows[0]) if rows else None, left=("motion",))]
+    for mo in motions:
+        png = sdir / mo / "errors.png"
+        if png.exists():
+            shutil.copyfile(png, img_dir / f"animation_{mo}.png")
+            out.append(figure(img_dir, f"animation_{mo}.png", f"{mo}: per-frame error over time, SCAPE and LBS"))
+    return "".join(out)
+
+
 def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
     import matplotlib
 
@@ -348,12 +370,14 @@ SECTIONS: dict[str, Callable[[Scenario, Path, dict, Path], str]] = {
     "pose_model": _section_pose_model,
     "register": _section_register,
     "completion": _section_completion,
+    "animation": _section_animation,
     "sweep": _section_sweep,
 }
 TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual scans",
                           "pose_model": "Skeleton and pose deformation model", "sweep": "Sweep",
                           "register": "Template and non-rigid registration",
-                          "completion": "Body-shape model and shape completion"}
+                          "completion": "Body-shape model and shape completion",
+                          "animation": "Animation from motion capture"}
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:

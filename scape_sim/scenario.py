@@ -77,6 +77,19 @@ class CompletionConfig:
 
 
 @dataclass(frozen=True)
+class AnimationConfig:
+    """Mocap-driven animation of a person in neither training set (issue 7)."""
+
+    motions: tuple[str, ...] = field(default=("walk",), metadata=spec(
+        choices=("walk", "arm_swings", "squat", "turn"), doc="GT motions captured and animated"))
+    fps: float = field(default=30.0, metadata=spec(min=1.0, max=240.0, doc="capture frame rate"))
+    noise_sigma: float = field(default=0.002, metadata=spec(min=0.0, doc="marker noise sigma (m)"))
+    slide_sigma: float = field(default=0.004, metadata=spec(min=0.0, doc="skin-sliding sigma (m)"))
+    dropout_rate: float = field(default=0.05, metadata=spec(min=0.0, doc="dropouts per marker-second"))
+    shape_frames: int = field(default=3, metadata=spec(min=0, max=50, doc="frames used to estimate the shape"))
+
+
+@dataclass(frozen=True)
 class OccluderConfig:
     """An object placed in the scan volume (m)."""
 
@@ -154,6 +167,7 @@ class Scenario:
     register: RegisterConfig | None = None
     pose_model: PoseModelConfig | None = None
     completion: CompletionConfig | None = None
+    animation: AnimationConfig | None = None
     sweep: SweepConfig | None = None
     report: ReportConfig = field(default_factory=ReportConfig)
     source: str = field(default="", metadata=spec(doc="(set by the loader) the scenario file"))
@@ -161,6 +175,8 @@ class Scenario:
     def validate(self) -> None:
         if self.completion is not None and (self.pose_model is None or self.subjects.bodies < 2):
             raise ConfigError("completion: needs the [pose_model] stage and subjects.bodies >= 2 (the shape space)")
+        if self.animation is not None and self.completion is None:
+            raise ConfigError("animation: needs the [completion] stage (its model with a shape space and marker map)")
         if self.sweep is not None and self.sweep.complete and self.completion is None:
             raise ConfigError("sweep.complete: needs the [completion] stage (its SCAPE model); "
                               "add [completion] or set complete = false")

@@ -283,6 +283,49 @@ def stage_completion(ctx: StageContext) -> dict:
     return out
 
 
+def stage_animation(ctx: StageContext) -> dict:
+    """GT motions of a new person, simulated mocap, SCAPE animation from the markers, and an
+    LBS baseline driven by the same markers (scape_sim.mocap, scape_core.animation,
+    scape_sim.evaluate.animation)."""
+    from scape_core.animation import AnimationSettings, animate
+    from scape_core.completion import marker_map_from_model
+    from scape_core.model import ScapeModel
+    from scape_sim.evaluate.animation import evaluate_animation, lbs_baseline, plot_errors, summary
+    from scape_sim.mocap import CaptureTruth, MocapSettings, capture_motion, load_mocap
+
+    cfg = ctx.scenario.animation
+    model = ScapeModel.load(ctx.input("completion") / "model.npz")
+    mm = marker_map_from_model(model)
+    out = {}
+    per_motion = {}
+    for k, motion in enumerate(cfg.motions):
+        mdir = ctx.stage_dir / motion
+        cap = capture_motion(motion, mdir, seed=(ctx.seed + k) % (2**31), fps=cfg.fps,
+                             tissue=ctx.scenario.subjects.tissue,
+                             settings=MocapSettings(noise_sigma=cfg.noise_sigma, slide_sigma=cfg.slide_sigma,
+                                                    dropout_rate=cfg.dropout_rate))
+        Z, names, fps = load_mocap(mdir / "markers.npz")
+        anim = animate(model, Z, list(names), fps, AnimationSettings(shape_frames=cfg.shape_frames), marker_map=mm)
+        anim.save(mdir / "animation.npz")
+        truth = CaptureTruth.load(mdir / "truth.npz")
+        met = evaluate_animation(anim.vertices, truth, lbs_baseline(model, Z, list(names), mm), markers=Z)
+        plot_errors(met, mdir / "errors.png", fps=fps, title=f"{motion}: per-frame vertex error")
+        sm = summary(met)
+        write_json(mdir / "metrics.json", sm)
+        per_motion[motion] = sm
+        s, b = met["scape"], met["lbs"]
+        out.update({f"{motion}.frames": int(anim.n_frames), f"{motion}.scape_mean_mm": round(float(s["mean_mm"]), 2),
+                    f"{motion}.scape_p95_mm": round(float(s["p95_mm"]), 2),
+                    f"{motion}.lbs_mean_mm": round(float(b["mean_mm"]), 2),
+                    f"{motion}.dropout_max_jump_ratio": round(float(s["dropout_max_jump_ratio"]), 3),
+                    f"{motion}.frames_per_second": round(float(anim.frames_per_second), 2),
+                    f"{motion}.missing_fraction": round(cap["missing_fraction"], 4)})
+        for key in ("dropout_max_excess_mm",):
+            if key in s:
+                out[f"{motion}.{key}"] = round(float(s[key]), 2)
+    return out
+
+
 #: The stages, in order.
 STAGES: list[Stage] = [
     Stage("subjects", stage_subjects, lambda s: s.subjects, lambda s: s.subjects is not None),
@@ -293,6 +336,8 @@ STAGES: list[Stage] = [
           needs=("subjects",)),
     Stage("completion", stage_completion, lambda s: s.completion, lambda s: s.completion is not None,
           needs=("subjects", "pose_model")),
+    Stage("animation", stage_animation, lambda s: s.animation, lambda s: s.animation is not None,
+          needs=("completion",)),
     # the sweep reads the completion stage's model when there is one (a rerun of any earlier
     # stage reruns the sweep too, so its results never outlive the model they used)
     Stage("sweep", stage_sweep, lambda s: s.sweep, lambda s: s.sweep is not None),
