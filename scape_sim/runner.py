@@ -9,7 +9,8 @@ Layout of a run folder ``DIR``::
     DIR/report.html, DIR/report/    the static report and its images
 
 A stage is *done* when its ``stage.json`` exists and its key matches: the key hashes the
-stage's configuration, the master seed and the keys of the stages it reads from. A done
+stage's configuration, the master seed, the keys of the stages it reads from and the
+source code of the two packages (so a stage computed by other code is never reused). A done
 stage is not redone; a stage that was interrupted (no ``stage.json``) or whose
 configuration changed is cleared and rerun, and so is everything after it. Every file
 is written atomically, so no half-written file is ever read back.
@@ -17,6 +18,7 @@ is written atomically, so no half-written file is ever read back.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -73,8 +75,25 @@ def _key(stage: Stage, scn: Scenario, upstream: dict[str, str]) -> str:
     from scape_sim.config import to_dict
 
     payload = {"stage": stage.name, "config": to_dict(stage.config(scn)), "seed": scn.seed,
-               "upstream": {k: upstream[k] for k in sorted(upstream)}, "format": 1}
+               "upstream": {k: upstream[k] for k in sorted(upstream)}, "format": 1, "code": code_hash()}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=1)
+def code_hash() -> str:
+    """A hash of the source of scape_core and scape_sim: a stage computed by other code is
+    not reused (the scanner rigs are hashed too, since stages read them)."""
+    import scape_core
+    import scape_sim
+
+    h = hashlib.sha256()
+    roots = [Path(scape_core.__file__).parent, Path(scape_sim.__file__).parent]
+    rigs = Path(scape_sim.__file__).resolve().parents[1] / "scanner_rigs"
+    files = sorted(f for r in roots for f in r.rglob("*.py")) + (sorted(rigs.glob("*.toml")) if rigs.exists() else [])
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def software_versions() -> dict[str, str]:
