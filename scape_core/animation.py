@@ -42,7 +42,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from scape_core.completion import (Completion, CompletionSettings, CompletionState, complete,
+from scape_core.completion import (check_marker_names, Completion, CompletionSettings, CompletionState, complete,
                                    marker_map_from_model, validate_marker_map)
 from scape_core.io import InputError, save_npz
 from scape_core.rotations import procrustes, rotation_from_twist, twist
@@ -145,13 +145,7 @@ def check_marker_sequence(markers: Any, names: Sequence[str], marker_map: dict[s
         raise InputError(f"duplicate marker name(s): {', '.join(dup[:8])}")
     if np.isinf(Z).any():
         raise InputError("marker coordinates must be finite or NaN (missing)")
-    if not marker_map:
-        raise InputError("the model has no marker map (name -> template vertex): store one with the shape model "
-                         "(scape learn-shape --marker-map) or pass one")
-    unknown = [n for n in names if n not in marker_map]
-    if unknown:
-        raise InputError(f"unknown marker name(s) {', '.join(sorted(unknown)[:8])}: not in the marker map "
-                         f"({len(marker_map)} names, e.g. {', '.join(sorted(marker_map)[:5])})")
+    check_marker_names(names, marker_map)
     # a marker with some but not all coordinates NaN is missing
     Z = np.where(np.isnan(Z).any(axis=2, keepdims=True), np.nan, Z)
     if np.isnan(Z).all():

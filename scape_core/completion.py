@@ -171,17 +171,22 @@ def validate_marker_map(marker_map: Any, n_vertices: int, where: str = "marker m
     return out
 
 
+def check_marker_names(names, marker_map: Mapping[str, int] | None) -> None:
+    """InputError unless there is a marker map and every name in ``names`` is in it."""
+    if not marker_map:
+        raise InputError("markers given but no marker map (name -> template vertex): store one in the model "
+                         "(scape learn-shape --marker-map) or pass --marker-map")
+    unknown = [k for k in names if k not in marker_map]
+    if unknown:
+        raise InputError(f"unknown marker name(s) {', '.join(sorted(unknown)[:8])}: not in the marker map "
+                         f"({len(marker_map)} names, e.g. {', '.join(sorted(marker_map)[:5])})")
+
+
 def _marker_arrays(markers: Mapping[str, Any] | None, marker_map: Mapping[str, int], n: int
                    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     if not markers:
         return np.zeros(0, np.int64), np.zeros((0, 3)), []
-    if not marker_map:
-        raise InputError("markers given but no marker map (name -> template vertex): store one in the model "
-                         "(scape learn-shape --marker-map) or pass --marker-map")
-    unknown = [k for k in markers if k not in marker_map]
-    if unknown:
-        raise InputError(f"unknown marker name(s) {', '.join(sorted(unknown)[:8])}: not in the marker map "
-                         f"({len(marker_map)} names, e.g. {', '.join(sorted(marker_map)[:5])})")
+    check_marker_names(markers, marker_map)
     names = list(markers)
     Z = np.asarray([np.asarray(markers[k], np.float64).reshape(3) for k in names])
     bad = [names[i] for i in np.flatnonzero(~np.isfinite(Z).all(axis=1))]

@@ -13,9 +13,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -33,29 +30,15 @@ VIEWS = {
 }
 SKIN = np.array([0.80, 0.66, 0.58])
 
-_PROBE = """
-import mitsuba as mi
-mi.set_variant('llvm_ad_rgb')
-s = mi.load_dict({'type': 'scene', 's': {'type': 'sphere'}})
-si = s.ray_intersect(mi.Ray3f(mi.Point3f(0, 0, -5), mi.Vector3f(0, 0, 1)))
-assert abs(si.t[0] - 4) < 1e-3
-print('ok')
-"""
-
-
 @functools.lru_cache(maxsize=1)
 def mitsuba_llvm_available() -> bool:
-    """True if mitsuba's llvm_ad_rgb variant ray-casts without crashing (probed in a subprocess)."""
-    if os.environ.get("SCAPE_NO_MITSUBA"):
-        return False
-    try:
-        res = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    ok = res.returncode == 0 and "ok" in res.stdout
+    """True if mitsuba's llvm_ad_rgb variant ray-casts here (the scanner's subprocess probe,
+    which also points Dr.Jit at libLLVM 19; ``SCAPE_NO_MITSUBA=1`` disables it)."""
+    from scape_sim.scanner.backends import probe_mitsuba_variant
+
+    ok = probe_mitsuba_variant("llvm_ad_rgb")
     if not ok:
-        log.warning("mitsuba llvm_ad_rgb unavailable (%s); using the matplotlib renderer",
-                    (res.stderr or "").strip().splitlines()[-1:] or res.returncode)
+        log.warning("mitsuba llvm_ad_rgb unavailable; using the matplotlib renderer")
     return ok
 
 

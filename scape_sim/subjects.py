@@ -355,8 +355,9 @@ def body_model() -> BodyModel:
 
 
 def vertex_parts(faces: np.ndarray, face_parts: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(n,) part of each vertex: the most common part of its incident triangles."""
-    counts = np.zeros((n_vertices, len(PARTS)))
+    """(n,) part of each vertex: the most common part of its incident triangles (any labelling
+    with non-negative integer labels, GT or recovered)."""
+    counts = np.zeros((n_vertices, max(len(PARTS), int(np.max(face_parts)) + 1)))
     np.add.at(counts, (faces.ravel(), np.repeat(face_parts, 3)), 1.0)
     return counts.argmax(axis=1)
 

@@ -35,7 +35,6 @@ def learn_shape(
     """Learn the SCAPE body-shape model (S per triangle, PCA) and add it to the model file."""
     from scape_core.completion import select_pose_candidates, with_marker_map
     from scape_core.io import InputError, read_json
-    from scape_core.mesh_io import MESH_SUFFIXES, load_mesh
     from scape_core.model import ScapeModel, load_registered_meshes
     from scape_core.shape_model import ShapeLearningSettings, learn_shape_model
     from scape_core.skeleton import part_motions
@@ -43,21 +42,15 @@ def learn_shape(
     t0 = time.time()
     m = ScapeModel.load(model)
     mesh_dir = Path(mesh_dir)
-    if not mesh_dir.is_dir():
-        raise InputError(f"{mesh_dir}: not a folder of meshes")
-    files = sorted(p for p in mesh_dir.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-    if not files:
-        raise InputError(f"{mesh_dir}: no meshes ({', '.join(MESH_SUFFIXES)}) in the folder")
-    Ys = []
-    for f in files:
-        V, F = load_mesh(f)
-        if V.shape != m.template_vertices.shape:
-            raise InputError(f"{f}: {len(V)} vertices, the model's template has {m.n_vertices}")
-        if F.shape != m.faces.shape or not np.array_equal(F, m.faces):
-            raise InputError(f"{f}: faces differ from the model's template (meshes must share its topology)")
-        Ys.append(V)
+    # the folder's meshes share one topology (checked, naming the file); it must be the model's
+    X, F, Ys, names = load_registered_meshes(mesh_dir)
+    if X.shape != m.template_vertices.shape:
+        raise InputError(f"{mesh_dir / names[0]}: {len(X)} vertices, the model's template has {m.n_vertices}")
+    if F.shape != m.faces.shape or not np.array_equal(F, m.faces):
+        raise InputError(f"{mesh_dir / names[0]}: faces differ from the model's template "
+                         f"(meshes must share its topology)")
     typer.echo(f"read {len(Ys)} body meshes", err=True)
-    m2, stats = learn_shape_model(m, None, None, np.stack(Ys), components,
+    m2, stats = learn_shape_model(m, None, None, Ys, components,
                                   ShapeLearningSettings(n_components=components, smoothness=smoothness), where=str(mesh_dir))
     if marker_map is not None:
         mm = read_json(marker_map)

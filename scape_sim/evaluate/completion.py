@@ -23,14 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from scape_sim.subjects import vertex_parts
+
 log = logging.getLogger(__name__)
-
-
-def vertex_parts(F: np.ndarray, face_parts: np.ndarray, n: int) -> np.ndarray:
-    L = int(face_parts.max()) + 1
-    counts = np.zeros((n, L))
-    np.add.at(counts, (F.ravel(), np.repeat(face_parts, 3)), 1.0)
-    return counts.argmax(axis=1)
 
 
 def seen_mask(V_gt: np.ndarray, gt_points: np.ndarray, seen_radius: float = 0.015) -> np.ndarray:
