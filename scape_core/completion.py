@@ -31,12 +31,12 @@ mesh Y, its part rotations R and shape coefficients beta minimising
 
 Initialisation: with markers, a rigid Procrustes of the template's marker vertices onto Z, then
 per part Procrustes where a part carries >= 3 well-spread markers (others inherit the parent's
-rotation). Without markers (a single depth image usually has none): the up axis is the world z
-(the scanner's convention), the heading is searched over ``headings`` angles about it (yaw-only
-trimmed ICP of the template's sensor-facing vertices), then the model's stored pose candidates
-(training poses, ``settings["pose_candidates"]``) at the best two headings; the best two-sided
-truncated distance wins, and the alternation refines pose and shape from there. This fails on
-poses far from every candidate (measured: docs/completion.md) and then says so (low confidence).
+rotation). Without markers (a single depth image usually has none): the hierarchical articulated
+search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's convention; trunk
+placement over headings and tilts, then every part about its joint, seeded by the model's stored
+pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
+there. Occluded limbs and bodies far from the template's size can still go wrong (measured:
+docs/completion.md); a poor final fit says so (low confidence).
 
 All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
 initialisation (animation: the previous frame); ``fixed_shape`` (d,) holds beta fixed.
@@ -73,7 +73,10 @@ class CompletionSettings:
     correspondence_rounds / inner_iterations: scan loop (c) rounds and (a)(b) steps per round;
     max_distance / min_distance / outlier_factor / normal_cos: correspondence gating;
     scan_subsample: at most this many scan points pull the model (scan -> model direction);
-    headings: coarse heading search without markers; min_markers: fewer raise InputError;
+    headings: coarse heading search without markers; init_method: "articulated" (hierarchical
+    search over part rotations, :mod:`scape_core.pose_search`) or "candidates" (whole-body pose
+    candidates at the best headings; ``limb_search`` adds per-limb candidate swaps); init_points:
+    the marker-free initialisation uses a random subsample of at most this many scan points; min_markers: fewer raise InputError;
     min_coverage: fraction of model vertices matched below which the result is flagged."""
 
     marker_weight: float = 3.0
@@ -93,6 +96,8 @@ class CompletionSettings:
     normal_cos: float = 0.3
     scan_subsample: int = 20000
     headings: int = 8
+    init_method: str = "articulated"
+    init_points: int = 30000
     limb_search: bool = False
     init_score_warn: float = 0.04
     min_markers: int = 3
@@ -410,10 +415,16 @@ def _two_sided_score(Y: np.ndarray, NY: np.ndarray, view: np.ndarray, tree: cKDT
 
 def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cKDTree, headings: int = 8,
                    seed: int = 0, pose_candidates: np.ndarray | None = None,
-                   beta: np.ndarray | None = None, limb_search: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:
+                   beta: np.ndarray | None = None, limb_search: bool = False,
+                   method: str = "articulated") -> tuple[np.ndarray, np.ndarray, dict]:
     """Global alignment and coarse pose of the model for a scan without markers.
 
-    The up axis is the world z (the scanner convention); the heading is searched over
+    ``method="articulated"`` (default): the hierarchical articulated search of
+    :mod:`scape_core.pose_search` (trunk placement, then every part about its joint, seeded by
+    the pose candidates); the model is synthesized in the pose found and placed on the searched
+    articulated template. The whole-body candidate search below runs too, and the hypothesis
+    with the lower two-sided truncated distance (model facing vertices -> scan + scan -> model,
+    0.15 m cap) wins. ``method="candidates"``: whole-body hypotheses only, as follows. The up axis is the world z (the scanner convention); the heading is searched over
     ``headings`` angles about it with the template pose, then every pose of ``pose_candidates``
     (K, J, 3) joint twists (rad; e.g. the pose data set's, stored in the model) is tried at the
     best two headings. Each hypothesis is rigidly ICP-aligned (sensor-facing vertices, the sensor
@@ -426,6 +437,36 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     pts_sub = points[sub]
     F = model.faces
     L = model.n_parts
+    if method == "articulated":
+        from scape_core.pose_search import PoseSearchSettings, articulated_search
+
+        Rc = None if pose_candidates is None or not len(pose_candidates) else \
+            np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
+        r = articulated_search(model, points, normals, Rc, PoseSearchSettings(headings=max(1, headings), seed=seed))
+        Y = model.synthesize(r.part_rotations, beta)
+        Y = Y + (r.vertices.mean(0) - Y.mean(0))
+        single = np.linalg.norm(normals.mean(0)) > 0.3
+
+        def two_sided(Y):
+            NY = _vertex_normals(Y, F)
+            facing = NY @ view > 0.2 if single else np.ones(len(Y), bool)
+            d1, _ = tree.query(Y[facing], k=1)
+            d2, _ = cKDTree(Y).query(pts_sub, k=1)
+            return float(np.minimum(d1, 0.15).mean() + np.minimum(d2, 0.15).mean())
+
+        score = two_sided(Y)
+        info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"]}
+        # the whole-body candidate search too (cheap): keep whichever explains the scan better
+        Rc_, Yc_, ic_ = init_from_scan(model, points, normals, tree, headings, seed, pose_candidates, beta,
+                                       limb_search, "candidates")
+        sc_c = two_sided(Yc_)
+        info["candidates_score_mm"] = sc_c * 1e3
+        if sc_c < score:
+            info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3})
+            return Rc_, Yc_, info
+        return r.part_rotations, Y, info
+    if method != "candidates":
+        raise InputError(f"completion settings: init_method must be 'articulated' or 'candidates', got {method!r}")
 
     def hypothesis(twists: np.ndarray | None, a: float):
         Rz = rotation_from_twist(np.array([0.0, 0.0, a]))
@@ -687,7 +728,12 @@ def complete(
         diag["init"] = "markers"
     else:
         pc = pose_candidates if pose_candidates is not None else pose_candidates_from_model(model)
-        R, Y, info = init_from_scan(model, P, N, tree, s.headings, s.seed, pc, beta, s.limb_search)
+        if len(P) > s.init_points:                 # the coarse search needs far fewer points than the fit
+            keep = np.sort(rng.choice(len(P), s.init_points, replace=False))
+            Pi, Ni, tree_i = P[keep], N[keep], cKDTree(P[keep])
+        else:
+            Pi, Ni, tree_i = P, N, tree
+        R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method)
         if info["rigid_score_mm"] > s.init_score_warn * 1e3:
             warnings.append(f"the automatic initialisation found no pose that explains the scan well (score "
                             f"{info['rigid_score_mm']:.0f} mm): the pose is likely wrong; give a few markers")

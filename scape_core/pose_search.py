@@ -1,0 +1,612 @@
+"""Marker-free pose initialisation: hierarchical articulated search of a rigidly posed template.
+
+A user with one depth image usually has no markers, and the SCAPE alternation (closest points,
+part rotations, mesh) only converges from a pose that is roughly right (limbs within a few tens
+of degrees). This module finds such a pose from the scan alone, with the model's own skeleton:
+
+1. **Articulated template.** Every part of the model's template moves rigidly about the joint
+   that connects it to its parent (``X_l = R_l (X0_l - c_l) + c'_l``, ``c'_l`` the joint centre
+   carried by the parent), so a pose is the part rotations ``R`` (L, 3, 3) -- the same absolute
+   rotations SCAPE uses -- plus the root translation.
+2. **Trunk.** The root part (the chest for the human skeleton) is aligned rigidly from
+   ``headings`` yaw angles about the world up axis z (the scanner convention), each also tilted
+   forward/back/sideways, by trimmed rigid ICP (full 3-D rotation); the best distinct placements
+   go on.
+3. **Limbs, coarse to fine.** Parts in tree order (parents first); each part is scored with its
+   whole subtree. Hypotheses: world rotations about the part's joint (identity and a grid of
+   ``grid_axes`` Fibonacci axes x ``grid_angles_deg``) of the subtree's current configuration, and
+   the subtree in the relative rotations of every stored pose candidate (the training poses).
+   A part with one child (upper arm, thigh, ...) gets a one-level look-ahead: its ``beam`` best
+   placements alone, each with the child's best coarse configuration, join the hypotheses (a
+   straight limb cannot fit a bent one). The three best are refined by a finer grid and
+   rotation-about-the-joint ICP. Every kept trunk placement gets a quick sweep; the best one is
+   searched in full, and a second sweep refines every part with the rest of the body held.
+
+Score of a placement (lower is better; areas in m^2, distances truncated at ``truncation`` m)::
+
+    sum_{v in part, facing the sensor} a_v min(d(v, scan), tau)                  (data supports the part)
+    - sum_{s in scan} w_s [min(d_fixed(s), tau) - min(d_fixed(s), d_part(s), tau)]   (the part explains new data)
+
+``a_v``: vertex area (the facing sum is normalised to half the part's area for a single view, so
+a part cannot lower its cost by turning away); ``w_s``: the scan's area per sample; ``d_fixed``:
+distance to the parts placed so far. For an all-around scan (mean scan normal near zero) every
+vertex counts as facing.
+
+Shapes: scan points / normals (p, 3) m; rotations (L, 3, 3); never imports scape_sim.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from scape_core.rotations import rotation_from_covariance, rotation_from_twist
+
+
+@dataclass(frozen=True)
+class PoseSearchSettings:
+    """Knobs of :func:`articulated_search` (lengths in m, angles in degrees).
+
+    headings x tilt_deg: trunk start orientations (yaw angles about z, each also tilted by
+    +-each of tilt_deg about x and y; () = upright only); trunk_iterations: rigid ICP steps per start
+    (three times as many for the kept ones); trunk_points: trunk vertices used by that ICP;
+    trunk: "root" (the root part alone is aligned rigidly) or "chain" (the root and the parts down
+    to the first branching part); keep_headings: distinct trunk placements (> 30 degrees apart)
+    that get a quick limb search (beam 2, no refinement), the best then being searched in full;
+    scales: body sizes relative to the template, tried before each refining sweep with the pose
+    found so far held (the best is kept; one value = fixed size);
+    truncation: tau of the score; grid_axes / grid_angles_deg: the coarse rotation grid per part;
+    refine_axes / refine_angles_deg: the fine grid around the three best coarse hypotheses;
+    icp_iterations: rotation-about-the-joint ICP steps per refined hypothesis; sweeps: passes
+    over the tree (the later ones refine every part with the rest held); max_part_vertices: scored
+    vertices per part (random subsample); scan_points: scan subsample (scan -> model term); voxel:
+    grid spacing of the scan's distance field (model -> scan term); trim: ICP keeps this fraction
+    of the closest pairs; beam / beam_separation_deg: look-ahead placements (at least this far
+    apart) of a part with one child, each completed by the child's best coarse configuration;
+    prior_weight / prior_angle_deg: the pose prior (see ``prior`` in :func:`articulated_search`: a
+    part's relative rotation costs up to prior_weight x tau x its area when it is prior_angle_deg or
+    more from every candidate's); seed: subsampling."""
+
+    headings: int = 8
+    keep_headings: int = 3
+    truncation: float = 0.08
+    grid_axes: int = 20
+    grid_angles_deg: tuple[float, ...] = (35.0, 70.0, 110.0, 150.0)
+    refine_axes: int = 12
+    refine_angles_deg: tuple[float, ...] = (15.0,)
+    icp_iterations: int = 5
+    sweeps: int = 2
+    max_part_vertices: int = 150
+    scan_points: int = 2000
+    voxel: float = 0.01
+    trim: float = 0.8
+    tilt_deg: tuple[float, ...] = (30.0,)
+    scales: tuple[float, ...] = (0.88, 0.92, 0.96, 1.0, 1.04, 1.08, 1.12, 1.16)
+    trunk_iterations: int = 8
+    trunk_points: int = 1000
+    trunk: str = "root"
+    beam: int = 4
+    prior_weight: float = 0.5
+    prior_angle_deg: float = 40.0
+    beam_separation_deg: float = 30.0
+    seed: int = 0
+
+
+def fibonacci_axes(k: int) -> np.ndarray:
+    """(k, 3) unit vectors spread evenly over the sphere."""
+    i = np.arange(k) + 0.5
+    z = 1 - 2 * i / k
+    r = np.sqrt(np.maximum(0.0, 1 - z * z))
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def rotation_grid(axes: int, angles_deg: tuple[float, ...]) -> np.ndarray:
+    """(1 + axes * len(angles), 3, 3): the identity and rotations by each angle about each axis."""
+    ax = fibonacci_axes(axes)
+    tw = [np.zeros((1, 3))] + [ax * np.radians(a) for a in angles_deg]
+    return rotation_from_twist(np.concatenate(tw))
+
+
+def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    fa = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    a = np.zeros(len(V))
+    for c in range(3):
+        np.add.at(a, F[:, c], fa / 3)
+    return a
+
+
+class ArticulatedTemplate:
+    """The model's template as rigid parts hinged at the skeleton's joint centres.
+
+    ``pose(R, t)`` -> (n, 3) vertices: part l's vertices ``s R_l (X0 - c_l) + c'_l``, where c_l is
+    the centre of the joint whose child is l (the root's: its vertex centroid) and c'_l its
+    posed position, ``s R_parent (c_l - c_parent) + c'_parent`` (the root's: ``c_root + t``);
+    ``s`` = :attr:`scale` (the body's size relative to the template)."""
+
+    def __init__(self, model: Any):
+        from scape_core.completion import _tree_order, _vertex_normals, _vertex_parts
+
+        self.X0 = np.asarray(model.template_vertices, np.float64)
+        self.F = np.asarray(model.faces)
+        self.N0 = _vertex_normals(self.X0, self.F)
+        self.area = _vertex_areas(self.X0, self.F)
+        self.vp = _vertex_parts(model)
+        self.L = model.n_parts
+        self.root = int(model.root)
+        self.parent = np.asarray(model.part_parent, np.int64)
+        self.order = _tree_order(model)
+        self.members = [np.flatnonzero(self.vp == l) for l in range(self.L)]
+        self.pivot = np.zeros((self.L, 3))
+        jc = np.asarray(model.joint_child)
+        for l in range(self.L):
+            j = np.flatnonzero(jc == l)
+            self.pivot[l] = model.joint_centres[j[0]] if len(j) else self.X0[self.members[l]].mean(0)
+        self.children = {l: [c for c in range(self.L) if self.parent[c] == l and c != l] for l in range(self.L)}
+        self.scale = 1.0
+
+    def subtree(self, l: int) -> list[int]:
+        out, stack = [], [l]
+        while stack:
+            x = stack.pop()
+            out.append(x)
+            stack.extend(self.children[x])
+        return out
+
+    def trunk(self) -> list[int]:
+        """The root and the parts on the single-child path to the first branching part."""
+        out, l = [self.root], self.root
+        while True:
+            branching = [c for c in self.children[l] if len(self.children[c]) >= 2]
+            chain = [c for c in self.children[l] if len(self.subtree(c)) >= 3 and c not in out]
+            nxt = branching[0] if branching else None
+            if nxt is None:
+                # follow the child with the largest subtree that itself leads to a branching part
+                cands = [c for c in chain if any(len(self.children[x]) >= 2 for x in self.subtree(c))]
+                nxt = cands[0] if cands else None
+            if nxt is None:
+                return out
+            out.append(nxt)
+            if len(self.children[nxt]) >= 2:
+                return out
+            l = nxt
+
+    def posed_pivots(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        P = np.zeros((self.L, 3))
+        for l in self.order:
+            p = self.parent[l]
+            if l == self.root or p < 0:
+                P[l] = self.pivot[l] + t
+            else:
+                P[l] = self.scale * R[p] @ (self.pivot[l] - self.pivot[p]) + P[p]
+        return P
+
+    def pose_parts(self, R: np.ndarray, t: np.ndarray, parts, members) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices, normals) of ``members[l]`` (vertex ids per part) for l in ``parts``, concatenated."""
+        P = self.posed_pivots(R, t)
+        Xs = [self.scale * (self.X0[members[l]] - self.pivot[l]) @ R[l].T + P[l] for l in parts]
+        Ns = [self.N0[members[l]] @ R[l].T for l in parts]
+        return np.concatenate(Xs), np.concatenate(Ns)
+
+    def pose(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices (n, 3), normals (n, 3)) of the template posed by R (L, 3, 3) and t (3,)."""
+        P = self.posed_pivots(R, t)
+        X = np.empty_like(self.X0)
+        N = np.empty_like(self.N0)
+        for l in range(self.L):
+            m = self.members[l]
+            X[m] = self.scale * (self.X0[m] - self.pivot[l]) @ R[l].T + P[l]
+            N[m] = self.N0[m] @ R[l].T
+        return X, N
+
+
+class _Scorer:
+    """The placement score of the module docstring, for one scan."""
+
+    def __init__(self, art: ArticulatedTemplate, points: np.ndarray, normals: np.ndarray, s: PoseSearchSettings,
+                 rng: np.random.Generator):
+        self.s = s
+        self.tree = cKDTree(points)
+        sub = rng.choice(len(points), min(s.scan_points, len(points)), replace=False)
+        self.S = points[sub]
+        m = normals.mean(0)
+        self.single_view = bool(np.linalg.norm(m) > 0.3)
+        self.view = m / max(np.linalg.norm(m), 1e-12)
+        total = art.area.sum()
+        self.w_s = total * (0.5 if self.single_view else 0.9) / len(self.S)
+        self.tau = s.truncation
+        self._distance_field(points, s.voxel)
+
+    def _distance_field(self, points: np.ndarray, h: float) -> None:
+        """Truncated distance to the scan on a voxel grid (spacing h m): O(1) model -> scan lookups."""
+        from scipy.ndimage import distance_transform_edt
+
+        pad = self.tau + 2 * h
+        self.lo = points.min(0) - pad
+        shape = np.ceil((points.max(0) + pad - self.lo) / h).astype(int) + 1
+        occ = np.zeros(shape, bool)
+        ijk = np.floor((points - self.lo) / h + 0.5).astype(int)
+        occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+        self.field = np.minimum(distance_transform_edt(~occ) * h, self.tau).astype(np.float32)
+        self.h = h
+
+    def scan_distance(self, W: np.ndarray) -> np.ndarray:
+        """(k,) truncated distance (m) of points W (k, 3) to the scan, from the voxel field."""
+        ijk = np.floor((W - self.lo) / self.h + 0.5).astype(int)
+        inside = ((ijk >= 0) & (ijk < np.array(self.field.shape))).all(1)
+        d = np.full(len(W), self.tau, np.float64)
+        i = ijk[inside]
+        d[inside] = self.field[i[:, 0], i[:, 1], i[:, 2]]
+        return d
+
+    def facing(self, N: np.ndarray) -> np.ndarray:
+        return (N @ self.view > 0.0) if self.single_view else np.ones(len(N), bool)
+
+    def score(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray, d_fixed: np.ndarray, local: np.ndarray) -> float:
+        """W (k, 3) scored vertices, NW normals, aw (k,) areas; d_fixed (p,) distance of the scan
+        subsample to the fixed parts (truncated); local: indices of scan samples that can be near W."""
+        tau = self.tau
+        f = self.facing(NW)
+        expected = aw.sum() * (0.5 if self.single_view else 1.0)
+        if f.any():
+            d = self.scan_distance(W[f])
+            a = float((aw[f] * d).sum() / aw[f].sum() * expected)
+        else:
+            a = tau * expected
+        if len(local):
+            dp, _ = cKDTree(W).query(self.S[local], k=1, distance_upper_bound=tau)
+            df = d_fixed[local]
+            gain = float(self.w_s * (df - np.minimum(df, np.minimum(dp, tau))).sum())
+        else:
+            gain = 0.0
+        return a - gain
+
+    def fixed_distances(self, X: np.ndarray | None) -> np.ndarray:
+        if X is None or not len(X):
+            return np.full(len(self.S), self.tau)
+        d, _ = cKDTree(X).query(self.S, k=1, distance_upper_bound=self.tau)
+        return np.minimum(d, self.tau)
+
+
+def _rotate_about(W: np.ndarray, D: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return (W - c) @ D.T + c
+
+
+def _rotate_subtree(R: np.ndarray, D: np.ndarray, parts: set) -> np.ndarray:
+    """R (L, 3, 3) with the rotations of ``parts`` premultiplied by D (a rotation about their root joint)."""
+    Rn = R.copy()
+    for p in parts:
+        Rn[p] = D @ R[p]
+    return Rn
+
+
+def _icp_about(W: np.ndarray, NW: np.ndarray, c: np.ndarray, sc: _Scorer, local: np.ndarray, d_fixed: np.ndarray,
+               iters: int, trim: float) -> np.ndarray:
+    """Rotation D about c (3,) fitting W (k, 3) to the scan: closest points both ways, trimmed."""
+    D = np.eye(3)
+    tau = sc.tau
+    for _ in range(iters):
+        Wh = _rotate_about(W, D, c)
+        Nh = NW @ D.T
+        f = np.flatnonzero(sc.facing(Nh))
+        src, dst = [], []
+        if len(f):
+            d, j = sc.tree.query(Wh[f], k=1, distance_upper_bound=tau)
+            ok = np.isfinite(d)
+            if ok.sum() >= 3:
+                keep = d[ok] <= np.quantile(d[ok], trim)
+                src.append(Wh[f][ok][keep])
+                dst.append(sc.tree.data[j[ok][keep]])
+        if len(local):
+            dp, k = cKDTree(Wh).query(sc.S[local], k=1, distance_upper_bound=tau)
+            own = np.isfinite(dp) & (dp < d_fixed[local])
+            if own.sum() >= 3:
+                src.append(Wh[k[own]])
+                dst.append(sc.S[local][own])
+        if not src:
+            break
+        A = np.concatenate(src) - c
+        B = np.concatenate(dst) - c
+        if len(A) < 3:
+            break
+        dD = rotation_from_covariance(B.T @ A)
+        D = dD @ D
+    return D
+
+
+@dataclass(frozen=True)
+class PoseSearchResult:
+    """part_rotations (L, 3, 3); translation (3,) of the root pivot; vertices (n, 3) of the posed
+    articulated template; score (lower is better); scale: the body's size relative to the
+    template; info: per-heading scores and timings."""
+
+    part_rotations: np.ndarray
+    translation: np.ndarray
+    vertices: np.ndarray
+    score: float
+    scale: float
+    info: dict
+
+
+def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
+                       pose_candidates_R: np.ndarray | None = None,
+                       settings: PoseSearchSettings = PoseSearchSettings(),
+                       start: tuple[np.ndarray, np.ndarray] | None = None) -> PoseSearchResult:
+    """Find the model's part rotations and placement for a scan without markers (module docstring).
+
+    points, normals (p, 3): the scan (normals towards the sensor); pose_candidates_R (K, L, 3, 3):
+    absolute part rotations of candidate poses (e.g. the training poses), whose relative joint
+    rotations seed the per-part search; None: the grid alone."""
+    t_start = time.perf_counter()
+    s = settings
+    rng = np.random.default_rng(s.seed)
+    art = ArticulatedTemplate(model)
+    sc = _Scorer(art, np.asarray(points, np.float64), np.asarray(normals, np.float64), s, rng)
+    L = art.L
+    sub_members = [m if len(m) <= s.max_part_vertices else np.sort(rng.choice(m, s.max_part_vertices, replace=False))
+                   for m in art.members]
+    sub_area = [art.area[m] * (len(art.members[l]) / max(len(m), 1)) for l, m in enumerate(sub_members)]
+    grid = rotation_grid(s.grid_axes, s.grid_angles_deg)
+    fine = rotation_grid(s.refine_axes, s.refine_angles_deg)
+    rel_cands = None
+    if pose_candidates_R is not None and len(pose_candidates_R):
+        C = np.asarray(pose_candidates_R, np.float64)
+        par = np.where(art.parent < 0, np.arange(L), art.parent)
+        rel_cands = np.einsum("klba,klbc->klac", C[:, par], C)        # R_parent^T R_l per candidate
+    trunk = art.trunk() if s.trunk == "chain" else [art.root]
+    st_sets = [set(art.subtree(l)) for l in range(L)]
+
+    def gather(R, t, parts):
+        X, N = art.pose(R, t)
+        idx = np.concatenate([sub_members[l] for l in parts])
+        aw = np.concatenate([sub_area[l] for l in parts])
+        return X[idx], N[idx], aw
+
+    def total_score(R, t):
+        W, NW, aw = gather(R, t, range(L))
+        return sc.score(W, NW, aw, sc.fixed_distances(None), np.arange(len(sc.S)))
+
+    # ---- trunk: headings x tilts, each refined by rigid ICP of the trunk parts (full rotation)
+    scan_c = sc.S.mean(0)
+    allS = np.arange(len(sc.S))
+    d0 = sc.fixed_distances(None)
+    trunk_ids = np.concatenate([art.members[l] for l in trunk])
+    if len(trunk_ids) > s.trunk_points:
+        trunk_ids = np.sort(rng.choice(trunk_ids, s.trunk_points, replace=False))
+    Pt = sc.tree.data
+    tree_t = sc.tree
+    none = np.zeros(0, np.int64)
+
+    def trunk_pose(R, t):
+        X, N = art.pose_parts(R, t, trunk, art.members)
+        order = np.concatenate([art.members[l] for l in trunk])
+        keep = np.isin(order, trunk_ids)
+        return X[keep], N[keep]
+
+    def trunk_icp(R, t, iters):
+        """Rotation about the trunk centroid, then translation; trunk -> scan pairs only (limbs
+        lie near the trunk and would pull it)."""
+        for _ in range(iters):
+            W, NW = trunk_pose(R, t)
+            c = W.mean(0)
+            D = _icp_about(W, NW, c, sc, none, d0, 1, s.trim)
+            W2 = _rotate_about(W, D, c)
+            d, j = tree_t.query(W2, k=1)
+            keep = d <= np.quantile(d, s.trim)
+            dt = (Pt[j[keep]] - W2[keep]).mean(0)
+            R = np.einsum("ab,lbc->lac", D, R)
+            t = D @ (art.pivot[art.root] + t - c) + c + dt - art.pivot[art.root]
+        return R, t
+
+    def trunk_score(R, t):
+        W, NW, aw = gather(R, t, trunk)
+        return sc.score(W, NW, aw, d0, allS)
+
+    tilts = [np.zeros(3)] + [np.radians(a) * np.array(v, float) for a in s.tilt_deg
+                             for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
+    heads = []
+    for h in range(max(1, s.headings)):
+        for tilt in tilts:
+            Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, 2 * np.pi * h / max(1, s.headings)]))
+            R = np.tile(Rg, (L, 1, 1))
+            Xall, Nall = art.pose(R, np.zeros(3))
+            f = sc.facing(Nall)
+            t = scan_c - Xall[f].mean(0) if f.any() else scan_c - Xall.mean(0)
+            R, t = trunk_icp(R, t, s.trunk_iterations)
+            heads.append((trunk_score(R, t), h, R, t))
+    heads.sort(key=lambda x: x[0])
+    distinct = []
+    for hd in heads:                                       # keep placements more than 30 degrees apart
+        if all(np.trace(hd[2][art.root] @ o[2][art.root].T) < 1 + 2 * np.cos(np.radians(30)) for o in distinct):
+            distinct.append(hd)
+        if len(distinct) >= max(1, s.keep_headings):
+            break
+    heads = []
+    for _, h, R, t in distinct:                            # polish the kept ones
+        R, t = trunk_icp(R, t, 3 * s.trunk_iterations)
+        heads.append((trunk_score(R, t), h, R, t))
+    if start is not None:                                     # a given trunk placement (R (L,3,3), t (3,))
+        heads = [(0.0, -1, np.asarray(start[0], np.float64), np.asarray(start[1], np.float64))]
+    head_scores = [[360.0 * h / max(1, s.headings), float(v)] for v, h, _, _ in heads]
+
+    def subtree_config(R, l, k):
+        """R with subtree(l) in candidate k's relative rotations (parents first)."""
+        Rn = R.copy()
+        for p in art.order:
+            if p in st_sets[l]:
+                Rn[p] = Rn[art.parent[p]] @ rel_cands[k, p]
+        return Rn
+
+    def coarse(R, l):
+        """Coarse configurations of subtree(l): the grid about l's joint and the candidates."""
+        configs = [_rotate_subtree(R, D, st_sets[l]) for D in grid]
+        if rel_cands is not None and art.parent[l] >= 0:
+            configs += [subtree_config(R, l, k) for k in range(len(rel_cands))]
+        return configs
+
+    def scorer(t, parts, d_fixed, c):
+        idx = np.concatenate([sub_members[p] for p in parts])
+        aw = np.concatenate([sub_area[p] for p in parts])
+        reach = float(np.linalg.norm(art.X0[idx] - art.pivot[parts[0]], axis=1).max()) + sc.tau
+        local = np.flatnonzero(np.linalg.norm(sc.S - c, axis=1) <= reach)
+
+        def f(Rc):
+            W, NW = art.pose_parts(Rc, t, parts, sub_members)
+            return sc.score(W, NW, aw, d_fixed, local) + prior(Rc, parts)
+        return f, idx, aw, local
+
+    part_area = np.array([art.area[m].sum() for m in art.members])
+
+    def prior(Rc, parts):
+        """Pose prior: each part's relative rotation should be near that of some candidate pose;
+        ``prior_weight`` x tau x (its area) x min(1, (angle to the nearest / prior_angle_deg)^2)."""
+        if rel_cands is None or s.prior_weight <= 0:
+            return 0.0
+        out = 0.0
+        for p in parts:
+            if art.parent[p] < 0 or p == art.root:
+                continue
+            rel = Rc[art.parent[p]].T @ Rc[p]
+            cos = (np.einsum("kab,ab->k", rel_cands[:, p], rel) - 1) / 2
+            ang = np.arccos(np.clip(cos.max(), -1, 1))
+            out += part_area[p] * min(1.0, (ang / np.radians(s.prior_angle_deg)) ** 2)
+        return s.prior_weight * sc.tau * out * (0.5 if sc.single_view else 1.0)
+
+    def search_part(R, t, l, fixed_parts, quick=False):
+        """Best configuration of subtree(l), scored as a whole. Coarse hypotheses (:func:`coarse`);
+        for a part with one child, a one-level look-ahead: the ``beam`` best placements of the part
+        alone each get the child's best coarse configuration. The three best are refined by the
+        fine grid and ICP about the joint (the subtree moving rigidly). Returns (R, score)."""
+        X, _ = art.pose(R, t)
+        fixed = np.concatenate([art.members[p] for p in fixed_parts]) if fixed_parts else np.zeros(0, np.int64)
+        d_fixed = sc.fixed_distances(X[fixed] if len(fixed) else None)
+        P = art.posed_pivots(R, t)
+        c = P[l]
+        scored = art.subtree(l)
+        f_all, idx, aw, local = scorer(t, scored, d_fixed, c)
+        configs = coarse(R, l)
+        kids = art.children[l]
+        if len(kids) == 1 and s.beam > 0:
+            beam = 2 if quick else s.beam
+            f_alone = scorer(t, [l], d_fixed, c)[0]
+            alone = np.array([f_alone(Rc) for Rc in configs])
+            picked: list[int] = []
+            for i in np.argsort(alone):
+                if all(np.trace(configs[i][l] @ configs[j][l].T) < 1 + 2 * np.cos(np.radians(s.beam_separation_deg)) for j in picked):
+                    picked.append(int(i))
+                if len(picked) >= beam:
+                    break
+            k = kids[0]
+            looked = []
+            for i in picked:
+                Rb = configs[i]
+                d_b = np.minimum(d_fixed, sc.fixed_distances(art.pose_parts(Rb, t, [l], sub_members)[0]))
+                f_k = scorer(t, art.subtree(k), d_b, art.posed_pivots(Rb, t)[k])[0]
+                ck = coarse(Rb, k)
+                looked.append(ck[int(np.argmin([f_k(Rc) for Rc in ck]))])
+            configs = configs + looked
+        scores = np.array([f_all(Rc) for Rc in configs])
+        best_R, best_s = R, float(scores[0])
+        if quick:
+            best_R, best_s = configs[int(np.argmin(scores))], float(scores.min())
+        for i in ([] if quick else np.argsort(scores)[:3]):
+            Rc = configs[i]
+            W, NW = art.pose_parts(Rc, t, scored, sub_members)
+            fs = np.array([sc.score(_rotate_about(W, D, c), NW @ D.T, aw, d_fixed, local)
+                           + prior(_rotate_subtree(Rc, D, st_sets[l]), [l]) for D in fine])
+            D1 = fine[int(np.argmin(fs))]
+            Dicp = _icp_about(_rotate_about(W, D1, c), NW @ D1.T, c, sc, local, d_fixed, s.icp_iterations, s.trim) @ D1
+            for D, val in ((D1, float(fs.min())),
+                           (Dicp, sc.score(_rotate_about(W, Dicp, c), NW @ Dicp.T, aw, d_fixed, local)
+                            + prior(_rotate_subtree(Rc, Dicp, st_sets[l]), [l]))):
+                if val < best_s:
+                    best_R, best_s = _rotate_subtree(Rc, D, st_sets[l]), val
+        return best_R, best_s
+
+    n_evals = 0
+
+    def sweep_first(R, t, quick):
+        nonlocal n_evals
+        placed = [art.root]
+        for l in art.order:                                   # sweep 1: parents first, each with its subtree
+            if l == art.root:
+                continue
+            R, _ = search_part(R, t, l, placed, quick)
+            placed.append(l)
+            n_evals += 1
+        return R
+
+    root_grid = rotation_grid(s.refine_axes, (15.0, 30.0))
+
+    def refine_root(R, t):
+        """The root part's own rotation (children keep their world rotations, their joints move
+        with it), scored on the whole body, then the rigid placement of the whole posed body."""
+        for _ in range(2):
+            cands = []
+            for D in root_grid:
+                Rn = R.copy()
+                Rn[art.root] = D @ R[art.root]
+                cands.append(Rn)
+            R = cands[int(np.argmin([total_score(Rn, t) for Rn in cands]))]
+        # rigid placement of the whole posed body: pattern search on the score (1 cm / 2 deg, halved)
+        best = total_score(R, t)
+        for step_t, step_r in ((0.01, 2.0), (0.005, 1.0)):
+            improved = True
+            while improved:
+                improved = False
+                c = art.pose(R, t)[0].mean(0)
+                for k in range(6):
+                    for sgn in (1.0, -1.0):
+                        if k < 3:
+                            Rn, tn = R, t + sgn * step_t * np.eye(3)[k]
+                        else:
+                            D = rotation_from_twist(sgn * np.radians(step_r) * np.eye(3)[k - 3])
+                            Rn = np.einsum("ab,lbc->lac", D, R)
+                            tn = D @ (art.pivot[art.root] + t - c) + c - art.pivot[art.root]
+                        v = total_score(Rn, tn)
+                        if v < best - 1e-9:
+                            best, R, t, improved = v, Rn, tn, True
+        return R, t
+
+    def sweep_refine(R, t):
+        nonlocal n_evals
+        for l in art.order:                                   # later sweeps: every part, the rest fixed
+            if l == art.root:
+                continue
+            st = st_sets[l]
+            R, _ = search_part(R, t, l, [p for p in range(L) if p not in st], False)
+            n_evals += 1
+        return R
+
+    # every kept heading gets a quick first sweep; the best is searched in full
+    times = {"trunk": time.perf_counter() - t_start}
+    results = []
+    for _, h, R, t in heads[: max(1, s.keep_headings)]:
+        Rq = sweep_first(R, t, quick=True)
+        results.append((total_score(Rq, t), h, R, t))
+    quick_scores = [float(v) for v, _, _, _ in results]
+    results.sort(key=lambda x: x[0])
+    times["quick"] = time.perf_counter() - t_start - sum(times.values())
+    best_q, h, R, t = results[0]
+    R = sweep_first(R, t, quick=False)
+    times["full"] = time.perf_counter() - t_start - sum(times.values())
+    scale_scores: dict = {}
+    for _ in range(max(0, s.sweeps - 1)):
+        if len(s.scales) > 1:                                 # body size, with the pose found held
+            for k in s.scales:
+                art.scale = float(k)
+                scale_scores[float(k)] = total_score(R, t)
+            art.scale = min(scale_scores, key=scale_scores.get)
+        R, t = refine_root(R, t)
+        R = sweep_refine(R, t)
+    times["refine"] = time.perf_counter() - t_start - sum(times.values())
+    best_s = total_score(R, t)
+    X, _ = art.pose(R, t)
+    return PoseSearchResult(R, t, X, best_s, art.scale, {
+        "method": "articulated", "trunk_scores": head_scores, "heading_deg": 360.0 * h / max(1, s.headings),
+        "quick_scores": quick_scores, "trunk_rotations": [hd[2][art.root].tolist() for hd in heads], "part_searches": n_evals,
+        "single_view": sc.single_view, "scale": art.scale, "scale_scores": scale_scores, "stage_seconds": times, "seconds": time.perf_counter() - t_start})

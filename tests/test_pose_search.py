@@ -1,0 +1,87 @@
+"""Marker-free pose initialisation (scape_core.pose_search) and marker-free scan completion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scape_core.completion import complete
+from scape_core.pose_search import ArticulatedTemplate, PoseSearchSettings, articulated_search, rotation_grid
+from scape_core.rotations import rotation_angle, rotation_from_twist
+from scape_core.skeleton import part_motions
+from tests.test_completion import _front_scan
+from tests.test_shape_model import small_models
+
+
+@pytest.fixture(scope="module")
+def setup():
+    sm = small_models()
+    model = sm["model"]
+    # a training pose's part rotations, its mesh; the other training poses are the candidates
+    R, _ = part_motions(model.template_vertices, sm["poses"][3], model.faces, model.face_parts, model.n_parts)
+    cands = [part_motions(model.template_vertices, Y, model.faces, model.face_parts, model.n_parts)[0]
+             for i, Y in enumerate(sm["poses"]) if i != 3]
+    return {**sm, "R": R, "cands": np.stack(cands)}
+
+
+def test_rotation_grid_holds_the_identity_and_the_requested_angles():
+    G = rotation_grid(10, (30.0, 90.0))
+    assert G.shape == (21, 3, 3)
+    ang = np.degrees(rotation_angle(G))
+    assert ang[0] == pytest.approx(0.0, abs=1e-9)
+    assert np.allclose(np.sort(ang[1:]), [30.0] * 10 + [90.0] * 10)
+    assert np.allclose(np.einsum("kab,kcb->kac", G, G), np.eye(3), atol=1e-12)
+
+
+def test_articulated_template_is_the_template_at_rest_and_keeps_joints_connected(setup):
+    model = setup["model"]
+    art = ArticulatedTemplate(model)
+    L = model.n_parts
+    X, N = art.pose(np.tile(np.eye(3), (L, 1, 1)), np.zeros(3))
+    assert np.allclose(X, model.template_vertices)
+    # a rotated child moves about its joint: the joint centre, carried by parent and child, agrees
+    R = np.tile(np.eye(3), (L, 1, 1))
+    child = next(l for l in art.order if l != art.root and art.children[l])
+    for p in art.subtree(child):
+        R[p] = rotation_from_twist(np.array([0.0, 0.8, 0.3]))
+    P = art.posed_pivots(R, np.array([0.1, 0.0, 0.0]))
+    assert np.allclose(P[child], art.pivot[child] + [0.1, 0.0, 0.0])
+    X2, _ = art.pose(R, np.array([0.1, 0.0, 0.0]))
+    fixed = art.members[art.root]
+    assert np.allclose(X2[fixed], model.template_vertices[fixed] + [0.1, 0.0, 0.0])
+    moved = art.members[child]
+    assert np.linalg.norm(X2[moved] - model.template_vertices[moved], axis=1).max() > 0.02
+
+
+def test_search_recovers_a_pose_from_an_all_around_scan(setup):
+    """The articulated template in a known pose, sampled all around: the search finds it."""
+    model = setup["model"]
+    art = ArticulatedTemplate(model)
+    t_true = np.array([0.2, -0.1, 0.0])
+    X, N = art.pose(setup["R"], t_true)
+    res = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(headings=4))
+    err = np.linalg.norm(res.vertices - X, axis=1)
+    assert err.mean() < 0.025 and np.median(err) < 0.01, (err.mean(), np.median(err))
+    assert res.part_rotations.shape == (model.n_parts, 3, 3)
+    assert not res.info["single_view"]
+
+
+def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
+    """A single front view of a mesh the model represents, no markers: automatic initialisation
+    then the SCAPE alternation. The pose is not among the candidates (the other training poses);
+    the articulated search must beat the whole-body candidate search it extends."""
+    from scape_core.completion import CompletionSettings
+
+    model = setup["model"]
+    beta = np.array([0.8, -0.5, 0.3])
+    V = model.synthesize(setup["R"], beta, translation=np.array([0.1, -0.05, 1.0]))
+    P, N, vis = _front_scan(V, setup["F"])
+    pc = np.stack([model.skeleton.joint_twists(R) for R in setup["cands"]])
+    errs = {}
+    for method in ("articulated", "candidates"):
+        res = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
+                       settings=CompletionSettings(init_method=method))
+        assert res.diagnostics["init"] == "scan"
+        errs[method] = float(np.linalg.norm(res.vertices - V, axis=1).mean())
+    assert res.diagnostics["init_info"]["hypotheses"] > 1
+    assert errs["articulated"] < 0.05 and errs["articulated"] < 0.75 * errs["candidates"], errs
