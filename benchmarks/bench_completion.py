@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_completion [--data DIR] [--cases 3] [--components 10]
         [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
+        [--model model.npz] [--settings '{"scan_weight": 0.3}']
 
 Learns the pose model from every pose of the data set (default /tmp/scape_data_default, else a
 generated default one) and the shape model from every body, then completes held-out people
@@ -27,7 +28,7 @@ import argparse
 import json
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +83,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-render", action="store_true")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--model", default=None, help="Use this model file (with shape model and marker map) instead of learning.")
+    ap.add_argument("--settings", default="{}", help='JSON overrides of CompletionSettings, e.g. \'{"scan_weight": 0.3}\'')
     args = ap.parse_args(argv)
+    from scape_core.completion import CompletionSettings
+
+    try:
+        settings = replace(CompletionSettings(), **json.loads(args.settings))
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"error: --settings: {e} (expected a JSON object of CompletionSettings fields)")
 
     from scape_core.model import ScapeModel
     from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
@@ -113,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
     names = list(mm)
     ids = np.array([mm[n] for n in names])
     rows: list[dict] = []
-    report: dict = {"cases": [], "learning": learn_s,
+    report: dict = {"cases": [], "learning": learn_s, "settings": asdict(settings),
                     "shape": None if stats is None else stats.to_dict()}
     for ci, case in enumerate(cases):
         V = case["vertices"]
@@ -129,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
             scan, truth = scans.get(rig_key, (None, None))
             t = time.perf_counter()
             res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm,
-                           scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines,
+                           scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines, settings=settings,
                            render_dir=None if args.no_render else out / "renders", tag=f"{case['name']}_{sc}")
             comp = res.pop("_completion")
             entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,

@@ -31,7 +31,9 @@ mesh Y, its part rotations R and shape coefficients beta minimising
 
 Initialisation: with markers, a rigid Procrustes of the template's marker vertices onto Z, then
 per part Procrustes where a part carries >= 3 well-spread markers (others inherit the parent's
-rotation). Without markers (a single depth image usually has none): the hierarchical articulated
+rotation); with markers *and* a scan, the whole markers-only completion (stiff pose phase, then
+pose + shape) runs before the scan rounds, so the correspondences start from the markers' pose.
+Without markers (a single depth image usually has none): the hierarchical articulated
 search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's convention; trunk
 placement over headings and tilts, then every part about its joint, seeded by the model's stored
 pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
@@ -88,7 +90,7 @@ class CompletionSettings:
     pose_prior: float = 0.0
     max_iterations: int = 15
     tolerance: float = 1e-4
-    correspondence_rounds: int = 8
+    correspondence_rounds: int = 20
     inner_iterations: int = 3
     max_distance: float = 0.10
     min_distance: float = 0.01
@@ -760,12 +762,10 @@ def complete(
                        "seconds": time.perf_counter() - t_start})
         return Y, b, R, E
 
-    it = 0
-    E_prev = np.inf
-    converged = False
-    if scan is None:
-        # markers only: pose phase (shape held, one solve per step, stiff markers), then the
-        # joint pose + shape phase with the marker weight w_Z; one factorization per phase
+    def fit_markers(R, beta, it, shape_iterations):
+        """Markers alone: a pose phase (shape held, stiff markers, one solve per step), then the
+        joint pose + shape phase with the marker weight w_Z; one factorization per phase."""
+        E_prev = np.inf
         w = np.full(len(m_ids), s.pose_marker_weight)
         solver = base_solver.with_points(m_ids, w)
         for _ in range(s.pose_iterations):
@@ -777,7 +777,8 @@ def complete(
         w = np.full(len(m_ids), s.marker_weight)
         solver = base_solver.with_points(m_ids, w) if s.marker_weight != s.pose_marker_weight else solver
         E_prev = np.inf
-        for _ in range(s.max_iterations):
+        converged = False
+        for _ in range(shape_iterations):
             Y, b, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers: pose + shape")
             it += 1
             if b is not None:
@@ -786,14 +787,16 @@ def complete(
                 converged = True
                 break
             E_prev = E
+        return Y, R, beta, it, converged
+
+    it = 0
+    E_prev = np.inf
+    converged = False
+    if scan is None:
+        Y, R, beta, it, converged = fit_markers(R, beta, it, s.max_iterations)
     else:
-        if Y is None:  # markers + scan: first fit the markers alone
-            w = np.full(len(m_ids), s.marker_weight)
-            solver = base_solver.with_points(m_ids, w)
-            for _ in range(5):
-                Y, b, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers")
-                beta = b if b is not None else beta
-                it += 1
+        if Y is None:  # markers + scan: first fit the markers alone (the pose above all)
+            Y, R, beta, it, _ = fit_markers(R, beta, it, s.max_iterations)
         max_d = s.max_distance
         info = {}
         for rnd in range(s.correspondence_rounds):

@@ -180,3 +180,21 @@ def test_cli_complete_from_markers(setup, tmp_path):
     r = CliRunner().invoke(app, ["complete", "--model", str(mp), "--markers", str(mk), "--marker-map", str(mmap),
                                  "--out", str(out)])
     assert r.exit_code == 2 and "unknown marker" in r.output
+
+
+def test_scan_plus_markers_starts_from_the_marker_completion_and_improves_on_it(setup):
+    """With markers and a scan the markers are fitted first exactly as in a markers-only
+    completion (stiff pose phase, then pose + shape); the scan rounds then refine that result."""
+    V, F, m = setup["V"], setup["F"], setup["model"]
+    P, N, vis = _front_scan(V, F)
+    Z = _markers(V, setup["mm"], sigma=0.01, seed=3)
+    only = complete(m, Z, marker_map=setup["mm"])
+    both = complete(m, Z, P, N, marker_map=setup["mm"])
+    stages = [r["stage"] for r in both.log]
+    n_markers = len(only.log)
+    assert stages[:n_markers] == [r["stage"] for r in only.log]
+    assert stages[n_markers].startswith("scan round")
+    e_only = np.linalg.norm(only.vertices - V, axis=1)
+    e_both = np.linalg.norm(both.vertices - V, axis=1)
+    assert e_both[vis].mean() < e_only[vis].mean(), (e_both[vis].mean(), e_only[vis].mean())
+    assert e_both.mean() <= e_only.mean() * 1.02, (e_both.mean(), e_only.mean())
