@@ -762,7 +762,7 @@ def complete(
                        "seconds": time.perf_counter() - t_start})
         return Y, b, R, E
 
-    def fit_markers(R, beta, it, shape_iterations):
+    def fit_markers(R, beta, it):
         """Markers alone: a pose phase (shape held, stiff markers, one solve per step), then the
         joint pose + shape phase with the marker weight w_Z; one factorization per phase."""
         E_prev = np.inf
@@ -778,7 +778,7 @@ def complete(
         solver = base_solver.with_points(m_ids, w) if s.marker_weight != s.pose_marker_weight else solver
         E_prev = np.inf
         converged = False
-        for _ in range(shape_iterations):
+        for _ in range(s.max_iterations):
             Y, b, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers: pose + shape")
             it += 1
             if b is not None:
@@ -793,10 +793,10 @@ def complete(
     E_prev = np.inf
     converged = False
     if scan is None:
-        Y, R, beta, it, converged = fit_markers(R, beta, it, s.max_iterations)
+        Y, R, beta, it, converged = fit_markers(R, beta, it)
     else:
         if Y is None:  # markers + scan: first fit the markers alone (the pose above all)
-            Y, R, beta, it, _ = fit_markers(R, beta, it, s.max_iterations)
+            Y, R, beta, it, _ = fit_markers(R, beta, it)
         max_d = s.max_distance
         info = {}
         for rnd in range(s.correspondence_rounds):
