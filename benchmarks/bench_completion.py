@@ -72,6 +72,12 @@ def learn_models(data: Path, components: int):
     return model, stats, mm, {"pose_model_s": t1 - t0, "shape_model_s": t2 - t1}
 
 
+def _nanmean(values: list) -> float:
+    """Mean of the finite values; NaN (no warning) when there are none (markers: no seen/unseen)."""
+    v = np.asarray([np.nan if x is None else x for x in values], np.float64)
+    return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=None)
@@ -137,7 +143,8 @@ def main(argv: list[str] | None = None) -> dict:
             scan, truth = scans.get(rig_key, (None, None))
             t = time.perf_counter()
             res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm,
-                           scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines, settings=settings,
+                           scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines,
+                           settings=settings,
                            render_dir=None if args.no_render else out / "renders", tag=f"{case['name']}_{sc}")
             comp = res.pop("_completion")
             entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,
@@ -164,7 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
         base = np.mean([r["mean"] for r in rows if r["scenario"] == sc and r["method"] == "scape"])
         for meth in meths:
             rr = [r for r in rows if r["scenario"] == sc and r["method"] == meth]
-            agg = {k: float(np.nanmean([r[k] for r in rr])) if rr else float("nan") for k in ("mean", "p95", "seen", "unseen", "s")}
+            agg = {k: _nanmean([r[k] for r in rr]) for k in ("mean", "p95", "seen", "unseen", "s")}
             summary.setdefault(sc, {})[meth] = agg
             print(f"{sc:>15} {meth:>17} {agg['mean']:7.1f} {agg['p95']:7.1f} {agg['seen']:7.1f} {agg['unseen']:7.1f} "
                   f"{agg['mean'] / base:6.2f} {agg['s']:7.2f}")
