@@ -2,8 +2,12 @@
 ours without CC, and trimesh.registration.nricp_amberg, on the same template, markers and scans,
 in the same run. Prints one table per scanner condition and the targets of ISSUE 4.
 
-    python -m benchmarks.bench_registration [--data /tmp/scape_data_default] [--scans 1,10,23,30]
-                                            [--no-amberg] [--template-cache /tmp/bench_T.ply]
+    python -m benchmarks.bench_registration [--data /tmp/scape_data_default]
+        [--scans 1,2,5,8,10,12,15,18,23,30,40,50] [--conditions noise_free,default] [--no-amberg]
+        [--template-cache /tmp/bench_T.ply] [--config '{"rest_shape": "level"}']
+
+The default scans are 12 of the 70 poses: the scripted extremes (arms raised, arms up, akimbo,
+flexing, knees bent, lunge, leg lifted, bend back, head turn) and three random poses.
 
 The template is built from the WBX scan of pose_000 (screened Poisson + decimation to 12.5k
 vertices) unless cached. Errors are per-vertex correspondence errors against the dense GT
@@ -24,7 +28,7 @@ import numpy as np
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="/tmp/scape_data_default")
-    ap.add_argument("--scans", default="1,10,23,30")
+    ap.add_argument("--scans", default="1,2,5,8,10,12,15,18,23,30,40,50")
     ap.add_argument("--conditions", default="noise_free,default")
     ap.add_argument("--no-amberg", action="store_true")
     ap.add_argument("--amberg-points", type=int, default=60000, help="scan subsample given to nricp_amberg")
@@ -34,6 +38,8 @@ def main(argv=None) -> None:
     ap.add_argument("--config", default="{}", help="JSON overrides of RegistrationConfig (lists for tuples)")
     ap.add_argument("--cc-config", default="{}", help="JSON overrides of CCConfig")
     ap.add_argument("--no-baseline-no-cc", action="store_true", help="skip the 'ours without CC' row")
+    ap.add_argument("--landmarks", default=None,
+                    help="comma-separated landmarks a person clicks (4-10; default scape_sim.markers.DEFAULT_MARKERS)")
     a = ap.parse_args(argv)
 
     import trimesh
@@ -78,16 +84,20 @@ def main(argv=None) -> None:
           f"{terr['gt_to_template_mean_mm']:.2f} mm (p95 {terr['gt_to_template_p95_mm']:.2f})")
     face, bary, _ = EV.dense_correspondence(TV, gtV0, gtF)
     tm_true = SM.true_landmarks(truth, gtV0)
-    results = {"template": {**terr, **{k: v for k, v in tdiag.items() if not isinstance(v, dict)}}, "conditions": {}}
+    names = tuple(a.landmarks.split(",")) if a.landmarks else SM.DEFAULT_MARKERS
+    if not 4 <= len(names) <= 10:
+        ap.error(f"--landmarks: {len(names)} names, expected 4 to 10")
+    print(f"hand markers ({len(names)}): {', '.join(names)}")
+    results = {"landmarks": list(names), "template": {**terr, **{k: v for k, v in tdiag.items() if not isinstance(v, dict)}}, "conditions": {}}
     for cond in a.conditions.split(","):
         rig = rig_default.noise_free() if cond == "noise_free" else rig_default
         click = 0.0 if cond == "noise_free" else 0.01
-        tmk = SM.markers_for_template(TV, TF, truth, gtV0, click_noise=click, seed=1000)
+        tmk = SM.markers_for_template(TV, TF, truth, gtV0, names=names, click_noise=click, seed=1000)
         rows = []
         for k in ids:
             gtV, _ = load_mesh(data / "pose" / f"pose_{k:03d}.ply")
             scan, _ = scan_mesh(gtV, gtF, rig, seed=k, compute_coverage=False)
-            smk = SM.markers_for_scan(scan.points, truth, gtV, click_noise=click, seed=k)
+            smk = SM.markers_for_scan(scan.points, truth, gtV, names=names, click_noise=click, seed=k)
             row = {"scan": f"pose_{k:03d}", "pose": truth.pose_names[k]}
             # ours, full
             t0 = time.perf_counter()

@@ -115,17 +115,20 @@ def farthest_point_sampling(X: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
 
 
 def voxel_downsample(P: np.ndarray, N: np.ndarray | None, voxel: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """Centroid (and mean normal) per occupied voxel."""
+    """Centroid (and mean normal) per occupied voxel, voxels in lexicographic (x, y, z) order.
+
+    P (p, 3) m, N (p, 3) or None, voxel (m) -> Q (v, 3), M (v, 3) unit or None."""
     key = np.floor(P / voxel).astype(np.int64)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    key -= key.min(0)
+    ext = key.max(0) + 1
+    flat = (key[:, 0] * ext[1] + key[:, 1]) * ext[2] + key[:, 2]    # lexicographic order kept
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inv = inv.ravel()
-    Q = np.zeros((len(counts), 3))
-    np.add.at(Q, inv, P)
-    Q /= counts[:, None]
+    v = len(counts)
+    Q = np.column_stack([np.bincount(inv, P[:, c], minlength=v) for c in range(3)]) / counts[:, None]
     if N is None:
         return Q, None
-    M = np.zeros_like(Q)
-    np.add.at(M, inv, N)
+    M = np.column_stack([np.bincount(inv, N[:, c], minlength=v) for c in range(3)])
     M /= np.maximum(np.linalg.norm(M, axis=1, keepdims=True), 1e-12)
     return Q, M
 

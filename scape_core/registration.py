@@ -42,6 +42,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from scape_core.io import InputError
+from scape_core.rotations import nearest_rotation
 
 log = logging.getLogger(__name__)
 
@@ -352,6 +353,9 @@ def mls_rigid_deform(X0: np.ndarray, F: np.ndarray, markers: "MarkerPairs", powe
 
 
 # ------------------------------------------------------------------------------- config / result
+REST_SHAPES = ("template", "init", "level")
+
+
 @dataclass(frozen=True)
 class RegistrationConfig:
     """Knobs of :func:`register`. Lengths in metres; one entry per level in the tuples.
@@ -372,7 +376,9 @@ class RegistrationConfig:
     fail_coverage    ... or when fewer than this fraction of vertices have data at the end
     allow_scale      the initial marker alignment may scale the template
     mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
-    rest_update      the ARAP rest shape is the start of each level (regularise the change per level)
+    rest_shape       the ARAP rest shape: "template" (the scaled template), "init" (the marker-driven
+                     start, held through all levels) or "level" (the start of each level: each level
+                     regularises only the change it makes)
     coarse_marker_fade  per-level factor on the coarse (CC) markers' weights
     coarse_marker_tau   per-level Geman-McClure scale (m) on the coarse markers' residuals (0 = off)
     mls_smoothing    MLS weights are 1 / (geodesic + this)^3 (m)
@@ -382,7 +388,7 @@ class RegistrationConfig:
     remove_outliers  drop isolated scan points first
     """
 
-    stiffness: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3)
+    stiffness: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
     marker_weight: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
     max_distance: tuple[float, ...] = (0.08, 0.04, 0.02, 0.015, 0.01)
     iterations: int = 6
@@ -398,7 +404,7 @@ class RegistrationConfig:
     allow_scale: bool = True
     remove_outliers: bool = True
     mls_init: bool = True
-    rest_update: bool = True
+    rest_shape: str = "template"
     coarse_marker_fade: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.0)
     coarse_marker_tau: tuple[float, ...] = (0.0, 0.03, 0.02, 0.015, 0.01)
     mls_smoothing: float = 0.02
@@ -414,6 +420,8 @@ class RegistrationConfig:
             raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
         if self.iterations < 1 or self.inner < 1:
             raise InputError("registration config: iterations and inner must be >= 1")
+        if self.rest_shape not in REST_SHAPES:
+            raise InputError(f"registration config: rest_shape {self.rest_shape!r}, expected one of {', '.join(REST_SHAPES)}")
 
 
 @dataclass(frozen=True)
@@ -483,15 +491,8 @@ class _ARAP:
         Sf = S.reshape(-1, 9)
         for c in range(9):
             Sf[:, c] = np.bincount(i, flat[:, c], minlength=self.n) + np.bincount(j, flat[:, c], minlength=self.n)
-        U, _, Vt = np.linalg.svd(Sf.reshape(-1, 3, 3))
-        R = np.einsum("nji,nkj->nik", Vt, U)          # V U^T
-        det = np.linalg.det(R)
-        bad = det < 0
-        if bad.any():
-            U2 = U[bad].copy()
-            U2[:, :, 2] *= -1
-            R[bad] = np.einsum("nji,nkj->nik", Vt[bad], U2)
-        return R
+        # S = U s V^T -> R = V U^T (det +1), the polar factor of S^T
+        return nearest_rotation(Sf.reshape(-1, 3, 3).transpose(0, 2, 1))
 
     def rhs_arap(self, R: np.ndarray) -> np.ndarray:
         i, j = self.edges[:, 0], self.edges[:, 1]
@@ -577,7 +578,7 @@ def register(
     else:
         X = X0.copy()
     # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
-    solver_A = _ARAP(X0 * scale if not cfg.rest_update else X, F, B)
+    solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B)
     k_m = len(markers) if markers is not None else 0
 
     def solve_level(ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
@@ -622,7 +623,7 @@ def register(
         fade_vec = np.ones(k_m)
         fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)]
         tau = cfg.coarse_marker_tau[min(lev, len(cfg.coarse_marker_tau) - 1)]
-        if cfg.rest_update and lev > 0:
+        if cfg.rest_shape == "level" and lev > 0:
             # the ARAP rest shape becomes the previous level's fit: each level regularises the
             # *change* it makes, so stiffness never pulls back toward the template's pose
             solver_A = _ARAP(X, F, B)

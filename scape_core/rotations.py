@@ -80,13 +80,61 @@ def twist(M: np.ndarray) -> np.ndarray:
     return t
 
 
-def nearest_rotation(A: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) matrices -> the nearest proper rotations in Frobenius norm (polar factor, det +1)."""
-    U, _, Vt = np.linalg.svd(np.asarray(A, dtype=np.float64))
+def _svd_nearest_rotation(A: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(A)
     d = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
     U = U.copy()
     U[..., :, 2] *= d[..., None]
     return U @ Vt
+
+
+def _cofactor(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Component-major (9, k) matrices (row-major entries) -> cofactors (9, k), determinants (k,).
+
+    X^-T = cof / det."""
+    a0, a1, a2, b0, b1, b2, c0, c1, c2 = x
+    C = np.array([b1 * c2 - b2 * c1, b2 * c0 - b0 * c2, b0 * c1 - b1 * c0,
+                  c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0,
+                  a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    return C, a0 * C[0] + a1 * C[1] + a2 * C[2]
+
+
+def nearest_rotation(A: np.ndarray, tol: float = 1e-12, iterations: int = 8) -> np.ndarray:
+    """(..., 3, 3) matrices -> the nearest proper rotations in Frobenius norm (polar factor, det +1).
+
+    Large stacks use the scaled Newton iteration for the polar factor, X <- (g X + X^-T / g) / 2
+    with g = (|X^-1|_F / |X|_F)^(1/2) (Higham 1986: quadratic convergence, elementwise work
+    only), at most ``iterations`` steps. Matrices with det <= 0 (their polar factor is a reflection),
+    badly conditioned ones and any whose last step still moved by more than ``tol`` (relative,
+    Frobenius) go through the SVD (NaN input raises there, as before). Both paths agree to ~1e-14.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    if A.ndim < 3 or A[..., 0, 0].size < 64:
+        return _svd_nearest_rotation(A)
+    shape = A.shape
+    M = A.reshape(-1, 3, 3)
+    x = np.ascontiguousarray(M.reshape(-1, 9).T)                      # (9, k)
+    x = x / np.maximum(np.sqrt((x * x).sum(0)), 1e-300)
+    C, det = _cofactor(x)
+    fallback = ~(det > 1e-6)                       # reflection, (near) singular or NaN
+    change = np.zeros(x.shape[1])
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):
+            det = np.where(fallback, 1.0, det)
+            xit = C / det                                               # X^-T
+            g = np.sqrt(np.sqrt((xit * xit).sum(0) / (x * x).sum(0)))
+            xn = 0.5 * (g * x + xit / g)
+            change = ((xn - x) ** 2).sum(0)
+            x = xn
+            C, det = _cofactor(x)
+            fallback |= ~(det > 0)
+            if not (change[~fallback] > 3.0 * tol ** 2).any():
+                break
+    fallback |= ~(change <= 3.0 * tol ** 2)
+    R = np.ascontiguousarray(x.T).reshape(-1, 3, 3)
+    if fallback.any():
+        R[fallback] = _svd_nearest_rotation(M[fallback])
+    return R.reshape(shape)
 
 
 def rotation_from_covariance(H: np.ndarray) -> np.ndarray:

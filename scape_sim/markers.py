@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from scape_core.io import InputError
 
-DEFAULT_MARKERS = ("sternum", "navel", "elbow_l", "elbow_r", "wrist_l", "wrist_r",
+DEFAULT_MARKERS = ("top_of_head", "navel", "elbow_l", "elbow_r", "wrist_l", "wrist_r",
                    "knee_l", "knee_r", "ankle_l", "ankle_r")
 
 

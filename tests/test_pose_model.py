@@ -71,6 +71,26 @@ def test_procrustes_recovers_a_rigid_motion_and_nearest_rotation_is_proper():
     assert np.allclose(np.linalg.det(Q), 1.0)
 
 
+def test_nearest_rotation_newton_path_matches_the_svd_on_large_stacks():
+    """Stacks of >= 64 go through the Newton polar iteration; reflections and singular
+    matrices fall back to the SVD. Both must give the same proper rotation."""
+    from scape_core.rotations import _svd_nearest_rotation
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(500, 3, 3))                   # about half have det < 0
+    A[:200] = rotation_from_twist(rng.normal(size=(200, 3))) + 0.05 * rng.normal(size=(200, 3, 3))
+    A[200:210] = 0.0                                   # singular
+    A[210:220, 2] = A[210:220, 1]                      # rank 2
+    A[220:230] *= 1e-9                                 # tiny scale
+    Q = nearest_rotation(A)
+    ref = _svd_nearest_rotation(A)
+    assert np.all(np.isfinite(Q))
+    assert np.allclose(np.linalg.det(Q), 1.0)
+    assert np.allclose(np.einsum("nji,njk->nik", Q, Q), np.eye(3), atol=1e-10)
+    regular = np.r_[0:200, 220:500]
+    assert np.abs(Q[regular] - ref[regular]).max() < 1e-10
+
+
 # ---------------------------------------------------------------------------------------------
 # A small pose data set, learned once through the CLI
 # ---------------------------------------------------------------------------------------------

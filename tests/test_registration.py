@@ -74,6 +74,31 @@ def test_recovers_deformed_copy(body):
     assert r.iterations >= len(RegistrationConfig().stiffness)
 
 
+def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
+    """Point-to-plane data cannot see sliding; only the regulariser can. With the template as the
+    ARAP rest shape a start whose vertices slid ~14 mm along the surface is pulled back, with the
+    start itself as the rest shape the slide stays."""
+    from scape_core.registration import vertex_normals
+
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=1)
+    Nx = vertex_normals(X, F)
+    z = X[:, 2]
+    d = np.column_stack([np.sin(9 * z), np.cos(7 * z), np.sin(5 * z + 1)]) * 0.015
+    d -= (d * Nx).sum(1, keepdims=True) * Nx
+    start = X + d
+    errs = {}
+    for rest in ("template", "init"):
+        r = register(V, F, P, N, _markers(F, ids, X), initial_vertices=start, config=RegistrationConfig(rest_shape=rest))
+        assert r.converged, r.message
+        errs[rest] = float(np.linalg.norm(r.vertices - X, axis=1).mean())
+    start_err = float(np.linalg.norm(d, axis=1).mean())
+    assert errs["template"] < 0.4 * start_err
+    assert errs["init"] > 0.7 * start_err
+    with pytest.raises(InputError, match="rest_shape"):
+        RegistrationConfig(rest_shape="previous")
+
+
 def test_without_normals_same_quality(body):
     V, F, X, ids = body
     P, _ = samples(X, F, seed=2)
