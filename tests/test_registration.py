@@ -214,3 +214,41 @@ def test_cli_register_end_to_end(tmp_path, body):
                               str(tmp_path / "mk"), "--out", str(tmp_path / "out2")])
     assert res.exit_code == 2
     assert "not among the template markers" in res.output
+
+
+def test_cli_register_config_file_is_validated_and_recorded(tmp_path, body):
+    import json
+
+    from typer.testing import CliRunner
+
+    from scape_core.markers_io import write_markers
+    from scape_core.mesh_io import save_ply
+    from scape_sim.cli import app
+
+    V, F, X, ids = body
+    P, N = samples(X, F, n=40000, seed=9)
+    save_ply(tmp_path / "T.ply", V, F)
+    save_ply(tmp_path / "s1.ply", P, None, vertex_attributes={"nx": N[:, 0], "ny": N[:, 1], "nz": N[:, 2]})
+    write_markers(tmp_path / "TM.json", {f"m{i}": V[j] for i, j in enumerate(ids)})
+    write_markers(tmp_path / "s1.markers.json", {f"m{i}": X[j] for i, j in enumerate(ids)})
+    args = ["register", "--template", str(tmp_path / "T.ply"), "--template-markers", str(tmp_path / "TM.json"),
+            str(tmp_path / "s1.ply"), "--no-cc"]
+    runner = CliRunner()
+    cfg = tmp_path / "reg.toml"
+    cfg.write_text('[registration]\nrest_shape = "level"\nstiffness = [10, 1, 0.1]\nmarker_weight = [3, 1, 0.1]\n'
+                   'max_distance = [0.05, 0.02, 0.01]\n[cc]\nn_candidates = 8\n')
+    res = runner.invoke(app, args + ["--out", str(tmp_path / "out"), "--config", str(cfg)])
+    assert res.exit_code == 0, res.output
+    diag = json.loads((tmp_path / "out" / "s1.json").read_text())
+    assert diag["settings"]["registration"]["rest_shape"] == "level"
+    assert diag["settings"]["registration"]["stiffness"] == [10.0, 1.0, 0.1]
+    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == 3
+    for text, expected in (('[registration]\nrest_shap = "level"\n', "registration.rest_shap: unknown key"),
+                           ('[registration]\nrest_shape = "previous"\n', "rest_shape 'previous', expected one of"),
+                           ('[registration]\nstiffness = [10, 1]\n', "one entry per level"),
+                           ('[cc]\nn_nodes = "many"\n', "cc.n_nodes: expected an integer")):
+        cfg.write_text(text)
+        res = runner.invoke(app, args + ["--out", str(tmp_path / "bad"), "--config", str(cfg)])
+        assert res.exit_code == 2, res.output
+        assert str(cfg) in res.output and expected in res.output, res.output
+    assert not (tmp_path / "bad").exists()
