@@ -124,6 +124,11 @@ def check_template(V: np.ndarray, F: np.ndarray, where: str = "template") -> Non
         raise InputError(f"{where}: has zero-area triangles")
 
 
+def _area(V: np.ndarray, F: np.ndarray) -> float:
+    """Surface area (m^2) of the mesh V (n, 3), F (m, 3)."""
+    return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
+
+
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (n, 3)."""
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
@@ -386,6 +391,8 @@ class RegistrationConfig:
     mls_hand_weight  weight of the (fine) hand markers relative to the coarse ones in the MLS start
     voxel            the scan is averaged on this voxel grid first (0 = off): less noise, faster search
     remove_outliers  drop isolated scan points first
+    refine_passes    :func:`register_scan` only: run the whole schedule this many more times, each
+                     from the previous fit with the hand markers only (CC markers off)
     """
 
     stiffness: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
@@ -411,6 +418,7 @@ class RegistrationConfig:
     mls_coarse: bool = True
     mls_hand_weight: float = 1.0
     voxel: float = 0.003
+    refine_passes: int = 0
 
     def __post_init__(self):
         L = len(self.stiffness)
@@ -418,6 +426,8 @@ class RegistrationConfig:
             raise InputError("registration config: stiffness, marker_weight and max_distance need one entry per level")
         if min(self.stiffness) <= 0 or min(self.max_distance) <= 0 or min(self.marker_weight) < 0:
             raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
+        if self.refine_passes < 0:
+            raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
         if self.iterations < 1 or self.inner < 1:
             raise InputError("registration config: iterations and inner must be >= 1")
         if self.rest_shape not in REST_SHAPES:
@@ -562,6 +572,10 @@ def register(
         X = np.asarray(initial_vertices, dtype=np.float64).copy()
         if X.shape != X0.shape:
             raise InputError(f"initial_vertices: shape {X.shape}, expected {X0.shape}")
+        if cfg.allow_scale:
+            # the start's size scales the template rest shape: sqrt of the surface-area ratio
+            # (a marker similarity would read bent knees as a smaller body)
+            scale = float(np.sqrt(_area(X, F) / _area(X0, F)))
     elif B is not None and len(markers) >= 3:
         scale, Rg, tg = similarity_transform(B @ X0, markers.targets, markers.weights, cfg.allow_scale)
         X = scale * X0 @ Rg.T + tg
@@ -785,8 +799,16 @@ def register_scan(
                                        replace(cc_config or CCConfig(), remove_outliers=False))
         ccm = cc.markers
         ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * cc_weight, ccm.names)
-    res = register(template_V, template_F, points, normals, hand, replace(config, remove_outliers=False),
-                   coarse_markers=None if cc is None else ccm)
+    cfg = replace(config, remove_outliers=False)
+    res = register(template_V, template_F, points, normals, hand, cfg, coarse_markers=None if cc is None else ccm)
+    for p in range(config.refine_passes):
+        # the whole schedule again from the fit, hand markers only: with the template as the
+        # ARAP rest shape each pass pulls out more of the slide the CC-driven start left
+        nxt = register(template_V, template_F, points, normals, hand, cfg, initial_vertices=res.vertices)
+        times = {k: res.times.get(k, 0.0) + nxt.times.get(k, 0.0) for k in set(res.times) | set(nxt.times)}
+        times[f"refine_pass_{p + 1}"] = nxt.times.get("total", 0.0)
+        res = replace(nxt, iterations=res.iterations + nxt.iterations, times=times,
+                      levels=tuple(lv for lv in res.levels if "level" in lv) + nxt.levels)
     return res, cc
 
 

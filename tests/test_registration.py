@@ -184,6 +184,14 @@ def test_register_scan_stage_with_named_markers(body):
     r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False)
     assert cc is None and r.converged
     assert np.linalg.norm(r.vertices - X, axis=1).mean() < 0.005
+    # a refining pass runs the whole schedule again from the fit and does not make it worse
+    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=1))
+    n_levels = len(RegistrationConfig().stiffness)
+    assert r2.converged and len([lv for lv in r2.levels if "level" in lv]) == 2 * n_levels
+    assert r2.iterations > r.iterations and "refine_pass_1" in r2.times
+    assert np.linalg.norm(r2.vertices - X, axis=1).mean() <= np.linalg.norm(r.vertices - X, axis=1).mean() * 1.05
+    with pytest.raises(InputError, match="refine_passes"):
+        RegistrationConfig(refine_passes=-1)
 
 
 def test_cli_register_end_to_end(tmp_path, body):
