@@ -50,6 +50,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None and type(None) in typing.get_args(tp):
             return None
+        if len(args) == 1:                      # Optional[X]: X's own error names the key
+            return _coerce(value, args[0], where)
         errors = []
         for a in args:
             try:

@@ -90,7 +90,7 @@ def stage_register(ctx: StageContext) -> dict:
     (scape_core.template/correspondence/registration; scape_sim.markers, evaluate.registration)."""
     from scape_core.markers_io import write_markers
     from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.registration import register_one_scan
+    from scape_core.registration import RegistrationConfig, register_one_scan
     from scape_core.scan import Scan
     from scape_core.template import template_from_mesh, template_from_scan
     from scape_sim.evaluate.registration import (dense_correspondence, evaluate_registration, evaluate_template,
@@ -126,7 +126,8 @@ def stage_register(ctx: StageContext) -> dict:
                               transform=scan.transform)
         write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
         t1 = time.time()
-        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc)
+        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc,
+                                    config=RegistrationConfig(refine_passes=cfg.refine_passes))
         secs = time.time() - t1
         save_ply(ctx.stage_dir / kind / f.name, V, TF)
         ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
