@@ -41,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from scape_core.deformation import triangle_areas
 from scape_core.io import InputError
 from scape_core.rotations import nearest_rotation
 
@@ -122,11 +123,6 @@ def check_template(V: np.ndarray, F: np.ndarray, where: str = "template") -> Non
         raise InputError(f"{where}: not a clean mesh ({int((~used).sum())} vertices belong to no triangle)")
     if (np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1) <= 0).any():
         raise InputError(f"{where}: has zero-area triangles")
-
-
-def _area(V: np.ndarray, F: np.ndarray) -> float:
-    """Surface area (m^2) of the mesh V (n, 3), F (m, 3)."""
-    return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -575,7 +571,7 @@ def register(
         if cfg.allow_scale:
             # the start's size scales the template rest shape: sqrt of the surface-area ratio
             # (a marker similarity would read bent knees as a smaller body)
-            scale = float(np.sqrt(_area(X, F) / _area(X0, F)))
+            scale = float(np.sqrt(triangle_areas(X, F).sum() / triangle_areas(X0, F).sum()))
     elif B is not None and len(markers) >= 3:
         scale, Rg, tg = similarity_transform(B @ X0, markers.targets, markers.weights, cfg.allow_scale)
         X = scale * X0 @ Rg.T + tg

@@ -31,11 +31,11 @@ def load_register_settings(path: Path | None):
     from scape_core.registration import RegistrationConfig
     from scape_sim.config import load_toml
 
+    if path is None:
+        return RegistrationConfig(), CCConfig()
     settings = make_dataclass("RegisterSettings", [
         ("registration", RegistrationConfig, field(default_factory=RegistrationConfig)),
         ("cc", CCConfig, field(default_factory=CCConfig))], frozen=True)
-    if path is None:
-        return RegistrationConfig(), CCConfig()
     s = load_toml(path, settings)
     return s.registration, s.cc
 
