@@ -14,8 +14,12 @@ template and a scan by *joint* inference over the correspondences of many templa
   distance between the two candidates should equal the template geodesic distance between the
   nodes (isometry), and the Euclidean distance likewise (local rigidity);
 * inference: loopy min-sum belief propagation with damping; the MAP label per node is its
-  marker, with a confidence from the node's normalised belief. Markers whose neighbours
-  disagree with them (large pairwise residual) or with low confidence are dropped.
+  marker, with a confidence from the node's normalised belief (the marker's weight). Markers
+  whose neighbours disagree with them (median pairwise residual above ``max_pair_residual``
+  sigmas) are dropped. A confidence threshold is available but off by default: on the
+  12-scan benchmark the confident markers were the *worse* ones (21 % beyond 30 mm against
+  15 % over all nodes; the flat torso gives many equally good labels, so its correct markers
+  are unconfident), while the residual test lowers the outlier rate (15 -> 9 %).
 
 Shapes: template V (n, 3), F (m, 3); scan points (p, 3), normals (p, 3) or None; hand markers as
 :class:`scape_core.registration.MarkerPairs`. Never imports scape_sim, never sees truth.
@@ -31,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from scape_core.io import InputError
 from scape_core.registration import (MarkerPairs, geodesic_from, remove_outliers, validate_scan,
@@ -54,7 +59,7 @@ class CCConfig:
     sigma_pair_rel / sigma_pair_abs: pairwise residual scale = rel * template distance + abs
     euclid_weight    weight of the Euclidean-distance pairwise term relative to the geodesic one
     iterations, damping: loopy BP
-    min_confidence   drop markers whose belief of the chosen label is below this
+    min_confidence   drop markers whose belief of the chosen label is below this (0 = off)
     max_pair_residual drop markers whose median pairwise residual (in sigmas) exceeds this
     seed             farthest-point sampling start
     remove_outliers  drop isolated scan points first (off when the caller already did)
@@ -62,11 +67,11 @@ class CCConfig:
                      MLS deformation (0 = off); half the candidates are drawn near that position
     """
 
-    n_nodes: int = 160
+    n_nodes: int = 200
     n_candidates: int = 12
     voxel: float = 0.015
     knn: int = 10
-    neighbours: int = 6
+    neighbours: int = 8
     sigma_signature: float = 0.03
     signature_range: float = 0.5
     descriptor_weight: float = 0.5
@@ -76,8 +81,8 @@ class CCConfig:
     euclid_weight: float = 0.5
     iterations: int = 40
     damping: float = 0.5
-    min_confidence: float = 0.3
-    max_pair_residual: float = 2.5
+    min_confidence: float = 0.0
+    max_pair_residual: float = 1.0
     seed: int = 0
     remove_outliers: bool = True
     prior_weight: float = 0.0
@@ -183,6 +188,45 @@ def _loopy_bp(U: np.ndarray, edges: np.ndarray, Pw: np.ndarray, iterations: int,
     return B, B.argmin(axis=1), it
 
 
+def _greedy_vertex_cover(edges: np.ndarray, k: int) -> np.ndarray:
+    """(k,) bool: a vertex cover of the undirected graph ``edges`` (E, 2) on k nodes, greedy by
+    uncovered degree (every edge gets at least one end in the cover)."""
+    cover = np.zeros(k, bool)
+    live = np.ones(len(edges), bool)
+    while live.any():
+        deg = np.bincount(edges[live].ravel(), minlength=k)
+        v = int(np.argmax(deg))
+        cover[v] = True
+        live &= (edges[:, 0] != v) & (edges[:, 1] != v)
+    return cover
+
+
+_TEMPLATE_CACHE: dict = {}
+
+
+def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per-template work, the same for every scan: nodes (k,) by farthest-point sampling, their
+    edge-path geodesics (k, n), the vertex normals (n, 3) and the nodes' FPFH (k, 33) or None.
+    Memoised on the template's bytes and the knobs that matter (the last two templates)."""
+    import hashlib
+
+    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape,
+           cfg.n_nodes, cfg.seed, cfg.descriptor_radius if cfg.descriptor_weight > 0 else None)
+    hit = _TEMPLATE_CACHE.get(key)
+    if hit is None:
+        nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)
+        G = geodesic_from(V, F, nodes)
+        Nv = vertex_normals(V, F)
+        Dt = fpfh(V, Nv, cfg.descriptor_radius)[nodes] if cfg.descriptor_weight > 0 else None
+        for arr in (nodes, G, Nv, Dt):
+            if arr is not None:
+                arr.setflags(write=False)
+        if len(_TEMPLATE_CACHE) >= 2:
+            _TEMPLATE_CACHE.pop(next(iter(_TEMPLATE_CACHE)))
+        hit = _TEMPLATE_CACHE[key] = (nodes, G, Nv, Dt)
+    return hit
+
+
 def correlated_correspondence(
     template_V: np.ndarray,
     template_F: np.ndarray,
@@ -219,12 +263,11 @@ def correlated_correspondence(
     Q, QN = voxel_downsample(P, N, cfg.voxel)
     times = {"prep": time.perf_counter() - t0}
 
-    # ---- template side: nodes, geodesics
+    # ---- template side: nodes, geodesics (the same for every scan of one template: cached)
     t1 = time.perf_counter()
-    nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)
+    nodes, GT_nodes, Nv, Dt = _template_side(V, F, cfg)
     k = len(nodes)
     hm_vert = F[hand_markers.faces, np.argmax(hand_markers.bary, axis=1)]
-    GT_nodes = geodesic_from(V, F, nodes)                       # (k, n)
     g_t_hm = GT_nodes[:, hm_vert]                                # (k, K) node -> hand marker
     g_t_nn = GT_nodes[:, nodes]                                  # (k, k)
     g_t_hm = np.where(np.isfinite(g_t_hm), g_t_hm, 10.0)
@@ -253,22 +296,15 @@ def correlated_correspondence(
     t1 = time.perf_counter()
     wk = np.exp(-g_t_hm / cfg.signature_range) * hand_markers.weights[None, :]   # (k, K)
     wk = wk / wk.sum(1, keepdims=True)
-    # cost[i, s] = sum_K wk[i,K] * (g_t_hm[i,K] - g_s_hm[s,K])^2 / sigma^2   (chunked over nodes)
-    Cs = np.empty((k, len(Q)))
-    for a in range(0, k, 32):
-        b = min(k, a + 32)
-        diff = g_t_hm[a:b, None, :] - g_s_hm[None, :, :]
-        sg = cfg.sigma_signature + cfg.sigma_pair_rel * g_t_hm[a:b, None, :]
-        Cs[a:b] = np.einsum("ik,isk->is", wk[a:b], (diff / sg) ** 2)
-    Nv = vertex_normals(V, F)
+    # cost[i, s] = sum_K a[i,K] (g_t_hm[i,K] - g_s_hm[s,K])^2 with a = wk / sigma[i,K]^2 (the
+    # scale grows with the template geodesic), expanded into three matrix products
+    a_ik = wk / (cfg.sigma_signature + cfg.sigma_pair_rel * g_t_hm) ** 2
+    Cs = ((a_ik * g_t_hm ** 2).sum(1)[:, None] - 2.0 * (a_ik * g_t_hm) @ g_s_hm.T + a_ik @ (g_s_hm ** 2).T)
+    np.maximum(Cs, 0.0, out=Cs)                                  # rounding of the expansion
     if cfg.descriptor_weight > 0:
-        Dt = fpfh(V, Nv, cfg.descriptor_radius)[nodes]
         Ds = fpfh(Q, QN, cfg.descriptor_radius)
-        # chi-square-like distance via L1 of normalised histograms in [0, 2]
-        Cd = np.empty_like(Cs)
-        for a in range(0, k, 32):
-            b = min(k, a + 32)
-            Cd[a:b] = np.abs(Dt[a:b, None, :] - Ds[None, :, :]).sum(-1)
+        # L1 distance of the normalised FPFH histograms, in [0, 2]
+        Cd = cdist(Dt, Ds, "cityblock")
         Cs = Cs + cfg.descriptor_weight * Cd / max(float(np.median(Cd)), 1e-9)
     C = min(cfg.n_candidates, len(Q))
     if cfg.prior_weight > 0 and (prior_vertices is not None or len(hand_markers) >= 4):
@@ -300,8 +336,14 @@ def correlated_correspondence(
     order = np.argsort(g_t_nn, axis=1)[:, 1:cfg.neighbours + 1]
     e = np.sort(np.column_stack([np.repeat(np.arange(k), order.shape[1]), order.ravel()]), axis=1)
     e = np.unique(e, axis=0)
-    uniq, inv = np.unique(cand.ravel(), return_inverse=True)
-    cand_u = inv.reshape(k, C)
+    # scan geodesics are needed from one end of each edge only: orient every edge out of a
+    # (greedy) vertex cover of the node graph, so the Dijkstra runs from fewer candidates
+    cover = _greedy_vertex_cover(e, k)
+    flip = ~cover[e[:, 0]]
+    e[flip] = e[flip][:, ::-1]
+    uniq, inv = np.unique(cand[cover].ravel(), return_inverse=True)
+    cand_u = np.zeros((k, C), np.int64)
+    cand_u[cover] = inv.reshape(-1, C)
     ge = g_t_nn[e[:, 0], e[:, 1]]
     # search radius of the scan geodesics: enough for 95 % of the node pairs (the rest, long
     # pairs, saturate at the truncation and constrain nothing)

@@ -394,9 +394,9 @@ class RegistrationConfig:
     stiffness: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
     marker_weight: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
     max_distance: tuple[float, ...] = (0.08, 0.04, 0.02, 0.015, 0.01)
-    iterations: int = 6
+    iterations: int = 4
     marker_only_iterations: int = 8
-    inner: int = 2
+    inner: int = 1
     normal_angle_deg: float = 60.0
     tangential_factor: float = 3.0
     robust_scale: float = 0.01
@@ -414,7 +414,7 @@ class RegistrationConfig:
     mls_coarse: bool = True
     mls_hand_weight: float = 1.0
     voxel: float = 0.003
-    refine_passes: int = 0
+    refine_passes: int = 1
 
     def __post_init__(self):
         L = len(self.stiffness)

@@ -151,8 +151,10 @@ def build_template(
             pc.normals = o3d.utility.Vector3dVector(-Nn)
     else:
         pc.normals = o3d.utility.Vector3dVector(N)
+    # one thread: open3d's multi-threaded Poisson is not deterministic (the template, and so every
+    # registration figure, changed from run to run); on 2 cores one thread is also faster (5.0 vs 6.2 s)
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        pc, depth=depth, scale=1.1, linear_fit=False, n_threads=-1, point_weight=point_weight)
+        pc, depth=depth, scale=1.1, linear_fit=False, n_threads=1, point_weight=point_weight)
     t_poisson = time.perf_counter() - t0
     V = np.asarray(mesh.vertices, dtype=np.float64).copy()
     F = np.asarray(mesh.triangles, dtype=np.int64).copy()

@@ -7,7 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from scape_core.correspondence import CCConfig, _loopy_bp, correlated_correspondence, farthest_point_sampling
+from scape_core.correspondence import (_TEMPLATE_CACHE, CCConfig, _greedy_vertex_cover, _loopy_bp,
+                                      correlated_correspondence, farthest_point_sampling)
 from scape_core.io import InputError
 from scape_core.registration import MarkerPairs
 from tests.test_registration import deform, marker_vertices, samples, small_body
@@ -72,3 +73,31 @@ def test_cc_needs_hand_markers(cc_case):
     two = MarkerPairs(hand.faces[:2], hand.bary[:2], hand.targets[:2], hand.weights[:2], hand.names[:2])
     with pytest.raises(InputError, match="at least 3 hand markers"):
         correlated_correspondence(V, F, P, N, two)
+
+
+def test_greedy_vertex_cover_covers_every_edge():
+    rng = np.random.default_rng(4)
+    edges = np.unique(np.sort(rng.integers(0, 40, (150, 2)), axis=1), axis=0)
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    cover = _greedy_vertex_cover(edges, 40)
+    assert (cover[edges[:, 0]] | cover[edges[:, 1]]).all()
+    assert cover.sum() < 40
+    star = np.array([[0, i] for i in range(1, 10)])               # a star: its centre covers it
+    assert np.flatnonzero(_greedy_vertex_cover(star, 10)).tolist() == [0]
+
+
+def test_cc_template_side_is_memoised_per_template(cc_case):
+    V, F, X, P, N, hand = cc_case
+    _TEMPLATE_CACHE.clear()
+    cfg = CCConfig(n_nodes=120, seed=0)
+    r1 = correlated_correspondence(V, F, P, N, hand, cfg)
+    assert len(_TEMPLATE_CACHE) == 1
+    r2 = correlated_correspondence(V, F, P, N, hand, cfg)      # cached template side: same answer
+    assert len(_TEMPLATE_CACHE) == 1
+    assert np.array_equal(r1.labels_xyz, r2.labels_xyz) and np.array_equal(r1.accepted, r2.accepted)
+    # another template (the same mesh, scaled) is a new entry, not a stale hit
+    r3 = correlated_correspondence(V * 1.02, F, P, N, hand, cfg)
+    assert len(_TEMPLATE_CACHE) == 2 and r3.diagnostics["n_nodes"] == 120
+    _TEMPLATE_CACHE.clear()
+    r4 = correlated_correspondence(V, F, P, N, hand, cfg)      # recomputed from scratch: same answer
+    assert np.array_equal(r1.labels_xyz, r4.labels_xyz)

@@ -181,11 +181,12 @@ def test_register_scan_stage_with_named_markers(body):
     P, N = samples(X, F, seed=7)
     tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
     sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
-    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False)
+    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=0))
     assert cc is None and r.converged
     assert np.linalg.norm(r.vertices - X, axis=1).mean() < 0.005
-    # a refining pass runs the whole schedule again from the fit and does not make it worse
-    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=1))
+    # a refining pass (the default: one) runs the whole schedule again from the fit and does not make it worse
+    assert RegistrationConfig().refine_passes == 1
+    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False)
     n_levels = len(RegistrationConfig().stiffness)
     assert r2.converged and len([lv for lv in r2.levels if "level" in lv]) == 2 * n_levels
     assert r2.iterations > r.iterations and "refine_pass_1" in r2.times
@@ -250,7 +251,7 @@ def test_cli_register_config_file_is_validated_and_recorded(tmp_path, body):
     diag = json.loads((tmp_path / "out" / "s1.json").read_text())
     assert diag["settings"]["registration"]["rest_shape"] == "level"
     assert diag["settings"]["registration"]["stiffness"] == [10.0, 1.0, 0.1]
-    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == 3
+    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == 3 * (1 + RegistrationConfig().refine_passes)
     for text, expected in (('[registration]\nrest_shap = "level"\n', "registration.rest_shap: unknown key"),
                            ('[registration]\nrest_shape = "previous"\n', "rest_shape 'previous', expected one of"),
                            ('[registration]\nstiffness = [10, 1]\n', "one entry per level"),
