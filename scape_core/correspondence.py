@@ -204,9 +204,9 @@ def _greedy_vertex_cover(edges: np.ndarray, k: int) -> np.ndarray:
 _TEMPLATE_CACHE: dict = {}
 
 
-def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Per-template work, the same for every scan: nodes (k,) by farthest-point sampling, their
-    edge-path geodesics (k, n), the vertex normals (n, 3) and the nodes' FPFH (k, 33) or None.
+    edge-path geodesics (k, n) and the nodes' FPFH (k, 33) or None.
     Memoised on the template's bytes and the knobs that matter (the last two templates)."""
     import hashlib
 
@@ -216,14 +216,13 @@ def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndar
     if hit is None:
         nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)
         G = geodesic_from(V, F, nodes)
-        Nv = vertex_normals(V, F)
-        Dt = fpfh(V, Nv, cfg.descriptor_radius)[nodes] if cfg.descriptor_weight > 0 else None
-        for arr in (nodes, G, Nv, Dt):
+        Dt = fpfh(V, vertex_normals(V, F), cfg.descriptor_radius)[nodes] if cfg.descriptor_weight > 0 else None
+        for arr in (nodes, G, Dt):
             if arr is not None:
                 arr.setflags(write=False)
         if len(_TEMPLATE_CACHE) >= 2:
             _TEMPLATE_CACHE.pop(next(iter(_TEMPLATE_CACHE)))
-        hit = _TEMPLATE_CACHE[key] = (nodes, G, Nv, Dt)
+        hit = _TEMPLATE_CACHE[key] = (nodes, G, Dt)
     return hit
 
 
@@ -265,7 +264,7 @@ def correlated_correspondence(
 
     # ---- template side: nodes, geodesics (the same for every scan of one template: cached)
     t1 = time.perf_counter()
-    nodes, GT_nodes, Nv, Dt = _template_side(V, F, cfg)
+    nodes, GT_nodes, Dt = _template_side(V, F, cfg)
     k = len(nodes)
     hm_vert = F[hand_markers.faces, np.argmax(hand_markers.bary, axis=1)]
     g_t_hm = GT_nodes[:, hm_vert]                                # (k, K) node -> hand marker
