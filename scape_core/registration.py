@@ -796,6 +796,12 @@ def register_scan(
         ccm = cc.markers
         ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * cc_weight, ccm.names)
     cfg = replace(config, remove_outliers=False)
+    if config.refine_passes and config.voxel > 0:
+        # every pass fits the same voxel-averaged scan: average it once (CC above used the raw points)
+        from scape_core.correspondence import voxel_downsample
+
+        points, normals = voxel_downsample(points, normals, config.voxel)
+        cfg = replace(cfg, voxel=0.0)
     res = register(template_V, template_F, points, normals, hand, cfg, coarse_markers=None if cc is None else ccm)
     for p in range(config.refine_passes):
         # the whole schedule again from the fit, hand markers only: with the template as the
