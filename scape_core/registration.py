@@ -389,6 +389,10 @@ class RegistrationConfig:
     remove_outliers  drop isolated scan points first
     refine_passes    :func:`register_scan` only: run the whole schedule this many more times, each
                      from the previous fit with the hand markers only (CC markers off)
+    rotation_smoothing  the ARAP local step fits each vertex's rotation to its edge covariance
+                     averaged over this many random-walk steps on the mesh (about sqrt(steps)
+                     rings): limb-sized rigidity, and rotations that travel further per
+                     iteration (0 = the classic one-ring ARAP)
     """
 
     stiffness: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
@@ -415,6 +419,7 @@ class RegistrationConfig:
     mls_hand_weight: float = 1.0
     voxel: float = 0.003
     refine_passes: int = 1
+    rotation_smoothing: int = 8
 
     def __post_init__(self):
         L = len(self.stiffness)
@@ -424,6 +429,8 @@ class RegistrationConfig:
             raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
         if self.refine_passes < 0:
             raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
+        if self.rotation_smoothing < 0:
+            raise InputError(f"registration config: rotation_smoothing {self.rotation_smoothing}, expected >= 0")
         if self.iterations < 1 or self.inner < 1:
             raise InputError("registration config: iterations and inner must be >= 1")
         if self.rest_shape not in REST_SHAPES:
@@ -464,9 +471,12 @@ class RegistrationResult:
 
 # ------------------------------------------------------------------------------- the solver core
 class _ARAP:
-    """Sparse ARAP + soft constraints; one pattern for every matrix it builds."""
+    """Sparse ARAP + soft constraints; one pattern for every matrix it builds.
 
-    def __init__(self, X0: np.ndarray, F: np.ndarray, B: sp.csr_matrix | None):
+    ``smoothing`` random-walk steps average the per-vertex edge covariances before the
+    rotations are fitted (see ``RegistrationConfig.rotation_smoothing``)."""
+
+    def __init__(self, X0: np.ndarray, F: np.ndarray, B: sp.csr_matrix | None, smoothing: int = 0):
         self.X0 = X0
         self.n = n = X0.shape[0]
         self.edges, w = cotangent_edges(X0, F)
@@ -481,6 +491,14 @@ class _ARAP:
         self.BtB = (B.T @ B).tocsc() if B is not None and B.shape[0] else sp.csc_matrix((n, n))
         self.eye = sp.identity(n, format="csc")
         self.solver: SparseSPD | None = None
+        # incidence (n, E): sums the edge covariances onto both ends in one product
+        self.inc = sp.csr_matrix((np.ones(2 * E), (np.r_[i, j], np.r_[np.arange(E), np.arange(E)])), shape=(n, E))
+        self.smoothing = int(smoothing)
+        if self.smoothing:
+            # random walk on the one-ring (self loop included): row-stochastic (n, n)
+            A = (self.inc @ self.inc.T).tocsr()
+            A.data[:] = 1.0
+            self.walk = sp.diags(1.0 / np.asarray(A.sum(1)).ravel()) @ A
 
     def matrix(self, ws: float, wd: np.ndarray, wm: np.ndarray | float, Bw: sp.spmatrix | None) -> sp.csc_matrix:
         # identity * 0 keeps the diagonal in the pattern whatever wd is
@@ -492,11 +510,9 @@ class _ARAP:
         i, j = self.edges[:, 0], self.edges[:, 1]
         d = X[i] - X[j]
         outer = (self.w2 / 2)[:, None, None] * self.e0[:, :, None] * d[:, None, :]     # (E, 3, 3)
-        S = np.zeros((self.n, 3, 3))
-        flat = outer.reshape(-1, 9)
-        Sf = S.reshape(-1, 9)
-        for c in range(9):
-            Sf[:, c] = np.bincount(i, flat[:, c], minlength=self.n) + np.bincount(j, flat[:, c], minlength=self.n)
+        Sf = self.inc @ outer.reshape(-1, 9)                                           # (n, 9)
+        for _ in range(self.smoothing):
+            Sf = self.walk @ Sf
         # S = U s V^T -> R = V U^T (det +1), the polar factor of S^T
         return nearest_rotation(Sf.reshape(-1, 3, 3).transpose(0, 2, 1))
 
@@ -588,7 +604,7 @@ def register(
     else:
         X = X0.copy()
     # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
-    solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B)
+    solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
     k_m = len(markers) if markers is not None else 0
 
     def solve_level(ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
@@ -636,7 +652,7 @@ def register(
         if cfg.rest_shape == "level" and lev > 0:
             # the ARAP rest shape becomes the previous level's fit: each level regularises the
             # *change* it makes, so stiffness never pulls back toward the template's pose
-            solver_A = _ARAP(X, F, B)
+            solver_A = _ARAP(X, F, B, cfg.rotation_smoothing)
             factor = None
         moved = np.inf
         it = 0

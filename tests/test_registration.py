@@ -99,6 +99,30 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
         RegistrationConfig(rest_shape="previous")
 
 
+def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(body):
+    """The ARAP local step with averaged covariances (rotation_smoothing) still returns the exact
+    rotation of a rigid motion, and gives a smoother rotation field on a noisy deformation."""
+    from scipy.spatial.transform import Rotation
+
+    from scape_core.registration import _ARAP
+
+    V, F, _, _ = body
+    Rg = Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix()
+    Xr = V @ Rg.T + np.array([0.1, 0.2, -0.3])
+    rng = np.random.default_rng(3)
+    Xn = V + rng.normal(scale=0.002, size=V.shape)
+    spread = {}
+    for steps in (0, 8):
+        a = _ARAP(V, F, None, steps)
+        assert np.abs(a.rotations(Xr) - Rg).max() < 1e-9
+        R = a.rotations(Xn)
+        i, j = a.edges[:, 0], a.edges[:, 1]
+        spread[steps] = float(np.linalg.norm(R[i] - R[j], axis=(1, 2)).mean())
+    assert spread[8] < 0.3 * spread[0]
+    with pytest.raises(InputError, match="rotation_smoothing"):
+        RegistrationConfig(rotation_smoothing=-1)
+
+
 def test_without_normals_same_quality(body):
     V, F, X, ids = body
     P, _ = samples(X, F, seed=2)
