@@ -156,6 +156,16 @@ def main(argv=None) -> None:
         print(f"CC markers: {np.mean([r['cc_markers'] for r in cc_rows]):.0f} per scan, median "
               f"{np.mean([r['cc_median_mm'] for r in cc_rows]):.1f} mm, p95 {np.mean([r['cc_p95_mm'] for r in cc_rows]):.1f} mm, "
               f"outlier rate (>30 mm) {np.mean([r['cc_outlier_rate'] for r in cc_rows]):.2f}")
+        # diagnosis (truth only): how much of the error is whole parts placed rigidly wrong / twisted
+        rig = np.mean([r["corr_mean_mm_part_rigid"] for r in cc_rows])
+        unt = np.mean([r["corr_mean_mm_part_untwisted"] for r in cc_rows])
+        tw = {p: float(np.mean([r["part_twist_deg"].get(p, 0.0) for r in cc_rows])) for p in cc_rows[0]["part_twist_deg"]}
+        worst = sorted(tw.items(), key=lambda kv: -kv[1])[:5]
+        print(f"ours, oracle diagnosis: every GT part moved rigidly onto its truth {rig:.1f} mm; only each "
+              f"part's twist about its long axis undone {unt:.1f} mm; mean |twist| "
+              + ", ".join(f"{p} {v:.0f}" for p, v in worst) + " deg")
+        summ["ours"].update({"corr_mean_mm_part_rigid": float(rig), "corr_mean_mm_part_untwisted": float(unt),
+                             "part_twist_deg": tw})
         tgt = 5.0 if cond == "noise_free" else 8.0
         o = summ["ours"]
         print(f"targets: corr mean < {tgt:.0f} mm: {'PASS' if o['corr_mean_mm'] < tgt else 'FAIL'} ({o['corr_mean_mm']:.1f})"

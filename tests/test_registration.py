@@ -285,3 +285,27 @@ def test_cli_register_config_file_is_validated_and_recorded(tmp_path, body):
         assert res.exit_code == 2, res.output
         assert str(cfg) in res.output and expected in res.output, res.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_part_placement_error_separates_twist_from_other_rigid_errors():
+    """The evaluation's diagnosis: a part twisted about its own long axis is found with its angle
+    and fully undone by both corrections; a part shifted sideways is undone only by the rigid one."""
+    from scipy.spatial.transform import Rotation
+
+    from scape_sim.evaluate.registration import part_placement_error
+
+    rng = np.random.default_rng(0)
+    th = rng.uniform(0, 2 * np.pi, 400)
+    z = rng.uniform(0, 0.4, 400)
+    limb = np.column_stack([0.05 * np.cos(th), 0.03 * np.sin(th), z])      # elliptic, elongated along z
+    G = np.vstack([limb, limb + [0.3, 0.0, 0.0]])
+    parts = np.repeat([0, 1], 400)
+    X = G.copy()
+    c1 = G[parts == 1].mean(0)
+    X[parts == 1] = (G[parts == 1] - c1) @ Rotation.from_rotvec([0, 0, np.radians(25)]).as_matrix().T + c1
+    X[parts == 0] += [0.0, 0.01, 0.0]
+    out = part_placement_error(X, G, parts, ["a", "b"])
+    assert abs(out["part_twist_deg"]["b"] - 25.0) < 0.5 and out["part_twist_deg"]["a"] < 0.5
+    assert out["corr_mean_mm_part_rigid"] < 1e-6
+    # the shift of part a (10 mm) stays after undoing the twist; part b is then exact
+    assert abs(out["corr_mean_mm_part_untwisted"] - 5.0) < 0.1

@@ -60,6 +60,7 @@ def evaluate_registration(reg_V: np.ndarray, reg_F: np.ndarray, face, bary, gt_V
         names = part_names or [str(i) for i in range(int(vp.max()) + 1)]
         out["corr_mean_mm_per_part"] = {str(names[p]): float(err[vp == p].mean() * 1e3)
                                          for p in range(len(names)) if (vp == p).any()}
+        out.update(part_placement_error(reg_V, carry(face, bary, gt_V, gt_F), vp, names))
     gt_mesh = trimesh.Trimesh(gt_V, gt_F, process=False)
     _, d_gt, _ = trimesh.proximity.closest_point(gt_mesh, reg_V)
     out.update(_stats(d_gt, "mesh_to_gt"))
@@ -77,6 +78,42 @@ def evaluate_registration(reg_V: np.ndarray, reg_F: np.ndarray, face, bary, gt_V
         out.update(_stats(dn[near], "mesh_to_scan"))
         out["mesh_to_scan_supported_fraction"] = float(near.mean())
     return out
+
+
+def part_placement_error(reg_V: np.ndarray, target: np.ndarray, vertex_parts: np.ndarray, part_names,
+                         min_vertices: int = 10) -> dict:
+    """How much of the correspondence error is whole GT parts placed rigidly wrong (diagnosis only).
+
+    reg_V (n, 3) registered vertices, target (n, 3) where they should be (m), vertex_parts (n,)
+    GT part per vertex. For each part with >= ``min_vertices`` vertices the rigid motion (Kabsch)
+    of its registered vertices onto their targets is found; its rotation about the part's long
+    axis (first principal axis of the targets) is the part's *twist* error. Returns
+    corr_mean_mm_part_rigid: the mean error once every part is moved by its rigid motion (what is
+    left is non-rigid); corr_mean_mm_part_untwisted: once only the twist is undone (about the
+    part's registered centroid); part_twist_deg: name -> |twist| in degrees."""
+    from scipy.spatial.transform import Rotation
+
+    from scape_core.registration import similarity_transform
+
+    X = np.asarray(reg_V, float)
+    G = np.asarray(target, float)
+    rigid, untw = X.copy(), X.copy()
+    twist: dict[str, float] = {}
+    for p in np.unique(vertex_parts):
+        m = vertex_parts == p
+        if m.sum() < min_vertices:
+            continue
+        _, R, t = similarity_transform(X[m], G[m], None, False)
+        rigid[m] = X[m] @ R.T + t
+        axis = np.linalg.svd(G[m] - G[m].mean(0), full_matrices=False)[2][0]
+        ang = float(Rotation.from_matrix(R).as_rotvec() @ axis)
+        Rt = Rotation.from_rotvec(ang * axis).as_matrix()
+        c = X[m].mean(0)
+        untw[m] = (X[m] - c) @ Rt.T + c
+        twist[str(part_names[p])] = abs(float(np.degrees(ang)))
+    return {"corr_mean_mm_part_rigid": float(np.linalg.norm(rigid - G, axis=1).mean() * 1e3),
+            "corr_mean_mm_part_untwisted": float(np.linalg.norm(untw - G, axis=1).mean() * 1e3),
+            "part_twist_deg": twist}
 
 
 def evaluate_cc(cc_result, face, bary, gt_V, gt_F, template_V=None, outlier_mm: float = 30.0) -> dict:
