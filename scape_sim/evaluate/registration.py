@@ -52,7 +52,8 @@ def evaluate_registration(reg_V: np.ndarray, reg_F: np.ndarray, face, bary, gt_V
     |point-to-plane distance| of each registered vertex to its nearest scan point, over the
     vertices with a scan point within 1 cm (the others lie over holes; their share is reported).
     """
-    err = per_vertex_error(reg_V, face, bary, gt_V, gt_F)
+    target = carry(face, bary, gt_V, gt_F)
+    err = np.linalg.norm(np.asarray(reg_V, float) - target, axis=1)
     out = {"n_vertices": int(len(reg_V)), **_stats(err, "corr"),
            "corr_within_5mm": float((err <= 0.005).mean()), "corr_within_10mm": float((err <= 0.010).mean())}
     if face_parts is not None:
@@ -60,7 +61,7 @@ def evaluate_registration(reg_V: np.ndarray, reg_F: np.ndarray, face, bary, gt_V
         names = part_names or [str(i) for i in range(int(vp.max()) + 1)]
         out["corr_mean_mm_per_part"] = {str(names[p]): float(err[vp == p].mean() * 1e3)
                                          for p in range(len(names)) if (vp == p).any()}
-        out.update(part_placement_error(reg_V, carry(face, bary, gt_V, gt_F), vp, names))
+        out.update(part_placement_error(reg_V, target, vp, names))
     gt_mesh = trimesh.Trimesh(gt_V, gt_F, process=False)
     _, d_gt, _ = trimesh.proximity.closest_point(gt_mesh, reg_V)
     out.update(_stats(d_gt, "mesh_to_gt"))
@@ -86,8 +87,8 @@ def part_placement_error(reg_V: np.ndarray, target: np.ndarray, vertex_parts: np
 
     reg_V (n, 3) registered vertices, target (n, 3) where they should be (m), vertex_parts (n,)
     GT part per vertex. For each part with >= ``min_vertices`` vertices the rigid motion (Kabsch)
-    of its registered vertices onto their targets is found; its rotation about the part's long
-    axis (first principal axis of the targets) is the part's *twist* error. Returns
+    of its registered vertices onto their targets is found; the component of its rotation vector
+    along the part's long axis (first principal axis of the targets) is the part's *twist* error. Returns
     corr_mean_mm_part_rigid: the mean error once every part is moved by its rigid motion (what is
     left is non-rigid); corr_mean_mm_part_untwisted: once only the twist is undone (about the
     part's registered centroid); part_twist_deg: name -> |twist| in degrees."""
