@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from scape_core.io import InputError
-from scape_core.registration import (MarkerPairs, geodesic_from, remove_outliers, validate_scan,
+from scape_core.registration import (MarkerPairs, remove_outliers, template_geodesics, validate_scan,
                                      vertex_normals)
 
 log = logging.getLogger(__name__)
@@ -207,7 +207,9 @@ _TEMPLATE_CACHE: dict = {}
 def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Per-template work, the same for every scan: nodes (k,) by farthest-point sampling, their
     edge-path geodesics (k, n) and the nodes' FPFH (k, 33) or None.
-    Memoised on the template's bytes and the knobs that matter (the last two templates)."""
+    Nodes and FPFH are memoised on the template's bytes and the knobs that matter (the last two
+    templates); the geodesic rows come from :func:`template_geodesics`, whose cache the
+    registration's MLS start shares (the CC markers sit on these nodes)."""
     import hashlib
 
     key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape,
@@ -215,15 +217,15 @@ def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndar
     hit = _TEMPLATE_CACHE.get(key)
     if hit is None:
         nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)
-        G = geodesic_from(V, F, nodes)
         Dt = fpfh(V, vertex_normals(V, F), cfg.descriptor_radius)[nodes] if cfg.descriptor_weight > 0 else None
-        for arr in (nodes, G, Dt):
+        for arr in (nodes, Dt):
             if arr is not None:
                 arr.setflags(write=False)
         if len(_TEMPLATE_CACHE) >= 2:
             _TEMPLATE_CACHE.pop(next(iter(_TEMPLATE_CACHE)))
-        hit = _TEMPLATE_CACHE[key] = (nodes, G, Dt)
-    return hit
+        hit = _TEMPLATE_CACHE[key] = (nodes, Dt)
+    nodes, Dt = hit
+    return nodes, template_geodesics(V, F, nodes), Dt
 
 
 def correlated_correspondence(
@@ -281,7 +283,7 @@ def correlated_correspondence(
     g_s_hm = np.where(np.isfinite(g_s_hm), g_s_hm, 10.0)
     # calibrate the two discrete geodesics (mesh edge paths vs k-NN paths zigzag differently):
     # the scale that maps template marker-to-marker geodesics onto the scan's
-    gt_mm = geodesic_from(V, F, hm_vert)[:, hm_vert]
+    gt_mm = template_geodesics(V, F, hm_vert)[:, hm_vert]
     gs_mm = g_s_hm[hm_scan]
     iu = np.triu_indices(len(hm_vert), 1)
     ok = np.isfinite(gt_mm[iu]) & (gs_mm[iu] < 9.0) & (gt_mm[iu] > 0.05)

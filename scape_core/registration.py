@@ -329,6 +329,33 @@ def geodesic_from(V: np.ndarray, F: np.ndarray, sources: np.ndarray, limit: floa
     return dijkstra(mesh_graph(V, F), directed=False, indices=np.asarray(sources), limit=limit)
 
 
+_GEODESIC_ROWS: dict = {}
+
+
+def template_geodesics(V: np.ndarray, F: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """(k, n) :func:`geodesic_from` rows for vertex ``sources`` (k,), memoised per template (the
+    last two, keyed on their bytes): the CC nodes and the markers of one template are the same
+    for every scan, so each row is computed once (identical values, read-only cache)."""
+    import hashlib
+
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape)
+    rows = _GEODESIC_ROWS.get(key)
+    if rows is None:
+        if len(_GEODESIC_ROWS) >= 2:
+            _GEODESIC_ROWS.pop(next(iter(_GEODESIC_ROWS)))
+        rows = _GEODESIC_ROWS[key] = {}
+    sources = np.asarray(sources, dtype=np.int64).reshape(-1)
+    missing = [int(v) for v in dict.fromkeys(sources.tolist()) if int(v) not in rows]
+    if missing:
+        G = geodesic_from(V, F, np.array(missing))
+        G.setflags(write=False)
+        for v, row in zip(missing, G):
+            rows[v] = row
+    return np.stack([rows[int(v)] for v in sources]) if len(sources) else np.zeros((0, len(V)))
+
+
 def mls_rigid_deform(X0: np.ndarray, F: np.ndarray, markers: "MarkerPairs", power: float = 3.0,
                      scale: float = 1.0, h: float = 0.02) -> np.ndarray:
     """Moving-least-squares rigid deformation (Schaefer et al. 2006) of the template by the markers,
@@ -338,7 +365,7 @@ def mls_rigid_deform(X0: np.ndarray, F: np.ndarray, markers: "MarkerPairs", powe
     n = X0.shape[0]
     src_pts = markers.positions(X0, F)                          # (k, 3)
     corner = F[markers.faces, np.argmax(markers.bary, axis=1)]   # nearest vertex of each marker
-    G = geodesic_from(X0, F, corner)                            # (k, n)
+    G = template_geodesics(X0, F, corner)                       # (k, n), memoised per template
     G = np.where(np.isfinite(G), G, G[np.isfinite(G)].max() * 10 if np.isfinite(G).any() else 1.0)
     W = markers.weights[:, None] / (G + h) ** power             # (k, n)
     W = W / W.sum(0, keepdims=True)

@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+from scape_core.registration import _GEODESIC_ROWS
 from scape_core.correspondence import (_TEMPLATE_CACHE, CCConfig, _greedy_vertex_cover, _loopy_bp,
                                       correlated_correspondence, farthest_point_sampling)
 from scape_core.io import InputError
@@ -99,5 +100,6 @@ def test_cc_template_side_is_memoised_per_template(cc_case):
     r3 = correlated_correspondence(V * 1.02, F, P, N, hand, cfg)
     assert len(_TEMPLATE_CACHE) == 2 and r3.diagnostics["n_nodes"] == 120
     _TEMPLATE_CACHE.clear()
+    _GEODESIC_ROWS.clear()                                     # the geodesic rows are memoised apart
     r4 = correlated_correspondence(V, F, P, N, hand, cfg)      # recomputed from scratch: same answer
     assert np.array_equal(r1.labels_xyz, r4.labels_xyz)

@@ -123,6 +123,23 @@ def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(bod
         RegistrationConfig(rotation_smoothing=-1)
 
 
+def test_template_geodesics_match_dijkstra_and_are_memoised(body):
+    """The per-template geodesic rows (shared by CC and the MLS start) equal a fresh Dijkstra,
+    in the order asked, repeats included; a second call computes nothing new."""
+    from scape_core import registration as RG
+
+    V, F, _, _ = body
+    RG._GEODESIC_ROWS.clear()
+    src = np.array([5, 17, 5, 400])
+    G = RG.template_geodesics(V, F, src)
+    assert np.array_equal(G, RG.geodesic_from(V, F, src))
+    (rows,) = RG._GEODESIC_ROWS.values()
+    assert sorted(rows) == [5, 17, 400] and not rows[5].flags.writeable
+    G2 = RG.template_geodesics(V, F, src[::-1])
+    assert np.array_equal(G2, G[::-1]) and len(RG._GEODESIC_ROWS) == 1 and len(rows) == 3
+    RG._GEODESIC_ROWS.clear()
+
+
 def test_without_normals_same_quality(body):
     V, F, X, ids = body
     P, _ = samples(X, F, seed=2)
