@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"(per component: {', '.join(f'{100 * v:.1f}' for v in stats.variance_explained)} %); "
               f"re-synthesis from own coefficients {stats.pca_error_mm.mean():.2f} mm; learning {learn_s}")
     cases = make_heldout_cases(args.cases, seed=args.seed)
-    names = list(mm)
+    names = sorted(mm)   # the noise draw must not depend on the map's order (a loaded model's is sorted)
     ids = np.array([mm[n] for n in names])
     rows: list[dict] = []
     report: dict = {"cases": [], "learning": learn_s, "settings": asdict(settings),

@@ -14,7 +14,7 @@ is given:
    by a constant-velocity prediction (``predict``: R_pred = (R_{t-1} R_{t-2}^T)^a R_{t-1} per part
    and T_pred = T_{t-1} + a (T_{t-1} - T_{t-2}), ``a`` = ``velocity_damping``) and runs only a few
    solver iterations (``tracking``: 3 pose steps with stiff markers, 1 with the completion's
-   marker weight), with the completion's ``pose_prior`` (a weak pull of every joint toward the
+   marker weight), with the completion's ``template_pose_prior`` (a weak pull of every joint toward the
    template's relative pose; 0.01) fixing what the markers leave free (a hand's twist about the
    line through its two markers).
 3. **Temporal smoothness at dropouts.** A dropped marker is simply left out of that frame's
@@ -50,9 +50,9 @@ from scape_core.rotations import procrustes, rotation_from_twist, twist
 log = logging.getLogger(__name__)
 
 #: The per-frame completion settings: few iterations from a predicted start.
-TRACKING = CompletionSettings(pose_iterations=3, max_iterations=1, tolerance=1e-3, pose_prior=0.01)
+TRACKING = CompletionSettings(pose_iterations=3, max_iterations=1, tolerance=1e-3, template_pose_prior=0.01)
 #: The free-shape completions of the shape frames (and frame 0).
-SHAPE = CompletionSettings(pose_prior=0.01)
+SHAPE = CompletionSettings(template_pose_prior=0.01)
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,7 @@ from scipy.spatial import cKDTree
 
 from scape_core.deformation import DeformationSolver, template_edges
 from scape_core.io import InputError
+from scape_core.pose_prior import PosePrior, prior_rotation_step
 from scape_core.rotations import nearest_rotation, procrustes, rotation_from_twist
 
 log = logging.getLogger(__name__)
@@ -70,7 +71,12 @@ class CompletionSettings:
     """Weights (dimensionless relative to an edge row of weight 1), distances (m), iteration caps.
 
     marker_weight w_Z; scan_weight w_C (per correspondence); shape_prior lambda (m^2: the cost of
-    one unit-variance coefficient, compare to the squared edge residuals); max_iterations of
+    one unit-variance coefficient, compare to the squared edge residuals); pose_prior (m^2): the
+    learned prior over the joints' relative rotations (the model's ``settings["pose_prior"]``,
+    :mod:`scape_core.pose_prior`) costs ``pose_prior * w * xi^T P xi`` per part in a phase whose
+    marker weight is w (the pose phase's ``pose_marker_weight``, else ``marker_weight``); ignored
+    when the model has none; template_pose_prior: a pull of every joint toward the template's
+    relative pose (animation's tracking; see ``_part_rotations_from_edges``); max_iterations of
     (a)+(b) in total; tolerance: stop when the relative energy change is below it;
     correspondence_rounds / inner_iterations: scan loop (c) rounds and (a)(b) steps per round;
     max_distance / min_distance / outlier_factor / normal_cos: correspondence gating;
@@ -87,7 +93,8 @@ class CompletionSettings:
     scan_weight: float = 0.1
     plane_blend: float = 1.0
     shape_prior: float = 1e-4
-    pose_prior: float = 0.0
+    pose_prior: float = 1e-5
+    template_pose_prior: float = 0.0
     max_iterations: int = 15
     tolerance: float = 1e-4
     correspondence_rounds: int = 20
@@ -152,6 +159,12 @@ class Completion:
 # ---------------------------------------------------------------------------------------------
 # Marker maps
 # ---------------------------------------------------------------------------------------------
+
+
+def pose_prior_from_model(model: Any) -> PosePrior | None:
+    """The learned relative-rotation prior stored in ``model.settings["pose_prior"]`` (None if absent)."""
+    d = model.settings.get("pose_prior")
+    return None if d is None else PosePrior.from_dict(d, model.n_parts)
 
 
 def marker_map_from_model(model: Any) -> dict[str, int]:
@@ -257,25 +270,36 @@ class _Model:
 
 def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, parts: np.ndarray, L: int,
                                order: list[int] | None = None, parent: np.ndarray | None = None,
-                               prior: float = 0.0) -> np.ndarray:
+                               prior: PosePrior | None = None, weight: float = 0.0,
+                               template_prior: float = 0.0) -> np.ndarray:
     """(a): per part the nearest rotation of H_l = sum_kj b_kj a_kj^T (b = Y's edges, a (m, 2, 3)
-    the unrotated model edges), i.e. argmin_R sum ||R a - b||^2. With ``prior`` > 0 each part
-    (in tree ``order``) also pays ``prior * |part| ||R_l - R_parent||_F^2`` (|part| = its sum of
-    ||a||^2), a weak pull of each joint toward the template's relative pose that fixes the
-    rotations the data leave free (a hand's twist about the line through its two markers)."""
+    the unrotated model edges), i.e. argmin_R sum ||R a - b||^2. Parts go in tree ``order``, so
+    each sees its parent's new rotation, when a prior is on:
+
+    - a learned ``prior`` with ``weight`` > 0 (m^2): each part also pays ``weight * xi^T P xi``
+      for its relative rotation's deviation xi from the training mean
+      (:func:`scape_core.pose_prior.prior_rotation_step`);
+    - ``template_prior`` > 0: each part pays ``template_prior * |part| ||R_l - R_parent||_F^2``
+      (|part| = its sum of ||a||^2), a pull toward the template's relative pose (animation's
+      tracking uses it to keep frames from drifting)."""
     b = template_edges(Y, F)
     H = np.einsum("kja,kjb->kab", b, a).reshape(-1, 9)
     Hs = np.stack([np.bincount(parts, weights=H[:, i], minlength=L) for i in range(9)], axis=1).reshape(L, 3, 3)
-    if prior <= 0 or order is None:
+    learned = prior is not None and weight > 0
+    if order is None or not (learned or template_prior > 0):
         return nearest_rotation(Hs)
-    size = np.bincount(parts, weights=np.einsum("kja,kja->k", a, a), minlength=L)
+    if template_prior > 0:
+        Hs = Hs.copy()
+        size = np.bincount(parts, weights=np.einsum("kja,kja->k", a, a), minlength=L)
     R = np.empty((L, 3, 3))
-    for l in order:  # root first: each part sees its parent's new rotation (L ~ 16)
+    for l in order:  # root first (L ~ 16)
         p = int(parent[l])
         if p < 0 or p == l:
             R[l] = nearest_rotation(Hs[l])
-        else:
-            R[l] = nearest_rotation(Hs[l] + prior * size[l] * R[p])
+            continue
+        Hl = Hs[l] + template_prior * size[l] * R[p] if template_prior > 0 else Hs[l]
+        R[l] = prior_rotation_step(Hl, R[p], prior.mean[l], prior.precision[l], weight) if learned \
+            else nearest_rotation(Hl)
     return R
 
 
@@ -348,25 +372,33 @@ def _vertex_parts(model: Any) -> np.ndarray:
     return counts.argmax(axis=1)
 
 
-def init_from_markers(model: Any, ids: np.ndarray, Z: np.ndarray, min_spread: float = 0.03) -> np.ndarray:
-    """Part rotations (L, 3, 3) from markers: global Procrustes, then per-part Procrustes for
-    parts with >= 3 markers spread over > ``min_spread`` m (others inherit the parent's)."""
+def init_from_markers(model: Any, ids: np.ndarray, Z: np.ndarray, min_spread: float = 0.03,
+                      prior: PosePrior | None = None) -> np.ndarray:
+    """Part rotations (L, 3, 3) from markers (template vertex ``ids`` (k,), positions Z (k, 3) m).
+
+    The root: Procrustes on its own markers if it has >= 3 spread over > ``min_spread`` m, else
+    on all markers; every other part with such markers gets its own Procrustes. The rest take
+    their parent's rotation, times the learned mean relative rotation when a pose ``prior`` is
+    given."""
     X = model.template_vertices[ids]
     Rg, _ = procrustes(X, Z)
-    R = np.tile(Rg, (model.n_parts, 1, 1))
+    L = model.n_parts
+    R = np.tile(Rg, (L, 1, 1))
     vp = _vertex_parts(model)[ids]
-    own = np.zeros(model.n_parts, bool)
-    for l in range(model.n_parts):
-        sel = vp == l
-        if sel.sum() >= 3:
-            Xl = X[sel] - X[sel].mean(0)
-            if np.linalg.svd(Xl, compute_uv=False)[1] / np.sqrt(sel.sum()) > min_spread / 3:
-                R[l], _ = procrustes(X[sel], Z[sel])
-                own[l] = True
+
+    def spread(sel):
+        if sel.sum() < 3:
+            return False
+        Xl = X[sel] - X[sel].mean(0)
+        return np.linalg.svd(Xl, compute_uv=False)[1] / np.sqrt(sel.sum()) > min_spread / 3
+
+    own = np.array([spread(vp == l) for l in range(L)])
+    for l in np.flatnonzero(own):
+        R[l], _ = procrustes(X[vp == l], Z[vp == l])
     for l in _tree_order(model):
         p = int(model.part_parent[l])
         if not own[l] and p >= 0 and p != l:
-            R[l] = R[p]
+            R[l] = R[p] if prior is None else R[p] @ prior.mean[l]
     return R
 
 
@@ -707,6 +739,9 @@ def complete(
     it_log: list[dict] = []
     base_solver = model.solver
 
+    pose_prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
+    diag["pose_prior"] = pose_prior is not None
+
     # ---- initialisation --------------------------------------------------------------
     t0 = time.perf_counter()
     tree = None
@@ -725,7 +760,7 @@ def complete(
                              translation=np.asarray(init.translation, np.float64))
         diag["init"] = "given"
     elif len(m_ids):
-        R = init_from_markers(model, m_ids, Zm)
+        R = init_from_markers(model, m_ids, Zm, prior=pose_prior if s.pose_prior > 0 else None)
         Y = None
         diag["init"] = "markers"
     else:
@@ -745,7 +780,7 @@ def complete(
 
     tree_order = _tree_order(model)
 
-    def step(solver, ids, w, Z, R, beta_prev, it, stage, free=True):
+    def step(solver, ids, w, Z, R, beta_prev, it, stage, free=True, marker_w=s.marker_weight):
         u = mdl.unrotated(R)
         if free:
             Y, b, E = prob.solve_b(solver, R, ids, w, Z, u, beta_prev)
@@ -755,7 +790,7 @@ def complete(
         S = mdl.S(b)
         a = u if S is None else np.einsum("kab,kjb->kja", S, u)
         R = _part_rotations_from_edges(Y, a, mdl.F, mdl.parts, mdl.L, tree_order, model.part_parent,
-                                       s.pose_prior)
+                                       pose_prior, s.pose_prior * marker_w, s.template_pose_prior)
         res = np.linalg.norm(Y[ids] - Z, axis=1) if len(ids) else np.zeros(0)
         it_log.append({"iteration": it, "stage": stage, "energy": E,
                        "constraint_rms_mm": float(np.sqrt((res ** 2).mean()) * 1e3) if len(res) else 0.0,
@@ -769,7 +804,8 @@ def complete(
         w = np.full(len(m_ids), s.pose_marker_weight)
         solver = base_solver.with_points(m_ids, w)
         for _ in range(s.pose_iterations):
-            Y, _, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers: pose", free=False)
+            Y, _, R, E = step(solver, m_ids, w, Zm, R, beta, it, "markers: pose", free=False,
+                              marker_w=s.pose_marker_weight)
             it += 1
             if abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30):
                 break

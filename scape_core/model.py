@@ -35,6 +35,7 @@ from scape_core.io import InputError, load_npz, save_npz
 from scape_core.pose_model import (
     MIN_POSES, estimate_deformations, fit_regression, predict_deformations, triangle_joints,
 )
+from scape_core.pose_prior import learn_pose_prior
 from scape_core.skeleton import Skeleton, part_motions, recover_skeleton
 
 log = logging.getLogger(__name__)
@@ -314,7 +315,9 @@ class PoseLearningSettings:
     """Settings of :func:`learn_pose_model` (see :mod:`scape_core.skeleton` and :mod:`scape_core.pose_model`).
 
     n_parts: rigid parts (16); n_patches, potts, em_iterations, joint_ridge (rad^2), seed: skeleton;
-    smoothness (w_s / h^2), identity_weight (eps / h^2): Q estimation; ridge (rad^2): regression.
+    smoothness (w_s / h^2), identity_weight (eps / h^2): Q estimation; ridge (rad^2): regression;
+    prior_min_sd_deg: the floor on every direction's SD in the learned pose prior
+    (:mod:`scape_core.pose_prior`, stored in ``settings["pose_prior"]``).
     """
 
     n_parts: int = 16
@@ -326,6 +329,7 @@ class PoseLearningSettings:
     smoothness: float = 0.1
     identity_weight: float = 1e-4
     ridge: float = 1e-4
+    prior_min_sd_deg: float = 3.0
 
 
 def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
@@ -354,6 +358,7 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     t2 = time.perf_counter()
     tj = triangle_joints(skel, X, F)
     A = fit_regression(Q, skel.joint_twists(R), tj, s.ridge)
+    prior = learn_pose_prior(R, skel.part_parent, s.prior_min_sd_deg)
     t3 = time.perf_counter()
     info = {
         "learning": {k: getattr(s, k) for k in s.__dataclass_fields__},
@@ -361,6 +366,7 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
         "skeleton": {"part_sizes": list(sdiag.part_sizes), "potts_lambda_m2": sdiag.potts_lambda,
                      "em_iterations": sdiag.em_iterations},
         "seconds": {"skeleton": t1 - t0, "deformations": t2 - t1, "regression": t3 - t2, "total": t3 - t0},
+        "pose_prior": prior.to_dict(),
     }
     log.info("pose model learned from %d meshes in %.1f s (skeleton %.1f, Q %.1f, regression %.1f)",
              len(Ys), t3 - t0, t1 - t0, t2 - t1, t3 - t2)

@@ -198,3 +198,31 @@ def test_scan_plus_markers_starts_from_the_marker_completion_and_improves_on_it(
     e_both = np.linalg.norm(both.vertices - V, axis=1)
     assert e_both[vis].mean() < e_only[vis].mean(), (e_both[vis].mean(), e_only[vis].mean())
     assert e_both.mean() <= e_only.mean() * 1.02, (e_both.mean(), e_only.mean())
+
+
+def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_markers_leave_free(setup):
+    from dataclasses import replace
+
+    from scape_core.completion import pose_prior_from_model
+    from scape_core.pose_prior import PosePrior
+
+    model, mm = setup["model"], setup["mm"]
+    pp = pose_prior_from_model(model)
+    assert isinstance(pp, PosePrior) and pp.n_poses == len(setup["poses"])
+    # one hand without any marker of its own: only the prior (and E_H) place it
+    vp = np.zeros(model.n_vertices, int)
+    vp[model.faces.ravel()] = np.repeat(model.face_parts, 3)
+    hand = int(vp[mm["RFIN"]])
+    Z = {n: z for n, z in _markers(setup["V"], mm, sigma=0.005, seed=3).items() if vp[mm[n]] != hand}
+    assert complete(model, Z, marker_map=mm).diagnostics["pose_prior"]          # on by default
+    on = complete(model, Z, marker_map=mm, settings=CompletionSettings(pose_prior=1e-3))   # a strong prior
+    off = complete(model, Z, marker_map=mm, settings=CompletionSettings(pose_prior=0.0))
+    assert on.diagnostics["pose_prior"] and not off.diagnostics["pose_prior"]
+    xi_on = pp.deviations(on.part_rotations, model.part_parent)[hand]
+    xi_off = pp.deviations(off.part_rotations, model.part_parent)[hand]
+    P = pp.precision[hand]
+    assert xi_on @ P @ xi_on < 0.1 * (xi_off @ P @ xi_off)      # the hand takes the learned mean
+    # a model saved without a prior still completes, without one
+    bare = replace(model, settings={k: v for k, v in model.settings.items() if k != "pose_prior"})
+    res = complete(bare, Z, marker_map=mm)
+    assert not res.diagnostics["pose_prior"] and np.isfinite(res.vertices).all()
