@@ -292,15 +292,27 @@ def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, part
         Hs = Hs.copy()
         size = np.bincount(parts, weights=np.einsum("kja,kja->k", a, a), minlength=L)
     R = np.empty((L, 3, 3))
-    for l in order:  # root first (L ~ 16)
-        p = int(parent[l])
-        if p < 0 or p == l:
-            R[l] = nearest_rotation(Hs[l])
+    for level in _tree_levels(parent, order):     # root first; a level's parts are independent
+        p = parent[level]
+        roots = (p < 0) | (p == level)
+        if roots.any():
+            R[level[roots]] = nearest_rotation(Hs[level[roots]])
+        lv, p = level[~roots], p[~roots]
+        if not len(lv):
             continue
-        Hl = Hs[l] + template_prior * size[l] * R[p] if template_prior > 0 else Hs[l]
-        R[l] = prior_rotation_step(Hl, R[p], prior.mean[l], prior.precision[l], weight) if learned \
+        Hl = Hs[lv] + template_prior * size[lv, None, None] * R[p] if template_prior > 0 else Hs[lv]
+        R[lv] = prior_rotation_step(Hl, R[p], prior.mean[lv], prior.precision[lv], weight) if learned \
             else nearest_rotation(Hl)
     return R
+
+
+def _tree_levels(parent: np.ndarray, order: list[int]) -> list[np.ndarray]:
+    """Part ids grouped by depth in the kinematic tree (root level first)."""
+    depth: dict[int, int] = {}
+    for l in order:
+        p = int(parent[l])
+        depth[l] = 0 if p < 0 or p == l else depth[p] + 1
+    return [np.array([l for l in order if depth[l] == d]) for d in range(max(depth.values()) + 1)]
 
 
 def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:

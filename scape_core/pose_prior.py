@@ -101,46 +101,56 @@ def learn_pose_prior(R: np.ndarray, part_parent: np.ndarray, min_sd_deg: float =
 
 
 def _right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
-    """J_r^-1(phi) (3, 3): d log(exp(phi) exp(w)) / dw at w = 0."""
-    th = float(np.linalg.norm(phi))
+    """J_r^-1(phi) (..., 3, 3) for phi (..., 3): d log(exp(phi) exp(w)) / dw at w = 0."""
+    th = np.linalg.norm(phi, axis=-1)
     K = skew(phi)
-    if th < 1e-6:
-        return np.eye(3) + 0.5 * K + (K @ K) / 12.0
-    c = 1.0 / th ** 2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
-    return np.eye(3) + 0.5 * K + c * (K @ K)
+    small = th < 1e-6
+    ts = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 / 12.0, 1.0 / ts ** 2 - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)))
+    return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
 
 
 def prior_rotation_step(H: np.ndarray, R_parent: np.ndarray, mean: np.ndarray, precision: np.ndarray,
                         weight: float, iterations: int = 6) -> np.ndarray:
-    """argmin_R  -2 tr(R^T H) + weight * xi^T P xi,  xi = log(mean^T R_parent^T R), for one part.
+    """argmin_R  -2 tr(R^T H) + weight * xi^T P xi,  xi = log(mean^T R_parent^T R), per part.
 
-    H (3, 3) the Procrustes cross-covariance (sum b a^T); R_parent (3, 3); mean (3, 3); precision
-    P (3, 3) rad^-2; weight in the units of H (m^2). Gauss-Newton on R = R_c exp([w]) from the
-    better of the Procrustes optimum and the prior mean: with S = R_c^T H the data term is
-    ~ 2 g.w + w^T (tr(S) I - S) w (g the axial vector of S^T - S; the curvature clamped to PSD,
-    exact at the Procrustes optimum), the prior's log linearised with the right Jacobian."""
+    H (..., 3, 3) the Procrustes cross-covariances (sum b a^T); R_parent, mean (..., 3, 3);
+    precision P (..., 3, 3) rad^-2; weight in the units of H (m^2); batched over the leading
+    axes (independent parts). Gauss-Newton on R = R_c exp([w]) from the better of the Procrustes
+    optimum and the prior mean: with S = R_c^T H the data term is ~ 2 g.w + w^T (tr(S) I - S) w
+    (g the axial vector of S^T - S; the curvature clamped to PSD, exact at the Procrustes
+    optimum), the prior's log linearised with the right Jacobian."""
+    H = np.asarray(H, np.float64)
     R0 = nearest_rotation(H)
     if weight <= 0:
         return R0
-    wP = weight * precision
+    wP = weight * np.asarray(precision, np.float64)
+    T = np.swapaxes(R_parent @ mean, -1, -2)                  # xi = log(T R)
+
+    def xi_of(R):
+        return twist(T @ R)
 
     def energy(R):
-        xi = twist(mean.T @ R_parent.T @ R)
-        return -2.0 * np.trace(R.T @ H) + xi @ wP @ xi
+        xi = xi_of(R)
+        return -2.0 * np.einsum("...ij,...ij->...", R, H) + np.einsum("...i,...ij,...j->...", xi, wP, xi)
 
-    Rm = R_parent @ mean
-    R = R0 if energy(R0) <= energy(Rm) else Rm          # H may be rank-deficient (1-2 markers)
+    Rm = np.swapaxes(T, -1, -2)
+    R = np.where((energy(R0) <= energy(Rm))[..., None, None], R0, Rm)   # H may be rank-deficient
+    eye = np.eye(3)
     for _ in range(iterations):
-        S = R.T @ H
-        g = np.array([S[1, 2] - S[2, 1], S[2, 0] - S[0, 2], S[0, 1] - S[1, 0]])
-        Ss = 0.5 * (S + S.T)
-        ev, U = np.linalg.eigh(np.trace(Ss) * np.eye(3) - Ss)
-        K = (U * np.maximum(ev, 0.0)) @ U.T                 # PSD (exact at the Procrustes optimum)
-        xi = twist(mean.T @ R_parent.T @ R)
+        S = np.swapaxes(R, -1, -2) @ H
+        g = np.stack([S[..., 1, 2] - S[..., 2, 1], S[..., 2, 0] - S[..., 0, 2], S[..., 0, 1] - S[..., 1, 0]], axis=-1)
+        Ss = 0.5 * (S + np.swapaxes(S, -1, -2))
+        ev, U = np.linalg.eigh(np.trace(Ss, axis1=-2, axis2=-1)[..., None, None] * eye - Ss)
+        K = (U * np.maximum(ev, 0.0)[..., None, :]) @ np.swapaxes(U, -1, -2)   # PSD
+        xi = xi_of(R)
         J = _right_jacobian_inv(xi)
-        A = K + J.T @ wP @ J
-        w = -np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(3), g + J.T @ wP @ xi)
+        Jt = np.swapaxes(J, -1, -2)
+        A = K + Jt @ wP @ J
+        A = A + 1e-12 * np.trace(A, axis1=-2, axis2=-1)[..., None, None] * eye
+        b = g + np.einsum("...ij,...j->...i", Jt @ wP, xi)
+        w = -np.linalg.solve(A, b[..., None])[..., 0]
         R = R @ rotation_from_twist(w)
-        if np.linalg.norm(w) < 1e-6:
+        if np.abs(w).max() < 1e-6:
             break
     return R
