@@ -59,3 +59,24 @@ def test_quickstart_metrics_are_within_the_stored_thresholds(tmp_path):
     rows = check(metrics, load_thresholds(THRESHOLDS))
     bad = [r.message for r in rows if not r.ok]
     assert not bad, "accuracy regression: " + "; ".join(bad)
+
+
+def test_check_command_takes_a_run_directory_or_its_metrics_file(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from scape_sim.cli import app
+
+    th = tmp_path / "t.toml"
+    th.write_text('["a.err_mm"]\nmax = 5.0\n')
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text(json.dumps(_metrics(a__err_mm=4.0)))
+    for arg in (run, run / "metrics.json"):
+        r = CliRunner().invoke(app, ["check", str(arg), "--thresholds", str(th)])
+        assert r.exit_code == 0 and "all 1 figures within" in r.output, r.output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = CliRunner().invoke(app, ["check", str(empty), "--thresholds", str(th)])
+    assert r.exit_code != 0 and "metrics.json: file not found" in r.output and "Traceback" not in r.output, r.output

@@ -13,7 +13,7 @@ DEFAULT = Path(__file__).resolve().parents[2] / "tests" / "regression" / "quicks
 
 @command("check")
 def check(
-    metrics: Path = typer.Argument(..., help="A run's metrics.json."),
+    metrics: Path = typer.Argument(..., help="A run's metrics.json (or the run directory holding it)."),
     thresholds: Path = typer.Option(DEFAULT, "--thresholds", help="Thresholds TOML (STAGE.FIGURE -> min/max)."),
     suggest: bool = typer.Option(False, "--suggest", help="Print a thresholds file re-centred on these metrics."),
 ) -> None:
@@ -21,7 +21,7 @@ def check(
     from scape_core.io import read_json
     from scape_sim import regression
 
-    m = read_json(metrics)
+    m = read_json(metrics / "metrics.json" if metrics.is_dir() else metrics)
     th = regression.load_thresholds(thresholds)
     if suggest:
         typer.echo(regression.suggest(m, th), nl=False)
