@@ -116,6 +116,20 @@ def test_cli_learn_shape_adds_the_shape_model_to_the_model_file(sm, tmp_path):
     m = ScapeModel.load(out)
     assert m.has_shape_model and m.shape_basis.shape[0] == 3
     assert "variance" in res.output
+    assert m.settings["pose_prior"] == sm["pose_model"].settings["pose_prior"]      # kept from the pose model
+    # a pose model saved before the prior existed: --pose-dir learns it, else a note says it is missing
+    import dataclasses
+    old = dataclasses.replace(sm["pose_model"], settings={k: v for k, v in sm["pose_model"].settings.items()
+                                                          if k != "pose_prior"})
+    old.save(pm_path)
+    res = CliRunner().invoke(app, ["learn-shape", str(sm["dir"] / "body"), "--model", str(pm_path), "--out", str(out),
+                                   "--components", "3"])
+    assert res.exit_code == 0 and "no pose prior" in res.output and "pose_prior" not in ScapeModel.load(out).settings
+    res = CliRunner().invoke(app, ["learn-shape", str(sm["dir"] / "body"), "--model", str(pm_path), "--out", str(out),
+                                   "--components", "3", "--pose-dir", str(sm["dir"] / "pose")])
+    assert res.exit_code == 0 and "learned the pose prior" in res.output, res.output
+    pp = ScapeModel.load(out).settings["pose_prior"]
+    assert np.allclose(pp["precision"], sm["pose_model"].settings["pose_prior"]["precision"])
     # a folder with meshes of another topology: one-line error, exit 2
     res = CliRunner().invoke(app, ["learn-shape", str(tmp_path), "--model", str(pm_path), "--out", str(out)])
     assert res.exit_code == 2 and "error:" in res.output

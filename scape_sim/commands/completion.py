@@ -30,12 +30,14 @@ def learn_shape(
     smoothness: float = typer.Option(0.1, "--smoothness", help="w_s of the S estimation in units of h^2."),
     marker_map: Path = typer.Option(None, "--marker-map", help="JSON name -> template vertex id to store with the model."),
     pose_dir: Path = typer.Option(None, "--pose-dir", help="Pose data set meshes: store up to 24 of their poses as "
-                                                          "candidates for marker-free scan completion."),
+                                                          "candidates for marker-free scan completion (and learn "
+                                                          "the pose prior from them if the pose model has none)."),
 ) -> None:
     """Learn the SCAPE body-shape model (S per triangle, PCA) and add it to the model file."""
     from scape_core.completion import select_pose_candidates, with_marker_map
     from scape_core.io import InputError, read_json
     from scape_core.model import ScapeModel, load_registered_meshes
+    from scape_core.pose_prior import learn_pose_prior
     from scape_core.shape_model import ShapeLearningSettings, learn_shape_model
     from scape_core.skeleton import part_motions
 
@@ -61,7 +63,14 @@ def learn_shape(
             raise InputError(f"{pose_dir}: meshes are not in the model's topology")
         R, _ = part_motions(m.template_vertices, P, m.faces, m.face_parts, m.n_parts)
         pc = select_pose_candidates(m2, m2.skeleton.joint_twists(R), 24)
-        m2 = dataclasses.replace(m2, settings={**m2.settings, "pose_candidates": pc.tolist()})
+        extra = {"pose_candidates": pc.tolist()}
+        if "pose_prior" not in m2.settings:   # a pose model saved before the prior existed
+            extra["pose_prior"] = learn_pose_prior(R, m.part_parent).to_dict()
+            typer.echo(f"learned the pose prior from the {len(P)} poses of {pose_dir}", err=True)
+        m2 = dataclasses.replace(m2, settings={**m2.settings, **extra})
+    if "pose_prior" not in m2.settings:
+        typer.echo("note: the pose model has no pose prior (learned before it existed): completion runs without "
+                   "one; learn the pose model again, or give --pose-dir", err=True)
     m2.save(out)
     ve = ", ".join(f"{100 * v:.1f}" for v in stats.variance_explained[:6])
     typer.echo(f"wrote {out}: {stats.n_components} shape components from {stats.n_instances} people explain "
