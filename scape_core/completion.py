@@ -289,7 +289,6 @@ def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, part
     if order is None or not (learned or template_prior > 0):
         return nearest_rotation(Hs)
     if template_prior > 0:
-        Hs = Hs.copy()
         size = np.bincount(parts, weights=np.einsum("kja,kja->k", a, a), minlength=L)
     R = np.empty((L, 3, 3))
     for level in _tree_levels(parent, order):     # root first; a level's parts are independent
