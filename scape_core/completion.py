@@ -771,7 +771,7 @@ def complete(
                              translation=np.asarray(init.translation, np.float64))
         diag["init"] = "given"
     elif len(m_ids):
-        R = init_from_markers(model, m_ids, Zm, prior=pose_prior if s.pose_prior > 0 else None)
+        R = init_from_markers(model, m_ids, Zm, prior=pose_prior)
         Y = None
         diag["init"] = "markers"
     else:

@@ -79,7 +79,7 @@ def relative_rotations(R: np.ndarray, part_parent: np.ndarray) -> np.ndarray:
 def learn_pose_prior(R: np.ndarray, part_parent: np.ndarray, min_sd_deg: float = 3.0) -> PosePrior:
     """R (N, L, 3, 3) part rotations of N training poses -> PosePrior.
 
-    Karcher mean per part (five fixed-point steps from the first pose's mean twist), covariance
+    Karcher mean per part (five fixed-point steps from the chordal mean), covariance
     of the log deviations about it plus (min_sd_deg in rad)^2 I, inverted."""
     R = np.asarray(R, np.float64)
     if R.ndim != 4 or R.shape[2:] != (3, 3) or len(R) < 2:
