@@ -83,7 +83,9 @@ class CompletionSettings:
     scan_subsample: at most this many scan points pull the model (scan -> model direction);
     headings: coarse heading search without markers; init_method: "articulated" (hierarchical
     search over part rotations, :mod:`scape_core.pose_search`) or "candidates" (whole-body pose
-    candidates at the best headings; ``limb_search`` adds per-limb candidate swaps); init_points:
+    candidates at the best headings; ``limb_search`` adds per-limb candidate swaps);
+    init_shape_from_size: the articulated search's body size sets the starting shape
+    (:func:`shape_for_size`; shape free only); init_points:
     the marker-free initialisation uses a random subsample of at most this many scan points; min_markers: fewer raise InputError;
     min_coverage: fraction of model vertices matched below which the result is flagged."""
 
@@ -108,10 +110,27 @@ class CompletionSettings:
     init_method: str = "articulated"
     init_points: int = 30000
     limb_search: bool = False
+    init_shape_from_size: bool = True
     init_score_warn: float = 0.04
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("max_iterations", "correspondence_rounds", "inner_iterations", "headings", "min_markers"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
+            raise InputError(f"completion settings: pose_iterations must be an integer >= 0, got {self.pose_iterations!r}")
+        for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
+        for name in ("shape_prior", "pose_prior", "template_pose_prior"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise InputError(f"completion settings: {name} must be a number >= 0, got {v!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -461,7 +480,8 @@ def _two_sided_score(Y: np.ndarray, NY: np.ndarray, view: np.ndarray, tree: cKDT
 def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cKDTree, headings: int = 8,
                    seed: int = 0, pose_candidates: np.ndarray | None = None,
                    beta: np.ndarray | None = None, limb_search: bool = False,
-                   method: str = "articulated") -> tuple[np.ndarray, np.ndarray, dict]:
+                   method: str = "articulated", size_shape: bool = False,
+                   learned_prior: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
     """Global alignment and coarse pose of the model for a scan without markers.
 
     ``method="articulated"`` (default): the hierarchical articulated search of
@@ -474,7 +494,11 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     (K, J, 3) joint twists (rad; e.g. the pose data set's, stored in the model) is tried at the
     best two headings. Each hypothesis is rigidly ICP-aligned (sensor-facing vertices, the sensor
     direction being the mean scan normal) and scored by the two-sided trimmed distance; the best
-    wins. Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info)."""
+    wins. ``size_shape`` (articulated search, model with a shape space): the body size the search
+    found becomes the starting shape (:func:`shape_for_size`), in ``info["init_shape"]``.
+    ``learned_prior``: give the search the model's learned pose prior (used on all-around scans,
+    :meth:`PoseSearchSettings.for_view <scape_core.pose_search.PoseSearchSettings.for_view>`).
+    Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info)."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
@@ -487,10 +511,13 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
 
         Rc = None if pose_candidates is None or not len(pose_candidates) else \
             np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
-        r = articulated_search(model, points, normals, Rc, PoseSearchSettings(headings=max(1, headings), seed=seed))
-        Y = model.synthesize(r.part_rotations, beta)
-        Y = Y + (r.vertices.mean(0) - Y.mean(0))
         single = np.linalg.norm(normals.mean(0)) > 0.3
+        r = articulated_search(model, points, normals, Rc,
+                               PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed),
+                               pose_prior=pose_prior_from_model(model) if learned_prior else None)
+        b_size = shape_for_size(model, r.scale) if size_shape and model.has_shape_model else None
+        Y = model.synthesize(r.part_rotations, beta if b_size is None else b_size)
+        Y = Y + (r.vertices.mean(0) - Y.mean(0))
 
         def two_sided(Y):
             NY = _vertex_normals(Y, F)
@@ -500,14 +527,16 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
             return float(np.minimum(d1, 0.15).mean() + np.minimum(d2, 0.15).mean())
 
         score = two_sided(Y)
-        info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"]}
+        info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
+                "init_shape": None if b_size is None else b_size.tolist()}
         # the whole-body candidate search too (cheap): keep whichever explains the scan better
         Rc_, Yc_, ic_ = init_from_scan(model, points, normals, tree, headings, seed, pose_candidates, beta,
                                        limb_search, "candidates")
         sc_c = two_sided(Yc_)
         info["candidates_score_mm"] = sc_c * 1e3
         if sc_c < score:
-            info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3})
+            info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3,
+                         "init_shape": None})
             return Rc_, Yc_, info
         return r.part_rotations, Y, info
     if method != "candidates":
@@ -542,6 +571,17 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     score, R, Ya = best
     return R, Ya, {"heading_scores_mm": [x * 1e3 for x in scores], "heading_deg": float(np.degrees(angles[int(np.argmin(scores))])),
                    "rigid_score_mm": score * 1e3, "hypotheses": tried}
+
+
+def shape_for_size(model: Any, scale: float, max_sd: float = 3.0) -> np.ndarray:
+    """(d,) shape coefficients whose deformations best make the mean body ``scale`` times its
+    size: least squares ``min_b ||mu + B b - scale mu||^2`` over every triangle's 9 entries (a
+    uniform scale is not exactly in the PCA space; its projection also carries the proportions
+    that come with size in the training people), clipped to +-max_sd standard deviations."""
+    Bf = np.asarray(model.shape_basis, np.float64).reshape(len(model.shape_basis), -1)
+    mu = np.asarray(model.shape_mean, np.float64).ravel()
+    b = np.linalg.lstsq(Bf.T, (float(scale) - 1.0) * mu, rcond=None)[0]
+    return np.clip(b, -max_sd, max_sd)
 
 
 def _joint_groups(model: Any) -> list[np.ndarray]:
@@ -781,7 +821,10 @@ def complete(
             Pi, Ni, tree_i = P[keep], N[keep], cKDTree(P[keep])
         else:
             Pi, Ni, tree_i = P, N, tree
-        R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method)
+        R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method,
+                                    size_shape=s.init_shape_from_size and prob.free)
+        if info.get("init_shape") is not None:
+            beta = np.asarray(info["init_shape"], np.float64)
         if info["rigid_score_mm"] > s.init_score_warn * 1e3:
             warnings.append(f"the automatic initialisation found no pose that explains the scan well (score "
                             f"{info['rigid_score_mm']:.0f} mm): the pose is likely wrong; give a few markers")

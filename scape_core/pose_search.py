@@ -19,8 +19,12 @@ of degrees). This module finds such a pose from the scan alone, with the model's
    A part with one child (upper arm, thigh, ...) gets a one-level look-ahead: its ``beam`` best
    placements alone, each with the child's best coarse configuration, join the hypotheses (a
    straight limb cannot fit a bent one). The three best are refined by a finer grid and
-   rotation-about-the-joint ICP. Every kept trunk placement gets a quick sweep; the best one is
-   searched in full, and a second sweep refines every part with the rest of the body held.
+   rotation-about-the-joint ICP.
+4. **Selection.** Every kept trunk placement, and the best ones' twins turned 180 degrees about the
+   trunk's up axis (a torso is nearly front-back symmetric, so the trunk score cannot tell them
+   apart), gets a quick sweep. The ``full_searches`` best are each re-placed at the root with
+   their quick limbs, searched in full, sized, and refined by a second sweep (every part with the
+   rest of the body held); the best result, by the whole score below with the pose prior, wins.
 
 Score of a placement (lower is better; areas in m^2, distances truncated at ``truncation`` m)::
 
@@ -30,7 +34,11 @@ Score of a placement (lower is better; areas in m^2, distances truncated at ``tr
 ``a_v``: vertex area (the facing sum is normalised to half the part's area for a single view, so
 a part cannot lower its cost by turning away); ``w_s``: the scan's area per sample; ``d_fixed``:
 distance to the parts placed so far. For an all-around scan (mean scan normal near zero) every
-vertex counts as facing.
+vertex counts as facing. Plus the pose prior: with the model's learned prior
+(:mod:`scape_core.pose_prior`) each part costs ``prior_weight * tau * area * min(prior_cap,
+m^2 / prior_sd^2)``, m the Mahalanobis distance of its relative rotation from the learned mean
+(a body built backwards on a flipped trunk needs knees and elbows bent the wrong way: tens of
+SDs); without one, a capped angle to the nearest stored pose candidate.
 
 Shapes: scan points / normals (p, 3) m; rotations (L, 3, 3); never imports scape_sim.
 """
@@ -44,7 +52,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scape_core.rotations import rotation_from_covariance, rotation_from_twist
+from scape_core.rotations import rotation_from_covariance, rotation_from_twist, twist
 
 
 @dataclass(frozen=True)
@@ -69,7 +77,14 @@ class PoseSearchSettings:
     apart) of a part with one child, each completed by the child's best coarse configuration;
     prior_weight / prior_angle_deg: the pose prior (see ``prior`` in :func:`articulated_search`: a
     part's relative rotation costs up to prior_weight x tau x its area when it is prior_angle_deg or
-    more from every candidate's); seed: subsampling."""
+    more from every candidate's; with a learned prior, ``prior_sd`` / ``prior_cap`` instead: see the
+    module docstring); learned_prior: when the model's learned prior (if given) replaces the
+    candidate one: "always", "all-around" (scans seen from all sides only) or "never"; prior_in_total: the prior also counts in the whole-body score that ranks
+    trunk hypotheses and drives the root refinement; flip_twins: the best this many trunk
+    placements each add their 180-degree twin; full_searches: hypotheses searched in full; root_before_full: re-place the
+    root with the quick limbs before the full search; seed: subsampling.
+
+    :meth:`for_view` gives the defaults per kind of scan."""
 
     headings: int = 8
     keep_headings: int = 3
@@ -93,7 +108,31 @@ class PoseSearchSettings:
     prior_weight: float = 0.5
     prior_angle_deg: float = 40.0
     beam_separation_deg: float = 30.0
+    prior_in_total: bool = True
+    flip_twins: int = 1
+    full_searches: int = 2
+    root_before_full: bool = True
+    learned_prior: str = "always"
+    prior_sd: float = 3.0
+    prior_cap: float = 100.0
     seed: int = 0
+
+    @classmethod
+    def for_view(cls, single_view: bool, **kw: Any) -> "PoseSearchSettings":
+        """Defaults for an all-around scan, or for a single view: there the selection of
+        2026-12-16 (learned prior, prior in the whole-body score, the trunk's twin, two full
+        searches, the root re-placed before them) is off, because over 12 held-out cases it
+        made the marker-free Kinect completions worse (154 against 140 mm mean), while on the
+        all-around WBX scans it halved the error (the view already tells front from back)."""
+        if single_view:
+            kw = {"learned_prior": "never", "prior_in_total": False, "flip_twins": 0, "full_searches": 1,
+                  "root_before_full": False, **kw}
+        return cls(**kw)
+
+    def __post_init__(self) -> None:
+        if self.learned_prior not in ("always", "all-around", "never"):
+            raise ValueError(f"pose search settings: learned_prior must be 'always', 'all-around' or 'never', "
+                             f"got {self.learned_prior!r}")
 
 
 def fibonacci_axes(k: int) -> np.ndarray:
@@ -148,6 +187,7 @@ class ArticulatedTemplate:
             self.pivot[l] = model.joint_centres[j[0]] if len(j) else self.X0[self.members[l]].mean(0)
         self.children = {l: [c for c in range(self.L) if self.parent[c] == l and c != l] for l in range(self.L)}
         self.scale = 1.0
+        self.up = np.array([0.0, 0.0, 1.0])        # the template stands along z (the scanner convention)
 
     def subtree(self, l: int) -> list[int]:
         out, stack = [], [l]
@@ -335,12 +375,15 @@ class PoseSearchResult:
 def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
                        pose_candidates_R: np.ndarray | None = None,
                        settings: PoseSearchSettings = PoseSearchSettings(),
-                       start: tuple[np.ndarray, np.ndarray] | None = None) -> PoseSearchResult:
+                       start: tuple[np.ndarray, np.ndarray] | None = None,
+                       pose_prior: Any = None) -> PoseSearchResult:
     """Find the model's part rotations and placement for a scan without markers (module docstring).
 
     points, normals (p, 3): the scan (normals towards the sensor); pose_candidates_R (K, L, 3, 3):
     absolute part rotations of candidate poses (e.g. the training poses), whose relative joint
-    rotations seed the per-part search; None: the grid alone."""
+    rotations seed the per-part search; None: the grid alone. pose_prior: the model's learned
+    :class:`~scape_core.pose_prior.PosePrior` (see ``learned_prior`` in the settings); start: a given
+    trunk placement (R (L, 3, 3), t (3,)) instead of the heading search."""
     t_start = time.perf_counter()
     s = settings
     rng = np.random.default_rng(s.seed)
@@ -358,6 +401,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         par = np.where(art.parent < 0, np.arange(L), art.parent)
         rel_cands = np.einsum("klba,klbc->klac", C[:, par], C)        # R_parent^T R_l per candidate
     trunk = art.trunk() if s.trunk == "chain" else [art.root]
+    learned = pose_prior if (s.learned_prior == "always" or (s.learned_prior == "all-around" and not sc.single_view)) else None
     st_sets = [set(art.subtree(l)) for l in range(L)]
 
     def gather(R, t, parts):
@@ -368,7 +412,8 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
 
     def total_score(R, t):
         W, NW, aw = gather(R, t, range(L))
-        return sc.score(W, NW, aw, sc.fixed_distances(None), np.arange(len(sc.S)))
+        data = sc.score(W, NW, aw, sc.fixed_distances(None), np.arange(len(sc.S)))
+        return data + prior(R, range(L)) if s.prior_in_total else data
 
     # ---- trunk: headings x tilts, each refined by rigid ICP of the trunk parts (full rotation)
     scan_c = sc.S.mean(0)
@@ -429,6 +474,16 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     for _, h, R, t in distinct:                            # polish the kept ones
         R, t = trunk_icp(R, t, 3 * s.trunk_iterations)
         heads.append((trunk_score(R, t), h, R, t))
+    # a torso is nearly front-back symmetric, so the trunk score barely tells a placement from its
+    # twin turned 180 degrees about the trunk's own up axis: the best ``flip_twins`` get theirs
+    for _, h, R, t in sorted(heads, key=lambda x: x[0])[: max(0, s.flip_twins)]:
+        c = trunk_pose(R, t)[0].mean(0)
+        D = rotation_from_twist(np.pi * (R[art.root] @ art.up))
+        Rf = np.einsum("ab,lbc->lac", D, R)
+        tf = D @ (art.pivot[art.root] + t - c) + c - art.pivot[art.root]
+        Rf, tf = trunk_icp(Rf, tf, 3 * s.trunk_iterations)
+        if all(np.trace(Rf[art.root] @ o[2][art.root].T) < 1 + 2 * np.cos(np.radians(30)) for o in heads):
+            heads.append((trunk_score(Rf, tf), h + 0.5 * max(1, s.headings), Rf, tf))
     if start is not None:                                     # a given trunk placement (R (L,3,3), t (3,))
         heads = [(0.0, -1, np.asarray(start[0], np.float64), np.asarray(start[1], np.float64))]
     head_scores = [[360.0 * h / max(1, s.headings), float(v)] for v, h, _, _ in heads]
@@ -462,9 +517,24 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     part_area = np.array([art.area[m].sum() for m in art.members])
 
     def prior(Rc, parts):
-        """Pose prior: each part's relative rotation should be near that of some candidate pose;
-        ``prior_weight`` x tau x (its area) x min(1, (angle to the nearest / prior_angle_deg)^2)."""
-        if rel_cands is None or s.prior_weight <= 0:
+        """Pose prior. With the model's learned prior (:mod:`scape_core.pose_prior`): a part costs
+        ``prior_weight`` x tau x (its area) x min(prior_cap, m^2 / prior_sd^2), m the Mahalanobis
+        distance of its relative rotation from the learned mean. Else each part's relative rotation
+        should be near that of some candidate pose: ``prior_weight`` x tau x (its area) x
+        min(1, (angle to the nearest / prior_angle_deg)^2)."""
+        if s.prior_weight <= 0:
+            return 0.0
+        if learned is not None:
+            ps_ = [p for p in parts if art.parent[p] >= 0 and p != art.root]
+            if not ps_:
+                return 0.0
+            ps_ = np.asarray(ps_)
+            rel = np.einsum("lba,lbc->lac", Rc[art.parent[ps_]], Rc[ps_])
+            xi = twist(np.einsum("lba,lbc->lac", learned.mean[ps_], rel))
+            m2 = np.einsum("li,lij,lj->l", xi, learned.precision[ps_], xi)
+            cost = np.minimum(s.prior_cap, m2 / s.prior_sd ** 2)
+            return s.prior_weight * sc.tau * float((part_area[ps_] * cost).sum()) * (0.5 if sc.single_view else 1.0)
+        if rel_cands is None:
             return 0.0
         out = 0.0
         for p in parts:
@@ -585,28 +655,38 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     # every kept heading gets a quick first sweep; the best is searched in full
     times = {"trunk": time.perf_counter() - t_start}
     results = []
-    for _, h, R, t in heads[: max(1, s.keep_headings)]:
+    for _, h, R, t in heads:
         Rq = sweep_first(R, t, quick=True)
-        results.append((total_score(Rq, t), h, R, t))
+        results.append((total_score(Rq, t), h, Rq if s.root_before_full else R, t))
     quick_scores = [float(v) for v, _, _, _ in results]
     results.sort(key=lambda x: x[0])
     times["quick"] = time.perf_counter() - t_start - sum(times.values())
-    best_q, h, R, t = results[0]
-    R = sweep_first(R, t, quick=False)
+    def finish(R, t):
+        """The full first sweep, then (sweeps - 1) x [body size, root, refining sweep]."""
+        art.scale = 1.0
+        if s.root_before_full:                                # the trunk, re-placed with the quick limbs
+            R, t = refine_root(R, t)
+        R = sweep_first(R, t, quick=False)
+        first = total_score(R, t)
+        scale_scores: dict = {}
+        for _ in range(max(0, s.sweeps - 1)):
+            if len(s.scales) > 1:                             # body size, with the pose found held
+                for k in s.scales:
+                    art.scale = float(k)
+                    scale_scores[float(k)] = total_score(R, t)
+                art.scale = min(scale_scores, key=scale_scores.get)
+            R, t = refine_root(R, t)
+            R = sweep_refine(R, t)
+        return total_score(R, t), first, R, t, art.scale, scale_scores
+
+    # the best quick ones are searched in full (with the refining sweeps); the best result wins
+    full = [(*finish(R, t), h) for _, h, R, t in results[: max(1, s.full_searches)]]
+    full_scores = [[float(f[1]), float(f[0])] for f in full]
+    _, _, R, t, art.scale, scale_scores, h = min(full, key=lambda f: f[0])
     times["full"] = time.perf_counter() - t_start - sum(times.values())
-    scale_scores: dict = {}
-    for _ in range(max(0, s.sweeps - 1)):
-        if len(s.scales) > 1:                                 # body size, with the pose found held
-            for k in s.scales:
-                art.scale = float(k)
-                scale_scores[float(k)] = total_score(R, t)
-            art.scale = min(scale_scores, key=scale_scores.get)
-        R, t = refine_root(R, t)
-        R = sweep_refine(R, t)
-    times["refine"] = time.perf_counter() - t_start - sum(times.values())
     best_s = total_score(R, t)
     X, _ = art.pose(R, t)
     return PoseSearchResult(R, t, X, best_s, art.scale, {
         "method": "articulated", "trunk_scores": head_scores, "heading_deg": 360.0 * h / max(1, s.headings),
-        "quick_scores": quick_scores, "trunk_rotations": [hd[2][art.root].tolist() for hd in heads], "part_searches": n_evals,
+        "quick_scores": quick_scores, "full_scores": full_scores, "trunk_rotations": [hd[2][art.root].tolist() for hd in heads], "part_searches": n_evals,
         "single_view": sc.single_view, "scale": art.scale, "scale_scores": scale_scores, "stage_seconds": times, "seconds": time.perf_counter() - t_start})

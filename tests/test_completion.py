@@ -226,3 +226,27 @@ def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_marker
     bare = replace(model, settings={k: v for k, v in model.settings.items() if k != "pose_prior"})
     res = complete(bare, Z, marker_map=mm)
     assert not res.diagnostics["pose_prior"] and np.isfinite(res.vertices).all()
+
+
+def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
+    from scape_core.completion import shape_for_size
+
+    model = setup["model"]
+    R = np.tile(np.eye(3), (model.n_parts, 1, 1))
+    mean = model.synthesize(R, np.zeros(len(model.shape_basis)))
+    assert np.allclose(shape_for_size(model, 1.0), 0.0)
+    h0 = np.ptp(mean[:, 2])
+    for k in (0.92, 1.08):
+        b = shape_for_size(model, k)
+        h = np.ptp(model.synthesize(R, b)[:, 2])
+        assert np.sign(h - h0) == np.sign(k - 1.0)                 # larger for k > 1, smaller for k < 1
+        assert np.abs(b).max() <= 3.0 + 1e-12
+    assert np.abs(shape_for_size(model, 3.0)).max() <= 3.0 + 1e-12   # clipped to 3 SD
+
+
+@pytest.mark.parametrize("field, value", [("correspondence_rounds", 0), ("max_iterations", 0), ("inner_iterations", 1.5),
+                                          ("scan_weight", 0.0), ("pose_prior", -1.0), ("pose_iterations", -1),
+                                          ("marker_weight", float("nan"))])
+def test_completion_settings_reject_values_that_cannot_run(field, value):
+    with pytest.raises(InputError, match=field):
+        CompletionSettings(**{field: value})

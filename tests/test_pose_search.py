@@ -85,3 +85,27 @@ def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
         errs[method] = float(np.linalg.norm(res.vertices - V, axis=1).mean())
     assert res.diagnostics["init_info"]["hypotheses"] > 1
     assert errs["articulated"] < 0.05 and errs["articulated"] < 0.75 * errs["candidates"], errs
+
+
+def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
+    """A torso is nearly front-back symmetric: from a single start heading the trunk fit alone
+    cannot tell the body from its twin turned 180 degrees. The search tries the twin and the
+    whole-body score with the learned pose prior picks the right one."""
+    from scape_core.completion import pose_prior_from_model
+
+    model = setup["model"]
+    prior = pose_prior_from_model(model)
+    assert prior is not None
+    art = ArticulatedTemplate(model)
+    Rz = rotation_from_twist(np.array([0.0, 0.0, np.pi]))
+    R_true = np.einsum("ab,lbc->lac", Rz, setup["R"])
+    X, N = art.pose(R_true, np.array([0.1, 0.2, 0.0]))
+    chest = {}
+    for twins in (0, 1):
+        res = articulated_search(model, X, N, setup["cands"],
+                                 PoseSearchSettings(headings=1, tilt_deg=(), flip_twins=twins), pose_prior=prior)
+        chest[twins] = float(np.degrees(rotation_angle(res.part_rotations[art.root].T @ R_true[art.root])))
+        if twins:
+            err = np.linalg.norm(res.vertices - X, axis=1)
+    assert chest[1] < 20.0 and err.mean() < 0.03, (chest, err.mean())
+    assert chest[0] > 90.0, chest          # without the twin the only start heading faces the wrong way
