@@ -507,11 +507,11 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     F = model.faces
     L = model.n_parts
     if method == "articulated":
-        from scape_core.pose_search import PoseSearchSettings, articulated_search
+        from scape_core.pose_search import PoseSearchSettings, articulated_search, is_single_view
 
         Rc = None if pose_candidates is None or not len(pose_candidates) else \
             np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
-        single = np.linalg.norm(normals.mean(0)) > 0.3
+        single = is_single_view(normals)
         r = articulated_search(model, points, normals, Rc,
                                PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed),
                                pose_prior=pose_prior_from_model(model) if learned_prior else None)

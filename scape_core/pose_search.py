@@ -135,6 +135,12 @@ class PoseSearchSettings:
                              f"got {self.learned_prior!r}")
 
 
+def is_single_view(normals: np.ndarray) -> bool:
+    """True for a scan seen from one side: its unit normals (p, 3), facing the sensor, share a
+    direction (mean normal longer than 0.3); an all-around scan's average out."""
+    return bool(np.linalg.norm(np.asarray(normals, np.float64).mean(0)) > 0.3)
+
+
 def fibonacci_axes(k: int) -> np.ndarray:
     """(k, 3) unit vectors spread evenly over the sphere."""
     i = np.arange(k) + 0.5
@@ -254,7 +260,7 @@ class _Scorer:
         sub = rng.choice(len(points), min(s.scan_points, len(points)), replace=False)
         self.S = points[sub]
         m = normals.mean(0)
-        self.single_view = bool(np.linalg.norm(m) > 0.3)
+        self.single_view = is_single_view(normals)
         self.view = m / max(np.linalg.norm(m), 1e-12)
         total = art.area.sum()
         self.w_s = total * (0.5 if self.single_view else 0.9) / len(self.S)
