@@ -57,8 +57,13 @@ class PosePrior:
 
     def energy(self, R: np.ndarray, part_parent: np.ndarray) -> float:
         """1/2 sum_l xi_l^T P_l xi_l for part rotations R (L, 3, 3)."""
+        return 0.5 * float(self.squared_distances(R, part_parent).sum())
+
+    def squared_distances(self, R: np.ndarray, part_parent: np.ndarray) -> np.ndarray:
+        """(L,) squared Mahalanobis distances xi_l^T P_l xi_l of each part's relative rotation
+        from the learned mean (zero for the root)."""
         xi = self.deviations(R, part_parent)
-        return 0.5 * float(np.einsum("li,lij,lj->", xi, self.precision, xi))
+        return np.einsum("li,lij,lj->l", xi, self.precision, xi)
 
     def deviations(self, R: np.ndarray, part_parent: np.ndarray) -> np.ndarray:
         """xi (L, 3) rad: log(mean_l^T R_p^T R_l) per part (zero for the root)."""

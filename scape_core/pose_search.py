@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scape_core.rotations import rotation_from_covariance, rotation_from_twist, twist
+from scape_core.rotations import rotation_from_covariance, rotation_from_twist
 
 
 @dataclass(frozen=True)
@@ -78,8 +78,8 @@ class PoseSearchSettings:
     prior_weight / prior_angle_deg: the pose prior (see ``prior`` in :func:`articulated_search`: a
     part's relative rotation costs up to prior_weight x tau x its area when it is prior_angle_deg or
     more from every candidate's; with a learned prior, ``prior_sd`` / ``prior_cap`` instead: see the
-    module docstring); learned_prior: when the model's learned prior (if given) replaces the
-    candidate one: "always", "all-around" (scans seen from all sides only) or "never"; prior_in_total: the prior also counts in the whole-body score that ranks
+    module docstring); learned_prior: the model's learned prior (when given) replaces the
+    candidate one; prior_in_total: the prior also counts in the whole-body score that ranks
     trunk hypotheses and drives the root refinement; flip_twins: the best this many trunk
     placements each add their 180-degree twin; full_searches: hypotheses searched in full; root_before_full: re-place the
     root with the quick limbs before the full search; seed: subsampling.
@@ -112,7 +112,7 @@ class PoseSearchSettings:
     flip_twins: int = 1
     full_searches: int = 2
     root_before_full: bool = True
-    learned_prior: str = "always"
+    learned_prior: bool = True
     prior_sd: float = 3.0
     prior_cap: float = 100.0
     seed: int = 0
@@ -125,14 +125,9 @@ class PoseSearchSettings:
         made the marker-free Kinect completions worse (154 against 140 mm mean), while on the
         all-around WBX scans it halved the error (the view already tells front from back)."""
         if single_view:
-            kw = {"learned_prior": "never", "prior_in_total": False, "flip_twins": 0, "full_searches": 1,
+            kw = {"learned_prior": False, "prior_in_total": False, "flip_twins": 0, "full_searches": 1,
                   "root_before_full": False, **kw}
         return cls(**kw)
-
-    def __post_init__(self) -> None:
-        if self.learned_prior not in ("always", "all-around", "never"):
-            raise ValueError(f"pose search settings: learned_prior must be 'always', 'all-around' or 'never', "
-                             f"got {self.learned_prior!r}")
 
 
 def is_single_view(normals: np.ndarray) -> bool:
@@ -407,7 +402,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         par = np.where(art.parent < 0, np.arange(L), art.parent)
         rel_cands = np.einsum("klba,klbc->klac", C[:, par], C)        # R_parent^T R_l per candidate
     trunk = art.trunk() if s.trunk == "chain" else [art.root]
-    learned = pose_prior if (s.learned_prior == "always" or (s.learned_prior == "all-around" and not sc.single_view)) else None
+    learned = pose_prior if s.learned_prior else None
     st_sets = [set(art.subtree(l)) for l in range(L)]
 
     def gather(R, t, parts):
@@ -535,9 +530,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             if not ps_:
                 return 0.0
             ps_ = np.asarray(ps_)
-            rel = np.einsum("lba,lbc->lac", Rc[art.parent[ps_]], Rc[ps_])
-            xi = twist(np.einsum("lba,lbc->lac", learned.mean[ps_], rel))
-            m2 = np.einsum("li,lij,lj->l", xi, learned.precision[ps_], xi)
+            m2 = learned.squared_distances(Rc, art.parent)[ps_]
             cost = np.minimum(s.prior_cap, m2 / s.prior_sd ** 2)
             return s.prior_weight * sc.tau * float((part_area[ps_] * cost).sum()) * (0.5 if sc.single_view else 1.0)
         if rel_cands is None:
@@ -658,7 +651,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             n_evals += 1
         return R
 
-    # every kept heading gets a quick first sweep; the best is searched in full
+    # every kept trunk placement gets a quick first sweep; the best full_searches are searched in full
     times = {"trunk": time.perf_counter() - t_start}
     results = []
     for _, h, R, t in heads:
