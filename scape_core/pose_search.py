@@ -8,10 +8,12 @@ of degrees). This module finds such a pose from the scan alone, with the model's
    that connects it to its parent (``X_l = R_l (X0_l - c_l) + c'_l``, ``c'_l`` the joint centre
    carried by the parent), so a pose is the part rotations ``R`` (L, 3, 3) -- the same absolute
    rotations SCAPE uses -- plus the root translation.
-2. **Trunk.** The root part (the chest for the human skeleton) is aligned rigidly from
-   ``headings`` yaw angles about the world up axis z (the scanner convention), each also tilted
-   forward/back/sideways, by trimmed rigid ICP (full 3-D rotation); the best distinct placements
-   go on.
+2. **Trunk.** The trunk chain (the root part and the parts down to the first branching part:
+   chest, abdomen and pelvis for the human skeleton; ``trunk="root"``: the root alone) is aligned
+   rigidly, as one body, from ``headings`` yaw angles about the world up axis z (the scanner
+   convention), each also tilted forward/back/sideways, by trimmed rigid ICP (full 3-D
+   rotation); the best distinct placements go on. (The chest alone is too flat from the front
+   to fix its tilt: its kept placements were 30-40 degrees off on held-out front scans.)
 3. **Limbs, coarse to fine.** Parts in tree order (parents first); each part is scored with its
    whole subtree. Hypotheses: world rotations about the part's joint (identity and a grid of
    ``grid_axes`` Fibonacci axes x ``grid_angles_deg``) of the subtree's current configuration, and
@@ -62,8 +64,8 @@ class PoseSearchSettings:
     headings x tilt_deg: trunk start orientations (yaw angles about z, each also tilted by
     +-each of tilt_deg about x and y; () = upright only); trunk_iterations: rigid ICP steps per start
     (three times as many for the kept ones); trunk_points: trunk vertices used by that ICP;
-    trunk: "root" (the root part alone is aligned rigidly) or "chain" (the root and the parts down
-    to the first branching part); keep_headings: distinct trunk placements (> 30 degrees apart)
+    trunk: "chain" (the root and the parts down to the first branching part, aligned as one) or
+    "root" (the root part alone); keep_headings: distinct trunk placements (> 30 degrees apart)
     that get a quick limb search (beam 2, no refinement), the best then being searched in full;
     scales: body sizes relative to the template, tried before each refining sweep with the pose
     found so far held (the best is kept; one value = fixed size);
@@ -103,7 +105,7 @@ class PoseSearchSettings:
     scales: tuple[float, ...] = (0.88, 0.92, 0.96, 1.0, 1.04, 1.08, 1.12, 1.16)
     trunk_iterations: int = 8
     trunk_points: int = 1000
-    trunk: str = "root"
+    trunk: str = "chain"
     beam: int = 4
     prior_weight: float = 0.5
     prior_angle_deg: float = 40.0
@@ -119,14 +121,13 @@ class PoseSearchSettings:
 
     @classmethod
     def for_view(cls, single_view: bool, **kw: Any) -> "PoseSearchSettings":
-        """Defaults for an all-around scan, or for a single view: there the selection of
-        2026-12-16 (learned prior, prior in the whole-body score, the trunk's twin, two full
-        searches, the root re-placed before them) is off, because over 12 held-out cases it
-        made the marker-free Kinect completions worse (154 against 140 mm mean), while on the
-        all-around WBX scans it halved the error (the view already tells front from back)."""
+        """Defaults for an all-around scan, or for a single view. A single view turns the
+        trunk's twin, the second full search and the root re-placement off: the view already
+        tells front from back (on all-around scans they halved the error). Both align the trunk
+        *chain* (chest, abdomen, pelvis) and use the learned prior (measured in
+        docs/completion.md)."""
         if single_view:
-            kw = {"learned_prior": False, "prior_in_total": False, "flip_twins": 0, "full_searches": 1,
-                  "root_before_full": False, **kw}
+            kw = {"flip_twins": 0, "full_searches": 1, "root_before_full": False, **kw}
         return cls(**kw)
 
 
