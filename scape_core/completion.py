@@ -75,7 +75,7 @@ class CompletionSettings:
     learned prior over the joints' relative rotations (the model's ``settings["pose_prior"]``,
     :mod:`scape_core.pose_prior`) costs ``pose_prior * w * xi^T P xi`` per part in a phase whose
     marker weight is w (the pose phase's ``pose_marker_weight``, else ``marker_weight``); ignored
-    when the model has none; template_pose_prior: a pull of every joint toward the template's
+    when the model has none; 0 turns it off, in the marker-free search too; template_pose_prior: a pull of every joint toward the template's
     relative pose (animation's tracking; see ``_part_rotations_from_edges``); max_iterations of
     (a)+(b) in total; tolerance: stop when the relative energy change is below it;
     correspondence_rounds / inner_iterations: scan loop (c) rounds and (a)(b) steps per round;
@@ -822,7 +822,8 @@ def complete(
         else:
             Pi, Ni, tree_i = P, N, tree
         R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method,
-                                    size_shape=s.init_shape_from_size and prob.free)
+                                    size_shape=s.init_shape_from_size and prob.free,
+                                    learned_prior=pose_prior is not None)
         if info.get("init_shape") is not None:
             beta = np.asarray(info["init_shape"], np.float64)
         if info["rigid_score_mm"] > s.init_score_warn * 1e3:

@@ -689,4 +689,4 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     return PoseSearchResult(R, t, X, best_s, art.scale, {
         "method": "articulated", "trunk_scores": head_scores, "heading_deg": 360.0 * h / max(1, s.headings),
         "quick_scores": quick_scores, "full_scores": full_scores, "trunk_rotations": [hd[2][art.root].tolist() for hd in heads], "part_searches": n_evals,
-        "single_view": sc.single_view, "scale": art.scale, "scale_scores": scale_scores, "stage_seconds": times, "seconds": time.perf_counter() - t_start})
+        "single_view": sc.single_view, "learned_prior": learned is not None, "scale": art.scale, "scale_scores": scale_scores, "stage_seconds": times, "seconds": time.perf_counter() - t_start})

@@ -82,9 +82,23 @@ def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
         res = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
                        settings=CompletionSettings(init_method=method))
         assert res.diagnostics["init"] == "scan"
+        if method == "articulated":
+            assert res.diagnostics["init_info"]["learned_prior"] is True
         errs[method] = float(np.linalg.norm(res.vertices - V, axis=1).mean())
     assert res.diagnostics["init_info"]["hypotheses"] > 1
     assert errs["articulated"] < 0.05 and errs["articulated"] < 0.75 * errs["candidates"], errs
+
+
+def test_pose_prior_zero_turns_the_learned_prior_off_in_the_marker_free_search_too(setup):
+    from scape_core.completion import CompletionSettings
+
+    model = setup["model"]
+    V = model.synthesize(setup["R"], np.zeros(3), translation=np.array([0.0, 0.0, 1.0]))
+    P, N, _ = _front_scan(V, setup["F"])
+    res = complete(model, scan_points=P, scan_normals=N,
+                   settings=CompletionSettings(pose_prior=0.0, headings=2, correspondence_rounds=1))
+    assert res.diagnostics["init_info"]["learned_prior"] is False
+    assert res.diagnostics["pose_prior"] is False
 
 
 def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
