@@ -75,7 +75,8 @@ class CompletionSettings:
     learned prior over the joints' relative rotations (the model's ``settings["pose_prior"]``,
     :mod:`scape_core.pose_prior`) costs ``pose_prior * w * xi^T P xi`` per part in a phase whose
     marker weight is w (the pose phase's ``pose_marker_weight``, else ``marker_weight``); ignored
-    when the model has none; 0 turns it off, in the marker-free search too; template_pose_prior: a pull of every joint toward the template's
+    when the model has none; 0 turns it off, in the marker-free search too;
+    template_pose_prior: a pull of every joint toward the template's
     relative pose (animation's tracking; see ``_part_rotations_from_edges``); max_iterations of
     (a)+(b) in total; tolerance: stop when the relative energy change is below it;
     correspondence_rounds / inner_iterations: scan loop (c) rounds and (a)(b) steps per round;

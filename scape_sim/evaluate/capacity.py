@@ -37,17 +37,18 @@ CASE_KINDS = ("pose", "shape", "both")
 
 def make_capacity_cases(n: int, seed: int = 1234, tissue: float = 1.0) -> list[dict]:
     """``3 n`` cases (kind, index, vertices (n_v, 3) m): for each of ``n`` held-out people
-    (:func:`~scape_sim.evaluate.completion.make_heldout_cases`' phenotypes and poses, same seed)
-    the pose subject in that held-out pose (``pose``), the person in the template stance
-    (``shape``) and the person in the pose (``both``: the completion benchmark's case)."""
+    (:func:`~scape_sim.evaluate.completion.heldout_draws`: the completion benchmark's phenotypes
+    and poses for the same seed) the pose subject in that held-out pose (``pose``), the person
+    in the template stance (``shape``) and the person in the pose (``both``: the completion
+    benchmark's case)."""
     from scape_sim import poses as Pz
-    from scape_sim.subjects import POSE_SUBJECT, Phenotype, body_model, sample_body_phenotypes
+    from scape_sim.evaluate.completion import heldout_draws
+    from scape_sim.subjects import POSE_SUBJECT, Phenotype, body_model
 
     if n < 1:
         raise ValueError(f"number of capacity cases must be >= 1, got {n}")
     bm = body_model()
-    phs = sample_body_phenotypes(n, np.random.default_rng(seed), bm.local_change_labels)
-    ps = Pz.sample_poses(n + 1, np.random.default_rng(seed + 1), library=False)[1:]
+    phs, ps = heldout_draws(n, seed)
     stance = Pz.named_pose("scan_stance")
     subject = bm.rest_shape(Phenotype(**POSE_SUBJECT))
     cases = []

@@ -217,17 +217,24 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     return out
 
 
-def make_heldout_cases(n: int, seed: int = 1234, tissue: float = 1.0) -> list[dict]:
-    """``n`` people never in the body data set (phenotypes from an independent seed) in random
-    poses never in the pose data set (sample_poses with an independent seed). Each case:
-    name, pose_name, vertices (n, 3) m."""
+def heldout_draws(n: int, seed: int = 1234) -> tuple[list, list]:
+    """The held-out draws: ``n`` phenotypes (an independent seed, never in the body data set)
+    and ``n`` (name, pose) random poses (``seed + 1``, never in the pose data set)."""
     from scape_sim import poses as Pz
     from scape_sim.subjects import body_model, sample_body_phenotypes
 
-    bm = body_model()
-    rng = np.random.default_rng(seed)
-    phs = sample_body_phenotypes(n, rng, bm.local_change_labels)
+    phs = sample_body_phenotypes(n, np.random.default_rng(seed), body_model().local_change_labels)
     ps = Pz.sample_poses(n + 1, np.random.default_rng(seed + 1), library=False)[1:]
+    return phs, ps
+
+
+def make_heldout_cases(n: int, seed: int = 1234, tissue: float = 1.0) -> list[dict]:
+    """``n`` people never in the body data set in random poses never in the pose data set
+    (:func:`heldout_draws`). Each case: name, pose_name, vertices (n, 3) m."""
+    from scape_sim.subjects import body_model
+
+    bm = body_model()
+    phs, ps = heldout_draws(n, seed)
     cases = []
     for i, (ph, (pn, pose)) in enumerate(zip(phs, ps)):
         inst = bm.pose(bm.rest_shape(ph), pose, tissue)
