@@ -497,8 +497,9 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     direction being the mean scan normal) and scored by the two-sided trimmed distance; the best
     wins. ``size_shape`` (articulated search, model with a shape space): the body size the search
     found becomes the starting shape (:func:`shape_for_size`), in ``info["init_shape"]``.
-    ``learned_prior``: give the search the model's learned pose prior (used on all-around scans,
-    :meth:`PoseSearchSettings.for_view <scape_core.pose_search.PoseSearchSettings.for_view>`).
+    ``learned_prior``: give the search the model's learned pose prior (both kinds of scan;
+    :meth:`PoseSearchSettings.for_view <scape_core.pose_search.PoseSearchSettings.for_view>` sets
+    the rest per view); ``complete`` passes ``CompletionSettings.pose_prior > 0``.
     Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info)."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)

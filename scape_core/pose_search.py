@@ -27,6 +27,8 @@ of degrees). This module finds such a pose from the scan alone, with the model's
    apart), gets a quick sweep. The ``full_searches`` best are each re-placed at the root with
    their quick limbs, searched in full, sized, and refined by a second sweep (every part with the
    rest of the body held); the best result, by the whole score below with the pose prior, wins.
+   (Those are the all-around defaults; a single view, which already tells front from back,
+   takes no twin, no root re-placement and one full search: :meth:`PoseSearchSettings.for_view`.)
 
 Score of a placement (lower is better; areas in m^2, distances truncated at ``truncation`` m)::
 
