@@ -86,7 +86,9 @@ class CompletionSettings:
     search over part rotations, :mod:`scape_core.pose_search`) or "candidates" (whole-body pose
     candidates at the best headings; ``limb_search`` adds per-limb candidate swaps);
     init_shape_from_size: the articulated search's body size sets the starting shape
-    (:func:`shape_for_size`; shape free only); init_points:
+    (:func:`shape_for_size`; shape free only); init_fallback_above (m): the whole-body candidate
+    search also runs when the articulated search's two-sided score exceeds this (0: always;
+    :func:`init_from_scan`); init_points:
     the marker-free initialisation uses a random subsample of at most this many scan points; min_markers: fewer raise InputError;
     min_coverage: fraction of model vertices matched below which the result is flagged."""
 
@@ -112,6 +114,7 @@ class CompletionSettings:
     init_points: int = 30000
     limb_search: bool = False
     init_shape_from_size: bool = True
+    init_fallback_above: float = 0.1
     init_score_warn: float = 0.04
     min_markers: int = 3
     min_coverage: float = 0.05
@@ -260,6 +263,8 @@ class _Model:
             self.B = np.zeros((0, model.n_faces, 3, 3))
         self.fixed = fixed_shape
         self.d = len(self.B)
+        # per triangle the d basis matrices side by side, (m, 3, 3 d): Bcat[k, a, 3c + b] = B[c, k, a, b]
+        self.Bcat = np.ascontiguousarray(self.B.transpose(1, 2, 0, 3).reshape(len(self.vh), 3, 3 * self.d))
 
     def S(self, beta: np.ndarray | None) -> np.ndarray | None:
         if self.mu is None:
@@ -284,8 +289,13 @@ class _Model:
             return np.einsum("kab,kjb->kja", Rk @ S, u), np.zeros((0,) + u.shape)
         e0 = np.einsum("kab,kjb->kja", Rk @ self.mu, u)
         ut = np.ascontiguousarray(np.swapaxes(u, 1, 2))                   # (m, 3, 2)
-        ec = np.matmul(Rk, np.matmul(self.B, ut))                          # (d, m, 3, 2)
-        return e0, np.swapaxes(ec, 2, 3)
+        # (R_k B_ck) u_k for every c with two matmuls batched over the m triangles only (a
+        # batch of d m tiny products is several times slower): R_k [B_0k .. B_dk], then the
+        # rows regrouped by (a, c) times u_k
+        m, d = len(Rk), self.d
+        P = np.matmul(Rk, self.Bcat).reshape(m, 3 * d, 3)                  # rows (a, c), cols b
+        ec = np.matmul(P, ut).reshape(m, 3, d, 2)                          # [k, a, c, j]
+        return e0, np.ascontiguousarray(ec.transpose(2, 0, 3, 1))          # (d, m, 2, 3)
 
 
 def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, parts: np.ndarray, L: int,
@@ -366,8 +376,8 @@ class _Problem:
             return Y0, beta_prev, E
         zeros = np.zeros_like(Z)
         d = len(ec)
-        Yc = np.stack([solver.solve(ec[c], points=zeros) for c in range(d)])       # (d, n, 3)
-        rc = (np.stack([template_edges(Yc[c], mdl.F) for c in range(d)]) - ec).reshape(d, -1)
+        Yc = solver.solve(ec, points=np.broadcast_to(zeros, (d,) + zeros.shape))  # (d, n, 3), one solve
+        rc = (solver.edges_of(Yc) - ec).reshape(d, -1)
         pc = Yc[:, ids] * np.sqrt(w)[None, :, None]
         pcf = pc.reshape(d, -1)
         p0w = (p0 * np.sqrt(w)[:, None]).reshape(-1)
@@ -482,15 +492,19 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
                    seed: int = 0, pose_candidates: np.ndarray | None = None,
                    beta: np.ndarray | None = None, limb_search: bool = False,
                    method: str = "articulated", size_shape: bool = False,
-                   learned_prior: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+                   learned_prior: bool = True,
+                   fallback_above_mm: float = 100.0) -> tuple[np.ndarray, np.ndarray, dict]:
     """Global alignment and coarse pose of the model for a scan without markers.
 
     ``method="articulated"`` (default): the hierarchical articulated search of
     :mod:`scape_core.pose_search` (trunk placement, then every part about its joint, seeded by
     the pose candidates); the model is synthesized in the pose found and placed on the searched
-    articulated template. The whole-body candidate search below runs too, and the hypothesis
-    with the lower two-sided truncated distance (model facing vertices -> scan + scan -> model,
-    0.15 m cap) wins. ``method="candidates"``: whole-body hypotheses only, as follows. The up axis is the world z (the scanner convention); the heading is searched over
+    articulated template. When that hypothesis's two-sided truncated distance (model facing
+    vertices -> scan + scan -> model, 0.15 m cap) exceeds ``fallback_above_mm`` (0: always), the
+    whole-body candidate search below runs too and the lower distance wins (that search scored
+    100-145 mm on 24 held-out scans where the articulated one scored 29-82 mm and never won,
+    so by default it runs only when the articulated search failed badly; it costs about 12 s).
+    ``method="candidates"``: whole-body hypotheses only, as follows. The up axis is the world z (the scanner convention); the heading is searched over
     ``headings`` angles about it with the template pose, then every pose of ``pose_candidates``
     (K, J, 3) joint twists (rad; e.g. the pose data set's, stored in the model) is tried at the
     best two headings. Each hypothesis is rigidly ICP-aligned (sensor-facing vertices, the sensor
@@ -531,7 +545,10 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
         score = two_sided(Y)
         info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
                 "init_shape": None if b_size is None else b_size.tolist()}
-        # the whole-body candidate search too (cheap): keep whichever explains the scan better
+        info["candidates_score_mm"] = None
+        if score * 1e3 <= fallback_above_mm:
+            return r.part_rotations, Y, info
+        # the whole-body candidate search as a fallback: keep whichever explains the scan better
         Rc_, Yc_, ic_ = init_from_scan(model, points, normals, tree, headings, seed, pose_candidates, beta,
                                        limb_search, "candidates")
         sc_c = two_sided(Yc_)
@@ -825,7 +842,8 @@ def complete(
             Pi, Ni, tree_i = P, N, tree
         R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method,
                                     size_shape=s.init_shape_from_size and prob.free,
-                                    learned_prior=pose_prior is not None)
+                                    learned_prior=pose_prior is not None,
+                                    fallback_above_mm=s.init_fallback_above * 1e3)
         if info.get("init_shape") is not None:
             beta = np.asarray(info["init_shape"], np.float64)
         if info["rigid_score_mm"] > s.init_score_warn * 1e3:

@@ -307,30 +307,32 @@ class DeformationSolver:
         edges = np.asarray(edges, dtype=np.float64)
         if edges.shape[-3:] != (self.n_faces, 2, 3):
             raise ValueError(f"edges must be (..., {self.n_faces}, 2, 3), got {edges.shape}")
-        if edges.ndim == 4:
-            pts = None if points is None else np.asarray(points, np.float64)
-            anc = None if anchor_position is None else np.asarray(anchor_position, np.float64)
-            return np.stack([
-                self.solve(edges[b], points=None if pts is None else pts[b],
-                           anchor_position=None if anc is None else (anc if anc.ndim == 1 else anc[b]))
-                for b in range(edges.shape[0])
-            ])
-        rhs = self._GtC @ edges.reshape(-1, 3)  # (n_keep, 3)
+        batch = edges.ndim == 4
+        E = edges if batch else edges[None]
+        b = len(E)
+        # one factor solve for the whole batch: right-hand sides side by side, (n_keep, 3 b)
+        rhs = self._GtC @ np.moveaxis(E.reshape(b, -1, 3), 0, 1).reshape(-1, 3 * b)
         if self.point_indices.size:
             if points is None:
                 raise ValueError(f"this solver has {len(self.point_indices)} point constraints: pass points (L, 3)")
             Z = np.asarray(points, dtype=np.float64)
-            if Z.shape != (len(self.point_indices), 3):
-                raise ValueError(f"points must be ({len(self.point_indices)}, 3), got {Z.shape}")
+            want = (b, len(self.point_indices), 3) if batch else (len(self.point_indices), 3)
+            if Z.shape != want:
+                raise ValueError(f"points must be {want}, got {Z.shape}")
+            Z = Z if batch else Z[None]
             pos = np.full(self.n_vertices, -1, np.int64)
             pos[self._keep] = np.arange(len(self._keep))
-            np.add.at(rhs, pos[self.point_indices], self.point_weights[:, None] * Z)
-        Y = np.zeros((self.n_vertices, 3))
+            np.add.at(rhs, pos[self.point_indices],
+                      (self.point_weights[None, :, None] * Z).transpose(1, 0, 2).reshape(-1, 3 * b))
+        Y = np.zeros((b, self.n_vertices, 3))
         if len(self._keep):
-            Y[self._keep] = np.asarray(self._solve(rhs)).reshape(-1, 3)
+            X = np.asarray(self._solve(rhs)).reshape(len(self._keep), b, 3)
+            Y[:, self._keep] = np.moveaxis(X, 1, 0)
         if len(self._free_comps):
-            self._place_free_components(Y, anchor_position)
-        return Y
+            anc = None if anchor_position is None else np.asarray(anchor_position, np.float64)
+            for i in range(b):
+                self._place_free_components(Y[i], None if anc is None else (anc if anc.ndim == 1 else anc[i]))
+        return Y if batch else Y[0]
 
     def _place_free_components(self, Y: np.ndarray, anchor_position: np.ndarray | None) -> None:
         """Translate every component without point constraints onto its anchor (in place)."""
@@ -364,6 +366,16 @@ class DeformationSolver:
         """Vertices (n, 3) from per-triangle 3x3 transforms T (m, 3, 3) applied to the template
         edges: edges = T @ v_hat. Keyword arguments as :meth:`solve`."""
         return self.solve(edges_from_transforms(np.asarray(T, np.float64), self.edges_hat), **kwargs)
+
+    def edges_of(self, Y: np.ndarray) -> np.ndarray:
+        """Edge vectors (as :func:`template_edges`) of vertices Y (n, 3) or a batch (b, n, 3):
+        (m, 2, 3) or (b, m, 2, 3), through the sparse edge operator (one product for a batch)."""
+        Y = np.asarray(Y, np.float64)
+        if Y.ndim == 2:
+            return (self._G @ Y).reshape(-1, 2, 3)
+        b, n = Y.shape[:2]
+        E = self._G @ np.moveaxis(Y, 0, 1).reshape(n, 3 * b)                # (2m, 3 b)
+        return np.moveaxis(E.reshape(-1, 2, b, 3), 2, 0)
 
     def edge_residual(self, Y: np.ndarray, edges: np.ndarray) -> np.ndarray:
         """(m, 2) norms of (y_kj - y_k1) - e_kj for vertices Y (n, 3) and edges (m, 2, 3)."""

@@ -95,6 +95,29 @@ def test_batch_and_backends_agree(sphere):
         assert np.allclose(c.solve(e[2]), B[2], atol=1e-10)
 
 
+def test_a_batch_with_point_constraints_is_one_solve_per_item(sphere):
+    """The batched solve (one factor solve, right-hand sides side by side) gives each item's own
+    solve: point targets per item, and the unconstrained second component of the mesh placed on
+    each item's anchor."""
+    V, F = sphere
+    V2 = np.vstack([V, V + [1.0, 0.0, 0.0]])
+    F2 = np.vstack([F, F + len(V)])
+    rng = np.random.default_rng(2)
+    ids = np.array([0, 5, 9])
+    s = DeformationSolver.build(V2, F2, point_indices=ids, point_weights=[10.0, 20.0, 30.0])
+    e = template_edges(V2, F2)[None] + 0.01 * rng.normal(size=(3, len(F2), 2, 3))
+    Z = V2[ids][None] + 0.02 * rng.normal(size=(3, len(ids), 3))
+    anc = V2.mean(0) + 0.05 * rng.normal(size=(3, 3))
+    B = s.solve(e, points=Z, anchor_position=anc)
+    assert B.shape == (3, len(V2), 3)
+    for b in range(3):
+        assert np.allclose(B[b], s.solve(e[b], points=Z[b], anchor_position=anc[b]), atol=1e-12)
+    assert np.abs(s.edges_of(B) - np.stack([template_edges(Y, F2) for Y in B])).max() < 1e-15
+    assert np.abs(s.edges_of(B[1]) - template_edges(B[1], F2)).max() < 1e-15
+    with pytest.raises(ValueError, match="points must be"):
+        s.solve(e, points=Z[0])
+
+
 def test_several_components_keep_their_reference_offsets():
     a = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
     b = trimesh.creation.box(extents=(0.1, 0.2, 0.3))

@@ -89,6 +89,60 @@ def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
     assert errs["articulated"] < 0.05 and errs["articulated"] < 0.75 * errs["candidates"], errs
 
 
+@pytest.mark.parametrize("view", ["front", "all-around"])
+def test_batched_rotation_scores_equal_one_score_per_rotation(setup, view):
+    """The search scores a configuration rotated about a joint in batches (one k-d tree, the scan
+    samples rotated the other way, samples that cannot gain skipped): the same scores as one
+    evaluation per rotation, and points outside the distance field's grid read the truncation."""
+    from scape_core.pose_search import _Scorer
+
+    model = setup["model"]
+    art = ArticulatedTemplate(model)
+    X, N = art.pose(setup["R"], np.zeros(3))
+    if view == "front":
+        P, N, _ = _front_scan(X, setup["F"])
+    else:
+        P = X
+    st = PoseSearchSettings(scan_points=300)
+    sc = _Scorer(art, P, N, st, np.random.default_rng(0))
+    assert sc.single_view == (view == "front")
+    R = np.tile(np.eye(3), (art.L, 1, 1))
+    l = next(p for p in art.order if p != art.root and art.children[p])
+    parts = art.subtree(l)
+    W, NW = art.pose_parts(R, np.zeros(3), parts, art.members)
+    aw = np.concatenate([art.area[art.members[p]] for p in parts])
+    c = art.posed_pivots(R, np.zeros(3))[l]
+    d_fixed = sc.fixed_distances(art.pose_parts(R, np.zeros(3), [art.root], art.members)[0])
+    assert (d_fixed < sc.tau).any() and (d_fixed == sc.tau).any()
+    local = np.arange(len(sc.S))
+    D = rotation_grid(6, (30.0, 90.0, 150.0))
+    one = np.array([sc.score((W - c) @ Dk.T + c, NW @ Dk.T, aw, d_fixed, local) for Dk in D])
+    assert np.allclose(sc.score_rotated(W, NW, aw, d_fixed, local, c, D), one, rtol=0, atol=1e-15)
+    assert len(set(np.round(one, 12))) > 5                  # the rotations really score differently
+    far = np.array([[50.0, 0.0, 0.0], [0.0, -50.0, 3.0]])
+    assert np.all(sc.scan_distance(far) == sc.tau)
+    assert sc.scan_distance(P[:5]).max() < 1e-9 + sc.h
+
+
+def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(setup):
+    """The whole-body candidate search is a fallback: skipped when the articulated search already
+    explains the scan (its two-sided score under ``init_fallback_above``), run (and recorded)
+    when the threshold is 0."""
+    from scape_core.completion import CompletionSettings
+
+    model = setup["model"]
+    V = model.synthesize(setup["R"], np.zeros(3), translation=np.array([0.0, 0.0, 1.0]))
+    P, N, _ = _front_scan(V, setup["F"])
+    info = {}
+    for above in (0.1, 0.0):
+        res = complete(model, scan_points=P, scan_normals=N,
+                       settings=CompletionSettings(headings=2, correspondence_rounds=1, init_fallback_above=above))
+        info[above] = res.diagnostics["init_info"]
+    assert info[0.1]["rigid_score_mm"] < 100.0
+    assert info[0.1]["candidates_score_mm"] is None
+    assert info[0.0]["candidates_score_mm"] is not None and info[0.0]["candidates_score_mm"] > 0
+
+
 def test_pose_prior_zero_turns_the_learned_prior_off_in_the_marker_free_search_too(setup):
     from scape_core.completion import CompletionSettings
 
