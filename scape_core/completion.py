@@ -90,7 +90,14 @@ class CompletionSettings:
     search also runs when the articulated search's two-sided score exceeds this (0: always;
     :func:`init_from_scan`); init_points:
     the marker-free initialisation uses a random subsample of at most this many scan points; min_markers: fewer raise InputError;
-    min_coverage: fraction of model vertices matched below which the result is flagged."""
+    min_coverage: fraction of model vertices matched below which the result is flagged;
+    unexplained_ratio / unexplained_distance (m): a scan's completion is flagged when the 95th
+    percentile of the scan points' distances to the completed mesh's vertices exceeds both this
+    multiple of their median and this distance (a limb left where the scan has none leaves a
+    far tail; on 48 held-out marker-free completions good fits measured 1.85-2.47 and 16-27 mm,
+    misses 2.6-32 and 28-372 mm);
+    init_score_warn (m): the marker-free initialisation is flagged when its two-sided score
+    exceeds this."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -115,7 +122,9 @@ class CompletionSettings:
     limb_search: bool = False
     init_shape_from_size: bool = True
     init_fallback_above: float = 0.1
-    init_score_warn: float = 0.04
+    init_score_warn: float = 0.1
+    unexplained_ratio: float = 2.5
+    unexplained_distance: float = 0.025
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
@@ -127,11 +136,12 @@ class CompletionSettings:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
             raise InputError(f"completion settings: pose_iterations must be an integer >= 0, got {self.pose_iterations!r}")
-        for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance"):
+        for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance",
+                     "init_score_warn", "unexplained_ratio", "unexplained_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
-        for name in ("shape_prior", "pose_prior", "template_pose_prior"):
+        for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"completion settings: {name} must be a number >= 0, got {v!r}")
@@ -937,15 +947,22 @@ def complete(
         c_ids, _, _, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
         cov = len(c_ids) / n
         dist, _ = cKDTree(Y).query(P, k=1)
-        diag.update({"coverage": cov, "scan_to_model_median_mm": float(np.median(dist) * 1e3),
-                     "scan_to_model_p95_mm": float(np.percentile(dist, 95) * 1e3), "final_max_distance_m": max_d,
-                     "correspondences": info})
+        med, p95 = float(np.median(dist)), float(np.percentile(dist, 95))
+        tail = p95 / max(med, 1e-12)
+        diag.update({"coverage": cov, "scan_to_model_median_mm": med * 1e3, "scan_to_model_p95_mm": p95 * 1e3,
+                     "scan_to_model_tail_ratio": tail, "final_max_distance_m": max_d, "correspondences": info})
         if cov < s.min_coverage:
             warnings.append(f"the scan constrains only {100 * cov:.1f} % of the model's vertices: most of the body "
                             "is the model's guess")
-        if np.median(dist) > 0.02:
-            warnings.append(f"the scan is poorly explained (median distance {np.median(dist) * 1e3:.0f} mm): "
+        if med > 0.02:
+            warnings.append(f"the scan is poorly explained (median distance {med * 1e3:.0f} mm): "
                             "pose or alignment may be wrong")
+        elif tail > s.unexplained_ratio and p95 > s.unexplained_distance:
+            # a correct fit leaves a unimodal distance distribution (noise and vertex spacing);
+            # a limb placed where the scan has none leaves that part of the scan far away
+            warnings.append(f"part of the scan is far from the completed body (95th percentile distance "
+                            f"{p95 * 1e3:.0f} mm, {tail:.1f} x the median): a limb is likely misplaced, "
+                            "or the scan holds points that are not the body")
     # final synthesis is Y itself; residuals
     if len(m_ids):
         r = np.linalg.norm(Y[m_ids] - Zm, axis=1)

@@ -131,6 +131,24 @@ def test_partial_front_scan_completion_fits_the_seen_side_and_completes_the_back
     assert 0.1 < res.diagnostics["coverage"] <= 1.0
 
 
+def test_scan_points_far_from_the_completed_body_are_flagged(setup):
+    """The post-fit check: a clean front scan leaves a unimodal scan-to-mesh distance
+    distribution (not flagged); the same scan with a limb-sized cluster where the body has none
+    (8 % of the points, 30 cm to the side) leaves a far tail and is flagged low-confidence."""
+    V, F, m = setup["V"], setup["F"], setup["model"]
+    P, N, _ = _front_scan(V, F)
+    Z = _markers(V, setup["mm"], sigma=0.002)
+    clean = complete(m, Z, P, N, marker_map=setup["mm"])
+    assert clean.diagnostics["scan_to_model_p95_mm"] < 25.0
+    assert not any("far from the completed body" in w for w in clean.warnings), clean.warnings
+    k = int(0.08 * len(P))
+    near = np.argsort(np.linalg.norm(P - P[np.argmax(P[:, 0])], axis=1))[:k]   # a patch at one side
+    blob = P[near] + [0.3, 0.0, 0.0]
+    res = complete(m, Z, np.vstack([P, blob]), np.vstack([N, N[near]]), marker_map=setup["mm"])
+    assert res.diagnostics["scan_to_model_tail_ratio"] > 2.5 and res.diagnostics["scan_to_model_p95_mm"] > 25.0
+    assert res.low_confidence and any("far from the completed body" in w for w in res.warnings), res.warnings
+
+
 def test_scans_that_cover_almost_nothing_or_hold_nans_raise(setup):
     m = setup["model"]
     V = setup["V"]
@@ -246,7 +264,8 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
 
 @pytest.mark.parametrize("field, value", [("correspondence_rounds", 0), ("max_iterations", 0), ("inner_iterations", 1.5),
                                           ("scan_weight", 0.0), ("pose_prior", -1.0), ("pose_iterations", -1),
-                                          ("marker_weight", float("nan"))])
+                                          ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
+                                          ("init_fallback_above", -0.1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
