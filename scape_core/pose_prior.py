@@ -65,11 +65,12 @@ class PosePrior:
         xi = self.deviations(R, part_parent)
         return np.einsum("li,lij,lj->l", xi, self.precision, xi)
 
-    def part_squared_distances(self, rel: np.ndarray, part: int) -> np.ndarray:
-        """(...,) squared Mahalanobis distances of relative rotations ``rel`` (..., 3, 3) of one
-        part (``R_parent^T R_part``, e.g. many hypotheses) from that part's learned mean."""
-        xi = twist(np.einsum("ba,...bc->...ac", self.mean[part], np.asarray(rel, np.float64)))
-        return np.einsum("...i,ij,...j->...", xi, self.precision[part], xi)
+    def part_squared_distances(self, rel: np.ndarray, part: int | np.ndarray) -> np.ndarray:
+        """Squared Mahalanobis distances of relative rotations ``rel`` (``R_parent^T R_part``)
+        from the learned mean: one part (int) and rel (..., 3, 3), e.g. many hypotheses, -> (...,);
+        or parts (p,) and rel (..., p, 3, 3) -> (..., p)."""
+        xi = twist(np.einsum("...ba,...bc->...ac", self.mean[part], np.asarray(rel, np.float64)))
+        return np.einsum("...i,...ij,...j->...", xi, self.precision[part], xi)
 
     def deviations(self, R: np.ndarray, part_parent: np.ndarray) -> np.ndarray:
         """xi (L, 3) rad: log(mean_l^T R_p^T R_l) per part (zero for the root)."""

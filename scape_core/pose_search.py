@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scape_core.rotations import rotation_from_covariance, rotation_from_twist, twist
+from scape_core.rotations import rotation_from_covariance, rotation_from_twist
 
 
 @dataclass(frozen=True)
@@ -604,9 +604,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             if not ps_:
                 return 0.0
             ps_ = np.asarray(ps_)
-            rel = np.einsum("pba,pbc->pac", Rc[art.parent[ps_]], Rc[ps_])
-            xi = twist(np.einsum("pba,pbc->pac", learned.mean[ps_], rel))
-            m2 = np.einsum("pi,pij,pj->p", xi, learned.precision[ps_], xi)
+            m2 = learned.part_squared_distances(np.einsum("pba,pbc->pac", Rc[art.parent[ps_]], Rc[ps_]), ps_)
             cost = np.minimum(s.prior_cap, m2 / s.prior_sd ** 2)
             return s.prior_weight * sc.tau * float((part_area[ps_] * cost).sum()) * (0.5 if sc.single_view else 1.0)
         if rel_cands is None:
