@@ -313,8 +313,7 @@ class _Scorer:
             a = tau * expected
         if len(local):
             df = d_fixed[local]
-            dp = self._near_distances(W, self.S[local], np.minimum(df, tau))
-            gain = float(self.w_s * (df - np.minimum(df, np.minimum(dp, tau))).sum())
+            gain = float(self._gain(df, self._near_distances(W, self.S[local], np.minimum(df, tau))))
         else:
             gain = 0.0
         return a - gain
@@ -361,9 +360,12 @@ class _Scorer:
         Sl = self.S[local] - c
         Q = np.matmul(Sl, D) + c                                           # D^T (s - c) + c
         df = d_fixed[local]
-        dp = self._near_distances(W, Q, np.broadcast_to(np.minimum(df, tau), Q.shape[:2]))
-        gain = self.w_s * (df[None, :] - np.minimum(df[None, :], np.minimum(dp, tau))).sum(1)
-        return a - gain
+        return a - self._gain(df, self._near_distances(W, Q, np.broadcast_to(np.minimum(df, tau), Q.shape[:2])))
+
+    def _gain(self, df: np.ndarray, dp: np.ndarray) -> np.ndarray:
+        """Scan area newly explained: sum over samples of w_s [min(d_fixed, tau) - min(d_fixed,
+        d_part, tau)], d_fixed = df (m,) (already truncated), d_part = dp (..., m) -> (...,)."""
+        return self.w_s * (df - np.minimum(df, np.minimum(dp, self.tau))).sum(-1)
 
     def fixed_distances(self, X: np.ndarray | None) -> np.ndarray:
         if X is None or not len(X):
