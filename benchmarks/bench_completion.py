@@ -49,6 +49,16 @@ def _dataset(arg: str | None, tmp: str) -> Path:
     return Path(tmp)
 
 
+def _retry_note(tries: list | None) -> str:
+    """' (runner-up 1 of 2 tried replaced the first fit)' for a completion retried from the search's
+    runners-up (``CompletionSettings.retry_runners_up``), '' when it was not retried."""
+    if not tries:
+        return ""
+    won = [t["runner_up"] for t in tries if t["accepted"]]
+    return (f" (retried: runner-up {won[0]} of {len(tries)} tried replaced the first fit)" if won
+            else f" (retried: none of {len(tries)} runners-up explained the scan better)")
+
+
 def learn_models(data: Path, components: int):
     """Pose model (all poses), shape model (all bodies), the mocap marker map and pose candidates."""
     from scape_core.completion import select_pose_candidates, with_marker_map
@@ -149,7 +159,8 @@ def main(argv: list[str] | None = None) -> dict:
             comp = res.pop("_completion")
             entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,
                      "wall_s": time.perf_counter() - t, "warnings": comp.warnings,
-                     "iterations": comp.diagnostics["iterations"], "methods": {}}
+                     "iterations": comp.diagnostics["iterations"], "retries": comp.diagnostics.get("retries"),
+                     "methods": {}}
             for meth, r in res.items():
                 met = r["metrics"]
                 entry["methods"][meth] = {"metrics": met, "seconds": r["seconds"]}
@@ -159,7 +170,8 @@ def main(argv: list[str] | None = None) -> dict:
             report["cases"].append(entry)
             sm = res["scape"]["metrics"]
             print(f"{case['name']} {case['pose_name']:>10} {sc:>15}: SCAPE mean {sm['mean_mm']:.1f} p95 {sm['p95_mm']:.1f} mm "
-                  f"in {res['scape']['seconds']:.2f} s" + (f"  [{'; '.join(comp.warnings)}]" if comp.warnings else ""),
+                  f"in {res['scape']['seconds']:.2f} s" + _retry_note(comp.diagnostics.get("retries"))
+                  + (f"  [{'; '.join(comp.warnings)}]" if comp.warnings else ""),
                   flush=True)
 
     # summary table: mean over cases

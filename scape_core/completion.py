@@ -37,8 +37,10 @@ Without markers (a single depth image usually has none): the hierarchical articu
 search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's convention; trunk
 placement over headings and tilts, then every part about its joint, seeded by the model's stored
 pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
-there. Occluded limbs and bodies far from the template's size can still go wrong (measured:
-docs/completion.md); a poor final fit says so (low confidence).
+there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none) is
+repeated from the search's runner-up hypotheses, and the first that explains the scan without
+such a tail replaces it (``retry_runners_up``). Occluded limbs and bodies far from the template's
+size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
 
 All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
 initialisation (animation: the previous frame); ``fixed_shape`` (d,) holds beta fixed.
@@ -97,7 +99,11 @@ class CompletionSettings:
     far tail; on 48 held-out marker-free completions good fits measured 1.85-2.47 and 16-27 mm,
     misses 2.6-32 and 28-372 mm);
     init_score_warn (m): the marker-free initialisation is flagged when its two-sided score
-    exceeds this."""
+    exceeds this; retry_runners_up: when a marker-free scan completion leaves part of the scan
+    unexplained (the test above, or a median distance over 2 cm), the fit is repeated from up to
+    this many of the search's runner-up hypotheses (other trunk placements), and the first one
+    that leaves no such tail and explains the scan better (lower truncated scan -> mesh distance)
+    replaces it (0: off)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -125,6 +131,7 @@ class CompletionSettings:
     init_score_warn: float = 0.1
     unexplained_ratio: float = 2.5
     unexplained_distance: float = 0.025
+    retry_runners_up: int = 3
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
@@ -134,6 +141,9 @@ class CompletionSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.retry_runners_up, (int, np.integer)) or isinstance(self.retry_runners_up, bool) \
+                or self.retry_runners_up < 0:
+            raise InputError(f"completion settings: retry_runners_up must be an integer >= 0, got {self.retry_runners_up!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
             raise InputError(f"completion settings: pose_iterations must be an integer >= 0, got {self.pose_iterations!r}")
         for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance",
@@ -524,7 +534,10 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     ``learned_prior``: give the search the model's learned pose prior (both kinds of scan;
     :meth:`PoseSearchSettings.for_view <scape_core.pose_search.PoseSearchSettings.for_view>` sets
     the rest per view); ``complete`` passes ``CompletionSettings.pose_prior > 0``.
-    Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info)."""
+    Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info);
+    for the articulated search, ``info["_runner_up"](k)`` gives the k-th runner-up hypothesis as a
+    :class:`CompletionState` (``info["runners_up"]`` of them; searched in full on request), which
+    ``complete`` pops before it stores ``info``."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
@@ -553,8 +566,15 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
             return float(np.minimum(d1, 0.15).mean() + np.minimum(d2, 0.15).mean())
 
         score = two_sided(Y)
+
+        def runner_up(k: int) -> CompletionState:
+            a = r.alternative(k)
+            b = shape_for_size(model, a["scale"]) if size_shape and model.has_shape_model else beta
+            return CompletionState(a["part_rotations"], b, a["center"])
+
         info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
-                "init_shape": None if b_size is None else b_size.tolist()}
+                "init_shape": None if b_size is None else b_size.tolist(),
+                "runners_up": r.n_alternatives, "_runner_up": runner_up}
         info["candidates_score_mm"] = None
         if score * 1e3 <= fallback_above_mm:
             return r.part_rotations, Y, info
@@ -565,7 +585,7 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
         info["candidates_score_mm"] = sc_c * 1e3
         if sc_c < score:
             info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3,
-                         "init_shape": None})
+                         "init_shape": None, "runners_up": 0, "_runner_up": None})
             return Rc_, Yc_, info
         return r.part_rotations, Y, info
     if method != "candidates":
@@ -825,6 +845,7 @@ def complete(
     # ---- initialisation --------------------------------------------------------------
     t0 = time.perf_counter()
     tree = None
+    runner_up = None
     if scan is not None:
         P, N = scan
         tree = cKDTree(P)
@@ -854,6 +875,7 @@ def complete(
                                     size_shape=s.init_shape_from_size and prob.free,
                                     learned_prior=pose_prior is not None,
                                     fallback_above_mm=s.init_fallback_above * 1e3)
+        runner_up = info.pop("_runner_up", None)
         if info.get("init_shape") is not None:
             beta = np.asarray(info["init_shape"], np.float64)
         if info["rigid_score_mm"] > s.init_score_warn * 1e3:
@@ -949,8 +971,11 @@ def complete(
         dist, _ = cKDTree(Y).query(P, k=1)
         med, p95 = float(np.median(dist)), float(np.percentile(dist, 95))
         tail = p95 / max(med, 1e-12)
+        unexplained = med > 0.02 or (tail > s.unexplained_ratio and p95 > s.unexplained_distance)
         diag.update({"coverage": cov, "scan_to_model_median_mm": med * 1e3, "scan_to_model_p95_mm": p95 * 1e3,
-                     "scan_to_model_tail_ratio": tail, "final_max_distance_m": max_d, "correspondences": info})
+                     "scan_to_model_tail_ratio": tail, "scan_unexplained": bool(unexplained),
+                     "scan_to_model_truncated_mm": float(np.minimum(dist, TRUNCATE_M).mean() * 1e3),
+                     "final_max_distance_m": max_d, "correspondences": info})
         if cov < s.min_coverage:
             warnings.append(f"the scan constrains only {100 * cov:.1f} % of the model's vertices: most of the body "
                             "is the model's guess")
@@ -980,7 +1005,54 @@ def complete(
     diag.update({"iterations": len(it_log), "converged": converged, "energy": float(it_log[-1]["energy"]),
                  "seconds": time.perf_counter() - t_start, "warnings": warnings,
                  "low_confidence": bool(warnings and any(not w_.startswith("the model has no shape") for w_ in warnings))})
-    for w_ in warnings:
+    result = Completion(Y, R, model.skeleton.joint_twists(R), None if beta is None else np.asarray(beta),
+                        Y.mean(axis=0), diag, tuple(it_log))
+    if scan is not None and not len(m_ids) and init is None and runner_up is not None \
+            and diag["scan_unexplained"] and s.retry_runners_up > 0:
+        result = _retry_runners_up(result, runner_up, diag["init_info"]["runners_up"], model, scan, marker_map,
+                                   fixed_shape, pose_candidates, s, t_start)
+    for w_ in result.warnings:
         log.warning("completion: %s", w_)
-    return Completion(Y, R, model.skeleton.joint_twists(R), None if beta is None else np.asarray(beta),
-                      Y.mean(axis=0), diag, tuple(it_log))
+    return result
+
+
+#: cap (m) of the scan -> mesh distance averaged to compare fits of one scan from different starts
+TRUNCATE_M = 0.08
+
+
+def _retry_runners_up(first: Completion, runner_up, n_runners: int, model: Any, scan, marker_map,
+                      fixed_shape, pose_candidates, s: CompletionSettings, t_start: float) -> Completion:
+    """A marker-free completion that left part of the scan unexplained, fitted again from the
+    search's runner-up hypotheses in turn: the first fit that leaves no unexplained tail and has
+    the lower truncated scan -> mesh distance replaces it. Every try is recorded in
+    ``diagnostics["retries"]``; without a better one the first completion stands."""
+    P, N = scan
+    s_retry = replace(s, retry_runners_up=0)
+    tries = []
+    best = first
+    for k in range(min(s.retry_runners_up, n_runners)):
+        t0 = time.perf_counter()
+        state = runner_up(k)
+        c = complete(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
+                     pose_candidates=pose_candidates, settings=s_retry)
+        d = c.diagnostics
+        ok = (not d["scan_unexplained"]) and d["scan_to_model_truncated_mm"] < first.diagnostics["scan_to_model_truncated_mm"]
+        tries.append({"runner_up": k, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
+                      "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
+                      "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
+                      "seconds": time.perf_counter() - t0})
+        if ok:
+            best = c
+            break
+    diag = dict(best.diagnostics)
+    fd = first.diagnostics
+    diag.update({"init": fd["init"], "init_info": fd["init_info"], "seconds_init": fd["seconds_init"],
+                 "retries": tries, "retried_from": None if best is first else {
+                     k: fd[k] for k in ("scan_to_model_truncated_mm", "scan_to_model_tail_ratio",
+                                        "scan_to_model_p95_mm", "energy")},
+                 "seconds": time.perf_counter() - t_start})
+    if best is first:
+        diag["warnings"] = list(fd["warnings"]) + [
+            f"no runner-up pose of the search explained the scan better ({len(tries)} tried)"]
+        diag["low_confidence"] = True
+    return replace(best, diagnostics=diag)

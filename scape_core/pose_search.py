@@ -29,6 +29,9 @@ of degrees). This module finds such a pose from the scan alone, with the model's
    rest of the body held); the best result, by the whole score below with the pose prior, wins.
    (Those are the all-around defaults; a single view, which already tells front from back,
    takes no twin, no root re-placement and one full search: :meth:`PoseSearchSettings.for_view`.)
+   The placements that lost stay available: ``PoseSearchResult.alternative(k)`` searches the
+   k-th runner-up in full on request (``complete`` retries a fit that left the scan unexplained
+   from them).
 
 Score of a placement (lower is better; areas in m^2, distances truncated at ``truncation`` m)::
 
@@ -57,7 +60,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -433,7 +436,11 @@ def _icp_about(W: np.ndarray, NW: np.ndarray, c: np.ndarray, sc: _Scorer, local:
 class PoseSearchResult:
     """part_rotations (L, 3, 3); translation (3,) of the root pivot; vertices (n, 3) of the posed
     articulated template; score (lower is better); scale: the body's size relative to the
-    template; info: per-heading scores and timings."""
+    template; info: per-heading scores and timings. ``alternative(k)`` (0 <= k <
+    ``n_alternatives``): the k-th runner-up hypothesis, a dict of part_rotations, translation,
+    scale, score, heading_deg and center (the posed vertices' mean, m): the other trunk
+    placements, searched in full on request (about 4 s each), for a caller that can tell a wrong
+    pose from the fit (``complete``'s retry)."""
 
     part_rotations: np.ndarray
     translation: np.ndarray
@@ -441,6 +448,8 @@ class PoseSearchResult:
     score: float
     scale: float
     info: dict
+    alternative: Callable[[int], dict] | None = None
+    n_alternatives: int = 0
 
 
 def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
@@ -522,41 +531,42 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         W, NW, aw = gather(R, t, trunk)
         return sc.score(W, NW, aw, d0, allS)
 
-    tilts = [np.zeros(3)] + [np.radians(a) * np.array(v, float) for a in s.tilt_deg
-                             for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
-    heads = []
-    for h in range(max(1, s.headings)):
-        for tilt in tilts:
-            Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, 2 * np.pi * h / max(1, s.headings)]))
-            R = np.tile(Rg, (L, 1, 1))
-            Xall, Nall = art.pose(R, np.zeros(3))
-            f = sc.facing(Nall)
-            t = scan_c - Xall[f].mean(0) if f.any() else scan_c - Xall.mean(0)
-            R, t = trunk_icp(R, t, s.trunk_iterations)
-            heads.append((trunk_score(R, t), h, R, t))
-    heads.sort(key=lambda x: x[0])
-    distinct = []
-    for hd in heads:                                       # keep placements more than 30 degrees apart
-        if all(np.trace(hd[2][art.root] @ o[2][art.root].T) < 1 + 2 * np.cos(np.radians(30)) for o in distinct):
-            distinct.append(hd)
-        if len(distinct) >= max(1, s.keep_headings):
-            break
-    heads = []
-    for _, h, R, t in distinct:                            # polish the kept ones
-        R, t = trunk_icp(R, t, 3 * s.trunk_iterations)
-        heads.append((trunk_score(R, t), h, R, t))
-    # a torso is nearly front-back symmetric, so the trunk score barely tells a placement from its
-    # twin turned 180 degrees about the trunk's own up axis: the best ``flip_twins`` get theirs
-    for _, h, R, t in sorted(heads, key=lambda x: x[0])[: max(0, s.flip_twins)]:
-        c = trunk_pose(R, t)[0].mean(0)
-        D = rotation_from_twist(np.pi * (R[art.root] @ art.up))
-        Rf = np.einsum("ab,lbc->lac", D, R)
-        tf = D @ (art.pivot[art.root] + t - c) + c - art.pivot[art.root]
-        Rf, tf = trunk_icp(Rf, tf, 3 * s.trunk_iterations)
-        if all(np.trace(Rf[art.root] @ o[2][art.root].T) < 1 + 2 * np.cos(np.radians(30)) for o in heads):
-            heads.append((trunk_score(Rf, tf), h + 0.5 * max(1, s.headings), Rf, tf))
     if start is not None:                                     # a given trunk placement (R (L,3,3), t (3,))
         heads = [(0.0, -1, np.asarray(start[0], np.float64), np.asarray(start[1], np.float64))]
+    else:
+        tilts = [np.zeros(3)] + [np.radians(a) * np.array(v, float) for a in s.tilt_deg
+                                 for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
+        heads = []
+        for h in range(max(1, s.headings)):
+            for tilt in tilts:
+                Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, 2 * np.pi * h / max(1, s.headings)]))
+                R = np.tile(Rg, (L, 1, 1))
+                Xall, Nall = art.pose(R, np.zeros(3))
+                f = sc.facing(Nall)
+                t = scan_c - Xall[f].mean(0) if f.any() else scan_c - Xall.mean(0)
+                R, t = trunk_icp(R, t, s.trunk_iterations)
+                heads.append((trunk_score(R, t), h, R, t))
+        heads.sort(key=lambda x: x[0])
+        distinct = []
+        for hd in heads:                                       # keep placements more than 30 degrees apart
+            if all(np.trace(hd[2][art.root] @ o[2][art.root].T) < 1 + 2 * np.cos(np.radians(30)) for o in distinct):
+                distinct.append(hd)
+            if len(distinct) >= max(1, s.keep_headings):
+                break
+        heads = []
+        for _, h, R, t in distinct:                            # polish the kept ones
+            R, t = trunk_icp(R, t, 3 * s.trunk_iterations)
+            heads.append((trunk_score(R, t), h, R, t))
+        # a torso is nearly front-back symmetric, so the trunk score barely tells a placement from its
+        # twin turned 180 degrees about the trunk's own up axis: the best ``flip_twins`` get theirs
+        for _, h, R, t in sorted(heads, key=lambda x: x[0])[: max(0, s.flip_twins)]:
+            c = trunk_pose(R, t)[0].mean(0)
+            D = rotation_from_twist(np.pi * (R[art.root] @ art.up))
+            Rf = np.einsum("ab,lbc->lac", D, R)
+            tf = D @ (art.pivot[art.root] + t - c) + c - art.pivot[art.root]
+            Rf, tf = trunk_icp(Rf, tf, 3 * s.trunk_iterations)
+            if all(np.trace(Rf[art.root] @ o[2][art.root].T) < 1 + 2 * np.cos(np.radians(30)) for o in heads):
+                heads.append((trunk_score(Rf, tf), h + 0.5 * max(1, s.headings), Rf, tf))
     head_scores = [[360.0 * h / max(1, s.headings), float(v)] for v, h, _, _ in heads]
 
     def subtree_config(R, l, k):
@@ -782,11 +792,32 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     # the best quick ones are searched in full (with the refining sweeps); the best result wins
     full = [(*finish(R, t), h) for _, h, R, t in results[: max(1, s.full_searches)]]
     full_scores = [[float(f[1]), float(f[0])] for f in full]
-    _, _, R, t, art.scale, scale_scores, h = min(full, key=lambda f: f[0])
+    ranked = sorted(full, key=lambda f: f[0])
+    _, _, R, t, art.scale, scale_scores, h = ranked[0]
+    winner_scale = art.scale
+    pending = list(results[max(1, s.full_searches):])
+
+    def hypothesis(f):
+        art.scale = f[4]
+        return {"part_rotations": f[2], "translation": f[3], "scale": f[4], "score": float(f[0]),
+                "heading_deg": 360.0 * f[6] / max(1, s.headings), "center": art.pose(f[2], f[3])[0].mean(0)}
+
+    alts = [hypothesis(f) for f in ranked[1:]]
+    art.scale = winner_scale
+
+    def alternative(k: int) -> dict:
+        """The k-th runner-up (0-based): the other hypotheses searched in full, best first, then
+        the remaining quick results in their order, each searched in full on first request."""
+        while k >= len(alts) and pending:
+            _, hq, Rq, tq = pending.pop(0)
+            alts.append(hypothesis((*finish(Rq, tq), hq)))
+        art.scale = winner_scale
+        return alts[k]
     times["full"] = time.perf_counter() - t_start - sum(times.values())
     best_s = total_score(R, t)
     X, _ = art.pose(R, t)
     return PoseSearchResult(R, t, X, best_s, art.scale, {
         "method": "articulated", "trunk_scores": head_scores, "heading_deg": 360.0 * h / max(1, s.headings),
         "quick_scores": quick_scores, "full_scores": full_scores, "trunk_rotations": [hd[2][art.root].tolist() for hd in heads], "part_searches": n_evals,
-        "single_view": sc.single_view, "learned_prior": learned is not None, "scale": art.scale, "scale_scores": scale_scores, "stage_seconds": times, "seconds": time.perf_counter() - t_start})
+        "single_view": sc.single_view, "learned_prior": learned is not None, "scale": art.scale, "scale_scores": scale_scores, "stage_seconds": times, "seconds": time.perf_counter() - t_start},
+        alternative, len(ranked) - 1 + len(pending))

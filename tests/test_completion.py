@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -265,7 +267,51 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
 @pytest.mark.parametrize("field, value", [("correspondence_rounds", 0), ("max_iterations", 0), ("inner_iterations", 1.5),
                                           ("scan_weight", 0.0), ("pose_prior", -1.0), ("pose_iterations", -1),
                                           ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
-                                          ("init_fallback_above", -0.1)])
+                                          ("init_fallback_above", -0.1), ("retry_runners_up", -1),
+                                          ("retry_runners_up", 1.5)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
+
+
+def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(setup):
+    """The retry of a marker-free completion whose fit left part of the scan unexplained: a
+    runner-up that fits no better is rejected, the next one that explains the scan is taken (and
+    every try recorded); when none is better the first completion stands, flagged."""
+    from scape_core.completion import _retry_runners_up
+    from scape_core.rotations import rotation_from_twist
+
+    m, F = setup["model"], setup["F"]
+    R, V = setup["R"], setup["V"]
+    P, N, _ = _front_scan(V, F)
+    s = CompletionSettings(correspondence_rounds=8)
+
+    def swung(part, angle):                         # one limb swung about x: a wrong pose
+        from scape_core.pose_search import ArticulatedTemplate
+
+        Rw = R.copy()
+        D = rotation_from_twist(np.array([angle, 0.0, 0.0]))
+        for p in ArticulatedTemplate(m).subtree(part):
+            Rw[p] = D @ R[p]
+        return CompletionState(Rw, np.zeros(3), V.mean(0))
+
+    wrong, other_wrong = swung(15, np.pi / 2), swung(9, np.pi / 2)
+    right = CompletionState(R, np.zeros(3), V.mean(0))
+    first = complete(m, None, P, N, init=wrong, settings=s)
+    first = replace(first, diagnostics={**first.diagnostics, "init": "scan", "init_info": {"runners_up": 2},
+                                        "seconds_init": 0.0})
+    assert first.diagnostics["scan_unexplained"], first.diagnostics["scan_to_model_tail_ratio"]
+    err_first = np.linalg.norm(first.vertices - V, axis=1).mean()
+    states = [other_wrong, right]
+    res = _retry_runners_up(first, lambda k: states[k], 2, m, (P, N), setup["mm"], None, None, s, 0.0)
+    tries = res.diagnostics["retries"]
+    assert [t["accepted"] for t in tries] == [False, True], tries
+    err = np.linalg.norm(res.vertices - V, axis=1).mean()
+    assert err < 0.02 and err < 0.5 * err_first, (err, err_first)
+    assert not res.diagnostics["scan_unexplained"] and res.diagnostics["retried_from"] is not None
+    assert res.diagnostics["init"] == "scan"
+    # no better runner-up: the first completion is kept, low-confidence, saying so
+    kept = _retry_runners_up(first, lambda k: other_wrong, 1, m, (P, N), setup["mm"], None, None, s, 0.0)
+    assert np.array_equal(kept.vertices, first.vertices)
+    assert kept.low_confidence and any("no runner-up" in w for w in kept.warnings), kept.warnings
+    assert [t["accepted"] for t in kept.diagnostics["retries"]] == [False]

@@ -177,3 +177,30 @@ def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
             err = np.linalg.norm(res.vertices - X, axis=1)
     assert chest[1] < 20.0 and err.mean() < 0.03, (chest, err.mean())
     assert chest[0] > 90.0, chest          # without the twin the only start heading faces the wrong way
+
+
+def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(setup):
+    """``alternative(k)``: the hypotheses that lost, for a caller that can reject the winner. A
+    runner-up searched in full on request equals the same one searched in full up front, and the
+    facing-away body's runner-up is its twin turned about the up axis."""
+    from scape_core.completion import pose_prior_from_model
+
+    model = setup["model"]
+    art = ArticulatedTemplate(model)
+    Rz = rotation_from_twist(np.array([0.0, 0.0, np.pi]))
+    R_true = np.einsum("ab,lbc->lac", Rz, setup["R"])
+    X, N = art.pose(R_true, np.array([0.1, 0.2, 0.0]))
+    prior = pose_prior_from_model(model)
+    kw = dict(headings=1, tilt_deg=(), flip_twins=1)
+    lazy = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(full_searches=1, **kw), pose_prior=prior)
+    eager = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(full_searches=2, **kw), pose_prior=prior)
+    assert lazy.n_alternatives == eager.n_alternatives == 1
+    a_lazy, a_eager = lazy.alternative(0), eager.alternative(0)
+    assert np.allclose(lazy.part_rotations, eager.part_rotations, atol=1e-12)
+    assert np.allclose(a_lazy["part_rotations"], a_eager["part_rotations"], atol=1e-12)
+    assert a_lazy["score"] == pytest.approx(a_eager["score"], abs=1e-12) and a_lazy["score"] >= lazy.score
+    turn = np.degrees(rotation_angle(a_lazy["part_rotations"][art.root].T @ lazy.part_rotations[art.root]))
+    assert turn > 120.0, turn
+    art.scale = a_lazy["scale"]
+    Xa, _ = art.pose(a_lazy["part_rotations"], a_lazy["translation"])
+    assert np.allclose(a_lazy["center"], Xa.mean(0))
