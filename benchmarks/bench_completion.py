@@ -50,13 +50,14 @@ def _dataset(arg: str | None, tmp: str) -> Path:
 
 
 def _retry_note(tries: list | None) -> str:
-    """' (runner-up 1 of 2 tried replaced the first fit)' for a completion retried from the search's
-    runners-up (``CompletionSettings.retry_runners_up``), '' when it was not retried."""
+    """' (retried: runner-up 1, try 2 of 2, replaced the first fit)' for a completion retried from
+    other starts (``CompletionSettings.retry_runners_up``, ``retry_search_from_fit``), '' when it
+    was not retried."""
     if not tries:
         return ""
-    won = [t["runner_up"] for t in tries if t["accepted"]]
-    return (f" (retried: runner-up {won[0]} of {len(tries)} tried replaced the first fit)" if won
-            else f" (retried: none of {len(tries)} runners-up explained the scan better)")
+    won = [t["start"] for t in tries if t["accepted"]]
+    return (f" (retried: {won[0]}, try {len(tries)}, replaced the first fit)" if won
+            else f" (retried: none of {len(tries)} other starts explained the scan better)")
 
 
 def learn_models(data: Path, components: int):

@@ -101,9 +101,10 @@ class CompletionSettings:
     init_score_warn (m): the marker-free initialisation is flagged when its two-sided score
     exceeds this; retry_runners_up: when a marker-free scan completion leaves part of the scan
     unexplained (the test above, or a median distance over 2 cm), the fit is repeated from up to
-    this many of the search's runner-up hypotheses (other trunk placements), and the first one
-    that leaves no such tail and explains the scan better (lower truncated scan -> mesh distance)
-    replaces it (0: off)."""
+    this many of the search's runner-up hypotheses (other trunk placements) and then, with
+    ``retry_search_from_fit``, from the search run again from the first fit's trunk placement;
+    the first fit that leaves no such tail and explains the scan better (lower truncated scan ->
+    mesh distance) replaces it (0 / False: off)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -132,6 +133,7 @@ class CompletionSettings:
     unexplained_ratio: float = 2.5
     unexplained_distance: float = 0.025
     retry_runners_up: int = 3
+    retry_search_from_fit: bool = True
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
@@ -144,6 +146,8 @@ class CompletionSettings:
         if not isinstance(self.retry_runners_up, (int, np.integer)) or isinstance(self.retry_runners_up, bool) \
                 or self.retry_runners_up < 0:
             raise InputError(f"completion settings: retry_runners_up must be an integer >= 0, got {self.retry_runners_up!r}")
+        if not isinstance(self.retry_search_from_fit, (bool, np.bool_)):
+            raise InputError(f"completion settings: retry_search_from_fit must be true or false, got {self.retry_search_from_fit!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
             raise InputError(f"completion settings: pose_iterations must be an integer >= 0, got {self.pose_iterations!r}")
         for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance",
@@ -572,9 +576,21 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
             b = shape_for_size(model, a["scale"]) if size_shape and model.has_shape_model else beta
             return CompletionState(a["part_rotations"], b, a["center"])
 
+        def search_from(state: CompletionState) -> CompletionState:
+            """The articulated search again, started from a fitted state's trunk placement (every
+            part re-searched about its joint from there), keeping the state's shape."""
+            from scape_core.pose_search import ArticulatedTemplate
+
+            R0 = np.asarray(state.part_rotations, np.float64)
+            t0 = np.asarray(state.translation, np.float64) - ArticulatedTemplate(model).pose(R0, np.zeros(3))[0].mean(0)
+            r2 = articulated_search(model, points, normals, Rc,
+                                    PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed),
+                                    start=(R0, t0), pose_prior=pose_prior_from_model(model) if learned_prior else None)
+            return CompletionState(r2.part_rotations, state.shape, r2.vertices.mean(0))
+
         info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
                 "init_shape": None if b_size is None else b_size.tolist(),
-                "runners_up": r.n_alternatives, "_runner_up": runner_up}
+                "runners_up": r.n_alternatives, "_runner_up": runner_up, "_search_from": search_from}
         info["candidates_score_mm"] = None
         if score * 1e3 <= fallback_above_mm:
             return r.part_rotations, Y, info
@@ -585,7 +601,7 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
         info["candidates_score_mm"] = sc_c * 1e3
         if sc_c < score:
             info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3,
-                         "init_shape": None, "runners_up": 0, "_runner_up": None})
+                         "init_shape": None, "runners_up": 0, "_runner_up": None, "_search_from": None})
             return Rc_, Yc_, info
         return r.part_rotations, Y, info
     if method != "candidates":
@@ -845,7 +861,7 @@ def complete(
     # ---- initialisation --------------------------------------------------------------
     t0 = time.perf_counter()
     tree = None
-    runner_up = None
+    runner_up = search_from = None
     if scan is not None:
         P, N = scan
         tree = cKDTree(P)
@@ -876,6 +892,7 @@ def complete(
                                     learned_prior=pose_prior is not None,
                                     fallback_above_mm=s.init_fallback_above * 1e3)
         runner_up = info.pop("_runner_up", None)
+        search_from = info.pop("_search_from", None)
         if info.get("init_shape") is not None:
             beta = np.asarray(info["init_shape"], np.float64)
         if info["rigid_score_mm"] > s.init_score_warn * 1e3:
@@ -1008,9 +1025,13 @@ def complete(
     result = Completion(Y, R, model.skeleton.joint_twists(R), None if beta is None else np.asarray(beta),
                         Y.mean(axis=0), diag, tuple(it_log))
     if scan is not None and not len(m_ids) and init is None and runner_up is not None \
-            and diag["scan_unexplained"] and s.retry_runners_up > 0:
-        result = _retry_runners_up(result, runner_up, diag["init_info"]["runners_up"], model, scan, marker_map,
-                                   fixed_shape, pose_candidates, s, t_start)
+            and diag["scan_unexplained"] and (s.retry_runners_up > 0 or s.retry_search_from_fit):
+        starts = [(f"runner-up {k}", (lambda k=k: runner_up(k)))
+                  for k in range(min(s.retry_runners_up, diag["init_info"]["runners_up"]))]
+        if s.retry_search_from_fit and search_from is not None:
+            first = result
+            starts.append(("search from the fit", lambda: search_from(first.state)))
+        result = _retry_runners_up(result, starts, model, scan, marker_map, fixed_shape, pose_candidates, s, t_start)
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
@@ -1020,24 +1041,25 @@ def complete(
 TRUNCATE_M = 0.08
 
 
-def _retry_runners_up(first: Completion, runner_up, n_runners: int, model: Any, scan, marker_map,
+def _retry_runners_up(first: Completion, starts: list, model: Any, scan, marker_map,
                       fixed_shape, pose_candidates, s: CompletionSettings, t_start: float) -> Completion:
-    """A marker-free completion that left part of the scan unexplained, fitted again from the
-    search's runner-up hypotheses in turn: the first fit that leaves no unexplained tail and has
-    the lower truncated scan -> mesh distance replaces it. Every try is recorded in
+    """A marker-free completion that left part of the scan unexplained, fitted again from other
+    starts in turn (``starts``: (label, () -> CompletionState); the search's runners-up, then the
+    search started from the first fit): the first fit that leaves no unexplained tail and has the
+    lower truncated scan -> mesh distance replaces it. Every try is recorded in
     ``diagnostics["retries"]``; without a better one the first completion stands."""
     P, N = scan
-    s_retry = replace(s, retry_runners_up=0)
+    s_retry = replace(s, retry_runners_up=0, retry_search_from_fit=False)
     tries = []
     best = first
-    for k in range(min(s.retry_runners_up, n_runners)):
+    for label, make_state in starts:
         t0 = time.perf_counter()
-        state = runner_up(k)
+        state = make_state()
         c = complete(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
                      pose_candidates=pose_candidates, settings=s_retry)
         d = c.diagnostics
         ok = (not d["scan_unexplained"]) and d["scan_to_model_truncated_mm"] < first.diagnostics["scan_to_model_truncated_mm"]
-        tries.append({"runner_up": k, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
+        tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
                       "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
                       "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
                       "seconds": time.perf_counter() - t0})
@@ -1053,6 +1075,6 @@ def _retry_runners_up(first: Completion, runner_up, n_runners: int, model: Any, 
                  "seconds": time.perf_counter() - t_start})
     if best is first:
         diag["warnings"] = list(fd["warnings"]) + [
-            f"no runner-up pose of the search explained the scan better ({len(tries)} tried)"]
+            f"no other start explained the scan better ({len(tries)} tried: {', '.join(t['start'] for t in tries)})"]
         diag["low_confidence"] = True
     return replace(best, diagnostics=diag)

@@ -268,7 +268,7 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("scan_weight", 0.0), ("pose_prior", -1.0), ("pose_iterations", -1),
                                           ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
                                           ("init_fallback_above", -0.1), ("retry_runners_up", -1),
-                                          ("retry_runners_up", 1.5)])
+                                          ("retry_runners_up", 1.5), ("retry_search_from_fit", 1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
@@ -302,8 +302,8 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
                                         "seconds_init": 0.0})
     assert first.diagnostics["scan_unexplained"], first.diagnostics["scan_to_model_tail_ratio"]
     err_first = np.linalg.norm(first.vertices - V, axis=1).mean()
-    states = [other_wrong, right]
-    res = _retry_runners_up(first, lambda k: states[k], 2, m, (P, N), setup["mm"], None, None, s, 0.0)
+    starts = [("runner-up 0", lambda: other_wrong), ("runner-up 1", lambda: right)]
+    res = _retry_runners_up(first, starts, m, (P, N), setup["mm"], None, None, s, 0.0)
     tries = res.diagnostics["retries"]
     assert [t["accepted"] for t in tries] == [False, True], tries
     err = np.linalg.norm(res.vertices - V, axis=1).mean()
@@ -311,7 +311,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert not res.diagnostics["scan_unexplained"] and res.diagnostics["retried_from"] is not None
     assert res.diagnostics["init"] == "scan"
     # no better runner-up: the first completion is kept, low-confidence, saying so
-    kept = _retry_runners_up(first, lambda k: other_wrong, 1, m, (P, N), setup["mm"], None, None, s, 0.0)
+    kept = _retry_runners_up(first, starts[:1], m, (P, N), setup["mm"], None, None, s, 0.0)
     assert np.array_equal(kept.vertices, first.vertices)
-    assert kept.low_confidence and any("no runner-up" in w for w in kept.warnings), kept.warnings
+    assert kept.low_confidence and any("no other start" in w for w in kept.warnings), kept.warnings
     assert [t["accepted"] for t in kept.diagnostics["retries"]] == [False]

@@ -204,3 +204,24 @@ def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(s
     art.scale = a_lazy["scale"]
     Xa, _ = art.pose(a_lazy["part_rotations"], a_lazy["translation"])
     assert np.allclose(a_lazy["center"], Xa.mean(0))
+
+
+def test_search_from_a_fitted_state_keeps_a_right_pose_and_the_state_shape(setup):
+    """The retry's last start: the articulated search run again from a fitted state's trunk
+    placement. From the true state it stays at the true pose, with the state's shape."""
+    from scipy.spatial import cKDTree
+
+    from scape_core.completion import CompletionState, init_from_scan, pose_candidates_from_model
+
+    model = setup["model"]
+    beta = np.array([0.5, 0.0, -0.3])
+    V = model.synthesize(setup["R"], beta, translation=np.array([0.0, 0.1, 1.0]))
+    P, N, _ = _front_scan(V, setup["F"])
+    pc = np.stack([model.skeleton.joint_twists(R) for R in setup["cands"]])
+    _, _, info = init_from_scan(model, P, N, cKDTree(P), headings=2, pose_candidates=pc)
+    assert info["runners_up"] >= 1 and callable(info["_runner_up"]) and callable(info["_search_from"])
+    st = info["_search_from"](CompletionState(setup["R"], beta, V.mean(0)))
+    assert np.array_equal(st.shape, beta)
+    Y = model.synthesize(st.part_rotations, beta, translation=st.translation)
+    err = np.linalg.norm(Y - V, axis=1)
+    assert np.median(err) < 0.02, np.median(err)
