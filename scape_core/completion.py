@@ -38,8 +38,9 @@ search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's conven
 placement over headings and tilts, then every part about its joint, seeded by the model's stored
 pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
 there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none) is
-repeated from the search's runner-up hypotheses, and the first that explains the scan without
-such a tail replaces it (``retry_runners_up``). Occluded limbs and bodies far from the template's
+repeated from other starts (the search's runner-up hypotheses, then the search run again from the
+fit), and the first that explains the scan without such a tail replaces it (``retry_runners_up``,
+``retry_search_from_fit``). Occluded limbs and bodies far from the template's
 size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
 
 All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
@@ -540,8 +541,9 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     the rest per view); ``complete`` passes ``CompletionSettings.pose_prior > 0``.
     Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info);
     for the articulated search, ``info["_runner_up"](k)`` gives the k-th runner-up hypothesis as a
-    :class:`CompletionState` (``info["runners_up"]`` of them; searched in full on request), which
-    ``complete`` pops before it stores ``info``."""
+    :class:`CompletionState` (``info["runners_up"]`` of them; searched in full on request) and
+    ``info["_search_from"](state)`` the search run again from a state's trunk placement;
+    ``complete`` pops both before it stores ``info``."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
@@ -1031,7 +1033,9 @@ def complete(
         if s.retry_search_from_fit and search_from is not None:
             first = result
             starts.append(("search from the fit", lambda: search_from(first.state)))
-        result = _retry_runners_up(result, starts, model, scan, marker_map, fixed_shape, pose_candidates, s, t_start)
+        if starts:
+            result = _retry_from_other_starts(result, starts, model, scan, marker_map, fixed_shape,
+                                              pose_candidates, s, t_start)
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
@@ -1041,7 +1045,7 @@ def complete(
 TRUNCATE_M = 0.08
 
 
-def _retry_runners_up(first: Completion, starts: list, model: Any, scan, marker_map,
+def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, marker_map,
                       fixed_shape, pose_candidates, s: CompletionSettings, t_start: float) -> Completion:
     """A marker-free completion that left part of the scan unexplained, fitted again from other
     starts in turn (``starts``: (label, () -> CompletionState); the search's runners-up, then the

@@ -278,7 +278,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     """The retry of a marker-free completion whose fit left part of the scan unexplained: a
     runner-up that fits no better is rejected, the next one that explains the scan is taken (and
     every try recorded); when none is better the first completion stands, flagged."""
-    from scape_core.completion import _retry_runners_up
+    from scape_core.completion import _retry_from_other_starts
     from scape_core.rotations import rotation_from_twist
 
     m, F = setup["model"], setup["F"]
@@ -303,7 +303,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert first.diagnostics["scan_unexplained"], first.diagnostics["scan_to_model_tail_ratio"]
     err_first = np.linalg.norm(first.vertices - V, axis=1).mean()
     starts = [("runner-up 0", lambda: other_wrong), ("runner-up 1", lambda: right)]
-    res = _retry_runners_up(first, starts, m, (P, N), setup["mm"], None, None, s, 0.0)
+    res = _retry_from_other_starts(first, starts, m, (P, N), setup["mm"], None, None, s, 0.0)
     tries = res.diagnostics["retries"]
     assert [t["accepted"] for t in tries] == [False, True], tries
     err = np.linalg.norm(res.vertices - V, axis=1).mean()
@@ -311,7 +311,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert not res.diagnostics["scan_unexplained"] and res.diagnostics["retried_from"] is not None
     assert res.diagnostics["init"] == "scan"
     # no better runner-up: the first completion is kept, low-confidence, saying so
-    kept = _retry_runners_up(first, starts[:1], m, (P, N), setup["mm"], None, None, s, 0.0)
+    kept = _retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None, s, 0.0)
     assert np.array_equal(kept.vertices, first.vertices)
     assert kept.low_confidence and any("no other start" in w for w in kept.warnings), kept.warnings
     assert [t["accepted"] for t in kept.diagnostics["retries"]] == [False]
