@@ -39,8 +39,8 @@ placement over headings and tilts, then every part about its joint, seeded by th
 pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
 there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none) is
 repeated from other starts (the search's runner-up hypotheses, then the search run again from the
-fit), and the first that explains the scan without such a tail replaces it (``retry_runners_up``,
-``retry_search_from_fit``). Occluded limbs and bodies far from the template's
+fit, in rounds while each explains the scan better), and the first that explains the scan without
+such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``). Occluded limbs and bodies far from the template's
 size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
 
 All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
@@ -105,7 +105,9 @@ class CompletionSettings:
     this many of the search's runner-up hypotheses (other trunk placements) and then, with
     ``retry_search_from_fit``, from the search run again from the first fit's trunk placement;
     the first fit that leaves no such tail and explains the scan better (lower truncated scan ->
-    mesh distance) replaces it (0 / False: off)."""
+    mesh distance) replaces it (0 / False: off); retry_search_rounds: the search from the fit is
+    repeated from its own fit, up to this many rounds in all, while each round explains the scan
+    better (lower truncated distance) than the fit it started from but is still flagged."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -135,12 +137,14 @@ class CompletionSettings:
     unexplained_distance: float = 0.025
     retry_runners_up: int = 3
     retry_search_from_fit: bool = True
+    retry_search_rounds: int = 3
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("max_iterations", "correspondence_rounds", "inner_iterations", "headings", "min_markers"):
+        for name in ("max_iterations", "correspondence_rounds", "inner_iterations", "headings", "min_markers",
+                     "retry_search_rounds"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
@@ -1030,12 +1034,10 @@ def complete(
             and diag["scan_unexplained"] and (s.retry_runners_up > 0 or s.retry_search_from_fit):
         starts = [(f"runner-up {k}", (lambda k=k: runner_up(k)))
                   for k in range(min(s.retry_runners_up, diag["init_info"]["runners_up"]))]
-        if s.retry_search_from_fit and search_from is not None:
-            first = result
-            starts.append(("search from the fit", lambda: search_from(first.state)))
-        if starts:
+        search_again = search_from if s.retry_search_from_fit else None
+        if starts or search_again is not None:
             result = _retry_from_other_starts(result, starts, model, scan, marker_map, fixed_shape,
-                                              pose_candidates, s, t_start)
+                                              pose_candidates, s, t_start, search_from=search_again)
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
@@ -1046,30 +1048,51 @@ TRUNCATE_M = 0.08
 
 
 def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, marker_map,
-                      fixed_shape, pose_candidates, s: CompletionSettings, t_start: float) -> Completion:
+                             fixed_shape, pose_candidates, s: CompletionSettings, t_start: float,
+                             search_from=None) -> Completion:
     """A marker-free completion that left part of the scan unexplained, fitted again from other
-    starts in turn (``starts``: (label, () -> CompletionState); the search's runners-up, then the
-    search started from the first fit): the first fit that leaves no unexplained tail and has the
-    lower truncated scan -> mesh distance replaces it. Every try is recorded in
-    ``diagnostics["retries"]``; without a better one the first completion stands."""
+    starts in turn: ``starts`` ((label, () -> CompletionState), the search's runners-up), then,
+    given ``search_from`` (CompletionState -> CompletionState: the articulated search started
+    from a fit's trunk placement and shape), the search from the first fit, repeated from each
+    round's own fit (up to ``s.retry_search_rounds`` rounds) while the round explains the scan
+    better than the fit it started from. The first fit that leaves no unexplained tail and has a
+    lower truncated scan -> mesh distance than the first completion replaces it. Every try is
+    recorded in ``diagnostics["retries"]``; without a better one the first completion stands."""
     P, N = scan
     s_retry = replace(s, retry_runners_up=0, retry_search_from_fit=False)
     tries = []
     best = first
-    for label, make_state in starts:
-        t0 = time.perf_counter()
-        state = make_state()
+    first_d = first.diagnostics["scan_to_model_truncated_mm"]
+
+    def attempt(label: str, state: CompletionState, t0: float) -> tuple[Completion, bool]:
         c = complete(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
                      pose_candidates=pose_candidates, settings=s_retry)
         d = c.diagnostics
-        ok = (not d["scan_unexplained"]) and d["scan_to_model_truncated_mm"] < first.diagnostics["scan_to_model_truncated_mm"]
+        ok = (not d["scan_unexplained"]) and d["scan_to_model_truncated_mm"] < first_d
         tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
                       "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
                       "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
                       "seconds": time.perf_counter() - t0})
+        return c, ok
+
+    for label, make_state in starts:
+        t0 = time.perf_counter()
+        c, ok = attempt(label, make_state(), t0)
         if ok:
             best = c
             break
+    if best is first and search_from is not None:
+        base = first
+        for rnd in range(s.retry_search_rounds):
+            t0 = time.perf_counter()
+            label = "search from the fit" + ("" if rnd == 0 else f", round {rnd + 1}")
+            c, ok = attempt(label, search_from(base.state), t0)
+            if ok:
+                best = c
+                break
+            if c.diagnostics["scan_to_model_truncated_mm"] >= base.diagnostics["scan_to_model_truncated_mm"]:
+                break                           # the round did not move the fit closer: stop
+            base = c
     diag = dict(best.diagnostics)
     fd = first.diagnostics
     diag.update({"init": fd["init"], "init_info": fd["init_info"], "seconds_init": fd["seconds_init"],

@@ -268,7 +268,8 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("scan_weight", 0.0), ("pose_prior", -1.0), ("pose_iterations", -1),
                                           ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
                                           ("init_fallback_above", -0.1), ("retry_runners_up", -1),
-                                          ("retry_runners_up", 1.5), ("retry_search_from_fit", 1)])
+                                          ("retry_runners_up", 1.5), ("retry_search_from_fit", 1),
+                                          ("retry_search_rounds", 0)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
@@ -315,3 +316,60 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert np.array_equal(kept.vertices, first.vertices)
     assert kept.low_confidence and any("no other start" in w for w in kept.warnings), kept.warnings
     assert [t["accepted"] for t in kept.diagnostics["retries"]] == [False]
+
+
+def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_closer(setup):
+    """The last retry start (the search run again from a fit) goes in rounds: a round that
+    explains the scan better than the fit it started from but is still flagged is searched from
+    again; one that explains it worse ends the rounds; the first round that passes is taken."""
+    from scape_core.completion import _retry_from_other_starts
+    from scape_core.pose_search import ArticulatedTemplate
+    from scape_core.rotations import rotation_from_twist
+
+    m, F = setup["model"], setup["F"]
+    R, V = setup["R"], setup["V"]
+    P, N, _ = _front_scan(V, F)
+    s = CompletionSettings(correspondence_rounds=8)
+
+    def swung(angle, arm=0.0):                      # the right leg (and an arm) swung about x
+        Rw = R.copy()
+        for part, a in ((15, angle), (9, arm)):
+            D = rotation_from_twist(np.array([a, 0.0, 0.0]))
+            for p in ArticulatedTemplate(m).subtree(part):
+                Rw[p] = D @ R[p]
+        return CompletionState(Rw, np.zeros(3), V.mean(0))
+
+    first = complete(m, None, P, N, init=swung(np.pi / 2), settings=s)
+    first = replace(first, diagnostics={**first.diagnostics, "init": "scan", "init_info": {"runners_up": 0},
+                                        "seconds_init": 0.0})
+    assert first.diagnostics["scan_unexplained"]
+    # a "search" that leads closer in steps: still flagged from the first fit, right from the next
+    calls = []
+
+    def search_from(state, answers):
+        calls.append(state)
+        return answers[len(calls) - 1]
+
+    closer = swung(np.pi / 3)
+    res = _retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None, s, 0.0,
+                                   search_from=lambda st: search_from(st, [closer, CompletionState(R, np.zeros(3), V.mean(0))]))
+    tries = res.diagnostics["retries"]
+    assert [t["start"] for t in tries] == ["search from the fit", "search from the fit, round 2"], tries
+    assert [t["accepted"] for t in tries] == [False, True], tries
+    assert tries[0]["scan_to_model_truncated_mm"] < first.diagnostics["scan_to_model_truncated_mm"]
+    assert np.array_equal(calls[0].part_rotations, first.part_rotations)
+    assert not np.array_equal(calls[1].part_rotations, first.part_rotations)   # round 2 from round 1's fit
+    assert np.linalg.norm(res.vertices - V, axis=1).mean() < 0.02
+    # a round that explains the scan worse than its start ends the rounds
+    calls.clear()
+    worse = swung(np.pi / 2, arm=np.pi / 2)
+    kept = _retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None, s, 0.0,
+                                    search_from=lambda st: search_from(st, [worse, closer, closer]))
+    assert len(kept.diagnostics["retries"]) == 1 and len(calls) == 1, kept.diagnostics["retries"]
+    assert np.array_equal(kept.vertices, first.vertices) and kept.low_confidence
+    # the number of rounds is a setting
+    calls.clear()
+    one = _retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None,
+                                   replace(s, retry_search_rounds=1), 0.0,
+                                   search_from=lambda st: search_from(st, [closer, closer]))
+    assert len(one.diagnostics["retries"]) == 1 and len(calls) == 1
