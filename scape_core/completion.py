@@ -107,7 +107,11 @@ class CompletionSettings:
     the first fit that leaves no such tail and explains the scan better (lower truncated scan ->
     mesh distance) replaces it (0 / False: off); retry_search_rounds: the search from the fit is
     repeated from its own fit, up to this many rounds in all, while each round explains the scan
-    better (lower truncated distance) than the fit it started from but is still flagged."""
+    better (lower truncated distance) than the fit it started from but is still flagged;
+    refine_rounds: a self-initialised scan completion whose fit reached ``correspondence_rounds``
+    without converging is continued (from its pose, shape and final distance gate) for up to this
+    many more rounds once the retry has chosen it; the retry's tests run on the fits before this
+    continuation (0: off)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -138,6 +142,7 @@ class CompletionSettings:
     retry_runners_up: int = 3
     retry_search_from_fit: bool = True
     retry_search_rounds: int = 3
+    refine_rounds: int = 20
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
@@ -151,6 +156,9 @@ class CompletionSettings:
         if not isinstance(self.retry_runners_up, (int, np.integer)) or isinstance(self.retry_runners_up, bool) \
                 or self.retry_runners_up < 0:
             raise InputError(f"completion settings: retry_runners_up must be an integer >= 0, got {self.retry_runners_up!r}")
+        if not isinstance(self.refine_rounds, (int, np.integer)) or isinstance(self.refine_rounds, bool) \
+                or self.refine_rounds < 0:
+            raise InputError(f"completion settings: refine_rounds must be an integer >= 0, got {self.refine_rounds!r}")
         if not isinstance(self.retry_search_from_fit, (bool, np.bool_)):
             raise InputError(f"completion settings: retry_search_from_fit must be true or false, got {self.retry_search_from_fit!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
@@ -1038,9 +1046,40 @@ def complete(
         if starts or search_again is not None:
             result = _retry_from_other_starts(result, starts, model, scan, marker_map, fixed_shape,
                                               pose_candidates, s, t_start, search_from=search_again)
+    if scan is not None and init is None and s.refine_rounds > 0 and not result.diagnostics["converged"]:
+        result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start)
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
+
+
+def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixed_shape, pose_candidates,
+                  s: CompletionSettings, t_start: float) -> Completion:
+    """A scan fit that stopped at its round cap without converging, continued from its pose, shape
+    and last distance gate for up to ``s.refine_rounds`` more rounds (the alternation moves limbs
+    only part of the way per round). Diagnostics and warnings are the continued fit's, with the
+    first fit's initialisation and retry records; the log holds both fits."""
+    P, N = scan
+    fd = first.diagnostics
+    s_more = replace(s, correspondence_rounds=s.refine_rounds, refine_rounds=0, retry_runners_up=0,
+                     retry_search_from_fit=False, max_distance=max(fd["final_max_distance_m"], s.min_distance))
+    c = complete(model, markers, P, N, marker_map=marker_map, init=first.state, fixed_shape=fixed_shape,
+                 pose_candidates=pose_candidates, settings=s_more)
+    diag = dict(c.diagnostics)
+    for k in ("init", "init_info", "seconds_init", "retries", "retried_from"):
+        if k in fd:
+            diag[k] = fd[k]
+    n_first = len(first.log)
+    log_more = tuple({**r, "iteration": r["iteration"] + n_first, "stage": "continued: " + r["stage"]} for r in c.log)
+    diag.update({"iterations": n_first + len(c.log), "rounds_continued": c.diagnostics["iterations"],
+                 "seconds": time.perf_counter() - t_start,
+                 "before_continuing": {k: fd[k] for k in ("scan_to_model_truncated_mm", "scan_to_model_tail_ratio",
+                                                          "scan_to_model_p95_mm", "energy")}})
+    # the initialisation's and the retry's verdicts still stand
+    kept = [w for w in fd["warnings"] if w.startswith(("no other start", "the automatic initialisation"))]
+    diag["warnings"] = list(c.diagnostics["warnings"]) + kept
+    diag["low_confidence"] = bool(c.diagnostics["low_confidence"] or kept)
+    return replace(c, diagnostics=diag, log=first.log + log_more)
 
 
 #: cap (m) of the scan -> mesh distance averaged to compare fits of one scan from different starts

@@ -220,6 +220,30 @@ def test_scan_plus_markers_starts_from_the_marker_completion_and_improves_on_it(
     assert e_both.mean() <= e_only.mean() * 1.02, (e_both.mean(), e_only.mean())
 
 
+def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(setup):
+    """A scan fit that reaches correspondence_rounds without converging is continued for up to
+    refine_rounds more (after the retry's tests, which see the fit before it): the log holds both
+    fits, the first fit's figures are kept, and the continued fit is closer to the truth."""
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    P, N, _ = _front_scan(V, F)
+    Z = _markers(V, mm, sigma=0.01, seed=3)
+    short = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=0))
+    assert not short.diagnostics["converged"] and "rounds_continued" not in short.diagnostics
+    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=10))
+    d = more.diagnostics
+    assert d["rounds_continued"] > 0 and d["iterations"] == len(more.log)
+    def no_time(log):
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in log]
+
+    assert no_time(more.log[:len(short.log)]) == no_time(short.log)
+    assert any(r["stage"].startswith("continued: scan round") for r in more.log)
+    assert d["before_continuing"]["energy"] == pytest.approx(short.diagnostics["energy"])
+    assert d["init"] == "markers"
+    e_short = np.linalg.norm(short.vertices - V, axis=1).mean()
+    e_more = np.linalg.norm(more.vertices - V, axis=1).mean()
+    assert e_more < e_short, (e_more, e_short)
+
+
 def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_markers_leave_free(setup):
     from dataclasses import replace
 
@@ -269,7 +293,7 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
                                           ("init_fallback_above", -0.1), ("retry_runners_up", -1),
                                           ("retry_runners_up", 1.5), ("retry_search_from_fit", 1),
-                                          ("retry_search_rounds", 0)])
+                                          ("retry_search_rounds", 0), ("refine_rounds", -1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
