@@ -50,9 +50,9 @@ def _dataset(arg: str | None, tmp: str) -> Path:
 
 
 def _retry_note(tries: list | None) -> str:
-    """' (retried: runner-up 1, try 2 of 2, replaced the first fit)' for a completion retried from
-    other starts (``CompletionSettings.retry_runners_up``, ``retry_search_from_fit``), '' when it
-    was not retried."""
+    """' (retried: runner-up 1, try 2, replaced the first fit)' for a completion retried from
+    other starts (``CompletionSettings.retry_runners_up``, ``retry_search_from_fit``,
+    ``retry_search_rounds``), '' when it was not retried."""
     if not tries:
         return ""
     won = [t["start"] for t in tries if t["accepted"]]

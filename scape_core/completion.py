@@ -40,8 +40,10 @@ pose candidates, ``settings["pose_candidates"]``), and the alternation refines p
 there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none) is
 repeated from other starts (the search's runner-up hypotheses, then the search run again from the
 fit, in rounds while each explains the scan better), and the first that explains the scan without
-such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``). Occluded limbs and bodies far from the template's
-size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
+such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``);
+a fit still unconverged at its round cap is then continued (``refine_rounds``). Occluded limbs
+and bodies far from the template's size can still go wrong (measured: docs/completion.md); a
+poor final fit says so (low confidence).
 
 All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
 initialisation (animation: the previous frame); ``fixed_shape`` (d,) holds beta fixed.
@@ -153,12 +155,10 @@ class CompletionSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
-        if not isinstance(self.retry_runners_up, (int, np.integer)) or isinstance(self.retry_runners_up, bool) \
-                or self.retry_runners_up < 0:
-            raise InputError(f"completion settings: retry_runners_up must be an integer >= 0, got {self.retry_runners_up!r}")
-        if not isinstance(self.refine_rounds, (int, np.integer)) or isinstance(self.refine_rounds, bool) \
-                or self.refine_rounds < 0:
-            raise InputError(f"completion settings: refine_rounds must be an integer >= 0, got {self.refine_rounds!r}")
+        for name in ("retry_runners_up", "refine_rounds"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
         if not isinstance(self.retry_search_from_fit, (bool, np.bool_)):
             raise InputError(f"completion settings: retry_search_from_fit must be true or false, got {self.retry_search_from_fit!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
@@ -833,8 +833,29 @@ def complete(
     initialisation). ``fixed_shape`` (d,): hold beta fixed (e.g. zeros = the mean shape; an
     animation's subject). Raises InputError on unknown marker names, NaNs, too few markers or a
     scan too small to use; weak data gives a completed mesh with ``low_confidence`` set and
-    ``warnings`` saying why (see the module docstring for the method).
+    ``warnings`` saying why (see the module docstring for the method); the final result's
+    warnings are logged once (not those of the retried or continued fits inside it).
     """
+    result = _fit(model, markers, scan_points, scan_normals, marker_map=marker_map, init=init,
+                  fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings)
+    for w_ in result.warnings:
+        log.warning("completion: %s", w_)
+    return result
+
+
+def _fit(
+    model: Any,
+    markers: Mapping[str, Any] | None = None,
+    scan_points: np.ndarray | None = None,
+    scan_normals: np.ndarray | None = None,
+    *,
+    marker_map: Mapping[str, int] | None = None,
+    init: CompletionState | None = None,
+    fixed_shape: np.ndarray | None = None,
+    pose_candidates: np.ndarray | None = None,
+    settings: CompletionSettings = CompletionSettings(),
+) -> Completion:
+    """:func:`complete` without logging its warnings (the retry and the continuation call it)."""
     t_start = time.perf_counter()
     s = settings
     n = model.n_vertices
@@ -1048,8 +1069,6 @@ def complete(
                                               pose_candidates, s, t_start, search_from=search_again)
     if scan is not None and init is None and s.refine_rounds > 0 and not result.diagnostics["converged"]:
         result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start)
-    for w_ in result.warnings:
-        log.warning("completion: %s", w_)
     return result
 
 
@@ -1063,7 +1082,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     fd = first.diagnostics
     s_more = replace(s, correspondence_rounds=s.refine_rounds, refine_rounds=0, retry_runners_up=0,
                      retry_search_from_fit=False, max_distance=max(fd["final_max_distance_m"], s.min_distance))
-    c = complete(model, markers, P, N, marker_map=marker_map, init=first.state, fixed_shape=fixed_shape,
+    c = _fit(model, markers, P, N, marker_map=marker_map, init=first.state, fixed_shape=fixed_shape,
                  pose_candidates=pose_candidates, settings=s_more)
     diag = dict(c.diagnostics)
     for k in ("init", "init_info", "seconds_init", "retries", "retried_from"):
@@ -1104,8 +1123,8 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
     first_d = first.diagnostics["scan_to_model_truncated_mm"]
 
     def attempt(label: str, state: CompletionState, t0: float) -> tuple[Completion, bool]:
-        c = complete(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
-                     pose_candidates=pose_candidates, settings=s_retry)
+        c = _fit(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
+                 pose_candidates=pose_candidates, settings=s_retry)
         d = c.diagnostics
         ok = (not d["scan_unexplained"]) and d["scan_to_model_truncated_mm"] < first_d
         tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
