@@ -843,18 +843,9 @@ def complete(
     return result
 
 
-def _fit(
-    model: Any,
-    markers: Mapping[str, Any] | None = None,
-    scan_points: np.ndarray | None = None,
-    scan_normals: np.ndarray | None = None,
-    *,
-    marker_map: Mapping[str, int] | None = None,
-    init: CompletionState | None = None,
-    fixed_shape: np.ndarray | None = None,
-    pose_candidates: np.ndarray | None = None,
-    settings: CompletionSettings = CompletionSettings(),
-) -> Completion:
+def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
+         scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
+         fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings) -> Completion:
     """:func:`complete` without logging its warnings (the retry and the continuation call it)."""
     t_start = time.perf_counter()
     s = settings
