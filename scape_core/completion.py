@@ -41,7 +41,8 @@ there. A fit that leaves part of the scan unexplained (a limb placed where the s
 repeated from other starts (the search's runner-up hypotheses, then the search run again from the
 fit, in rounds while each explains the scan better), and the first that explains the scan without
 such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``);
-a fit still unconverged at its round cap is then continued (``refine_rounds``). Occluded limbs
+a marker-free fit (or one with markers still unconverged at its round cap) is then continued
+with a tighter convergence test (``refine_rounds``, ``refine_tolerance``). Occluded limbs
 and bodies far from the template's size can still go wrong (measured: docs/completion.md); a
 poor final fit says so (low confidence).
 
@@ -110,10 +111,16 @@ class CompletionSettings:
     mesh distance) replaces it (0 / False: off); retry_search_rounds: the search from the fit is
     repeated from its own fit, up to this many rounds in all, while each round explains the scan
     better (lower truncated distance) than the fit it started from but is still flagged;
-    refine_rounds: a self-initialised scan completion whose fit reached ``correspondence_rounds``
-    without converging is continued (from its pose, shape and final distance gate) for up to this
-    many more rounds once the retry has chosen it; the retry's tests run on the fits before this
-    continuation (0: off)."""
+    refine_rounds: a self-initialised scan completion is continued (from its pose, shape and final
+    distance gate) for up to this many more rounds once the retry has chosen it -- without markers
+    always (the energy flattens long before the limbs stop sliding home: on the benchmark's found
+    poses 60 rounds in all beat 20-40 by 3-8 mm), with markers only when it reached
+    ``correspondence_rounds`` unconverged; the retry's tests run on the fits before this
+    continuation (0: off); refine_tolerance: the continuation's convergence tolerance (it also
+    needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
+    round only, ``shape_first_step_only``); converged_rounds: rounds in a row the scan loop's
+    convergence test must hold; shape_first_step_only: the scan rounds fit the shape in their
+    first (a)+(b) step only (the pose in all; about a third cheaper per round)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -144,14 +151,17 @@ class CompletionSettings:
     retry_runners_up: int = 3
     retry_search_from_fit: bool = True
     retry_search_rounds: int = 3
-    refine_rounds: int = 20
+    refine_rounds: int = 40
+    refine_tolerance: float = 1e-5
+    shape_first_step_only: bool = False
+    converged_rounds: int = 1
     min_markers: int = 3
     min_coverage: float = 0.05
     seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("max_iterations", "correspondence_rounds", "inner_iterations", "headings", "min_markers",
-                     "retry_search_rounds"):
+                     "retry_search_rounds", "converged_rounds"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
@@ -159,8 +169,9 @@ class CompletionSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
-        if not isinstance(self.retry_search_from_fit, (bool, np.bool_)):
-            raise InputError(f"completion settings: retry_search_from_fit must be true or false, got {self.retry_search_from_fit!r}")
+        for name in ("retry_search_from_fit", "shape_first_step_only"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise InputError(f"completion settings: {name} must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
             raise InputError(f"completion settings: pose_iterations must be an integer >= 0, got {self.pose_iterations!r}")
         for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance",
@@ -168,7 +179,7 @@ class CompletionSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
-        for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above"):
+        for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"completion settings: {name} must be a number >= 0, got {v!r}")
@@ -985,6 +996,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             Y, R, beta, it, _ = fit_markers(R, beta, it)
         max_d = s.max_distance
         info = {}
+        calm = 0                    # rounds in a row that met the convergence test
         for rnd in range(s.correspondence_rounds):
             NY = _vertex_normals(Y, mdl.F)
             c_ids, cP, cN, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
@@ -997,11 +1009,13 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             for inner in range(s.inner_iterations):
                 Z = np.concatenate([_plane_targets(Y, c_ids, cP, cN, s.plane_blend), Zm]) if len(m_ids) \
                     else _plane_targets(Y, c_ids, cP, cN, s.plane_blend)
-                Y, b, R, E = step(solver, ids, w, Z, R, beta, it, f"scan round {rnd}")
+                Y, b, R, E = step(solver, ids, w, Z, R, beta, it, f"scan round {rnd}",
+                                  free=inner == 0 or not s.shape_first_step_only)
                 beta = b if b is not None else beta
                 it += 1
             it_log[-1]["correspondences"] = info
-            if rnd and abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30) * 10:
+            calm = calm + 1 if rnd and abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30) * 10 else 0
+            if calm >= s.converged_rounds:
                 converged = True
                 break
             E_prev = E
@@ -1058,21 +1072,28 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         if starts or search_again is not None:
             result = _retry_from_other_starts(result, starts, model, scan, marker_map, fixed_shape,
                                               pose_candidates, s, t_start, search_from=search_again)
-    if scan is not None and init is None and s.refine_rounds > 0 and not result.diagnostics["converged"]:
+    # a marker-free fit is continued even when it met the convergence test: point-to-plane
+    # correspondences let limbs slide home only a little per round, so the energy flattens long
+    # before the pose stops moving; a fit with markers is continued only if it hit the cap
+    if scan is not None and init is None and s.refine_rounds > 0 \
+            and (not result.diagnostics["converged"] or not len(m_ids)):
         result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start)
     return result
 
 
 def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixed_shape, pose_candidates,
                   s: CompletionSettings, t_start: float) -> Completion:
-    """A scan fit that stopped at its round cap without converging, continued from its pose, shape
-    and last distance gate for up to ``s.refine_rounds`` more rounds (the alternation moves limbs
-    only part of the way per round). Diagnostics and warnings are the continued fit's, with the
+    """A scan fit continued from its pose, shape and last distance gate for up to
+    ``s.refine_rounds`` more rounds (limbs slide home only part of the way per round), with the
+    tighter ``refine_tolerance`` held for 3 rounds in a row and the shape refitted once per round.
+    Diagnostics and warnings are the continued fit's, with the
     first fit's initialisation and retry records; the log holds both fits."""
     P, N = scan
     fd = first.diagnostics
     s_more = replace(s, correspondence_rounds=s.refine_rounds, refine_rounds=0, retry_runners_up=0,
-                     retry_search_from_fit=False, max_distance=max(fd["final_max_distance_m"], s.min_distance))
+                     retry_search_from_fit=False, max_distance=max(fd["final_max_distance_m"], s.min_distance),
+                     tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
+                     converged_rounds=max(s.converged_rounds, 3))
     c = _fit(model, markers, P, N, marker_map=marker_map, init=first.state, fixed_shape=fixed_shape,
                  pose_candidates=pose_candidates, settings=s_more)
     diag = dict(c.diagnostics)

@@ -244,6 +244,50 @@ def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(
     assert e_more < e_short, (e_more, e_short)
 
 
+def test_the_scan_loop_stops_after_converged_rounds_calm_rounds_in_a_row(setup):
+    """converged_rounds: the convergence test must hold that many rounds in a row (a tolerance
+    of 1 makes every round after the first pass it); a fit with markers that converged is not
+    continued."""
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    P, N, _ = _front_scan(V, F)
+    Z = _markers(V, mm, sigma=0.005, seed=3)
+    rounds = {}
+    for k in (1, 3):
+        res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(tolerance=1.0, converged_rounds=k))
+        assert res.diagnostics["converged"] and "rounds_continued" not in res.diagnostics
+        rounds[k] = len({r["stage"] for r in res.log if r["stage"].startswith("scan round")})
+    assert rounds == {1: 2, 3: 4}, rounds
+
+
+def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_test(setup):
+    """Without markers the energy flattens before the limbs stop sliding home: a self-initialised
+    fit that converged by ``tolerance`` is still continued (with ``refine_tolerance``, the shape
+    refitted once per round); refine_rounds = 0 turns it off."""
+    m, F = setup["model"], setup["F"]
+    V = m.synthesize(setup["R"], np.array([0.6, -0.4, 0.2]), translation=np.array([0.0, 0.0, 1.0]))
+    P, N, _ = _front_scan(V, F)
+    s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=6)
+    off = complete(m, None, P, N, settings=replace(s, refine_rounds=0))
+    assert off.diagnostics["converged"] and "rounds_continued" not in off.diagnostics
+    on = complete(m, None, P, N, settings=s)
+    d = on.diagnostics
+    assert d["init"] == "scan" and d["rounds_continued"] > 0
+    assert d["before_continuing"]["energy"] == pytest.approx(off.diagnostics["energy"])
+    assert any(r["stage"].startswith("continued: scan round") for r in on.log)
+    assert np.linalg.norm(on.vertices - V, axis=1).mean() < np.linalg.norm(off.vertices - V, axis=1).mean()
+
+
+def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(setup):
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    P, N, _ = _front_scan(V, F)
+    Z = _markers(V, mm, sigma=0.005, seed=3)
+    err = {}
+    for once in (False, True):
+        res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(shape_first_step_only=once))
+        err[once] = np.linalg.norm(res.vertices - V, axis=1).mean()
+    assert err[True] < 0.012 and err[True] < 1.1 * err[False], err
+
+
 def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_markers_leave_free(setup):
     from dataclasses import replace
 
@@ -293,7 +337,9 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
                                           ("init_fallback_above", -0.1), ("retry_runners_up", -1),
                                           ("retry_runners_up", 1.5), ("retry_search_from_fit", 1),
-                                          ("retry_search_rounds", 0), ("refine_rounds", -1)])
+                                          ("retry_search_rounds", 0), ("refine_rounds", -1),
+                                          ("refine_tolerance", -1e-5), ("converged_rounds", 0),
+                                          ("shape_first_step_only", 1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
