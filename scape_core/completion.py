@@ -60,10 +60,10 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scape_core.deformation import DeformationSolver, template_edges
+from scape_core.deformation import DeformationSolver, edges_from_transforms, template_edges
 from scape_core.io import InputError
 from scape_core.pose_prior import PosePrior, prior_rotation_step
-from scape_core.rotations import nearest_rotation, procrustes, rotation_from_twist
+from scape_core.rotations import nearest_rotation, procrustes, rotation_from_twist, twist
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,10 @@ class CompletionSettings:
     ``correspondence_rounds`` unconverged; the retry's tests run on the fits before this
     continuation (0: off); refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
-    round only, ``shape_first_step_only``); converged_rounds: rounds in a row the scan loop's
+    round only, ``shape_first_step_only``); refine_chunk / refine_extrapolation: the continuation
+    runs in chunks of this many rounds, and after every second chunk moves the state this many
+    times the chunk's change further (the pose keeps drifting the same way) when that body explains
+    the scan at least as well (0: no extrapolation); converged_rounds: rounds in a row the scan loop's
     convergence test must hold; shape_first_step_only: the scan rounds fit the shape in their
     first (a)+(b) step only (the pose in all; about a third cheaper per round)."""
 
@@ -153,6 +156,8 @@ class CompletionSettings:
     retry_search_rounds: int = 3
     refine_rounds: int = 40
     refine_tolerance: float = 1e-5
+    refine_chunk: int = 10
+    refine_extrapolation: float = 1.0
     shape_first_step_only: bool = False
     converged_rounds: int = 1
     min_markers: int = 3
@@ -165,7 +170,7 @@ class CompletionSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
-        for name in ("retry_runners_up", "refine_rounds"):
+        for name in ("retry_runners_up", "refine_rounds", "refine_chunk"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
@@ -179,7 +184,8 @@ class CompletionSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
-        for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance"):
+        for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance",
+                     "refine_extrapolation"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"completion settings: {name} must be a number >= 0, got {v!r}")
@@ -324,18 +330,18 @@ class _Model:
     def unrotated(self, R: np.ndarray) -> np.ndarray:
         """u = Q(R) v_hat (m, 2, 3)."""
         Q = self.m.pose_deformations(R)
-        return np.einsum("kab,kjb->kja", Q, self.vh)
+        return edges_from_transforms(Q, self.vh)
 
     def edges_affine(self, R: np.ndarray, u: np.ndarray, free_shape: bool,
                      beta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(e0 (m, 2, 3), ec (d, m, 2, 3)) with edges R S(beta) u = e0 + sum_c beta_c ec."""
         Rk = R[self.parts]
         if self.mu is None:
-            return np.einsum("kab,kjb->kja", Rk, u), np.zeros((0,) + u.shape)
+            return edges_from_transforms(Rk, u), np.zeros((0,) + u.shape)
         if not free_shape:
             S = self.S(self.fixed if beta is None else beta)
-            return np.einsum("kab,kjb->kja", Rk @ S, u), np.zeros((0,) + u.shape)
-        e0 = np.einsum("kab,kjb->kja", Rk @ self.mu, u)
+            return edges_from_transforms(Rk @ S, u), np.zeros((0,) + u.shape)
+        e0 = edges_from_transforms(Rk @ self.mu, u)
         ut = np.ascontiguousarray(np.swapaxes(u, 1, 2))                   # (m, 3, 2)
         # (R_k B_ck) u_k for every c with two matmuls batched over the m triangles only (a
         # batch of d m tiny products is several times slower): R_k [B_0k .. B_dk], then the
@@ -361,7 +367,7 @@ def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, part
       (|part| = its sum of ||a||^2), a pull toward the template's relative pose (animation's
       tracking uses it to keep frames from drifting)."""
     b = template_edges(Y, F)
-    H = np.einsum("kja,kjb->kab", b, a).reshape(-1, 9)
+    H = np.matmul(np.swapaxes(b, 1, 2), a).reshape(-1, 9)
     Hs = np.stack([np.bincount(parts, weights=H[:, i], minlength=L) for i in range(9)], axis=1).reshape(L, 3, 3)
     learned = prior is not None and weight > 0
     if order is None or not (learned or template_prior > 0):
@@ -949,7 +955,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             Y, _, E = prob_fixed.solve_b(solver, R, ids, w, Z, u, beta_prev)
             b = beta_prev
         S = mdl.S(b)
-        a = u if S is None else np.einsum("kab,kjb->kja", S, u)
+        a = u if S is None else edges_from_transforms(S, u)
         R = _part_rotations_from_edges(Y, a, mdl.F, mdl.parts, mdl.L, tree_order, model.part_parent,
                                        pose_prior, s.pose_prior * marker_w, s.template_pose_prior)
         res = np.linalg.norm(Y[ids] - Z, axis=1) if len(ids) else np.zeros(0)
@@ -1086,23 +1092,55 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     """A scan fit continued from its pose, shape and last distance gate for up to
     ``s.refine_rounds`` more rounds (limbs slide home only part of the way per round), with the
     tighter ``refine_tolerance`` held for 3 rounds in a row and the shape refitted once per round.
-    Diagnostics and warnings are the continued fit's, with the
-    first fit's initialisation and retry records; the log holds both fits."""
+
+    The rounds go in chunks of ``s.refine_chunk``; the pose drifts the same way chunk after chunk,
+    so every second chunk starts from the state extrapolated from the two before (each part
+    rotation, the shape and the translation moved ``s.refine_extrapolation`` times the last chunk's
+    change further); a chunk that ends explaining the scan worse (truncated scan -> mesh distance)
+    than the fit it jumped from is run again from that fit. Diagnostics and warnings are the last chunk's, with the
+    first fit's initialisation and retry records; the log holds every fit."""
     P, N = scan
     fd = first.diagnostics
-    s_more = replace(s, correspondence_rounds=s.refine_rounds, refine_rounds=0, retry_runners_up=0,
-                     retry_search_from_fit=False, max_distance=max(fd["final_max_distance_m"], s.min_distance),
-                     tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
-                     converged_rounds=max(s.converged_rounds, 3))
-    c = _fit(model, markers, P, N, marker_map=marker_map, init=first.state, fixed_shape=fixed_shape,
-                 pose_candidates=pose_candidates, settings=s_more)
+    chunk = s.refine_chunk if s.refine_chunk > 0 else s.refine_rounds
+    logs: list[dict] = []
+    c, prev = first, None
+    done = extrapolated = rejected = 0
+    while done < s.refine_rounds:
+        s_more = replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
+                         retry_runners_up=0, retry_search_from_fit=False,
+                         max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
+                         tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
+                         converged_rounds=max(s.converged_rounds, 3))
+
+        def run(state: CompletionState) -> Completion:
+            return _fit(model, markers, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
+                        pose_candidates=pose_candidates, settings=s_more)
+
+        jump = None
+        if prev is not None and s.refine_extrapolation > 0:
+            jump = _extrapolate_state(prev.state, c.state, s.refine_extrapolation)
+        nxt = run(jump if jump is not None else c.state)
+        if jump is not None:
+            if nxt.diagnostics["scan_to_model_truncated_mm"] > c.diagnostics["scan_to_model_truncated_mm"]:
+                nxt = run(c.state)          # the jump made the fit worse: this chunk again from where it was
+                rejected += 1
+            else:
+                extrapolated += 1
+            prev = None
+        else:
+            prev = c
+        n0 = len(first.log) + len(logs)
+        logs.extend({**r, "iteration": r["iteration"] + n0, "stage": "continued: " + r["stage"]} for r in nxt.log)
+        done += s_more.correspondence_rounds
+        c = nxt
+        if c.diagnostics["converged"]:
+            break
     diag = dict(c.diagnostics)
     for k in ("init", "init_info", "seconds_init", "retries", "retried_from"):
         if k in fd:
             diag[k] = fd[k]
-    n_first = len(first.log)
-    log_more = tuple({**r, "iteration": r["iteration"] + n_first, "stage": "continued: " + r["stage"]} for r in c.log)
-    diag.update({"iterations": n_first + len(c.log), "rounds_continued": c.diagnostics["iterations"],
+    diag.update({"iterations": len(first.log) + len(logs), "rounds_continued": len(logs),
+                 "extrapolations": {"kept": extrapolated, "undone": rejected},
                  "seconds": time.perf_counter() - t_start,
                  "before_continuing": {k: fd[k] for k in ("scan_to_model_truncated_mm", "scan_to_model_tail_ratio",
                                                           "scan_to_model_p95_mm", "energy")}})
@@ -1110,7 +1148,16 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     kept = [w for w in fd["warnings"] if w.startswith(("no other start", "the automatic initialisation"))]
     diag["warnings"] = list(c.diagnostics["warnings"]) + kept
     diag["low_confidence"] = bool(c.diagnostics["low_confidence"] or kept)
-    return replace(c, diagnostics=diag, log=first.log + log_more)
+    return replace(c, diagnostics=diag, log=first.log + tuple(logs))
+
+
+def _extrapolate_state(a: CompletionState, b: CompletionState, factor: float) -> CompletionState:
+    """State b moved ``factor`` times its change from a further: each part rotation R_b becomes
+    exp(factor log(R_b R_a^T)) R_b; the shape and the translation move linearly."""
+    D = np.einsum("lab,lcb->lac", b.part_rotations, a.part_rotations)            # R_b R_a^T
+    R = rotation_from_twist(factor * twist(D)) @ b.part_rotations
+    shape = None if b.shape is None else b.shape + factor * (b.shape - a.shape)
+    return CompletionState(R, shape, b.translation + factor * (b.translation - a.translation))
 
 
 #: cap (m) of the scan -> mesh distance averaged to compare fits of one scan from different starts

@@ -277,6 +277,39 @@ def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_te
     assert np.linalg.norm(on.vertices - V, axis=1).mean() < np.linalg.norm(off.vertices - V, axis=1).mean()
 
 
+def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad_jump(setup):
+    """The continuation runs in chunks; every second chunk starts from the state extrapolated from
+    the two before (a jump is kept only if its chunk explains the scan no worse); the jump itself
+    doubles each part's last relative rotation, shape and translation change."""
+    from scape_core.completion import _extrapolate_state
+    from scape_core.rotations import rotation_from_twist
+
+    rng = np.random.default_rng(0)
+    Ra = rotation_from_twist(rng.normal(scale=0.5, size=(4, 3)))
+    D = rotation_from_twist(rng.normal(scale=0.2, size=(4, 3)))
+    a = CompletionState(Ra, np.zeros(3), np.zeros(3))
+    b = CompletionState(D @ Ra, np.array([1.0, 0.0, -2.0]), np.array([0.1, 0.0, 0.0]))
+    c = _extrapolate_state(a, b, 1.0)
+    assert np.allclose(c.part_rotations, D @ D @ Ra) and np.allclose(c.shape, [2.0, 0.0, -4.0])
+    assert np.allclose(c.translation, [0.2, 0.0, 0.0])
+    same = _extrapolate_state(a, b, 0.0)
+    assert np.allclose(same.part_rotations, b.part_rotations) and np.allclose(same.shape, b.shape)
+
+    m, F = setup["model"], setup["F"]
+    V = m.synthesize(setup["R"], np.array([0.6, -0.4, 0.2]), translation=np.array([0.0, 0.0, 1.0]))
+    P, N, _ = _front_scan(V, F)
+    s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=15, refine_chunk=5)
+    res = complete(m, None, P, N, settings=s)
+    ex = res.diagnostics["extrapolations"]
+    assert ex["kept"] + ex["undone"] >= 1, ex                          # 3 chunks: one jump tried
+    assert res.diagnostics["rounds_continued"] == len([r for r in res.log if r["stage"].startswith("continued:")])
+    off = complete(m, None, P, N, settings=replace(s, refine_rounds=0))
+    assert np.linalg.norm(res.vertices - V, axis=1).mean() < np.linalg.norm(off.vertices - V, axis=1).mean()
+    if ex["kept"] == 0:                                                 # an undone jump leaves no trace
+        plain = complete(m, None, P, N, settings=replace(s, refine_extrapolation=0.0))
+        assert np.allclose(res.vertices, plain.vertices, atol=1e-12)
+
+
 def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(setup):
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
@@ -339,7 +372,8 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("retry_runners_up", 1.5), ("retry_search_from_fit", 1),
                                           ("retry_search_rounds", 0), ("refine_rounds", -1),
                                           ("refine_tolerance", -1e-5), ("converged_rounds", 0),
-                                          ("shape_first_step_only", 1)])
+                                          ("shape_first_step_only", 1), ("refine_chunk", -1),
+                                          ("refine_extrapolation", float("inf"))])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
