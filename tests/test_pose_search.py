@@ -136,7 +136,8 @@ def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(s
     info = {}
     for above in (0.1, 0.0):
         res = complete(model, scan_points=P, scan_normals=N,
-                       settings=CompletionSettings(headings=2, correspondence_rounds=1, init_fallback_above=above))
+                       settings=CompletionSettings(headings=2, correspondence_rounds=1, refine_rounds=0,
+                                                   init_fallback_above=above))
         info[above] = res.diagnostics["init_info"]
     assert info[0.1]["rigid_score_mm"] < 100.0
     assert info[0.1]["candidates_score_mm"] is None
@@ -150,7 +151,7 @@ def test_pose_prior_zero_turns_the_learned_prior_off_in_the_marker_free_search_t
     V = model.synthesize(setup["R"], np.zeros(3), translation=np.array([0.0, 0.0, 1.0]))
     P, N, _ = _front_scan(V, setup["F"])
     res = complete(model, scan_points=P, scan_normals=N,
-                   settings=CompletionSettings(pose_prior=0.0, headings=2, correspondence_rounds=1))
+                   settings=CompletionSettings(pose_prior=0.0, headings=2, correspondence_rounds=1, refine_rounds=0))
     assert res.diagnostics["init_info"]["learned_prior"] is False
     assert res.diagnostics["pose_prior"] is False
 
