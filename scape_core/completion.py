@@ -1097,7 +1097,9 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     so every second chunk starts from the state extrapolated from the two before (each part
     rotation, the shape and the translation moved ``s.refine_extrapolation`` times the last chunk's
     change further); a chunk that ends explaining the scan worse (truncated scan -> mesh distance)
-    than the fit it jumped from is run again from that fit. Diagnostics and warnings are the last chunk's, with the
+    than the fit it jumped from is run again from that fit. A chunk that leaves part of the scan
+    unexplained (the tail test) after a fit that did not ends the continuation, and is not taken
+    (``diagnostics["stopped_at_a_tail"]``). Diagnostics and warnings are the last chunk's, with the
     first fit's initialisation and retry records; the log holds every fit."""
     P, N = scan
     fd = first.diagnostics
@@ -1105,6 +1107,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     logs: list[dict] = []
     c, prev = first, None
     done = extrapolated = rejected = 0
+    stopped = False
     while done < s.refine_rounds:
         s_more = replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
                          retry_runners_up=0, retry_search_from_fit=False,
@@ -1129,6 +1132,9 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
             prev = None
         else:
             prev = c
+        if nxt.diagnostics["scan_unexplained"] and not c.diagnostics["scan_unexplained"]:
+            stopped = True              # refining must not leave part of the scan unexplained: keep c
+            break
         n0 = len(first.log) + len(logs)
         logs.extend({**r, "iteration": r["iteration"] + n0, "stage": "continued: " + r["stage"]} for r in nxt.log)
         done += s_more.correspondence_rounds
@@ -1140,7 +1146,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
         if k in fd:
             diag[k] = fd[k]
     diag.update({"iterations": len(first.log) + len(logs), "rounds_continued": len(logs),
-                 "extrapolations": {"kept": extrapolated, "undone": rejected},
+                 "extrapolations": {"kept": extrapolated, "undone": rejected}, "stopped_at_a_tail": stopped,
                  "seconds": time.perf_counter() - t_start,
                  "before_continuing": {k: fd[k] for k in ("scan_to_model_truncated_mm", "scan_to_model_tail_ratio",
                                                           "scan_to_model_p95_mm", "energy")}})

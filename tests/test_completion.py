@@ -310,6 +310,34 @@ def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad
         assert np.allclose(res.vertices, plain.vertices, atol=1e-12)
 
 
+def test_a_continuation_chunk_that_leaves_the_scan_unexplained_is_not_taken(setup, monkeypatch):
+    """Refining an unflagged fit must not end flagged: the first chunk that leaves part of the
+    scan unexplained ends the continuation and the fit before it stands."""
+    import scape_core.completion as C
+
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    P, N, _ = _front_scan(V, F)
+    s = CompletionSettings(correspondence_rounds=2, refine_rounds=30, refine_chunk=5, refine_tolerance=1e-12,
+                           refine_extrapolation=0.0)
+    first = C.complete(m, None, P, N, init=CompletionState(setup["R"], setup["beta"], V.mean(0)), settings=s)
+    assert not first.diagnostics["scan_unexplained"]
+    real_fit, calls = C._fit, []
+
+    def fit_that_goes_wrong_on_the_second_chunk(*args, **kwargs):
+        c = real_fit(*args, **kwargs)
+        calls.append(c)
+        if len(calls) == 2:
+            c = replace(c, diagnostics={**c.diagnostics, "scan_unexplained": True})
+        return c
+
+    monkeypatch.setattr(C, "_fit", fit_that_goes_wrong_on_the_second_chunk)
+    res = C._continue_fit(first, m, None, (P, N), None, None, None, s, 0.0)
+    assert res.diagnostics["stopped_at_a_tail"] and len(calls) == 2
+    assert np.array_equal(res.vertices, calls[0].vertices)          # the first chunk stands
+    assert res.diagnostics["rounds_continued"] == len(calls[0].log)
+    assert not res.diagnostics["scan_unexplained"]
+
+
 def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(setup):
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
