@@ -1108,24 +1108,24 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     c, prev = first, None
     done = extrapolated = rejected = 0
     stopped = False
+
+    def run(state: CompletionState, settings: CompletionSettings) -> Completion:
+        return _fit(model, markers, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
+                    pose_candidates=pose_candidates, settings=settings)
+
     while done < s.refine_rounds:
         s_more = replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
                          retry_runners_up=0, retry_search_from_fit=False,
                          max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
                          tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
                          converged_rounds=max(s.converged_rounds, 3))
-
-        def run(state: CompletionState) -> Completion:
-            return _fit(model, markers, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
-                        pose_candidates=pose_candidates, settings=s_more)
-
         jump = None
         if prev is not None and s.refine_extrapolation > 0:
             jump = _extrapolate_state(prev.state, c.state, s.refine_extrapolation)
-        nxt = run(jump if jump is not None else c.state)
+        nxt = run(jump if jump is not None else c.state, s_more)
         if jump is not None:
             if nxt.diagnostics["scan_to_model_truncated_mm"] > c.diagnostics["scan_to_model_truncated_mm"]:
-                nxt = run(c.state)          # the jump made the fit worse: this chunk again from where it was
+                nxt = run(c.state, s_more)  # the jump made the fit worse: this chunk again from where it was
                 rejected += 1
             else:
                 extrapolated += 1
