@@ -317,8 +317,11 @@ class _Model:
             self.B = np.zeros((0, model.n_faces, 3, 3))
         self.fixed = fixed_shape
         self.d = len(self.B)
-        # per triangle the d basis matrices side by side, (m, 3, 3 d): Bcat[k, a, 3c + b] = B[c, k, a, b]
-        self.Bcat = np.ascontiguousarray(self.B.transpose(1, 2, 0, 3).reshape(len(self.vh), 3, 3 * self.d))
+        # the mean and the d basis matrices of each triangle side by side, (m, 3, 3 (d + 1)):
+        # Bt[k, b, 3 c + a] = B'[c, k, a, b], B' = [mu, B_1 .. B_d]
+        if self.mu is not None:
+            Bp = np.concatenate([self.mu[None], self.B], axis=0)
+            self.Bt = np.ascontiguousarray(Bp.transpose(1, 3, 0, 2).reshape(len(self.vh), 3, 3 * (self.d + 1)))
 
     def S(self, beta: np.ndarray | None) -> np.ndarray | None:
         if self.mu is None:
@@ -332,24 +335,25 @@ class _Model:
         Q = self.m.pose_deformations(R)
         return edges_from_transforms(Q, self.vh)
 
-    def edges_affine(self, R: np.ndarray, u: np.ndarray, free_shape: bool,
-                     beta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(e0 (m, 2, 3), ec (d, m, 2, 3)) with edges R S(beta) u = e0 + sum_c beta_c ec."""
+    def edges_fixed(self, R: np.ndarray, u: np.ndarray, beta: np.ndarray | None = None) -> np.ndarray:
+        """Edges R S(beta) u (m, 2, 3) for a fixed shape (``beta`` None: the completion's fixed
+        shape, or the mean)."""
         Rk = R[self.parts]
         if self.mu is None:
-            return edges_from_transforms(Rk, u), np.zeros((0,) + u.shape)
-        if not free_shape:
-            S = self.S(self.fixed if beta is None else beta)
-            return edges_from_transforms(Rk @ S, u), np.zeros((0,) + u.shape)
-        e0 = edges_from_transforms(Rk @ self.mu, u)
-        ut = np.ascontiguousarray(np.swapaxes(u, 1, 2))                   # (m, 3, 2)
-        # (R_k B_ck) u_k for every c with two matmuls batched over the m triangles only (a
-        # batch of d m tiny products is several times slower): R_k [B_0k .. B_dk], then the
-        # rows regrouped by (a, c) times u_k
-        m, d = len(Rk), self.d
-        P = np.matmul(Rk, self.Bcat).reshape(m, 3 * d, 3)                  # rows (a, c), cols b
-        ec = np.matmul(P, ut).reshape(m, 3, d, 2)                          # [k, a, c, j]
-        return e0, np.ascontiguousarray(ec.transpose(2, 0, 3, 1))          # (d, m, 2, 3)
+            return edges_from_transforms(Rk, u)
+        S = self.S(self.fixed if beta is None else beta)
+        return edges_from_transforms(Rk @ S, u)
+
+    def edge_columns(self, R: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(2m, 3 (d + 1)): the edges R_k S(beta) u_k = e0 + sum_c beta_c e_c as column blocks,
+        block 0 = e0 = R mu u, block c = R B_c u, each block laid out as the solver's edge rows
+        (row 2k + j - 2 = edge j of triangle k). Two matmuls batched over the m triangles:
+        u_k [B'_0k^T .. B'_dk^T], then the rows regrouped by (j, c) times R_k^T (a batch of
+        d m tiny products is several times slower)."""
+        m, d1 = len(u), self.d + 1
+        W = np.matmul(u, self.Bt)                                           # (m, 2, 3 d1) [k, j, (c, a')]
+        Rt = np.swapaxes(R, 1, 2)[self.parts]
+        return np.matmul(W.reshape(m, 2 * d1, 3), Rt).reshape(2 * m, 3 * d1)
 
 
 def _part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, parts: np.ndarray, L: int,
@@ -419,27 +423,37 @@ class _Problem:
 
     def solve_b(self, solver: DeformationSolver, R: np.ndarray, ids: np.ndarray, w: np.ndarray, Z: np.ndarray,
                 u: np.ndarray, beta_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, float]:
-        """(b): joint Y, beta for fixed R. Returns (Y, beta, energy)."""
+        """(b): joint Y, beta for fixed R. Returns (Y, beta, energy).
+
+        With a free shape: one back-substitution for e0 and the d basis blocks together
+        (:meth:`DeformationSolver.solve_columns`, linear in the edges), then the d x d normal
+        equations of beta from the Gram matrix of the stacked residuals [G Y_c - e_c; sqrt(w) Y_c]."""
         mdl = self.mdl
-        e0, ec = mdl.edges_affine(R, u, self.free, beta_prev)
-        Y0 = solver.solve(e0, points=Z)
-        r0 = (template_edges(Y0, mdl.F) - e0).reshape(-1)
-        p0 = (Y0[ids] - Z)
         if not self.free:
+            e = mdl.edges_fixed(R, u, beta_prev)
+            Y0 = solver.solve(e, points=Z)
+            r0 = (solver.edges_of(Y0) - e).reshape(-1)
+            p0 = Y0[ids] - Z
             E = float(r0 @ r0 + (w[:, None] * p0 * p0).sum())
             return Y0, beta_prev, E
-        zeros = np.zeros_like(Z)
-        d = len(ec)
-        Yc = solver.solve(ec, points=np.broadcast_to(zeros, (d,) + zeros.shape))  # (d, n, 3), one solve
-        rc = (solver.edges_of(Yc) - ec).reshape(d, -1)
-        pc = Yc[:, ids] * np.sqrt(w)[None, :, None]
-        pcf = pc.reshape(d, -1)
-        p0w = (p0 * np.sqrt(w)[:, None]).reshape(-1)
-        M = rc @ rc.T + pcf @ pcf.T + self.lam * np.eye(d)
-        g = rc @ r0 + pcf @ p0w
+        d1 = mdl.d + 1
+        EC = mdl.edge_columns(R, u)                                        # (2m, 3 d1)
+        Pz = np.zeros((len(ids), 3 * d1))
+        Pz[:, :3] = Z
+        Yall = solver.solve_columns(EC, Pz)                                 # (n, 3 d1), unplaced
+        res = solver._G @ Yall
+        res -= EC                                                           # edge residuals per block
+        sw = np.sqrt(w)[:, None]
+        pres = Yall[ids] * sw
+        pres[:, :3] -= sw * Z                                               # point residuals per block
+        C = (res.T @ res + pres.T @ pres).reshape(d1, 3, d1, 3)
+        C = np.einsum("iaja->ij", C)                                        # (d1, d1): sum over x, y, z
+        M = C[1:, 1:] + self.lam * np.eye(d1 - 1)
+        g = C[1:, 0]
         beta = -np.linalg.solve(M, g)
-        Y = Y0 + np.einsum("c,cna->na", beta, Yc)
-        E = float(r0 @ r0 + p0w @ p0w + 2 * beta @ g + beta @ (M @ beta))
+        Y = Yall[:, :3] + Yall[:, 3:].reshape(-1, d1 - 1, 3).transpose(0, 2, 1) @ beta
+        solver.place(Y)
+        E = float(C[0, 0] + 2 * beta @ g + beta @ (M @ beta))
         return Y, beta, E
 
 

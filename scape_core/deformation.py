@@ -334,6 +334,39 @@ class DeformationSolver:
                 self._place_free_components(Y[i], None if anc is None else (anc if anc.ndim == 1 else anc[i]))
         return Y if batch else Y[0]
 
+    def solve_columns(self, edges: np.ndarray, point_rhs: np.ndarray | None = None) -> np.ndarray:
+        """Raw solves for r right-hand sides given side by side: ``edges`` (2m, r), row 2k + j - 2
+        holding edge j of triangle k (the layout of ``template_edges(...).reshape(2m, 3)``, with
+        several such column blocks next to each other) -> (n, r).
+
+        ``point_rhs`` (L, r) or None: w_l z_l-style targets added at the solver's constrained
+        vertices (a column block without point targets passes zeros there). No anchor placement:
+        each component without point constraints keeps its eliminated vertex at the origin, which
+        makes the solve linear in (edges, point_rhs), so solutions of separate column blocks can
+        be combined linearly and then placed once with :meth:`place`."""
+        E = np.asarray(edges, dtype=np.float64)
+        if E.ndim != 2 or E.shape[0] != 2 * self.n_faces:
+            raise ValueError(f"edges must be (2m = {2 * self.n_faces}, r), got {E.shape}")
+        rhs = self._GtC @ E
+        if point_rhs is not None and self.point_indices.size:
+            Pz = np.asarray(point_rhs, dtype=np.float64)
+            if Pz.shape != (len(self.point_indices), E.shape[1]):
+                raise ValueError(f"point_rhs must be ({len(self.point_indices)}, {E.shape[1]}), got {Pz.shape}")
+            pos = np.full(self.n_vertices, -1, np.int64)
+            pos[self._keep] = np.arange(len(self._keep))
+            np.add.at(rhs, pos[self.point_indices], self.point_weights[:, None] * Pz)
+        Y = np.zeros((self.n_vertices, E.shape[1]))
+        if len(self._keep):
+            Y[self._keep] = self._solve(rhs)
+        return Y
+
+    def place(self, Y: np.ndarray) -> np.ndarray:
+        """Translate the components without point constraints of Y (n, 3) onto the default
+        anchor, in place (what :meth:`solve` does after its back-substitution); returns Y."""
+        if len(self._free_comps):
+            self._place_free_components(Y, None)
+        return Y
+
     def _place_free_components(self, Y: np.ndarray, anchor_position: np.ndarray | None) -> None:
         """Translate every component without point constraints onto its anchor (in place)."""
         ref = self.reference

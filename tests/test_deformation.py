@@ -95,16 +95,22 @@ def test_batch_and_backends_agree(sphere):
         assert np.allclose(c.solve(e[2]), B[2], atol=1e-10)
 
 
+def _two_spheres_three_points(sphere):
+    """Two copies of the sphere side by side (two components) and a solver with point
+    constraints on three vertices of the first: (V2, F2, ids, solver)."""
+    V, F = sphere
+    V2 = np.vstack([V, V + [1.0, 0.0, 0.0]])
+    F2 = np.vstack([F, F + len(V)])
+    ids = np.array([0, 5, 9])
+    return V2, F2, ids, DeformationSolver.build(V2, F2, point_indices=ids, point_weights=[10.0, 20.0, 30.0])
+
+
 def test_a_batch_with_point_constraints_is_one_solve_per_item(sphere):
     """The batched solve (one factor solve, right-hand sides side by side) gives each item's own
     solve: point targets per item, and the unconstrained second component of the mesh placed on
     each item's anchor."""
-    V, F = sphere
-    V2 = np.vstack([V, V + [1.0, 0.0, 0.0]])
-    F2 = np.vstack([F, F + len(V)])
+    V2, F2, ids, s = _two_spheres_three_points(sphere)
     rng = np.random.default_rng(2)
-    ids = np.array([0, 5, 9])
-    s = DeformationSolver.build(V2, F2, point_indices=ids, point_weights=[10.0, 20.0, 30.0])
     e = template_edges(V2, F2)[None] + 0.01 * rng.normal(size=(3, len(F2), 2, 3))
     Z = V2[ids][None] + 0.02 * rng.normal(size=(3, len(ids), 3))
     anc = V2.mean(0) + 0.05 * rng.normal(size=(3, 3))
@@ -116,6 +122,29 @@ def test_a_batch_with_point_constraints_is_one_solve_per_item(sphere):
     assert np.abs(s.edges_of(B[1]) - template_edges(B[1], F2)).max() < 1e-15
     with pytest.raises(ValueError, match="points must be"):
         s.solve(e, points=Z[0])
+
+
+def test_column_solves_are_linear_and_place_once_like_solve(sphere):
+    """solve_columns: column blocks side by side are solved independently and linearly (no
+    anchor placement), so a combination of block solutions placed once is the solve of the
+    combined edges; the unconstrained second component lands where solve puts it."""
+    V2, F2, ids, s = _two_spheres_three_points(sphere)
+    rng = np.random.default_rng(3)
+    e0 = template_edges(V2, F2) + 0.01 * rng.normal(size=(len(F2), 2, 3))
+    ec = 0.01 * rng.normal(size=(2, len(F2), 2, 3))
+    Z = V2[ids] + 0.02 * rng.normal(size=(len(ids), 3))
+    E = np.concatenate([e0.reshape(-1, 3), ec[0].reshape(-1, 3), ec[1].reshape(-1, 3)], axis=1)
+    Pz = np.zeros((len(ids), 9))
+    Pz[:, :3] = Z
+    Yall = s.solve_columns(E, Pz)
+    assert Yall.shape == (len(V2), 9)
+    beta = np.array([0.7, -1.3])
+    Y = s.place(Yall[:, :3] + beta[0] * Yall[:, 3:6] + beta[1] * Yall[:, 6:9])
+    assert np.abs(Y - s.solve(e0 + beta[0] * ec[0] + beta[1] * ec[1], points=Z)).max() < 1e-12
+    with pytest.raises(ValueError, match="edges must be"):
+        s.solve_columns(E[1:])
+    with pytest.raises(ValueError, match="point_rhs must be"):
+        s.solve_columns(E, Pz[:, :3])
 
 
 def test_several_components_keep_their_reference_offsets():

@@ -1,0 +1,116 @@
+"""Benchmark: one joint (b) step of the completion (Y and beta for fixed part rotations).
+
+    python -m benchmarks.bench_completion_step [--model model.npz] [--data DIR] [--constrained 8000]
+        [--repeats 20] [--components 10]
+
+Step (b) of the completion's alternation solves Y (n, 3) and the shape coefficients beta (d,)
+jointly for fixed part rotations R: Y = Y_0 + sum_c beta_c Y_c, where Y_0 solves the edges
+R mu u with the point targets and each Y_c the edges R B_c u without them, then beta from the
+d x d normal equations. Two implementations of the same algebra, timed in the same run on the
+same model, rotations and constraint set:
+
+- ``column blocks`` (what :mod:`scape_core.completion` uses): the d + 1 edge sets built by two
+  matmuls batched over the triangles straight into the solver's row layout (2m, 3 (d + 1)), one
+  back-substitution with all 3 (d + 1) right-hand sides (``DeformationSolver.solve_columns``),
+  beta from one Gram matrix of the stacked residuals;
+- ``per-basis batch`` (the baseline, the implementation before 2026-12-18): e_c = R_k B_ck u_k as
+  a (d, m, 2, 3) batch (R_k times the basis matrices side by side, then times u_k), the batched ``DeformationSolver.solve`` (which moves the batch axis into
+  the right-hand side and back), residuals by ``edges_of``, beta from per-basis inner products.
+
+The constraint set is ``--constrained`` random vertices with weight 0.1 and targets 1 cm off
+the template (the scan term's structure: a fixed set of vertices, one factorization); the
+rotations are random (0.3 rad per axis). Prints the time per step of each, their ratio and the
+largest difference between the two Y (m). Needs a model with a shape space (``--model``, else
+one is learned from the data set as in ``bench_completion``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def per_basis_step(mdl, solver, R, ids, w, Z, u, lam):
+    """The baseline: the (b) step with one batched solve over the d basis edge sets."""
+    from scape_core.deformation import edges_from_transforms
+
+    Rk = R[mdl.parts]
+    m, d = len(Rk), mdl.d
+    e0 = edges_from_transforms(Rk @ mdl.mu, u)
+    # (R_k B_ck) u_k for every c: R_k [B_0k .. B_dk], rows regrouped by (a, c), times u_k
+    Bcat = mdl.B.transpose(1, 2, 0, 3).reshape(m, 3, 3 * d)
+    P = np.matmul(Rk, Bcat).reshape(m, 3 * d, 3)
+    ec = np.ascontiguousarray(np.matmul(P, np.swapaxes(u, 1, 2)).reshape(m, 3, d, 2).transpose(2, 0, 3, 1))
+    Y0 = solver.solve(e0, points=Z)
+    r0 = (solver.edges_of(Y0) - e0).reshape(-1)
+    p0 = Y0[ids] - Z
+    Yc = solver.solve(ec, points=np.zeros((d,) + Z.shape))
+    rc = (solver.edges_of(Yc) - ec).reshape(d, -1)
+    sw = np.sqrt(w)
+    pcf = (Yc[:, ids] * sw[None, :, None]).reshape(d, -1)
+    p0w = (p0 * sw[:, None]).reshape(-1)
+    M = rc @ rc.T + pcf @ pcf.T + lam * np.eye(d)
+    g = rc @ r0 + pcf @ p0w
+    beta = -np.linalg.solve(M, g)
+    return Y0 + np.einsum("c,cna->na", beta, Yc), beta
+
+
+def _time(f, repeats):
+    f()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = f()
+    return (time.perf_counter() - t0) / repeats, out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--data", default=None)
+    ap.add_argument("--components", type=int, default=10)
+    ap.add_argument("--constrained", type=int, default=8000)
+    ap.add_argument("--repeats", type=int, default=20)
+    args = ap.parse_args(argv)
+
+    from scape_core.completion import _Model, _Problem
+    from scape_core.model import ScapeModel
+    from scape_core.rotations import rotation_from_twist
+
+    if args.model:
+        model = ScapeModel.load(args.model)
+    else:
+        from benchmarks.bench_completion import _dataset, learn_models
+
+        with tempfile.TemporaryDirectory() as tmp:
+            model = learn_models(_dataset(args.data, tmp), args.components)[0]
+    if not model.has_shape_model:
+        raise SystemExit(f"{args.model}: the model has no shape space; the (b) step then solves Y alone")
+    rng = np.random.default_rng(0)
+    mdl = _Model(model, None)
+    R = np.stack([rotation_from_twist(rng.normal(size=3) * 0.3) for _ in range(mdl.L)])
+    k = min(args.constrained, model.n_vertices)
+    ids = np.sort(rng.choice(model.n_vertices, k, replace=False))
+    w = np.full(k, 0.1)
+    Z = model.template_vertices[ids] + 0.01 * rng.normal(size=(k, 3))
+    solver = model.solver.with_points(ids, w)
+    lam = 1e-3
+    prob = _Problem(mdl, lam, True)
+    u = mdl.unrotated(R)
+    t_new, (Y_new, b_new, _) = _time(lambda: prob.solve_b(solver, R, ids, w, Z, u, None), args.repeats)
+    t_old, (Y_old, b_old) = _time(lambda: per_basis_step(mdl, solver, R, ids, w, Z, u, lam), args.repeats)
+    dY = float(np.abs(Y_new - Y_old).max())
+    print(f"(b) step, {model.n_vertices} vertices, {model.n_faces} triangles, d = {mdl.d}, "
+          f"{k} constrained vertices, {solver.backend}, mean of {args.repeats}")
+    print(f"{'implementation':>18s} {'ms / step':>10s} {'ratio':>6s}")
+    print(f"{'per-basis batch':>18s} {t_old * 1e3:10.1f} {1.0:6.2f}")
+    print(f"{'column blocks':>18s} {t_new * 1e3:10.1f} {t_new / t_old:6.2f}")
+    print(f"largest |Y difference| {dY:.2e} m, |beta difference| {float(np.abs(b_new - b_old).max()):.2e}")
+    return {"per_basis_ms": t_old * 1e3, "column_blocks_ms": t_new * 1e3, "max_dY_m": dY}
+
+
+if __name__ == "__main__":
+    main()
