@@ -442,7 +442,7 @@ class _Problem:
         Pz = np.zeros((len(ids), 3 * d1))
         Pz[:, :3] = Z
         Yall = solver.solve_columns(EC, Pz)                                 # (n, 3 d1), unplaced
-        res = solver._G @ Yall
+        res = solver.edge_rows(Yall)
         res -= EC                                                           # edge residuals per block
         sw = np.sqrt(w)[:, None]
         pres = Yall[ids] * sw

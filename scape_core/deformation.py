@@ -360,6 +360,11 @@ class DeformationSolver:
             Y[self._keep] = self._solve(rhs)
         return Y
 
+    def edge_rows(self, Y: np.ndarray) -> np.ndarray:
+        """G Y: (2m, r) edge rows (row 2k + j - 2 = y_kj - y_k1) of r columns of vertex
+        coordinates Y (n, r), e.g. the column blocks of :meth:`solve_columns`."""
+        return self._G @ np.asarray(Y, np.float64)
+
     def place(self, Y: np.ndarray) -> np.ndarray:
         """Translate the components without point constraints of Y (n, 3) onto the default
         anchor, in place (what :meth:`solve` does after its back-substitution); returns Y."""
