@@ -37,7 +37,8 @@ Without markers (a single depth image usually has none): the hierarchical articu
 search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's convention; trunk
 placement over headings and tilts, then every part about its joint, seeded by the model's stored
 pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
-there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none) is
+there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none), or
+on an all-around scan puts part of the body where the scan has no data (``void_area``), is
 repeated from other starts (the search's runner-up hypotheses, then the search run again from the
 fit, in rounds while each explains the scan better), and the first that explains the scan without
 such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``);
@@ -101,14 +102,21 @@ class CompletionSettings:
     percentile of the scan points' distances to the completed mesh's vertices exceeds both this
     multiple of their median and this distance (a limb left where the scan has none leaves a
     far tail; on 48 held-out marker-free completions good fits measured 1.85-2.47 and 16-27 mm,
-    misses 2.6-32 and 28-372 mm);
+    misses 2.6-32 and 28-372 mm); void_distance (m) / void_area: an *all-around* scan's completion
+    is also flagged when more than this fraction of the mesh's area, inside the scan's bounding
+    box, lies farther than void_distance from every scan point (a limb built where the scan has
+    no data, the scan's own points being explained by other parts; on 24 held-out WBX GT meshes
+    at most 0.34 % of the area lies over 8 cm and none over 12 cm, a forearm built the wrong way
+    round put 1.3 % over 12 cm; void_area 0: off);
     init_score_warn (m): the marker-free initialisation is flagged when its two-sided score
     exceeds this; retry_runners_up: when a marker-free scan completion leaves part of the scan
-    unexplained (the test above, or a median distance over 2 cm), the fit is repeated from up to
+    unexplained (the test above, or a median distance over 2 cm) or its body in a void (the
+    all-around test), the fit is repeated from up to
     this many of the search's runner-up hypotheses (other trunk placements) and then, with
     ``retry_search_from_fit``, from the search run again from the first fit's trunk placement;
-    the first fit that leaves no such tail and explains the scan better (lower truncated scan ->
-    mesh distance) replaces it (0 / False: off); retry_search_rounds: the search from the fit is
+    the first fit that is flagged by neither test and explains the scan better (lower truncated
+    scan -> mesh distance; plus the mesh -> scan one when only the void test fired) replaces it
+    (0 / False: off); retry_search_rounds: the search from the fit is
     repeated from its own fit, up to this many rounds in all, while each round explains the scan
     better (lower truncated distance) than the fit it started from but is still flagged;
     refine_rounds: a self-initialised scan completion is continued (from its pose, shape and final
@@ -152,6 +160,8 @@ class CompletionSettings:
     init_score_warn: float = 0.1
     unexplained_ratio: float = 2.5
     unexplained_distance: float = 0.025
+    void_distance: float = 0.10
+    void_area: float = 0.005
     retry_runners_up: int = 3
     retry_search_from_fit: bool = True
     retry_search_rounds: int = 3
@@ -181,12 +191,12 @@ class CompletionSettings:
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
             raise InputError(f"completion settings: pose_iterations must be an integer >= 0, got {self.pose_iterations!r}")
         for name in ("marker_weight", "pose_marker_weight", "scan_weight", "max_distance", "min_distance",
-                     "init_score_warn", "unexplained_ratio", "unexplained_distance"):
+                     "init_score_warn", "unexplained_ratio", "unexplained_distance", "void_distance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
         for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance",
-                     "refine_extrapolation"):
+                     "refine_extrapolation", "void_area"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"completion settings: {name} must be a number >= 0, got {v!r}")
@@ -1050,9 +1060,14 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         med, p95 = float(np.median(dist)), float(np.percentile(dist, 95))
         tail = p95 / max(med, 1e-12)
         unexplained = med > 0.02 or (tail > s.unexplained_ratio and p95 > s.unexplained_distance)
+        void = _model_void(Y, mdl.F, P, N, tree, s.void_distance)
+        in_void = bool(s.void_area > 0 and void is not None and void["area_fraction"] > s.void_area)
         diag.update({"coverage": cov, "scan_to_model_median_mm": med * 1e3, "scan_to_model_p95_mm": p95 * 1e3,
                      "scan_to_model_tail_ratio": tail, "scan_unexplained": bool(unexplained),
                      "scan_to_model_truncated_mm": float(np.minimum(dist, TRUNCATE_M).mean() * 1e3),
+                     "model_in_void": bool(in_void),
+                     "model_void_area_fraction": None if void is None else void["area_fraction"],
+                     "model_to_scan_truncated_mm": None if void is None else void["truncated_mm"],
                      "final_max_distance_m": max_d, "correspondences": info})
         if cov < s.min_coverage:
             warnings.append(f"the scan constrains only {100 * cov:.1f} % of the model's vertices: most of the body "
@@ -1066,6 +1081,10 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             warnings.append(f"part of the scan is far from the completed body (95th percentile distance "
                             f"{p95 * 1e3:.0f} mm, {tail:.1f} x the median): a limb is likely misplaced, "
                             "or the scan holds points that are not the body")
+        if in_void:
+            warnings.append(f"part of the completed body lies where the all-around scan has no data "
+                            f"({100 * void['area_fraction']:.1f} % of its area over {s.void_distance * 1e3:.0f} mm "
+                            "from the scan inside the scanned volume): a limb is likely misplaced")
     # final synthesis is Y itself; residuals
     if len(m_ids):
         r = np.linalg.norm(Y[m_ids] - Zm, axis=1)
@@ -1086,7 +1105,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
     result = Completion(Y, R, model.skeleton.joint_twists(R), None if beta is None else np.asarray(beta),
                         Y.mean(axis=0), diag, tuple(it_log))
     if scan is not None and not len(m_ids) and init is None and runner_up is not None \
-            and diag["scan_unexplained"] and (s.retry_runners_up > 0 or s.retry_search_from_fit):
+            and _misfit(diag) and (s.retry_runners_up > 0 or s.retry_search_from_fit):
         starts = [(f"runner-up {k}", (lambda k=k: runner_up(k)))
                   for k in range(min(s.retry_runners_up, diag["init_info"]["runners_up"]))]
         search_again = search_from if s.retry_search_from_fit else None
@@ -1147,8 +1166,8 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
             prev = None
         else:
             prev = c
-        if nxt.diagnostics["scan_unexplained"] and not c.diagnostics["scan_unexplained"]:
-            stopped = True              # refining must not leave part of the scan unexplained: keep c
+        if _misfit(nxt.diagnostics) and not _misfit(c.diagnostics):
+            stopped = True              # refining must not misplace a limb (the scan or body tests): keep c
             break
         n0 = len(first.log) + len(logs)
         logs.extend({**r, "iteration": r["iteration"] + n0, "stage": "continued: " + r["stage"]} for r in nxt.log)
@@ -1185,6 +1204,37 @@ def _extrapolate_state(a: CompletionState, b: CompletionState, factor: float) ->
 TRUNCATE_M = 0.08
 
 
+def _model_void(Y: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray, tree: cKDTree,
+                void_distance: float = 0.10, margin: float = 0.02) -> dict | None:
+    """How much of a completed mesh lies where an *all-around* scan has no data; None for a
+    single view (its far side is unseen by design).
+
+    Y (n, 3) m, F (m, 3) the completed mesh; P, N (p, 3) the scan and its normals; tree: a k-d
+    tree of P. Only vertices inside the scan's bounding box shrunk by ``margin`` m count (a
+    raised hand above the scanner's range is missing, not misplaced). Returns area_fraction:
+    the share of the mesh's area at those vertices farther than ``void_distance`` m from every
+    scan point, and truncated_mm: their mean distance truncated at TRUNCATE_M (mm), over all
+    vertices (outside the box: 0). On 24 held-out WBX GT meshes at most 0.34 % of the area lies
+    over 8 cm and none over 12 cm; a forearm and hand built the wrong way round put 1.3 % over
+    12 cm."""
+    from scape_core.pose_search import _vertex_areas, is_single_view
+
+    if is_single_view(N):
+        return None
+    d, _ = tree.query(Y, k=1)
+    lo, hi = P.min(0) + margin, P.max(0) - margin
+    d = np.where(np.all((Y > lo) & (Y < hi), axis=1), d, 0.0)
+    a = _vertex_areas(Y, F)
+    return {"area_fraction": float(a[d > void_distance].sum() / max(a.sum(), 1e-30)),
+            "truncated_mm": float(np.minimum(d, TRUNCATE_M).mean() * 1e3)}
+
+
+def _misfit(d: dict) -> bool:
+    """A fit's diagnostics say a limb is likely misplaced: part of the scan is unexplained, or
+    part of the body lies where an all-around scan has no data."""
+    return bool(d["scan_unexplained"] or d.get("model_in_void"))
+
+
 def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, marker_map,
                              fixed_shape, pose_candidates, s: CompletionSettings, t_start: float,
                              search_from=None) -> Completion:
@@ -1200,14 +1250,22 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
     s_retry = replace(s, retry_runners_up=0, retry_search_from_fit=False)
     tries = []
     best = first
-    first_d = first.diagnostics["scan_to_model_truncated_mm"]
+    two_sided = not first.diagnostics["scan_unexplained"]     # retried for the body test alone
+
+    def distance(d: dict) -> float:
+        """What a retry must lower: the truncated scan -> mesh distance (mm), plus the mesh ->
+        scan one when the first fit explained the scan and only its body lay in a void."""
+        return d["scan_to_model_truncated_mm"] + ((d.get("model_to_scan_truncated_mm") or 0.0) if two_sided else 0.0)
+
+    first_d = distance(first.diagnostics)
 
     def attempt(label: str, state: CompletionState, t0: float) -> tuple[Completion, bool]:
         c = _fit(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
                  pose_candidates=pose_candidates, settings=s_retry)
         d = c.diagnostics
-        ok = (not d["scan_unexplained"]) and d["scan_to_model_truncated_mm"] < first_d
+        ok = not _misfit(d) and distance(d) < first_d
         tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
+                      "model_void_area_fraction": d.get("model_void_area_fraction"),
                       "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
                       "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
                       "seconds": time.perf_counter() - t0})
@@ -1228,7 +1286,7 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
             if ok:
                 best = c
                 break
-            if c.diagnostics["scan_to_model_truncated_mm"] >= base.diagnostics["scan_to_model_truncated_mm"]:
+            if distance(c.diagnostics) >= distance(base.diagnostics):
                 break                           # the round did not move the fit closer: stop
             base = c
     diag = dict(best.diagnostics)

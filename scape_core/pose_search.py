@@ -13,7 +13,10 @@ of degrees). This module finds such a pose from the scan alone, with the model's
    rigidly, as one body, from ``headings`` yaw angles about the world up axis z (the scanner
    convention), each also tilted forward/back/sideways, by trimmed rigid ICP (full 3-D
    rotation); the best distinct placements go on. (The chest alone is too flat from the front
-   to fix its tilt: its kept placements were 30-40 degrees off on held-out front scans.)
+   to fix its tilt: its kept placements were 30-40 degrees off on held-out front scans.) On an
+   all-around scan each kept placement also goes on with its root part re-aligned alone by the
+   same ICP (``root_polish``): on a strong lean or bend the chain, one rigid body, sits between
+   its parts' tilts, and the whole-body score below picks between the two.
 3. **Limbs, coarse to fine.** Parts in tree order (parents first); each part is scored with its
    whole subtree. Hypotheses: world rotations about the part's joint (identity and a grid of
    ``grid_axes`` Fibonacci axes x ``grid_angles_deg``) of the subtree's current configuration, and
@@ -95,7 +98,10 @@ class PoseSearchSettings:
     candidate one; prior_in_total: the prior also counts in the whole-body score that ranks
     trunk hypotheses and drives the root refinement; flip_twins: the best this many trunk
     placements each add their 180-degree twin; full_searches: hypotheses searched in full; root_before_full: re-place the
-    root with the quick limbs before the full search; seed: subsampling.
+    root with the quick limbs before the full search; root_polish: every kept trunk placement
+    also goes on with its root part re-aligned alone (rigid ICP of the root's vertices, the body
+    turning with it) as one more placement, since a chain aligned as one rigid body sits between
+    the tilts of its parts on a strong lean or bend (all-around scans); seed: subsampling.
 
     :meth:`for_view` gives the defaults per kind of scan."""
 
@@ -112,7 +118,7 @@ class PoseSearchSettings:
     scan_points: int = 2000
     voxel: float = 0.01
     trim: float = 0.8
-    tilt_deg: tuple[float, ...] = (30.0,)
+    tilt_deg: tuple[float, ...] = (30.0, 60.0)
     scales: tuple[float, ...] = (0.88, 0.92, 0.96, 1.0, 1.04, 1.08, 1.12, 1.16)
     trunk_iterations: int = 8
     trunk_points: int = 1000
@@ -128,17 +134,23 @@ class PoseSearchSettings:
     learned_prior: bool = True
     prior_sd: float = 3.0
     prior_cap: float = 100.0
+    root_polish: bool = True
     seed: int = 0
 
     @classmethod
     def for_view(cls, single_view: bool, **kw: Any) -> "PoseSearchSettings":
         """Defaults for an all-around scan, or for a single view. A single view turns the
         trunk's twin, the second full search and the root re-placement off: the view already
-        tells front from back (on all-around scans they halved the error). Both align the trunk
+        tells front from back (on all-around scans they halved the error); it also keeps the
+        trunk starts at +-30 degrees of tilt (the 60-degree ones changed none of 24 held-out
+        Kinect completions) and takes no ``root_polish`` (the chest alone is too flat from the
+        front to fix its tilt). On all-around scans the two found a deep bend and a strong lean
+        the search had missed (docs/completion.md). Both align the trunk
         *chain* (chest, abdomen, pelvis) and use the learned prior (measured in
         docs/completion.md)."""
         if single_view:
-            kw = {"flip_twins": 0, "full_searches": 1, "root_before_full": False, **kw}
+            kw = {"flip_twins": 0, "full_searches": 1, "root_before_full": False, "root_polish": False,
+                  "tilt_deg": (30.0,), **kw}
         return cls(**kw)
 
 
@@ -512,11 +524,12 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         keep = np.isin(order, trunk_ids)
         return X[keep], N[keep]
 
-    def trunk_icp(R, t, iters):
-        """Rotation about the trunk centroid, then translation; trunk -> scan pairs only (limbs
-        lie near the trunk and would pull it)."""
+    def rigid_icp(R, t, iters, posed):
+        """Rigid ICP of the whole body, driven by the vertices ``posed(R, t)`` -> (W, NW): rotation
+        about their centroid, then translation; those vertices -> scan pairs only (limbs lie near
+        the trunk and would pull it)."""
         for _ in range(iters):
-            W, NW = trunk_pose(R, t)
+            W, NW = posed(R, t)
             c = W.mean(0)
             D = _icp_about(W, NW, c, sc, none, d0, 1, s.trim)
             W2 = _rotate_about(W, D, c)
@@ -526,6 +539,17 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             R = np.einsum("ab,lbc->lac", D, R)
             t = D @ (art.pivot[art.root] + t - c) + c + dt - art.pivot[art.root]
         return R, t
+
+    def trunk_icp(R, t, iters):
+        return rigid_icp(R, t, iters, trunk_pose)
+
+    root_ids = {art.root: art.members[art.root]}
+    if s.root_polish and len(root_ids[art.root]) > s.trunk_points:
+        root_ids[art.root] = np.sort(rng.choice(root_ids[art.root], s.trunk_points, replace=False))
+
+    def root_icp(R, t, iters):
+        """:func:`trunk_icp` driven by the root part's vertices alone (``root_polish``)."""
+        return rigid_icp(R, t, iters, lambda R_, t_: art.pose_parts(R_, t_, [art.root], root_ids))
 
     def trunk_score(R, t):
         W, NW, aw = gather(R, t, trunk)
@@ -557,6 +581,9 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         for _, h, R, t in distinct:                            # polish the kept ones
             R, t = trunk_icp(R, t, 3 * s.trunk_iterations)
             heads.append((trunk_score(R, t), h, R, t))
+            if s.root_polish:                                  # and their root part aligned on its own
+                Rr, tr = root_icp(R, t, 3 * s.trunk_iterations)
+                heads.append((trunk_score(Rr, tr), h, Rr, tr))
         # a torso is nearly front-back symmetric, so the trunk score barely tells a placement from its
         # twin turned 180 degrees about the trunk's own up axis: the best ``flip_twins`` get theirs
         for _, h, R, t in sorted(heads, key=lambda x: x[0])[: max(0, s.flip_twins)]:

@@ -401,7 +401,8 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("retry_search_rounds", 0), ("refine_rounds", -1),
                                           ("refine_tolerance", -1e-5), ("converged_rounds", 0),
                                           ("shape_first_step_only", 1), ("refine_chunk", -1),
-                                          ("refine_extrapolation", float("inf"))])
+                                          ("refine_extrapolation", float("inf")), ("void_distance", 0.0),
+                                          ("void_area", -0.01)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
@@ -505,3 +506,52 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
                                    replace(s, retry_search_rounds=1), 0.0,
                                    search_from=lambda st: search_from(st, [closer, closer]))
     assert len(one.diagnostics["retries"]) == 1 and len(calls) == 1
+
+
+def test_model_void_measures_the_body_where_an_all_around_scan_has_no_data():
+    """``_model_void``: the share of a mesh's area farther than the void distance from every scan
+    point, counted inside the scan's bounding box only (a raised hand above the scanner's range is
+    missing, not misplaced); None for a single view, whose far side is unseen by design."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from scape_core.completion import _model_void
+
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    P, fid = trimesh.sample.sample_surface(box, 6000, seed=1)
+    N = box.face_normals[fid]
+    tree = cKDTree(P)
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    inside = _model_void(ball.vertices, ball.faces, P, N, tree)            # 0.9 m from every wall
+    assert inside["area_fraction"] == pytest.approx(1.0) and inside["truncated_mm"] == pytest.approx(80.0)
+    near = _model_void(ball.vertices + [0.93, 0.0, 0.0], ball.faces, P, N, tree)   # at the wall: 0-0.17 m
+    assert 0.0 < near["area_fraction"] < 0.6, near
+    above = _model_void(ball.vertices + [0.0, 0.0, 1.5], ball.faces, P, N, tree)   # out of the scanned volume
+    assert above["area_fraction"] == 0.0 and above["truncated_mm"] == 0.0
+    front = P[:, 1] < -0.99                                                # one face seen: a single view
+    assert _model_void(ball.vertices, ball.faces, P[front], np.tile([0.0, -1.0, 0.0], (int(front.sum()), 1)),
+                       cKDTree(P[front])) is None
+
+
+def test_an_all_around_completion_with_its_body_in_a_void_is_flagged(setup):
+    """The body test in the completion's diagnostics: a good all-around fit is not flagged; with a
+    void distance no fit can meet, the same fit is flagged, warned about and low-confidence."""
+    import trimesh
+
+    m, F, V, R = setup["model"], setup["F"], setup["V"], setup["R"]
+    rng = np.random.default_rng(3)
+    P = V + rng.normal(scale=0.001, size=V.shape)
+    N = np.asarray(trimesh.Trimesh(V, F, process=False).vertex_normals)
+    init = CompletionState(R, np.zeros(3), V.mean(0))
+    s = CompletionSettings(correspondence_rounds=4, refine_rounds=0)
+    good = complete(m, None, P, N, init=init, settings=s)
+    d = good.diagnostics
+    assert not d["model_in_void"] and d["model_void_area_fraction"] < s.void_area, d["model_void_area_fraction"]
+    assert not any("no data" in w for w in good.warnings)
+    strict = complete(m, None, P, N, init=init, settings=replace(s, void_distance=1e-4, void_area=1e-6))
+    assert strict.diagnostics["model_in_void"] and strict.low_confidence
+    assert any("all-around scan has no data" in w for w in strict.warnings), strict.warnings
+    # a single view is never tested: its far side is unseen by design
+    Pf, Nf, _ = _front_scan(V, F)
+    front = complete(m, None, Pf, Nf, init=init, settings=replace(s, void_distance=1e-4, void_area=1e-6))
+    assert front.diagnostics["model_void_area_fraction"] is None and not front.diagnostics["model_in_void"]

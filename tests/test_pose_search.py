@@ -192,7 +192,7 @@ def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(s
     R_true = np.einsum("ab,lbc->lac", Rz, setup["R"])
     X, N = art.pose(R_true, np.array([0.1, 0.2, 0.0]))
     prior = pose_prior_from_model(model)
-    kw = dict(headings=1, tilt_deg=(), flip_twins=1)
+    kw = dict(headings=1, tilt_deg=(), flip_twins=1, root_polish=False)
     lazy = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(full_searches=1, **kw), pose_prior=prior)
     eager = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(full_searches=2, **kw), pose_prior=prior)
     assert lazy.n_alternatives == eager.n_alternatives == 1
@@ -226,3 +226,30 @@ def test_search_from_a_fitted_state_keeps_a_right_pose_and_the_state_shape(setup
     Y = model.synthesize(st.part_rotations, beta, translation=st.translation)
     err = np.linalg.norm(Y - V, axis=1)
     assert np.median(err) < 0.02, np.median(err)
+
+
+def test_root_polish_places_the_root_of_a_bent_trunk(setup):
+    """A bent trunk: the root part's side of the body leans one way, the rest of the trunk chain
+    (and what hangs from it) the other. The chain, aligned as one rigid body, sits between its
+    parts' tilts; ``root_polish`` adds each kept placement with its root part re-aligned alone,
+    and the search, ranking both by score, ends closer to the true body."""
+    model = setup["model"]
+    art = ArticulatedTemplate(model)
+    trunk = art.trunk()
+    assert len(trunk) >= 2
+    y = np.array([0.0, 1.0, 0.0])
+    R_true = np.empty((model.n_parts, 3, 3))
+    for p in range(model.n_parts):
+        lower = any(p in art.subtree(q) for q in trunk[1:])
+        R_true[p] = rotation_from_twist(np.radians(-30.0 if lower else 45.0) * y)
+    X, N = art.pose(R_true, np.array([0.0, 0.0, 0.1]))
+    out = {}
+    for polish in (False, True):
+        res = articulated_search(model, X, N, setup["cands"],
+                                 PoseSearchSettings(headings=1, tilt_deg=(30.0,), keep_headings=1, flip_twins=0,
+                                                    root_polish=polish))
+        kept = [np.degrees(rotation_angle(np.asarray(Rr).T @ R_true[art.root])) for Rr in res.info["trunk_rotations"]]
+        out[polish] = (len(kept), min(kept), float(np.linalg.norm(res.vertices - X, axis=1).mean()))
+    assert out[True][0] == 2 * out[False][0], out          # one more placement per kept one
+    assert out[True][1] <= out[False][1], out
+    assert out[True][2] < 0.5 * out[False][2], out
