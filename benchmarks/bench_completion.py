@@ -2,7 +2,7 @@
 
     python -m benchmarks.bench_completion [--data DIR] [--cases 3] [--components 10]
         [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
-        [--model model.npz] [--settings '{"scan_weight": 0.3}']
+        [--model model.npz] [--settings '{"scan_weight": 0.3}'] [--oracle-start]
 
 Learns the pose model from every pose of the data set (default /tmp/scape_data_default, else a
 generated default one) and the shape model from every body, then completes held-out people
@@ -16,7 +16,11 @@ generated default one) and the shape model from every body, then completes held-
 For each it prints per-vertex error mean / p95 overall and on the GT vertices the scan saw and
 did not see, side by side with the baselines (screened Poisson, nricp_amberg template, SCAPE
 with the mean shape; for markers the template deformed to the markers), with ratios to SCAPE,
-and the completion time. Writes ``report.json`` and error renders (PNG) under ``--out``.
+and the completion time. The ``surf`` column is every method's GT-vertex -> surface distance (the
+figure Poisson is measured by; for a mesh in correspondence at most its per-vertex error).
+``--oracle-start`` adds the ablation ``scape_from_truth``: the fit started from the model fitted to
+the GT mesh (the error a perfect pose search would leave). Writes ``report.json`` and error renders
+(PNG) under ``--out``.
 
 Targets (issue 6): kinect < 10 mm, WBX < 5 mm, markers < 12 mm mean; SCAPE beats every baseline;
 < 10 s per scan completion on 2 cores.
@@ -101,6 +105,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--model", default=None, help="Use this model file (with shape model and marker map) instead of learning.")
     ap.add_argument("--settings", default="{}", help='JSON overrides of CompletionSettings, e.g. \'{"scan_weight": 0.3}\'')
+    ap.add_argument("--oracle-start", action="store_true",
+                    help="Also run the fit from the truth (the model fitted to the GT mesh): the fit's own floor.")
     args = ap.parse_args(argv)
     from scape_core.completion import CompletionSettings
 
@@ -155,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
             t = time.perf_counter()
             res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm,
                            scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines,
-                           settings=settings,
+                           settings=settings, oracle_start=args.oracle_start,
                            render_dir=None if args.no_render else out / "renders", tag=f"{case['name']}_{sc}")
             comp = res.pop("_completion")
             entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,
@@ -167,27 +173,32 @@ def main(argv: list[str] | None = None) -> dict:
                 entry["methods"][meth] = {"metrics": met, "seconds": r["seconds"]}
                 rows.append({"case": case["name"], "scenario": sc, "method": meth, "mean": met.get("mean_mm"),
                              "p95": met.get("p95_mm"), "seen": met.get("seen", {}).get("mean_mm", float("nan")),
-                             "unseen": met.get("unseen", {}).get("mean_mm", float("nan")), "s": r["seconds"]})
+                             "unseen": met.get("unseen", {}).get("mean_mm", float("nan")),
+                             "surf": met.get("surface", {}).get("mean_mm", float("nan")), "s": r["seconds"]})
             report["cases"].append(entry)
             sm = res["scape"]["metrics"]
-            print(f"{case['name']} {case['pose_name']:>10} {sc:>15}: SCAPE mean {sm['mean_mm']:.1f} p95 {sm['p95_mm']:.1f} mm "
+            orc = (f" (from the truth {res['scape_from_truth']['metrics']['mean_mm']:.1f})"
+                   if "scape_from_truth" in res else "")
+            print(f"{case['name']} {case['pose_name']:>10} {sc:>15}: SCAPE mean {sm['mean_mm']:.1f} p95 {sm['p95_mm']:.1f} "
+                  f"surface {sm['surface']['mean_mm']:.1f} mm{orc} "
                   f"in {res['scape']['seconds']:.2f} s" + _retry_note(comp.diagnostics.get("retries"))
                   + (f"  [{'; '.join(comp.warnings)}]" if comp.warnings else ""),
                   flush=True)
 
     # summary table: mean over cases
     print("\nmean over %d held-out cases (mm; ratio = method / SCAPE mean error)" % len(cases))
-    print(f"{'scenario':>15} {'method':>17} {'mean':>7} {'p95':>7} {'seen':>7} {'unseen':>7} {'ratio':>6} {'time s':>7}")
+    print(f"{'scenario':>15} {'method':>17} {'mean':>7} {'p95':>7} {'seen':>7} {'unseen':>7} {'surf':>7} {'ratio':>6} {'time s':>7}")
     summary = {}
     for sc in scen:
-        meths = sorted({r["method"] for r in rows if r["scenario"] == sc}, key=lambda m: (m != "scape", m))
+        meths = sorted({r["method"] for r in rows if r["scenario"] == sc},
+                       key=lambda m: (m != "scape", m != "scape_from_truth", m))
         base = np.mean([r["mean"] for r in rows if r["scenario"] == sc and r["method"] == "scape"])
         for meth in meths:
             rr = [r for r in rows if r["scenario"] == sc and r["method"] == meth]
-            agg = {k: _nanmean([r[k] for r in rr]) for k in ("mean", "p95", "seen", "unseen", "s")}
+            agg = {k: _nanmean([r[k] for r in rr]) for k in ("mean", "p95", "seen", "unseen", "surf", "s")}
             summary.setdefault(sc, {})[meth] = agg
             print(f"{sc:>15} {meth:>17} {agg['mean']:7.1f} {agg['p95']:7.1f} {agg['seen']:7.1f} {agg['unseen']:7.1f} "
-                  f"{agg['mean'] / base:6.2f} {agg['s']:7.2f}")
+                  f"{agg['surf']:7.1f} {agg['mean'] / base:6.2f} {agg['s']:7.2f}")
     report["summary"] = summary
     (out / "report.json").write_text(json.dumps(report, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     print(f"\nwrote {out / 'report.json'} and renders under {out / 'renders'}")

@@ -190,9 +190,11 @@ def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
            "template_deform: the template deformed to the markers; poisson: screened Poisson reconstruction "
            "of the scan (distance from each GT vertex to its surface: no correspondence); nricp: the template "
            "registered to the scan with nricp_amberg. Seen/unseen: GT vertices within 15 mm of a scan "
-           "sample or not.</p>",
-           table(rows, ["case", "input", "method", "mean_mm", "p95_mm", "seen_mean_mm", "unseen_mean_mm", "seconds",
-                        "low_confidence"], left=("case", "input", "method"))]
+           "sample or not. surface_mean_mm: every method's distance from each GT vertex to its surface "
+           "(Poisson's own figure; for a mesh in correspondence at most its per-vertex error, the rest "
+           "being vertices slid along the surface).</p>",
+           table(rows, ["case", "input", "method", "mean_mm", "p95_mm", "seen_mean_mm", "unseen_mean_mm",
+                        "surface_mean_mm", "seconds", "low_confidence"], left=("case", "input", "method"))]
     rd = sdir / "renders"
     if rd.exists():
         imgs, caps = [], []

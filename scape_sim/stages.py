@@ -267,7 +267,8 @@ def stage_completion(ctx: StageContext) -> dict:
                 m = r["metrics"]
                 rows.append({"case": case["name"], "input": inp, "method": meth, "mean_mm": m.get("mean_mm"),
                              "p95_mm": m.get("p95_mm"), "seen_mean_mm": m.get("seen", {}).get("mean_mm"),
-                             "unseen_mean_mm": m.get("unseen", {}).get("mean_mm"), "seconds": round(r["seconds"], 2),
+                             "unseen_mean_mm": m.get("unseen", {}).get("mean_mm"),
+                             "surface_mean_mm": m.get("surface", {}).get("mean_mm"), "seconds": round(r["seconds"], 2),
                              "low_confidence": bool(comp.low_confidence) if meth == "scape" else None})
     write_json(ctx.stage_dir / "completions.json", {"rows": rows, "marker_noise": cfg.marker_noise})
     out = {"shape_components": int(stats.n_components),

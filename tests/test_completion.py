@@ -555,3 +555,43 @@ def test_an_all_around_completion_with_its_body_in_a_void_is_flagged(setup):
     Pf, Nf, _ = _front_scan(V, F)
     front = complete(m, None, Pf, Nf, init=init, settings=replace(s, void_distance=1e-4, void_area=1e-6))
     assert front.diagnostics["model_void_area_fraction"] is None and not front.diagnostics["model_in_void"]
+
+
+def test_surface_metrics_see_only_the_distance_to_the_surface_not_sliding_along_it():
+    import trimesh
+
+    from scape_sim.evaluate.completion import surface_metrics
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    V, F = np.asarray(s.vertices), np.asarray(s.faces)
+    assert surface_metrics(V, F, V)["mean_mm"] < 1e-3
+    a = np.radians(10.0)                      # slide every vertex along the sphere: 17 mm on the equator
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    slid = V @ Rz.T
+    vertex_mm = np.linalg.norm(slid - V, axis=1).mean() * 1e3
+    surf = surface_metrics(V, F, slid)
+    assert vertex_mm > 10 and surf["mean_mm"] < 0.5, (vertex_mm, surf)
+    grown = surface_metrics(V, F, V * 1.05, seen=V[:, 2] > 0)          # 5 mm off the surface everywhere
+    assert abs(grown["mean_mm"] - 5.0) < 0.3 and abs(grown["seen"]["mean_mm"] - 5.0) < 0.3
+
+
+def test_run_case_reports_surface_errors_and_the_fit_from_the_truth(setup):
+    from scape_sim.evaluate.completion import oracle_state, run_case
+
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    Z = _markers(V, mm)                              # exact markers
+    res = run_case(m, V, F, m.face_parts, markers=Z, marker_map=mm, baselines=False, oracle_start=True)
+    for meth in ("scape", "scape_from_truth"):
+        met = res[meth]["metrics"]
+        assert met["surface"]["mean_mm"] <= met["mean_mm"] + 1e-9, (meth, met)
+    # the truth is representable: the model fitted to it is the mesh itself (to the 1.6 mm the
+    # shape prior costs: beta comes out 4 % short), and a fit from there to exact markers
+    # stays near it
+    st = oracle_state(m, V)
+    assert np.linalg.norm(m.synthesize(st.part_rotations, st.shape, translation=st.translation) - V, axis=1).mean() < 3e-3
+    # (52 exact markers pin less than the whole mesh: measured 3.4 mm from the truth, 3.9 from
+    # the markers' own initialisation)
+    from_truth = res["scape_from_truth"]["metrics"]["mean_mm"]
+    assert from_truth < 5.0 and from_truth <= res["scape"]["metrics"]["mean_mm"], (from_truth, res["scape"]["metrics"])
+    with pytest.raises(ValueError, match="topology"):
+        oracle_state(m, V[:-1])

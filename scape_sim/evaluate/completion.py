@@ -13,6 +13,19 @@ noise-free scan sample lies within ``seen_radius`` of it. Baselines:
 - ``scape_mean_shape``: SCAPE completion with the shape fixed to the PCA mean;
 - ``template_deform`` (markers only): the template deformed to the markers by the same edge
   solver with the template's own edges (no pose or shape model: what mesh-deformation tools do).
+
+Every method also gets ``metrics["surface"]``: the distance of each GT vertex to its mesh's
+*surface* (mean, p95, seen / unseen), the figure Poisson is measured by, so all methods compare
+on one footing. For a mesh in correspondence it is at most the per-vertex error; the difference is
+tangential: vertices that slid along the surface.
+
+Ablation ``oracle_start`` (``run_case``): the SCAPE fit started from the truth -- the model fitted
+to every 4th GT vertex as exact markers -- with the same inputs, for as many rounds as the first fit
+and its continuation together, and its correspondences gated at ``min_distance`` from the first
+round (where a converged fit's gate ends; a 10 cm gate would first pull the vertices over the
+scan's holes onto far points); method ``scape_from_truth``.
+What it gives is the fit's own floor with a perfect initialisation: the error a perfect pose search
+would leave. It reads the GT mesh, so it is an evaluation of the method, never a result of it.
 """
 
 from __future__ import annotations
@@ -144,12 +157,37 @@ def evaluate_surface(V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray,
     return met, err
 
 
+def surface_metrics(V_gt: np.ndarray, F: np.ndarray, vertices: np.ndarray, seen: np.ndarray | None = None) -> dict:
+    """Distances (mm) of the GT vertices (n, 3) m to the surface of ``vertices`` (n, 3) m with the
+    GT faces ``F``: mean, p95 (and on seen / unseen GT vertices)."""
+    d = surface_distances(V_gt, vertices, F)
+    met = error_metrics(d, seen)
+    return {k: met[k] for k in ("mean_mm", "p95_mm", "seen", "unseen") if k in met}
+
+
+def oracle_state(model: Any, V_gt: np.ndarray, every: int = 4) -> Any:
+    """The model fitted to the GT mesh (n, 3) m in the model's topology: a markers-only completion
+    from every ``every``-th GT vertex as an exact marker. Its ``state`` (pose, shape) is the
+    ablation's perfect start (reads truth: evaluation only)."""
+    from scape_core.completion import complete
+
+    V_gt = np.asarray(V_gt, np.float64)
+    if V_gt.shape != (model.n_vertices, 3):
+        raise ValueError(f"GT mesh has {V_gt.shape[0]} vertices, the model {model.n_vertices}: not its topology")
+    idx = np.arange(0, len(V_gt), every)
+    fit = complete(model, {f"v{i}": V_gt[i] for i in idx}, marker_map={f"v{i}": int(i) for i in idx})
+    return fit.state
+
+
 def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray, *,
              markers: dict | None = None, marker_map: dict | None = None, scan: Any = None, truth: Any = None,
              part_names: list[str] | None = None, baselines: bool = True, settings: Any = None,
-             render_dir=None, tag: str = "case") -> dict:
+             render_dir=None, tag: str = "case", oracle_start: bool = False) -> dict:
     """SCAPE completion and the baselines on one case, side by side. Returns
-    ``{method: {"metrics": ..., "seconds": ..., "errors": (n,) m}}`` plus ``"_completion"``."""
+    ``{method: {"metrics": ..., "seconds": ..., "errors": (n,) m}}`` plus ``"_completion"``;
+    every method's metrics carry ``"surface"`` (GT vertices -> its surface); ``oracle_start`` adds
+    the ablation ``scape_from_truth`` (module docstring)."""
+    from dataclasses import replace
     from pathlib import Path
 
     from scape_core.completion import CompletionSettings, complete
@@ -167,6 +205,15 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     met, err = evaluate_completion(V_gt, F, gt_face_parts, comp.vertices, seen, part_names)
     out["scape"] = {"metrics": met, "seconds": dt, "errors": err, "vertices": comp.vertices}
     out["_completion"] = comp
+    if oracle_start:
+        t = time.perf_counter()
+        state = oracle_state(model, V_gt)
+        rounds = settings.correspondence_rounds + (settings.refine_rounds if P is not None else 0)
+        c1 = complete(model, markers, P, N, marker_map=marker_map, init=state,   # gated as a converged fit
+                      settings=replace(settings, correspondence_rounds=rounds, max_distance=settings.min_distance))
+        met, err = evaluate_completion(V_gt, F, gt_face_parts, c1.vertices, seen, part_names)
+        out["scape_from_truth"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
+                                   "vertices": c1.vertices}
     if baselines:
         if model.has_shape_model:
             t = time.perf_counter()
@@ -197,6 +244,14 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
             except Exception as exc:  # pragma: no cover - a baseline failing is a result, not a crash
                 log.warning("nricp baseline failed: %s", exc)
                 out["nricp"] = {"metrics": {"mean_mm": float("nan"), "error": str(exc)}, "seconds": time.perf_counter() - t}
+    for k, v in out.items():
+        if k.startswith("_") or "errors" not in v:
+            continue
+        if "vertices" in v:
+            v["metrics"]["surface"] = surface_metrics(V_gt, F, v["vertices"], seen)
+        else:   # a reconstruction without correspondence: its main figures are surface distances already
+            v["metrics"]["surface"] = {key: v["metrics"][key] for key in ("mean_mm", "p95_mm", "seen", "unseen")
+                                       if key in v["metrics"]}
     if render_dir is not None:
         rd = Path(render_dir)
         for k, v in out.items():
