@@ -2,7 +2,7 @@
 
     python -m benchmarks.bench_completion [--data DIR] [--cases 3] [--components 10]
         [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
-        [--model model.npz] [--settings '{"scan_weight": 0.3}'] [--oracle-start]
+        [--model model.npz] [--settings '{"scan_weight": 0.3}'] [--oracle-start] [--no-normals]
 
 Learns the pose model from every pose of the data set (default /tmp/scape_data_default, else a
 generated default one) and the shape model from every body, then completes held-out people
@@ -19,7 +19,9 @@ with the mean shape; for markers the template deformed to the markers), with rat
 and the completion time. The ``surf`` column is every method's GT-vertex -> surface distance (the
 figure Poisson is measured by; for a mesh in correspondence at most its per-vertex error).
 ``--oracle-start`` adds the ablation ``scape_from_truth``: the fit started from the model fitted to
-the GT mesh (the error a perfect pose search would leave). Writes ``report.json`` and error renders
+the GT mesh (the error a perfect pose search would leave). ``--no-normals`` drops the scanner's normals
+(a user's bare point cloud): they are estimated and oriented from the points
+(:mod:`scape_core.normals`). Writes ``report.json`` and error renders
 (PNG) under ``--out``.
 
 Targets (issue 6): kinect < 10 mm, WBX < 5 mm, markers < 12 mm mean; SCAPE beats every baseline;
@@ -105,6 +107,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--model", default=None, help="Use this model file (with shape model and marker map) instead of learning.")
     ap.add_argument("--settings", default="{}", help='JSON overrides of CompletionSettings, e.g. \'{"scan_weight": 0.3}\'')
+    ap.add_argument("--no-normals", action="store_true",
+                    help="Drop the scanner's normals (a bare point cloud): every method estimates them from the points.")
     ap.add_argument("--oracle-start", action="store_true",
                     help="Also run the fit from the truth (the model fitted to the GT mesh): the fit's own floor.")
     args = ap.parse_args(argv)
@@ -161,7 +165,7 @@ def main(argv: list[str] | None = None) -> dict:
             t = time.perf_counter()
             res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm,
                            scan=scan, truth=truth, part_names=list(PARTS), baselines=not args.no_baselines,
-                           settings=settings, oracle_start=args.oracle_start,
+                           settings=settings, oracle_start=args.oracle_start, scan_normals=not args.no_normals,
                            render_dir=None if args.no_render else out / "renders", tag=f"{case['name']}_{sc}")
             comp = res.pop("_completion")
             entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,

@@ -830,27 +830,36 @@ def _plane_targets(Y: np.ndarray, ids: np.ndarray, P: np.ndarray, N: np.ndarray,
 # ---------------------------------------------------------------------------------------------
 
 
-def _check_scan(points: Any, normals: Any) -> tuple[np.ndarray, np.ndarray] | None:
+def _check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.normals`) when
+    None; with ``sensor`` (3,) m every normal is turned to face it."""
     if points is None:
         if normals is not None:
             raise InputError("scan normals given without scan points")
+        if sensor is not None:
+            raise InputError("a sensor position given without scan points")
         return None
     P = np.asarray(points, np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
         raise InputError(f"scan points must be (k, 3), got {P.shape}")
     if not np.isfinite(P).all():
         raise InputError(f"scan has {int((~np.isfinite(P).all(1)).sum())} point(s) with NaN or infinite coordinates")
+    if sensor is not None:
+        sensor = np.asarray(sensor, np.float64)
+        if sensor.shape != (3,) or not np.isfinite(sensor).all():
+            raise InputError(f"sensor position must be 3 finite numbers (x, y, z in metres), got {sensor.tolist()}")
     if normals is None:
-        from scape_core.registration import estimate_normals
+        from scape_core.normals import estimate_oriented_normals
 
-        N = estimate_normals(P)
-    else:
-        N = np.asarray(normals, np.float64)
-        if N.shape != P.shape:
-            raise InputError(f"scan normals must match the points ({P.shape}), got {N.shape}")
-        if not np.isfinite(N).all():
-            raise InputError("scan normals contain NaN or infinite values")
-        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+        return P, estimate_oriented_normals(P, sensor=sensor)
+    N = np.asarray(normals, np.float64)
+    if N.shape != P.shape:
+        raise InputError(f"scan normals must match the points ({P.shape}), got {N.shape}")
+    if not np.isfinite(N).all():
+        raise InputError("scan normals contain NaN or infinite values")
+    N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    if sensor is not None:
+        N = N * np.where(np.einsum("ij,ij->i", N, sensor - P) < 0, -1.0, 1.0)[:, None]
     return P, N
 
 
@@ -864,10 +873,16 @@ def complete(
     init: CompletionState | None = None,
     fixed_shape: np.ndarray | None = None,
     pose_candidates: np.ndarray | None = None,
+    sensor_position: np.ndarray | None = None,
     settings: CompletionSettings = CompletionSettings(),
 ) -> Completion:
     """Complete a full mesh from ``markers`` (name -> (3,) m) and/or a scan (``scan_points``
-    (k, 3) m, ``scan_normals`` (k, 3) unit, facing the sensor; estimated when None).
+    (k, 3) m, ``scan_normals`` (k, 3) unit, pointing out of the body, towards the sensor).
+
+    Without ``scan_normals`` they are estimated from the points and oriented outward
+    (:func:`scape_core.normals.estimate_oriented_normals`); ``sensor_position`` (3,) m, where
+    known (a depth image in camera coordinates: the origin), turns every normal, given or
+    estimated, to face it. ``diagnostics["scan_normals"]`` says which.
 
     ``model``: a ScapeModel (with or without a shape model: without one, or with
     ``fixed_shape``, the shape is not fitted). ``marker_map`` name -> template vertex id
@@ -878,8 +893,16 @@ def complete(
     ``warnings`` saying why (see the module docstring for the method); the final result's
     warnings are logged once (not those of the retried or continued fits inside it).
     """
-    result = _fit(model, markers, scan_points, scan_normals, marker_map=marker_map, init=init,
-                  fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings)
+    source = None
+    if scan_points is not None:
+        source = "given" if scan_normals is not None else "estimated"
+        if sensor_position is not None:
+            source += ", facing the sensor"
+    scan = _check_scan(scan_points, scan_normals, sensor_position)   # estimated once, for every fit below
+    result = _fit(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
+                  init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings)
+    if source is not None:
+        result.diagnostics["scan_normals"] = source
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result

@@ -200,6 +200,11 @@ def test_cli_complete_from_markers(setup, tmp_path):
     r = CliRunner().invoke(app, ["complete", "--model", str(mp), "--markers", str(mk), "--marker-map", str(mmap),
                                  "--out", str(out)])
     assert r.exit_code == 2 and "unknown marker" in r.output
+    # a sensor position that is not three numbers, or one without a scan: one line, exit 2
+    for bad, msg in (("1,2", "expected three numbers"), ("0,0,0", "--sensor needs a SCAN")):
+        r = CliRunner().invoke(app, ["complete", "--model", str(mp), "--markers", str(mk), "--out", str(out),
+                                     "--sensor", bad])
+        assert r.exit_code == 2 and msg in r.output, r.output
 
 
 def test_scan_plus_markers_starts_from_the_marker_completion_and_improves_on_it(setup):
@@ -595,3 +600,27 @@ def test_run_case_reports_surface_errors_and_the_fit_from_the_truth(setup):
     assert from_truth < 5.0 and from_truth <= res["scape"]["metrics"]["mean_mm"], (from_truth, res["scape"]["metrics"])
     with pytest.raises(ValueError, match="topology"):
         oracle_state(m, V[:-1])
+
+
+def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup):
+    from scape_core.pose_search import is_single_view
+    from scape_core.completion import _check_scan
+
+    V, F, m = setup["V"], setup["F"], setup["model"]
+    P, N, vis = _front_scan(V, F)
+    # the estimate faces the camera (-y) as the given normals do: still a single view
+    _, Ne = _check_scan(P, None)
+    assert is_single_view(Ne) and np.mean(np.einsum("ij,ij->i", Ne, N) > 0) > 0.9
+    Z = _markers(V, setup["mm"], sigma=0.005)
+    res = complete(m, Z, P, None, marker_map=setup["mm"])
+    assert res.diagnostics["scan_normals"] == "estimated"
+    err = np.linalg.norm(res.vertices - V, axis=1)
+    assert err[vis].mean() < 0.012 and err[~vis].mean() < 0.02, (err[vis].mean(), err[~vis].mean())
+    # a sensor position turns every normal, given or estimated, to face it
+    behind = np.array([V[:, 0].mean(), 2.5, V[:, 2].mean()])
+    _, Ns = _check_scan(P, N, behind)
+    assert (np.einsum("ij,ij->i", Ns, behind - P) >= 0).all()
+    with pytest.raises(InputError, match="sensor position must be 3 finite numbers"):
+        complete(m, Z, P, None, marker_map=setup["mm"], sensor_position=[0.0, 1.0])
+    with pytest.raises(InputError, match="sensor position given without scan points"):
+        complete(m, Z, None, None, marker_map=setup["mm"], sensor_position=[0.0, 0.0, 0.0])

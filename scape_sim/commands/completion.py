@@ -87,6 +87,10 @@ def complete_cmd(
     markers: Path = typer.Option(None, "--markers", help="Marker JSON (name -> [x, y, z] m)."),
     marker_map: Path = typer.Option(None, "--marker-map", help="JSON name -> template vertex id (default: the model's)."),
     mean_shape: bool = typer.Option(False, "--mean-shape", help="Hold the shape at the PCA mean."),
+    sensor: str = typer.Option(None, "--sensor", metavar="X,Y,Z",
+                               help="Sensor position (m) in the scan's coordinates: turns the scan's normals "
+                                    "(given or estimated) to face it; '0,0,0' for a depth image in camera "
+                                    "coordinates. Without it a scan without normals is oriented from its shape."),
 ) -> None:
     """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
     from scape_core.completion import complete
@@ -109,8 +113,18 @@ def complete_cmd(
         if not Path(scan).exists():
             raise InputError(f"{scan}: file not found")
         P, N = load_scan_file(scan)
+    sensor_xyz = None
+    if sensor is not None:
+        try:
+            sensor_xyz = np.array([float(v) for v in sensor.split(",")])
+        except ValueError:
+            sensor_xyz = None
+        if sensor_xyz is None or sensor_xyz.shape != (3,) or not np.isfinite(sensor_xyz).all():
+            raise InputError(f"--sensor: expected three numbers X,Y,Z in metres, got {sensor!r}")
+        if scan is None:
+            raise InputError("--sensor needs a SCAN")
     fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
-    res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed)
+    res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz)
     save_ply(out, res.vertices, m.faces)
     rep = {"pose": {"part_rotations": res.part_rotations, "joint_twists": res.joint_twists},
            "shape": None if res.shape is None else res.shape, "translation": res.translation,
@@ -119,7 +133,8 @@ def complete_cmd(
     d = res.diagnostics
     msg = (f"wrote {out}: {d['iterations']} iterations in {d['seconds']:.2f} s"
            + (f", marker residual {d['marker_residual_mm']['mean']:.1f} mm" if "marker_residual_mm" in d else "")
-           + (f", scan coverage {100 * d['coverage']:.0f} %" if "coverage" in d else ""))
+           + (f", scan coverage {100 * d['coverage']:.0f} %" if "coverage" in d else "")
+           + (f", scan normals {d['scan_normals']}" if "scan_normals" in d else ""))
     typer.echo(msg)
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)

@@ -182,11 +182,12 @@ def oracle_state(model: Any, V_gt: np.ndarray, every: int = 4) -> Any:
 def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray, *,
              markers: dict | None = None, marker_map: dict | None = None, scan: Any = None, truth: Any = None,
              part_names: list[str] | None = None, baselines: bool = True, settings: Any = None,
-             render_dir=None, tag: str = "case", oracle_start: bool = False) -> dict:
+             render_dir=None, tag: str = "case", oracle_start: bool = False, scan_normals: bool = True) -> dict:
     """SCAPE completion and the baselines on one case, side by side. Returns
     ``{method: {"metrics": ..., "seconds": ..., "errors": (n,) m}}`` plus ``"_completion"``;
     every method's metrics carry ``"surface"`` (GT vertices -> its surface); ``oracle_start`` adds
-    the ablation ``scape_from_truth`` (module docstring)."""
+    the ablation ``scape_from_truth`` (module docstring). ``scan_normals=False`` drops the scanner's
+    normals, as in a bare point cloud: SCAPE estimates its own, the baselines get the same estimate."""
     from dataclasses import replace
     from pathlib import Path
 
@@ -197,6 +198,8 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     seen = None
     if scan is not None:
         P, N = scan.points, scan.normals
+        if not scan_normals:
+            N = None
         seen = seen_mask(V_gt, truth.gt_points[truth.face_id >= 0]) if truth is not None else None
     out: dict[str, Any] = {}
     t = time.perf_counter()
@@ -231,6 +234,10 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
             met, err = evaluate_completion(V_gt, F, gt_face_parts, Vb, seen, part_names)
             out["template_deform"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err, "vertices": Vb}
         if scan is not None:
+            if N is None:
+                from scape_core.normals import estimate_oriented_normals
+
+                N = estimate_oriented_normals(P)
             t = time.perf_counter()
             rV, rF = poisson_baseline(P, N)
             met, err = evaluate_surface(V_gt, F, gt_face_parts, rV, rF, seen, part_names)
