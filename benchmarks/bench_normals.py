@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--rigs", default=",".join(RIGS))
     args = ap.parse_args(argv)
 
-    from scape_core.normals import _voxel_subsample, estimate_oriented_normals, view_direction
+    from scape_core.normals import estimate_oriented_normals, view_direction
     from scape_sim.evaluate.completion import make_heldout_cases
     from scape_sim.scanner import load_rig, scan_mesh
     from scape_sim.subjects import body_model
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> dict:
             t = time.perf_counter()
             N = estimate_oriented_normals(P)
             dt = time.perf_counter() - t
-            single = view_direction(P[_voxel_subsample(P, 40000)]) is not None
+            single = view_direction(P) is not None
             fe, ae = normal_errors(N[ok], gn)
             fs, as_ = normal_errors(scan.normals[ok], gn)
             rows.append((fe, fs, ae, as_, dt))

@@ -848,9 +848,9 @@ def _check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarr
         sensor = np.asarray(sensor, np.float64)
         if sensor.shape != (3,) or not np.isfinite(sensor).all():
             raise InputError(f"sensor position must be 3 finite numbers (x, y, z in metres), got {sensor.tolist()}")
-    if normals is None:
-        from scape_core.normals import estimate_oriented_normals
+    from scape_core.normals import estimate_oriented_normals, face_towards
 
+    if normals is None:
         return P, estimate_oriented_normals(P, sensor=sensor)
     N = np.asarray(normals, np.float64)
     if N.shape != P.shape:
@@ -858,9 +858,7 @@ def _check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarr
     if not np.isfinite(N).all():
         raise InputError("scan normals contain NaN or infinite values")
     N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-    if sensor is not None:
-        N = N * np.where(np.einsum("ij,ij->i", N, sensor - P) < 0, -1.0, 1.0)[:, None]
-    return P, N
+    return P, (face_towards(N, P, sensor) if sensor is not None else N)
 
 
 def complete(

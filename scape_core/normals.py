@@ -41,7 +41,15 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["estimate_oriented_normals", "convexity_vote", "view_direction"]
+__all__ = ["estimate_oriented_normals", "convexity_vote", "view_direction", "face_towards"]
+
+
+def face_towards(normals: np.ndarray, points: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """``normals`` (p, 3), each turned (sign flipped where needed) to face ``position`` (3,) m
+    from its point in ``points`` (p, 3) m."""
+    N = np.asarray(normals, np.float64)
+    to = np.asarray(position, np.float64).reshape(3) - np.asarray(points, np.float64)
+    return N * np.where(np.einsum("ij,ij->i", N, to) < 0, -1.0, 1.0)[:, None]
 
 
 def convexity_vote(points: np.ndarray, normals: np.ndarray, k: int = 64) -> float:
@@ -75,16 +83,18 @@ def _voxel_subsample(P: np.ndarray, max_points: int) -> np.ndarray:
 
 
 def view_direction(points: np.ndarray, cell: float = 0.03, gap: float = 0.10, n_directions: int = 400,
-                   max_layered: float = 0.3) -> np.ndarray | None:
+                   max_layered: float = 0.3, max_points: int = 40000) -> np.ndarray | None:
     """The axis (3,) (unit, sign undetermined) along which ``points`` (p, 3) m form one layer, as a
     single depth image does, or None for a scan seen from around. For each of ``n_directions``
     directions the points are binned in ``cell``-sized squares across it; the share of squares whose
     points spread more than ``gap`` along it (a near and a far surface) is the direction's layered
     fraction. The direction with the least is returned when that is under ``max_layered``
-    (a single view: a few per cent, at occlusion edges; all-around: most squares)."""
+    (a single view: a few per cent, at occlusion edges; all-around: most squares). A cloud of
+    more than ``max_points`` is tested on a voxel subsample of that size."""
     from scape_core.pose_search import fibonacci_axes
 
     P = np.asarray(points, np.float64)
+    P = P[_voxel_subsample(P, int(max_points))]
     D = fibonacci_axes(n_directions)
     D = D[D[:, 2] >= 0]                                  # +-d bin alike: one hemisphere
     best, best_d = np.inf, None
@@ -131,8 +141,7 @@ def estimate_oriented_normals(points: np.ndarray, *, sensor: np.ndarray | None =
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(max_nn)))
     N = np.asarray(pc.normals).copy()
     if sensor is not None:
-        s = np.asarray(sensor, np.float64).reshape(3)
-        return N * np.where(np.einsum("ij,ij->i", N, s - P) < 0, -1.0, 1.0)[:, None]
+        return face_towards(N, P, sensor)
     if len(P) < 20:       # too few to propagate over: one patch, one side for all
         e = np.linalg.eigh(N.T @ N)[1][:, -1]
         N *= np.where(N @ e < 0, -1.0, 1.0)[:, None]
@@ -140,7 +149,7 @@ def estimate_oriented_normals(points: np.ndarray, *, sensor: np.ndarray | None =
 
     sub = _voxel_subsample(P, int(max_orient_points))
     Ps = P[sub]
-    d = view_direction(Ps)
+    d = view_direction(Ps, max_points=len(Ps))
     if d is not None:
         # a single view: every visible surface faces it; the shape says from which side
         N *= np.where(N @ d < 0, -1.0, 1.0)[:, None]
@@ -163,7 +172,8 @@ def estimate_oriented_normals(points: np.ndarray, *, sensor: np.ndarray | None =
     ps.normals = o3d.utility.Vector3dVector(N[sub])
     ps.orient_normals_consistent_tangent_plane(16)
     Ns = np.asarray(ps.normals).copy()
-    pairs = cKDTree(Ps).query_pairs(float(link), output_type="ndarray")
+    tree = cKDTree(Ps)
+    pairs = tree.query_pairs(float(link), output_type="ndarray")
     G = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(Ps), len(Ps)))
     _, lab = connected_components(G, directed=False)
     whole = 1.0 if convexity_vote(Ps, Ns, vote_k) >= 0 else -1.0
@@ -175,5 +185,5 @@ def estimate_oriented_normals(points: np.ndarray, *, sensor: np.ndarray | None =
         else:
             Ns[m] *= whole
     # carry the sides to every point from its nearest subsample point
-    _, near = cKDTree(Ps).query(P, k=1)
+    _, near = tree.query(P, k=1)
     return N * np.where(np.einsum("ij,ij->i", N, Ns[near]) < 0, -1.0, 1.0)[:, None]

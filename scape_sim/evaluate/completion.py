@@ -187,7 +187,8 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     ``{method: {"metrics": ..., "seconds": ..., "errors": (n,) m}}`` plus ``"_completion"``;
     every method's metrics carry ``"surface"`` (GT vertices -> its surface); ``oracle_start`` adds
     the ablation ``scape_from_truth`` (module docstring). ``scan_normals=False`` drops the scanner's
-    normals, as in a bare point cloud: SCAPE estimates its own, the baselines get the same estimate."""
+    normals, as in a bare point cloud: SCAPE estimates its own; the ablation and the baselines share
+    one estimate by the same function."""
     from dataclasses import replace
     from pathlib import Path
 
@@ -208,6 +209,10 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     met, err = evaluate_completion(V_gt, F, gt_face_parts, comp.vertices, seen, part_names)
     out["scape"] = {"metrics": met, "seconds": dt, "errors": err, "vertices": comp.vertices}
     out["_completion"] = comp
+    if P is not None and N is None and (oracle_start or baselines):
+        from scape_core.normals import estimate_oriented_normals
+
+        N = estimate_oriented_normals(P)   # SCAPE estimated its own above; the rest share one estimate
     if oracle_start:
         t = time.perf_counter()
         state = oracle_state(model, V_gt)
@@ -234,10 +239,6 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
             met, err = evaluate_completion(V_gt, F, gt_face_parts, Vb, seen, part_names)
             out["template_deform"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err, "vertices": Vb}
         if scan is not None:
-            if N is None:
-                from scape_core.normals import estimate_oriented_normals
-
-                N = estimate_oriented_normals(P)
             t = time.perf_counter()
             rV, rF = poisson_baseline(P, N)
             met, err = evaluate_surface(V_gt, F, gt_face_parts, rV, rF, seen, part_names)
