@@ -19,7 +19,10 @@ with the mean shape; for markers the template deformed to the markers), with rat
 and the completion time. The ``surf`` column is every method's GT-vertex -> surface distance (the
 figure Poisson is measured by; for a mesh in correspondence at most its per-vertex error).
 ``--oracle-start`` adds the ablation ``scape_from_truth``: the fit started from the model fitted to
-the GT mesh (the error a perfect pose search would leave). ``--no-normals`` drops the scanner's normals
+the GT mesh (the error a perfect pose search would leave), and both fits' objective on one footing
+(:func:`scape_core.completion.completion_objective`): per case it says whether the objective scores
+the fit from the truth lower (the search missed a better optimum) or not (the objective cannot tell
+the better body apart), and counts the cases at the end. ``--no-normals`` drops the scanner's normals
 (a user's bare point cloud): they are estimated and oriented from the points
 (:mod:`scape_core.normals`). Writes ``report.json`` and error renders
 (PNG) under ``--out``.
@@ -148,6 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
     names = sorted(mm)   # the noise draw must not depend on the map's order (a loaded model's is sorted)
     ids = np.array([mm[n] for n in names])
     rows: list[dict] = []
+    verdicts: dict[str, list[bool]] = {}      # per scenario: does the objective prefer the fit from the truth?
     report: dict = {"cases": [], "learning": learn_s, "settings": asdict(settings),
                     "shape": None if stats is None else stats.to_dict()}
     for ci, case in enumerate(cases):
@@ -174,15 +178,21 @@ def main(argv: list[str] | None = None) -> dict:
                      "methods": {}}
             for meth, r in res.items():
                 met = r["metrics"]
-                entry["methods"][meth] = {"metrics": met, "seconds": r["seconds"]}
+                entry["methods"][meth] = {"metrics": met, "seconds": r["seconds"],
+                                          **({"objective": r["objective"]} if "objective" in r else {})}
                 rows.append({"case": case["name"], "scenario": sc, "method": meth, "mean": met.get("mean_mm"),
                              "p95": met.get("p95_mm"), "seen": met.get("seen", {}).get("mean_mm", float("nan")),
                              "unseen": met.get("unseen", {}).get("mean_mm", float("nan")),
                              "surf": met.get("surface", {}).get("mean_mm", float("nan")), "s": r["seconds"]})
             report["cases"].append(entry)
             sm = res["scape"]["metrics"]
-            orc = (f" (from the truth {res['scape_from_truth']['metrics']['mean_mm']:.1f})"
-                   if "scape_from_truth" in res else "")
+            orc = ""
+            if "scape_from_truth" in res:
+                o_f, o_t = res["scape"]["objective"]["total"], res["scape_from_truth"]["objective"]["total"]
+                verdicts.setdefault(sc, []).append(o_t < o_f)
+                orc = (f" (from the truth {res['scape_from_truth']['metrics']['mean_mm']:.1f}; objective "
+                       f"{1e3 * o_f:.1f} vs {1e3 * o_t:.1f} 1e-3 m^2 from the truth: "
+                       + ("the search missed a lower optimum)" if o_t < o_f else "the objective does not prefer the truth's)"))
             print(f"{case['name']} {case['pose_name']:>10} {sc:>15}: SCAPE mean {sm['mean_mm']:.1f} p95 {sm['p95_mm']:.1f} "
                   f"surface {sm['surface']['mean_mm']:.1f} mm{orc} "
                   f"in {res['scape']['seconds']:.2f} s" + _retry_note(comp.diagnostics.get("retries"))
@@ -203,7 +213,11 @@ def main(argv: list[str] | None = None) -> dict:
             summary.setdefault(sc, {})[meth] = agg
             print(f"{sc:>15} {meth:>17} {agg['mean']:7.1f} {agg['p95']:7.1f} {agg['seen']:7.1f} {agg['unseen']:7.1f} "
                   f"{agg['surf']:7.1f} {agg['mean'] / base:6.2f} {agg['s']:7.2f}")
+    for sc, v in verdicts.items():
+        print(f"{sc:>15}: the objective (every scan point, 2 cm cap) scores the fit from the truth lower in "
+              f"{sum(v)} of {len(v)} cases (a search miss); in the rest it cannot tell the better body apart")
     report["summary"] = summary
+    report["objective_prefers_truth"] = {sc: [bool(x) for x in v] for sc, v in verdicts.items()}
     (out / "report.json").write_text(json.dumps(report, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     print(f"\nwrote {out / 'report.json'} and renders under {out / 'renders'}")
     return report

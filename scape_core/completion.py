@@ -906,6 +906,53 @@ def complete(
     return result
 
 
+def completion_objective(model: Any, completion: Completion, scan_points: Any = None, scan_normals: Any = None,
+                         markers: Mapping[str, Any] | None = None, marker_map: Mapping[str, int] | None = None,
+                         settings: CompletionSettings | None = None, gate: float = 0.02) -> dict[str, float]:
+    """The completion objective of one result on a fixed footing, to compare completions of the
+    same data (e.g. fits from different starts).
+
+    The energy a fit logs (``diagnostics["energy"]``) counts only the correspondences that fit
+    accepted, so a fit that leaves more of the scan unmatched can log less. Here every scan point
+    counts: its point-to-plane distance to the nearest vertex (that vertex's normal; a point whose
+    normal disagrees, cos <= ``normal_cos``, counts as ``gate``), truncated at ``gate`` (m), squared,
+    times ``scan_weight`` and ``scan_subsample`` / (number of points) (so its scale matches the
+    fit's own data term). With the deformation E_H of the mesh given its part rotations and shape,
+    the shape prior lambda ||beta||^2, the pose prior as the rotation step weighs it (``pose_prior``
+    x ``marker_weight``) and the markers' ``marker_weight`` ||y_l - z_l||^2. Returns the terms
+    (m^2) and their ``total``; lower is better. scan_points / scan_normals (p, 3) m."""
+    s = settings or CompletionSettings()
+    if not (isinstance(gate, (int, float)) and np.isfinite(gate) and gate > 0):
+        raise InputError(f"completion objective: gate must be a positive number of metres, got {gate!r}")
+    mdl = _Model(model, None)
+    R = np.asarray(completion.part_rotations, np.float64)
+    Y = np.asarray(completion.vertices, np.float64)
+    beta = None if completion.shape is None or mdl.mu is None else np.asarray(completion.shape, np.float64)
+    e = mdl.edges_fixed(R, mdl.unrotated(R), beta)
+    r = model.solver.edges_of(Y) - e
+    out = {"deformation": float((r * r).sum()),
+           "shape_prior": 0.0 if beta is None else float(s.shape_prior * beta @ beta),
+           "pose_prior": 0.0, "scan": 0.0, "markers": 0.0}
+    prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
+    if prior is not None:
+        xi = prior.deviations(R, model.part_parent)
+        out["pose_prior"] = float(s.pose_prior * s.marker_weight * np.einsum("li,lij,lj->", xi, prior.precision, xi))
+    scan = _check_scan(scan_points, scan_normals)
+    if scan is not None:
+        P, N = scan
+        NY = _vertex_normals(Y, model.faces)
+        _, i = cKDTree(Y).query(P, k=1)
+        d = np.abs(np.einsum("ij,ij->i", P - Y[i], NY[i]))
+        d = np.where(np.einsum("ij,ij->i", NY[i], N) > s.normal_cos, np.minimum(d, gate), gate)
+        out["scan"] = float(s.scan_weight * (d @ d) * min(1.0, s.scan_subsample / len(P)))
+    if markers:
+        mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
+        ids, Z, _ = _marker_arrays(markers, mm, model.n_vertices)
+        out["markers"] = float(s.marker_weight * ((Y[ids] - Z) ** 2).sum())
+    out["total"] = float(sum(out.values()))
+    return out
+
+
 def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
          scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
          fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings) -> Completion:

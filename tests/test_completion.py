@@ -598,6 +598,10 @@ def test_run_case_reports_surface_errors_and_the_fit_from_the_truth(setup):
     # the markers' own initialisation)
     from_truth = res["scape_from_truth"]["metrics"]["mean_mm"]
     assert from_truth < 5.0 and from_truth <= res["scape"]["metrics"]["mean_mm"], (from_truth, res["scape"]["metrics"])
+    # both fits scored on one footing: the exact markers cost little at either, the terms add up
+    for meth in ("scape", "scape_from_truth"):
+        o = res[meth]["objective"]
+        assert o["scan"] == 0.0 and o["markers"] < 1e-3 and o["total"] == pytest.approx(sum(v for k, v in o.items() if k != "total"))
     with pytest.raises(ValueError, match="topology"):
         oracle_state(m, V[:-1])
 
@@ -624,3 +628,40 @@ def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup)
         complete(m, Z, P, None, marker_map=setup["mm"], sensor_position=[0.0, 1.0])
     with pytest.raises(InputError, match="sensor position given without scan points"):
         complete(m, Z, None, None, marker_map=setup["mm"], sensor_position=[0.0, 0.0, 0.0])
+
+
+def test_the_completion_objective_counts_every_scan_point_and_prefers_the_right_body(setup):
+    """``completion_objective`` scores completions of one scan on one footing: every scan point
+    counts (truncated at the gate), so a fit that leaves a limb off its data scores worse than the
+    right body although its logged energy counts fewer correspondences."""
+    from scape_core.completion import completion_objective
+    from scape_core.pose_search import ArticulatedTemplate
+    from scape_core.rotations import rotation_from_twist
+
+    m, F, R, V, beta = setup["model"], setup["F"], setup["R"], setup["V"], setup["beta"]
+    P, N, _ = _front_scan(V, F)
+    s = CompletionSettings(correspondence_rounds=8)
+    right = complete(m, None, P, N, init=CompletionState(R, beta, V.mean(0)), settings=s)
+    Rw = R.copy()
+    D = rotation_from_twist(np.array([np.pi / 2, 0.0, 0.0]))
+    for p in ArticulatedTemplate(m).subtree(15):
+        Rw[p] = D @ R[p]
+    wrong = complete(m, None, P, N, init=CompletionState(Rw, beta, V.mean(0)), settings=s)
+    assert wrong.diagnostics["scan_unexplained"]
+    o_right, o_wrong = (completion_objective(m, c, P, N, settings=s) for c in (right, wrong))
+    assert o_right["total"] < o_wrong["total"] and o_right["scan"] < o_wrong["scan"], (o_right, o_wrong)
+    assert o_right["total"] == pytest.approx(sum(v for k, v in o_right.items() if k != "total"))
+    assert all(v >= 0 for v in o_right.values())
+    # a body nowhere near the scan: every point costs the gate
+    far = replace(right, vertices=right.vertices + np.array([5.0, 0.0, 0.0]))
+    o_far = completion_objective(m, far, P, N, settings=s, gate=0.03)
+    assert o_far["scan"] == pytest.approx(s.scan_weight * 0.03 ** 2 * len(P) * min(1.0, s.scan_subsample / len(P)))
+    # markers: exact ones cost nothing, moved ones their weighted squared distance
+    Z = _markers(right.vertices, setup["mm"])
+    assert completion_objective(m, right, markers=Z, marker_map=setup["mm"], settings=s)["markers"] == pytest.approx(0.0, abs=1e-20)
+    Z1 = {k: v + np.array([0.0, 0.0, 0.01]) for k, v in Z.items()}
+    o_m = completion_objective(m, right, markers=Z1, marker_map=setup["mm"], settings=s)
+    assert o_m["markers"] == pytest.approx(s.marker_weight * 1e-4 * len(Z1)) and o_m["scan"] == 0.0
+    with pytest.raises(InputError, match="gate"):
+        completion_objective(m, right, P, N, gate=0.0)
+

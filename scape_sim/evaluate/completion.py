@@ -26,6 +26,10 @@ round (where a converged fit's gate ends; a 10 cm gate would first pull the vert
 scan's holes onto far points); method ``scape_from_truth``.
 What it gives is the fit's own floor with a perfect initialisation: the error a perfect pose search
 would leave. It reads the GT mesh, so it is an evaluation of the method, never a result of it.
+Both fits also get ``"objective"`` (:func:`scape_core.completion.completion_objective`: the
+completion objective with every scan point counted, truncated at 2 cm): where the fit from the
+truth scores lower, the search missed a better optimum of the objective; where it does not, the
+objective itself cannot tell the better body apart.
 """
 
 from __future__ import annotations
@@ -192,7 +196,7 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     from dataclasses import replace
     from pathlib import Path
 
-    from scape_core.completion import CompletionSettings, complete
+    from scape_core.completion import CompletionSettings, complete, completion_objective
 
     settings = settings or CompletionSettings()
     P = N = None
@@ -222,6 +226,9 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
         met, err = evaluate_completion(V_gt, F, gt_face_parts, c1.vertices, seen, part_names)
         out["scape_from_truth"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
                                    "vertices": c1.vertices}
+        # both fits on one footing (every scan point counts): does the objective prefer the truth's?
+        for key, c in (("scape", comp), ("scape_from_truth", c1)):
+            out[key]["objective"] = completion_objective(model, c, P, N, markers, marker_map, settings)
     if baselines:
         if model.has_shape_model:
             t = time.perf_counter()
