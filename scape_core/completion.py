@@ -935,8 +935,7 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
            "pose_prior": 0.0, "scan": 0.0, "markers": 0.0}
     prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
     if prior is not None:
-        xi = prior.deviations(R, model.part_parent)
-        out["pose_prior"] = float(s.pose_prior * s.marker_weight * np.einsum("li,lij,lj->", xi, prior.precision, xi))
+        out["pose_prior"] = float(s.pose_prior * s.marker_weight * prior.squared_distances(R, model.part_parent).sum())
     scan = _check_scan(scan_points, scan_normals)
     if scan is not None:
         P, N = scan
