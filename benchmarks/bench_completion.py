@@ -21,8 +21,8 @@ figure Poisson is measured by; for a mesh in correspondence at most its per-vert
 ``--oracle-start`` adds the ablation ``scape_from_truth``: the fit started from the model fitted to
 the GT mesh (the error a perfect pose search would leave), and both fits' objective on one footing
 (:func:`scape_core.completion.completion_objective`): per case it says whether the objective scores
-the fit from the truth lower (the search missed a better optimum) or not (the objective cannot tell
-the better body apart), and counts the cases at the end. ``--no-normals`` drops the scanner's normals
+the fit from the truth lower (the search missed a better optimum) or not (the objective itself
+prefers the found fit), and counts the cases at the end. ``--no-normals`` drops the scanner's normals
 (a user's bare point cloud): they are estimated and oriented from the points
 (:mod:`scape_core.normals`). Writes ``report.json`` and error renders
 (PNG) under ``--out``.
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
                 verdicts.setdefault(sc, []).append(o_t < o_f)
                 orc = (f" (from the truth {res['scape_from_truth']['metrics']['mean_mm']:.1f}; objective "
                        f"{1e3 * o_f:.1f} vs {1e3 * o_t:.1f} 1e-3 m^2 from the truth: "
-                       + ("the search missed a lower optimum)" if o_t < o_f else "the objective does not prefer the truth's)"))
+                       + ("the search missed a lower optimum)" if o_t < o_f else "the objective prefers the found fit)"))
             print(f"{case['name']} {case['pose_name']:>10} {sc:>15}: SCAPE mean {sm['mean_mm']:.1f} p95 {sm['p95_mm']:.1f} "
                   f"surface {sm['surface']['mean_mm']:.1f} mm{orc} "
                   f"in {res['scape']['seconds']:.2f} s" + _retry_note(comp.diagnostics.get("retries"))
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{agg['surf']:7.1f} {agg['mean'] / base:6.2f} {agg['s']:7.2f}")
     for sc, v in verdicts.items():
         print(f"{sc:>15}: the objective (every scan point, 2 cm cap) scores the fit from the truth lower in "
-              f"{sum(v)} of {len(v)} cases (a search miss); in the rest it cannot tell the better body apart")
+              f"{sum(v)} of {len(v)} cases (a search miss); in the rest it prefers the found fit")
     report["summary"] = summary
     report["objective_prefers_truth"] = {sc: [bool(x) for x in v] for sc, v in verdicts.items()}
     (out / "report.json").write_text(json.dumps(report, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))

@@ -29,7 +29,7 @@ would leave. It reads the GT mesh, so it is an evaluation of the method, never a
 Both fits also get ``"objective"`` (:func:`scape_core.completion.completion_objective`: the
 completion objective with every scan point counted, truncated at 2 cm): where the fit from the
 truth scores lower, the search missed a better optimum of the objective; where it does not, the
-objective itself cannot tell the better body apart.
+objective itself prefers the found fit.
 """
 
 from __future__ import annotations
