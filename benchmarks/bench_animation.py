@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -46,8 +45,7 @@ def _model(arg: str | None, out: Path):
     else:
         from benchmarks.bench_completion import _dataset, learn_models
 
-        with tempfile.TemporaryDirectory() as tmp:
-            m, _, _, _ = learn_models(_dataset(None, tmp), 10)
+        m, _, _, _ = learn_models(_dataset(None), 10)
         m.save(out / "model.npz")
     if not marker_map_from_model(m):
         m = with_marker_map(m, {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())})

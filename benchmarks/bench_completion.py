@@ -1,11 +1,12 @@
 """Benchmark: SCAPE shape completion from markers and partial scans vs the baselines.
 
-    python -m benchmarks.bench_completion [--data DIR] [--cases 3] [--components 10]
+    python -m benchmarks.bench_completion [--data DIR | --poses 70 --bodies 37] [--cases 3] [--components 10]
         [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
         [--model model.npz] [--settings '{"scan_weight": 0.3}'] [--oracle-start] [--no-normals]
 
-Learns the pose model from every pose of the data set (default /tmp/scape_data_default, else a
-generated default one) and the shape model from every body, then completes held-out people
+Learns the pose model from every pose of the data set (``--data``, else a generated one of
+``--poses`` poses and ``--bodies`` people, kept under /tmp between runs: /tmp/scape_data_default
+for the seed's 70 / 37, else /tmp/scape_data_p{poses}_b{bodies}) and the shape model (``--components``) from every body, then completes held-out people
 (phenotypes from an independent seed) in held-out random poses (an independent pose seed) from
 
 - ``markers``: the 52-marker mocap layout with 1 cm Gaussian noise per axis;
@@ -35,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import tempfile
 import time
 from dataclasses import asdict, replace
@@ -43,19 +45,36 @@ from pathlib import Path
 import numpy as np
 
 SCENARIOS = ("markers", "kinect", "kinect+markers", "wbx", "wbx+markers")
+#: the generated training data and shape space by default: the seed's sizes (70 poses of one
+#: person; 37 people, 10 components). ``--bodies 120 --components 40`` completes marker-free scans
+#: better at 1.3-1.7 x the time (docs/completion.md, "Training-set size")
+DEFAULT_POSES, DEFAULT_BODIES, DEFAULT_COMPONENTS = 70, 37, 10
 RIGS = {"kinect": "kinect_v1_front", "wbx": "cyberware_wbx"}
 
 
-def _dataset(arg: str | None, tmp: str) -> Path:
+def _dataset(arg: str | None, poses: int = DEFAULT_POSES, bodies: int = DEFAULT_BODIES) -> Path:
+    """The data set the models are learned from: ``--data`` when given, else the generated one of
+    ``poses`` poses and ``bodies`` bodies (seed 0, tissue 1), kept between runs under /tmp
+    (``/tmp/scape_data_default`` for 70 / 37, else ``/tmp/scape_data_p{poses}_b{bodies}``; written
+    to a sibling folder and renamed, so an interrupted run leaves none half-written)."""
     if arg:
         return Path(arg)
-    default = Path("/tmp/scape_data_default")
-    if (default / "truth" / "body.npz").exists() and (default / "pose" / "pose_000.ply").exists():
-        return default
+    cache = Path("/tmp/scape_data_default" if (poses, bodies) == (70, 37) else f"/tmp/scape_data_p{poses}_b{bodies}")
+    manifest = cache / "manifest.json"
+    if manifest.exists() and (cache / "truth" / "body.npz").exists():
+        m = json.loads(manifest.read_text())
+        if len(m["pose"]["meshes"]) == poses and len(m["body"]["meshes"]) == bodies:
+            return cache
+        raise SystemExit(f"error: {cache} holds {len(m['pose']['meshes'])} poses and {len(m['body']['meshes'])} "
+                         f"bodies, not {poses} / {bodies}: remove it or pass --data")
     from scape_sim.subjects import generate_datasets
 
-    generate_datasets(tmp, n_poses=70, n_bodies=37, seed=0, tissue=1.0)
-    return Path(tmp)
+    part = Path(tempfile.mkdtemp(prefix=cache.name + ".part-", dir=cache.parent))
+    generate_datasets(part, n_poses=poses, n_bodies=bodies, seed=0, tissue=1.0)
+    if cache.exists():
+        shutil.rmtree(cache)
+    part.rename(cache)
+    return cache
 
 
 def _retry_note(tries: list | None) -> str:
@@ -67,6 +86,17 @@ def _retry_note(tries: list | None) -> str:
     won = [t["start"] for t in tries if t["accepted"]]
     return (f" (retried: {won[0]}, try {len(tries)}, replaced the first fit)" if won
             else f" (retried: none of {len(tries)} other starts explained the scan better)")
+
+
+def add_training_args(ap: argparse.ArgumentParser) -> None:
+    """``--components``, ``--poses`` and ``--bodies``: the shape space and the size of the generated
+    data set the models are learned from (used with :func:`_dataset` and :func:`learn_models`)."""
+    ap.add_argument("--components", type=int, default=DEFAULT_COMPONENTS,
+                    help=f"PCA components of the shape space (default {DEFAULT_COMPONENTS})")
+    ap.add_argument("--poses", type=int, default=DEFAULT_POSES,
+                    help=f"poses of the generated pose data set (default {DEFAULT_POSES})")
+    ap.add_argument("--bodies", type=int, default=DEFAULT_BODIES,
+                    help=f"people of the generated body data set (default {DEFAULT_BODIES})")
 
 
 def learn_models(data: Path, components: int):
@@ -103,7 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--data", default=None)
     ap.add_argument("--cases", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1234)
-    ap.add_argument("--components", type=int, default=10)
+    add_training_args(ap)
     ap.add_argument("--out", default="/tmp/scape_completion_bench")
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--no-render", action="store_true")
@@ -130,16 +160,15 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scen = [s for s in args.scenarios.split(",") if s]
-    with tempfile.TemporaryDirectory() as tmp:
-        if args.model:
-            model = ScapeModel.load(args.model)
-            from scape_core.completion import marker_map_from_model
+    if args.model:
+        model = ScapeModel.load(args.model)
+        from scape_core.completion import marker_map_from_model
 
-            mm, stats, learn_s = marker_map_from_model(model), None, {}
-        else:
-            data = _dataset(args.data, tmp)
-            model, stats, mm, learn_s = learn_models(data, args.components)
-            model.save(out / "model.npz")
+        mm, stats, learn_s = marker_map_from_model(model), None, {}
+    else:
+        data = _dataset(args.data, args.poses, args.bodies)
+        model, stats, mm, learn_s = learn_models(data, args.components)
+        model.save(out / "model.npz")
     bm = body_model()
     F, gt_parts = bm.faces, bm.face_parts
     if stats is not None:
@@ -153,7 +182,10 @@ def main(argv: list[str] | None = None) -> dict:
     rows: list[dict] = []
     verdicts: dict[str, list[bool]] = {}      # per scenario: does the objective prefer the fit from the truth?
     report: dict = {"cases": [], "learning": learn_s, "settings": asdict(settings),
-                    "shape": None if stats is None else stats.to_dict()}
+                    "shape": None if stats is None else stats.to_dict(),
+                    "training": {"model": args.model} if args.model else {
+                        "data": str(data), "poses": args.poses if args.data is None else None,
+                        "bodies": args.bodies if args.data is None else None, "components": args.components}}
     for ci, case in enumerate(cases):
         V = case["vertices"]
         Z = noisy_markers(V, names, ids, 0.01, np.random.default_rng(args.seed + 100 + ci))

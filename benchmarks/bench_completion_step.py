@@ -27,7 +27,6 @@ one is learned from the data set as in ``bench_completion``).
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 
 import numpy as np
@@ -84,8 +83,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         from benchmarks.bench_completion import _dataset, learn_models
 
-        with tempfile.TemporaryDirectory() as tmp:
-            model = learn_models(_dataset(args.data, tmp), args.components)[0]
+        model = learn_models(_dataset(args.data), args.components)[0]
     if not model.has_shape_model:
         raise SystemExit(f"{args.model}: the model has no shape space; the (b) step then solves Y alone")
     rng = np.random.default_rng(0)

@@ -1,7 +1,7 @@
 """Benchmark: the SCAPE model's own error floor on held-out people and poses (no search, no noise).
 
     python -m benchmarks.bench_model_capacity [--model model.npz] [--data DIR] [--cases 3]
-        [--components 10] [--no-perfect-scan] [--out DIR]
+        [--components 10] [--poses 70] [--bodies 37] [--no-perfect-scan] [--out DIR]
 
 For each of ``--cases`` held-out people (the completion benchmark's phenotypes and poses, same
 seed) and three kinds of case -- ``pose``: the pose subject in the held-out pose; ``shape``: the
@@ -16,14 +16,13 @@ prints (mm, per-vertex against the GT mesh):
   vertex and normal, no noise, no occlusion): the floor of any scan-based completion.
 
 With no ``--model``, the pose and shape models are learned as in ``bench_completion`` (the
-default data set, ``--components``). Writes ``report.json`` under ``--out``.
+default data set, or one of ``--poses`` / ``--bodies``, and ``--components``). Writes ``report.json`` under ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,12 +30,14 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> dict:
+    from benchmarks.bench_completion import add_training_args
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="A model file with a shape model (else learned from --data).")
     ap.add_argument("--data", default=None)
     ap.add_argument("--cases", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1234)
-    ap.add_argument("--components", type=int, default=10)
+    add_training_args(ap)
     ap.add_argument("--no-perfect-scan", action="store_true", help="Skip the perfect-scan completions (faster).")
     ap.add_argument("--out", default="/tmp/scape_capacity_bench")
     args = ap.parse_args(argv)
@@ -53,8 +54,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.model:
         model = ScapeModel.load(args.model)
     else:
-        with tempfile.TemporaryDirectory() as tmp:
-            model, stats, _, learn_s = learn_models(_dataset(args.data, tmp), args.components)
+        model, stats, _, learn_s = learn_models(_dataset(args.data, args.poses, args.bodies), args.components)
         print(f"learned: shape model {stats.n_components} components from {stats.n_instances} people "
               f"({100 * stats.cumulative_explained[-1]:.1f} % of the variance); {learn_s}")
     if not model.has_shape_model:
