@@ -1,13 +1,14 @@
 """Benchmark: SCAPE shape completion from markers and partial scans vs the baselines.
 
-    python -m benchmarks.bench_completion [--data DIR | --poses 70 --bodies 37] [--cases 3] [--components 10]
-        [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
+    python -m benchmarks.bench_completion [--data DIR | --poses 70 --bodies 37] [--components 10]
+        [--cases 3] [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
         [--model model.npz] [--settings '{"scan_weight": 0.3}'] [--oracle-start] [--no-normals]
 
 Learns the pose model from every pose of the data set (``--data``, else a generated one of
 ``--poses`` poses and ``--bodies`` people, kept under /tmp between runs: /tmp/scape_data_default
-for the seed's 70 / 37, else /tmp/scape_data_p{poses}_b{bodies}) and the shape model (``--components``) from every body, then completes held-out people
-(phenotypes from an independent seed) in held-out random poses (an independent pose seed) from
+for the seed's 70 / 37, else /tmp/scape_data_p{poses}_b{bodies}) and the shape model
+(``--components``) from every body, then completes held-out people (phenotypes from an
+independent seed) in held-out random poses (an independent pose seed) from
 
 - ``markers``: the 52-marker mocap layout with 1 cm Gaussian noise per axis;
 - ``kinect`` / ``wbx``: a kinect_v1_front (single front depth image) / cyberware_wbx scan with the
