@@ -177,6 +177,11 @@ def main(argv: list[str] | None = None) -> dict:
               f"{100 * stats.cumulative_explained[-1]:.1f} % of the variance "
               f"(per component: {', '.join(f'{100 * v:.1f}' for v in stats.variance_explained)} %); "
               f"re-synthesis from own coefficients {stats.pca_error_mm.mean():.2f} mm; learning {learn_s}")
+    if args.cases < 0:
+        raise SystemExit(f"error: --cases: expected a count >= 0, got {args.cases}")
+    if args.cases == 0:                       # learn (or load) the model only
+        print("--cases 0: no completion run" + ("" if args.model else f"; wrote {out / 'model.npz'}"))
+        return {"cases": [], "learning": learn_s, "shape": None if stats is None else stats.to_dict()}
     cases = make_heldout_cases(args.cases, seed=args.seed)
     names = sorted(mm)   # the noise draw must not depend on the map's order (a loaded model's is sorted)
     ids = np.array([mm[n] for n in names])

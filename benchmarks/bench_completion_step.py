@@ -20,7 +20,10 @@ same model, rotations and constraint set:
 The constraint set is ``--constrained`` random vertices with weight 0.1 and targets 1 cm off
 the template (the scan term's structure: a fixed set of vertices, one factorization); the
 rotations are random (0.3 rad per axis). Prints the time per step of each, their ratio and the
-largest difference between the two Y (m). Needs a model with a shape space (``--model``, else
+largest difference between the two Y (m). Then the factorization a completion makes once per
+correspondence round: a fresh ``DeformationSolver.build`` with the point set against
+``with_points`` (the assembled edge matrix and CHOLMOD's symbolic factorization reused), best of
+``--repeats`` random point sets, and the largest difference between their solves. Needs a model with a shape space (``--model``, else
 one is learned from the data set as in ``bench_completion``).
 """
 
@@ -106,7 +109,29 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'per-basis batch':>18s} {t_old * 1e3:10.1f} {1.0:6.2f}")
     print(f"{'column blocks':>18s} {t_new * 1e3:10.1f} {t_new / t_old:6.2f}")
     print(f"largest |Y difference| {dY:.2e} m, |beta difference| {float(np.abs(b_new - b_old).max()):.2e}")
-    return {"per_basis_ms": t_old * 1e3, "column_blocks_ms": t_new * 1e3, "max_dY_m": dY}
+
+    # the factorization each correspondence round makes: a fresh build against with_points, which
+    # reuses the assembled edge matrix and (CHOLMOD) the symbolic factorization
+    from scape_core.deformation import DeformationSolver
+
+    sets = [np.sort(rng.choice(model.n_vertices, k, replace=False)) for _ in range(args.repeats)]
+    base = model.solver
+    fresh = lambda i: DeformationSolver.build(base.reference, base.faces, anchor=base.anchor,  # noqa: E731
+                                              anchor_vertex=base.anchor_vertex, point_indices=sets[i],
+                                              point_weights=0.1, backend=base.backend)
+    t_fresh = min(_time(lambda: fresh(i), 1)[0] for i in range(len(sets)))
+    t_reuse = min(_time(lambda: base.with_points(sets[i], 0.1), 1)[0] for i in range(len(sets)))
+    e = mdl.edges_fixed(R, u)
+    targets = [model.template_vertices[ids_] + 0.01 for ids_ in sets]
+    dF = max(float(np.abs(fresh(i).solve(e, points=targets[i])
+                          - base.with_points(sets[i], 0.1).solve(e, points=targets[i])).max()) for i in range(3))
+    print(f"\nfactorization per correspondence round ({k} constrained vertices, best of {len(sets)} point sets)")
+    print(f"{'implementation':>18s} {'ms':>10s} {'ratio':>6s}")
+    print(f"{'fresh build':>18s} {t_fresh * 1e3:10.1f} {1.0:6.2f}")
+    print(f"{'with_points':>18s} {t_reuse * 1e3:10.1f} {t_reuse / t_fresh:6.2f}")
+    print(f"largest |Y difference| between the two solvers' solves {dF:.2e} m")
+    return {"per_basis_ms": t_old * 1e3, "column_blocks_ms": t_new * 1e3, "max_dY_m": dY,
+            "fresh_build_ms": t_fresh * 1e3, "with_points_ms": t_reuse * 1e3, "max_factor_dY_m": dF}
 
 
 if __name__ == "__main__":

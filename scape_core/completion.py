@@ -954,8 +954,11 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
 
 def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
          scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
-         fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings) -> Completion:
-    """:func:`complete` without logging its warnings (the retry and the continuation call it)."""
+         fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings,
+         scan_tree: cKDTree | None = None) -> Completion:
+    """:func:`complete` without logging its warnings (the retry and the continuation call it).
+    ``scan_tree``: a k-d tree of ``scan_points`` already built (the retry and the continuation
+    refit the same scan many times; an all-around scan's tree takes about 0.15 s to build)."""
     t_start = time.perf_counter()
     s = settings
     n = model.n_vertices
@@ -999,7 +1002,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
     runner_up = search_from = None
     if scan is not None:
         P, N = scan
-        tree = cKDTree(P)
+        tree = scan_tree if scan_tree is not None else cKDTree(P)
         rng = np.random.default_rng(s.seed)
         sub = np.arange(len(P)) if len(P) <= s.scan_subsample else np.sort(rng.choice(len(P), s.scan_subsample, replace=False))
     if init is not None:
@@ -1123,7 +1126,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         NY = _vertex_normals(Y, mdl.F)
         c_ids, _, _, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
         cov = len(c_ids) / n
-        dist, _ = cKDTree(Y).query(P, k=1)
+        dist, _ = cKDTree(Y).query(P, k=1, workers=-1 if len(P) > 50000 else 1)   # exact either way
         med, p95 = float(np.median(dist)), float(np.percentile(dist, 95))
         tail = p95 / max(med, 1e-12)
         unexplained = med > 0.02 or (tail > s.unexplained_ratio and p95 > s.unexplained_distance)
@@ -1178,18 +1181,20 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         search_again = search_from if s.retry_search_from_fit else None
         if starts or search_again is not None:
             result = _retry_from_other_starts(result, starts, model, scan, marker_map, fixed_shape,
-                                              pose_candidates, s, t_start, search_from=search_again)
+                                              pose_candidates, s, t_start, search_from=search_again,
+                                              scan_tree=tree)
     # a marker-free fit is continued even when it met the convergence test: point-to-plane
     # correspondences let limbs slide home only a little per round, so the energy flattens long
     # before the pose stops moving; a fit with markers is continued only if it hit the cap
     if scan is not None and init is None and s.refine_rounds > 0 \
             and (not result.diagnostics["converged"] or not len(m_ids)):
-        result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start)
+        result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start,
+                               scan_tree=tree)
     return result
 
 
 def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixed_shape, pose_candidates,
-                  s: CompletionSettings, t_start: float) -> Completion:
+                  s: CompletionSettings, t_start: float, scan_tree: cKDTree | None = None) -> Completion:
     """A scan fit continued from its pose, shape and last distance gate for up to
     ``s.refine_rounds`` more rounds (limbs slide home only part of the way per round), with the
     tighter ``refine_tolerance`` held for 3 rounds in a row and the shape refitted once per round.
@@ -1212,7 +1217,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
 
     def run(state: CompletionState, settings: CompletionSettings) -> Completion:
         return _fit(model, markers, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
-                    pose_candidates=pose_candidates, settings=settings)
+                    pose_candidates=pose_candidates, settings=settings, scan_tree=scan_tree)
 
     while done < s.refine_rounds:
         s_more = replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
@@ -1304,7 +1309,7 @@ def _misfit(d: dict) -> bool:
 
 def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, marker_map,
                              fixed_shape, pose_candidates, s: CompletionSettings, t_start: float,
-                             search_from=None) -> Completion:
+                             search_from=None, scan_tree: cKDTree | None = None) -> Completion:
     """A marker-free completion that left part of the scan unexplained, fitted again from other
     starts in turn: ``starts`` ((label, () -> CompletionState), the search's runners-up), then,
     given ``search_from`` (CompletionState -> CompletionState: the articulated search started
@@ -1328,7 +1333,7 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
 
     def attempt(label: str, state: CompletionState, t0: float) -> tuple[Completion, bool]:
         c = _fit(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
-                 pose_candidates=pose_candidates, settings=s_retry)
+                 pose_candidates=pose_candidates, settings=s_retry, scan_tree=scan_tree)
         d = c.diagnostics
         ok = not _misfit(d) and distance(d) < first_d
         tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],

@@ -43,11 +43,12 @@ from scape_core.io import InputError
 log = logging.getLogger(__name__)
 
 try:  # CHOLMOD (scikit-sparse); optional
+    from sksparse.cholmod import analyze as _cholmod_analyze  # type: ignore
     from sksparse.cholmod import cholesky as _cholmod_cholesky  # type: ignore
 
     HAVE_CHOLMOD = True
 except Exception:  # pragma: no cover - depends on the environment
-    _cholmod_cholesky = None
+    _cholmod_cholesky = _cholmod_analyze = None
     HAVE_CHOLMOD = False
 
 ANCHORS = ("mean", "vertex")
@@ -122,13 +123,16 @@ def edge_operator(F: np.ndarray, n_vertices: int) -> sp.csr_matrix:
 # ---------------------------------------------------------------------------------------------
 
 
-def _factorize(A: sp.spmatrix, backend: str = "auto") -> tuple[Callable[[np.ndarray], np.ndarray], str]:
-    """Factor a sparse SPD matrix; return (solve(B) for B (n, r), backend name)."""
+def _factorize(A: sp.spmatrix, backend: str = "auto",
+               symbolic: Any = None) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
+    """Factor a sparse SPD matrix; return (solve(B) for B (n, r), backend name). ``symbolic``:
+    a CHOLMOD symbolic factorization (``sksparse.cholmod.analyze``) of a matrix with A's sparsity
+    pattern, reused instead of a new fill-reducing ordering (CHOLMOD only; the same factor)."""
     A = sp.csc_matrix(A)
     if backend not in ("auto", "cholmod", "splu"):
         raise ValueError(f"backend must be auto, cholmod or splu, got {backend!r}")
     if backend in ("auto", "cholmod") and HAVE_CHOLMOD:
-        fac = _cholmod_cholesky(A)
+        fac = symbolic.cholesky(A) if symbolic is not None else _cholmod_cholesky(A)
         return (lambda B: fac(B)), "cholmod"
     if backend == "cholmod":
         raise InputError("backend 'cholmod' requested but scikit-sparse is not importable "
@@ -174,6 +178,10 @@ class DeformationSolver:
     _comp: np.ndarray = field(repr=False)             # (n,) component label
     _free_comps: np.ndarray = field(repr=False)       # components pinned by the anchor
     _solve: Callable[[np.ndarray], np.ndarray] = field(repr=False)
+    # shared by a solver and every solver derived from it by with_points (same template, faces,
+    # triangle weights): the triangle check, the vertex components and, per set of eliminated
+    # vertices, the assembled edge matrix and CHOLMOD's symbolic factorization
+    _cache: dict = field(default_factory=dict, repr=False)
 
     # -- construction ------------------------------------------------------------------------
 
@@ -191,6 +199,7 @@ class DeformationSolver:
         backend: str = "auto",
         where: str = "template",
         _G: sp.csr_matrix | None = None,
+        _cache: dict | None = None,
     ) -> "DeformationSolver":
         """Factor the normal matrix for template ``V_ref`` (n, 3) m and faces ``F`` (m, 3).
 
@@ -201,12 +210,14 @@ class DeformationSolver:
         naming ``where`` on degenerate triangles or bad arguments.
         """
         t0 = time.perf_counter()
+        cache = {} if _cache is None else _cache
         V_ref = np.asarray(V_ref, dtype=np.float64)
         F = np.asarray(F, dtype=np.int64)
         n = len(V_ref)
         if V_ref.ndim != 2 or V_ref.shape[1] != 3:
             raise InputError(f"{where}: expected vertices (n, 3), got shape {V_ref.shape}")
-        check_triangles(V_ref, F, where)
+        if not cache.get("checked"):
+            check_triangles(V_ref, F, where)
         if anchor not in ANCHORS:
             raise InputError(f"{where}: anchor must be one of {', '.join(ANCHORS)}, got {anchor!r}")
         if not (0 <= int(anchor_vertex) < n):
@@ -228,8 +239,10 @@ class DeformationSolver:
 
         G = edge_operator(F, n) if _G is None else _G
         # components of the vertex graph (isolated vertices are their own components)
-        adj = sp.coo_matrix((np.ones(3 * len(F)), (F.ravel(), F[:, [1, 2, 0]].ravel())), shape=(n, n))
-        n_comp, comp = connected_components(adj, directed=False)
+        if "components" not in cache:
+            adj = sp.coo_matrix((np.ones(3 * len(F)), (F.ravel(), F[:, [1, 2, 0]].ravel())), shape=(n, n))
+            cache["components"] = connected_components(adj, directed=False)
+        n_comp, comp = cache["components"]
         pinned = np.zeros(n_comp, bool)
         active = pidx[pw > 0]
         pinned[comp[active]] = True
@@ -245,12 +258,15 @@ class DeformationSolver:
         keep_mask[elim] = False
         keep = np.flatnonzero(keep_mask)
 
-        Gk = G[:, keep].tocsr()
-        if tw is not None:
-            GtC = (Gk.T @ sp.diags(np.repeat(tw, 2))).tocsr()
-        else:
-            GtC = Gk.T.tocsr()
-        A = (GtC @ Gk).tocsc()
+        key = ("edges", elim.tobytes())
+        if key not in cache:
+            Gk = G[:, keep].tocsr()
+            if tw is not None:
+                GtC = (Gk.T @ sp.diags(np.repeat(tw, 2))).tocsr()
+            else:
+                GtC = Gk.T.tocsr()
+            cache[key] = (GtC, (GtC @ Gk).tocsc())
+        GtC, A = cache[key]
         if pidx.size:
             pos = np.full(n, -1, np.int64)
             pos[keep] = np.arange(len(keep))
@@ -260,23 +276,41 @@ class DeformationSolver:
             solve = lambda B: np.zeros((0, 3))  # noqa: E731
             name = "none"
         else:
-            solve, name = _factorize(A, backend)
+            # the diagonal of G^T C G is structurally full wherever a vertex has a weighted edge,
+            # so point weights rarely change the sparsity pattern: one symbolic factorization
+            # (fill-reducing ordering) serves every point set with the same pattern
+            sym = None
+            if backend in ("auto", "cholmod") and HAVE_CHOLMOD:
+                sym_key = ("symbolic", elim.tobytes())
+                A = A.tocsc()
+                A.sort_indices()
+                cached = cache.get(sym_key)
+                if cached is None or not (np.array_equal(cached[0], A.indptr) and np.array_equal(cached[1], A.indices)):
+                    cached = cache[sym_key] = (A.indptr.copy(), A.indices.copy(), _cholmod_analyze(A))
+                sym = cached[2]
+            solve, name = _factorize(A, backend, sym)
+        cache["checked"] = True
+        if "edges_hat" not in cache:
+            cache["edges_hat"] = template_edges(V_ref, F)
         dt = time.perf_counter() - t0
         log.debug("deformation solver: %d unknowns, %d components, %s, factored in %.3f s", len(keep), n_comp, name, dt)
         return cls(
-            reference=V_ref, faces=F, edges_hat=template_edges(V_ref, F), anchor=anchor,
+            reference=V_ref, faces=F, edges_hat=cache["edges_hat"], anchor=anchor,
             anchor_vertex=int(anchor_vertex), point_indices=pidx, point_weights=pw, triangle_weights=tw,
             backend=name, factor_seconds=dt, _G=G, _GtC=GtC, _keep=keep, _comp=comp, _free_comps=free_comps,
-            _solve=solve,
+            _solve=solve, _cache=cache,
         )
 
     def with_points(self, indices: np.ndarray, weights: np.ndarray | float = 1.0) -> "DeformationSolver":
-        """A new solver (new factorization) with soft point constraints on vertex ids ``indices``
-        (L,) with ``weights`` (L,) or scalar; the edge operator is reused."""
+        """A new solver (new numeric factorization) with soft point constraints on vertex ids
+        ``indices`` (L,) with ``weights`` (L,) or scalar. The edge operator, the triangle check,
+        the assembled edge matrix and (CHOLMOD) the symbolic factorization are reused: the same
+        factor as a fresh :meth:`build`, at about a fifth of its cost (a completion calls this once
+        per correspondence round)."""
         return DeformationSolver.build(
             self.reference, self.faces, anchor=self.anchor, anchor_vertex=self.anchor_vertex,
             point_indices=indices, point_weights=weights, triangle_weights=self.triangle_weights,
-            backend=self.backend if self.backend != "none" else "auto", _G=self._G,
+            backend=self.backend if self.backend != "none" else "auto", _G=self._G, _cache=self._cache,
         )
 
     # -- properties ---------------------------------------------------------------------------

@@ -183,3 +183,30 @@ def test_edges_from_transforms_matches_a_loop(sphere):
     out = edges_from_transforms(T, e)
     k = 17
     assert np.allclose(out[k, 0], T[k] @ e[k, 0]) and np.allclose(out[k, 1], T[k] @ e[k, 1])
+
+
+@pytest.mark.parametrize("backend", ["splu", "cholmod"])
+def test_with_points_reuses_the_assembly_and_matches_a_fresh_build(sphere, backend):
+    """with_points reuses the edge matrix and (CHOLMOD) the symbolic factorization across point
+    sets, among them ones that change which vertices are eliminated and a mesh with an isolated
+    vertex whose diagonal only a point weight fills: every derived solver solves exactly as a
+    solver built from scratch with the same points."""
+    if backend == "cholmod" and not HAVE_CHOLMOD:
+        pytest.skip("scikit-sparse not installed")
+    V, F = sphere
+    V = np.vstack([V, [[1.0, 1.0, 1.0]]])                    # an isolated vertex (its own component)
+    iso = len(V) - 1
+    rng = np.random.default_rng(3)
+    e = template_edges(V, F) + 0.01 * rng.normal(size=(len(F), 2, 3))
+    base = DeformationSolver.build(V, F, backend=backend)
+    sets = [(np.array([0, 5, 9]), 1.0), (np.array([2, 7, 40, 41]), np.array([0.3, 2.0, 5.0, 0.1])),
+            (np.array([1, iso]), 4.0), (np.array([0, 5, 9]), 1.0), (np.array([3, iso]), 0.5)]
+    derived = base
+    for ids, w in sets:
+        derived = derived.with_points(ids, w)                # chained: the cache is shared
+        fresh = DeformationSolver.build(V, F, point_indices=ids, point_weights=w, backend=backend)
+        Z = V[ids] + 0.02 * rng.normal(size=(len(ids), 3))
+        Yd, Yf = derived.solve(e, points=Z), fresh.solve(e, points=Z)
+        assert np.abs(Yd - Yf).max() < 1e-12
+        assert derived.backend == fresh.backend == backend
+    assert np.allclose(base.solve(e), DeformationSolver.build(V, F, backend=backend).solve(e), atol=1e-12)
