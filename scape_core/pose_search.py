@@ -53,8 +53,11 @@ SDs); without one, a capped angle to the nearest stored pose candidate.
 Cost: hypotheses that are one configuration rotated about a joint (the coarse grid, the fine
 grid, a part alone in every candidate's rotation) are scored in one batch
 (:meth:`_Scorer.score_rotated`: one k-d tree of the unrotated vertices, the scan samples rotated
-the other way), and a scan sample whose distance to a hypothesis's bounding box already exceeds
-what it could gain is not queried. Both give the same scores as one evaluation per hypothesis.
+the other way); the subtree in every stored candidate's rotations (not one rotation about a
+joint) is scored in one batch too, the scan samples carried into each part's own frame and
+looked up in a tree of that part built once per search; and a scan sample whose distance to a
+hypothesis's bounding box already exceeds what it could gain is not queried. All give the same
+scores as one evaluation per hypothesis (the found poses agreed to 3e-15 on 8 held-out scans).
 
 Shapes: scan points / normals (p, 3) m; rotations (L, 3, 3); never imports scape_sim.
 """
@@ -248,6 +251,17 @@ class ArticulatedTemplate:
                 P[l] = self.pivot[l] + t
             else:
                 P[l] = self.scale * R[p] @ (self.pivot[l] - self.pivot[p]) + P[p]
+        return P
+
+    def posed_pivots_many(self, Rs: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(K, L, 3): :meth:`posed_pivots` of K configurations Rs (K, L, 3, 3) at once."""
+        P = np.zeros((len(Rs), self.L, 3))
+        for l in self.order:
+            p = self.parent[l]
+            if l == self.root or p < 0:
+                P[:, l] = self.pivot[l] + t
+            else:
+                P[:, l] = (self.scale * Rs[:, p]) @ (self.pivot[l] - self.pivot[p]) + P[:, p]
         return P
 
     def pose_parts(self, R: np.ndarray, t: np.ndarray, parts, members) -> tuple[np.ndarray, np.ndarray]:
@@ -495,6 +509,13 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     trunk = art.trunk() if s.trunk == "chain" else [art.root]
     learned = pose_prior if s.learned_prior else None
     st_sets = [set(art.subtree(l)) for l in range(L)]
+    # each part's scored vertices about its own joint, and a k-d tree of them built once: the
+    # batched score (``f_many`` below) measures scan samples in the part's frame, so no tree is
+    # built per hypothesis
+    part_frames = [art.X0[m] - art.pivot[l] for l, m in enumerate(sub_members)]
+    part_normals = [art.N0[m] for m in sub_members]
+    part_trees = [_small_tree(x) if len(x) else None for x in part_frames]
+    frame_box = [(x.min(0), x.max(0)) if len(x) else None for x in part_frames]
 
     def gather(R, t, parts):
         X, N = art.pose(R, t)
@@ -596,12 +617,12 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
                 heads.append((trunk_score(Rf, tf), h + 0.5 * max(1, s.headings), Rf, tf))
     head_scores = [[360.0 * h / max(1, s.headings), float(v)] for v, h, _, _ in heads]
 
-    def subtree_config(R, l, k):
-        """R with subtree(l) in candidate k's relative rotations (parents first)."""
-        Rn = R.copy()
+    def subtree_configs(R, l):
+        """(K, L, 3, 3): R with subtree(l) in each candidate's relative rotations (parents first)."""
+        Rn = np.repeat(R[None], len(rel_cands), axis=0)
         for p in art.order:
             if p in st_sets[l]:
-                Rn[p] = Rn[art.parent[p]] @ rel_cands[k, p]
+                Rn[:, p] = Rn[:, art.parent[p]] @ rel_cands[:, p]
         return Rn
 
     def coarse(R, l):
@@ -609,7 +630,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         rigid rotations of the subtree) and the candidates."""
         configs = [_rotate_subtree(R, D, st_sets[l]) for D in grid]
         if rel_cands is not None and art.parent[l] >= 0:
-            configs += [subtree_config(R, l, k) for k in range(len(rel_cands))]
+            configs += list(subtree_configs(R, l))
         return configs
 
     def scorer(t, parts, d_fixed, c):
@@ -626,7 +647,50 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             """(h,) f of Rb with subtree(parts[0]) rotated by each of D (h, 3, 3) about c, batched."""
             W, NW = art.pose_parts(Rb, t, parts, sub_members)
             return sc.score_rotated(W, NW, aw, d_fixed, local, c, D) + prior_rot(Rb, parts, D)
-        return f, f_rot, idx, aw, local
+
+        def f_many(configs):
+            """(K,) f of each of K configurations (a list of (L, 3, 3)), batched: the parts posed
+            for all K at once, the model -> scan term from the distance field, the scan -> model
+            term with the scan samples carried into each part's own frame and looked up in that
+            part's tree (a sample whose distance to the part's box already reaches its bound is
+            not queried). The same score as ``f`` per configuration."""
+            if not len(configs):
+                return np.zeros(0)
+            Rs = np.asarray(configs, np.float64)
+            K, k_s = len(Rs), art.scale
+            Pv = art.posed_pivots_many(Rs, t)
+            Ws, Ns = [], []
+            for p in parts:
+                Rt = np.swapaxes(Rs[:, p], 1, 2)
+                Ws.append(np.matmul(k_s * part_frames[p], Rt) + Pv[:, p, None])
+                Ns.append(np.matmul(part_normals[p], Rt))
+            W, NW = np.concatenate(Ws, 1), np.concatenate(Ns, 1)            # (K, k, 3)
+            tau = sc.tau
+            expected = aw.sum() * (0.5 if sc.single_view else 1.0)
+            fac = (NW @ sc.view > 0.0) if sc.single_view else np.ones(W.shape[:2], bool)
+            d = sc.scan_distance(W.reshape(-1, 3)).reshape(K, -1)
+            awf = aw[None, :] * fac
+            den = awf.sum(1)
+            a = np.where(den > 0, (awf * d).sum(1) / np.where(den > 0, den, 1.0) * expected, tau * expected)
+            if len(local):
+                Sl, df = sc.S[local], d_fixed[local]
+                bound2 = (np.minimum(df, tau) / k_s) ** 2                     # in the template's units
+                dp = np.full((K, len(local)), np.inf)
+                for p in parts:
+                    if part_trees[p] is None:
+                        continue
+                    Q = np.matmul(Sl[None] - Pv[:, p, None], Rs[:, p]) / k_s   # R_p^T (s - c'_p) / scale
+                    lo, hi = frame_box[p]
+                    gap = np.maximum(np.maximum(lo - Q, Q - hi), 0.0)
+                    near = np.einsum("kmi,kmi->km", gap, gap) < bound2
+                    if near.any():
+                        dq = part_trees[p].query(Q[near], k=1, distance_upper_bound=tau / k_s)[0]
+                        dpp = np.full(near.shape, np.inf)
+                        dpp[near] = k_s * dq
+                        np.minimum(dp, dpp, out=dp)
+                a = a - sc._gain(df, dp)
+            return a + prior_many(Rs, parts)
+        return f, f_rot, idx, aw, local, f_many
 
     part_area = np.array([art.area[m].sum() for m in art.members])
 
@@ -657,6 +721,19 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             ang = np.arccos(np.clip(cos.max(), -1, 1))
             out += part_area[p] * min(1.0, (ang / np.radians(s.prior_angle_deg)) ** 2)
         return s.prior_weight * sc.tau * out * (0.5 if sc.single_view else 1.0)
+
+    def prior_many(Rs, parts):
+        """(K,) :func:`prior` of each configuration Rs (K, L, 3, 3)."""
+        if s.prior_weight <= 0:
+            return np.zeros(len(Rs))
+        if learned is not None:
+            ps_ = np.asarray([p for p in parts if art.parent[p] >= 0 and p != art.root], np.int64)
+            if not len(ps_):
+                return np.zeros(len(Rs))
+            rel = np.einsum("kpba,kpbc->kpac", Rs[:, art.parent[ps_]], Rs[:, ps_])
+            cost = np.minimum(s.prior_cap, learned.part_squared_distances(rel, ps_) / s.prior_sd ** 2)
+            return s.prior_weight * sc.tau * (part_area[ps_] * cost).sum(1) * (0.5 if sc.single_view else 1.0)
+        return np.array([prior(Rc, parts) for Rc in Rs])
 
     def prior_rot(Rb, parts, D):
         """(h,) prior(Rb with subtree(l) rotated by each of D (h, 3, 3) about l's joint, parts),
@@ -692,7 +769,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         P = art.posed_pivots(R, t)
         c = P[l]
         scored = art.subtree(l)
-        f_all, f_all_rot, idx, aw, local = scorer(t, scored, d_fixed, c)
+        _, f_all_rot, idx, aw, local, f_all_many = scorer(t, scored, d_fixed, c)
         configs = coarse(R, l)
         kids = art.children[l]
         if len(kids) == 1 and s.beam > 0:
@@ -712,12 +789,13 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             for i in picked:
                 Rb = configs[i]
                 d_b = np.minimum(d_fixed, sc.fixed_distances(art.pose_parts(Rb, t, [l], sub_members)[0]))
-                f_k, f_k_rot = scorer(t, art.subtree(k), d_b, art.posed_pivots(Rb, t)[k])[:2]
+                sk_ = scorer(t, art.subtree(k), d_b, art.posed_pivots(Rb, t)[k])
+                f_k_rot, f_k_many = sk_[1], sk_[5]
                 ck = coarse(Rb, k)
-                sk = np.concatenate([f_k_rot(Rb, grid), [f_k(Rc) for Rc in ck[n_grid:]]])
+                sk = np.concatenate([f_k_rot(Rb, grid), f_k_many(ck[n_grid:])])
                 looked.append(ck[int(np.argmin(sk))])
             configs = configs + looked
-        scores = np.concatenate([f_all_rot(R, grid), [f_all(Rc) for Rc in configs[n_grid:]]])
+        scores = np.concatenate([f_all_rot(R, grid), f_all_many(configs[n_grid:])])
         best_R, best_s = R, float(scores[0])
         if quick:
             best_R, best_s = configs[int(np.argmin(scores))], float(scores.min())
