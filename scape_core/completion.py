@@ -22,7 +22,8 @@ mesh Y, its part rotations R and shape coefficients beta minimising
     complement), solved exactly. No alternation between Y and beta is needed;
 (c) **correspondences** (scans): every model vertex takes its closest scan point if it lies
     within ``max_distance`` (shrunk to ``outlier_factor`` x the median accepted distance each
-    round, never below ``min_distance``) and the normals agree (cos > ``normal_cos``); every
+    round, never below ``min_distance``) and the normals agree (cos > ``normal_cos``: by default
+    0.7 for a single view, 0.3 for an all-around scan, :func:`normal_cos_for`); every
     scan point (subsampled) also pulls its closest model vertex (normal test likewise). The
     targets are point-to-plane: ``z = y - ((y - p) . n_p) n_p`` re-projected every inner
     iteration, so the solver's factorization (which depends only on which vertices are
@@ -87,7 +88,8 @@ class CompletionSettings:
     relative pose (animation's tracking; see ``_part_rotations_from_edges``); max_iterations of
     (a)+(b) in total; tolerance: stop when the relative energy change is below it;
     correspondence_rounds / inner_iterations: scan loop (c) rounds and (a)(b) steps per round;
-    max_distance / min_distance / outlier_factor / normal_cos: correspondence gating;
+    max_distance / min_distance / outlier_factor / normal_cos: correspondence gating (normal_cos
+    None: :func:`normal_cos_for`, 0.7 for a single view and 0.3 for an all-around scan);
     scan_subsample: at most this many scan points pull the model (scan -> model direction);
     headings: coarse heading search without markers; init_method: "articulated" (hierarchical
     search over part rotations, :mod:`scape_core.pose_search`) or "candidates" (whole-body pose
@@ -149,7 +151,7 @@ class CompletionSettings:
     max_distance: float = 0.10
     min_distance: float = 0.01
     outlier_factor: float = 3.0
-    normal_cos: float = 0.3
+    normal_cos: float | None = None
     scan_subsample: int = 20000
     headings: int = 8
     init_method: str = "articulated"
@@ -195,6 +197,10 @@ class CompletionSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
+        if self.normal_cos is not None and not (isinstance(self.normal_cos, (int, float)) and not isinstance(
+                self.normal_cos, bool) and -1.0 <= self.normal_cos < 1.0):
+            raise InputError(f"completion settings: normal_cos must be null (by the kind of scan) or a number in "
+                             f"[-1, 1), got {self.normal_cos!r}")
         for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance",
                      "refine_extrapolation", "void_area"):
             v = getattr(self, name)
@@ -830,6 +836,25 @@ def _plane_targets(Y: np.ndarray, ids: np.ndarray, P: np.ndarray, N: np.ndarray,
 # ---------------------------------------------------------------------------------------------
 
 
+#: The correspondences' normal test by kind of scan (``CompletionSettings.normal_cos`` None). A
+#: single depth image's per-pixel normals are noisy (Kinect v1 at 2.4 m: median 38 degrees from the
+#: true normal), yet the stricter test gated out more wrong matches than right ones: 24 held-out
+#: Kinect completions 32.0 -> 21.5 mm mean at 0.7 against 0.3 (docs/completion.md); on all-around
+#: scans 0.7 turned one of 18 WBX fits into a miss (11 -> 114 mm), so they keep 0.3.
+NORMAL_COS_SINGLE_VIEW = 0.7
+NORMAL_COS_ALL_AROUND = 0.3
+
+
+def normal_cos_for(settings: "CompletionSettings", normals: np.ndarray) -> float:
+    """The normal test (cos) a fit uses on a scan with unit normals (p, 3): the setting when given,
+    else by the kind of scan (:func:`scape_core.pose_search.is_single_view`)."""
+    if settings.normal_cos is not None:
+        return float(settings.normal_cos)
+    from scape_core.pose_search import is_single_view
+
+    return NORMAL_COS_SINGLE_VIEW if is_single_view(normals) else NORMAL_COS_ALL_AROUND
+
+
 def _check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
     """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.normals`) when
     None; with ``sensor`` (3,) m every normal is turned to face it."""
@@ -915,7 +940,7 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
     The energy a fit logs (``diagnostics["energy"]``) counts only the correspondences that fit
     accepted, so a fit that leaves more of the scan unmatched can log less. Here every scan point
     counts: its point-to-plane distance to the nearest vertex (that vertex's normal; a point whose
-    normal disagrees, cos <= ``normal_cos``, counts as ``gate``), truncated at ``gate`` (m), squared,
+    normal disagrees, cos <= :func:`normal_cos_for`, counts as ``gate``), truncated at ``gate`` (m), squared,
     times ``scan_weight`` and ``scan_subsample`` / (number of points) (so its scale matches the
     fit's own data term). With the deformation E_H of the mesh given its part rotations and shape,
     the shape prior lambda ||beta||^2, the pose prior as the rotation step weighs it (``pose_prior``
@@ -942,7 +967,7 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
         NY = _vertex_normals(Y, model.faces)
         _, i = cKDTree(Y).query(P, k=1)
         d = np.abs(np.einsum("ij,ij->i", P - Y[i], NY[i]))
-        d = np.where(np.einsum("ij,ij->i", NY[i], N) > s.normal_cos, np.minimum(d, gate), gate)
+        d = np.where(np.einsum("ij,ij->i", NY[i], N) > normal_cos_for(s, N), np.minimum(d, gate), gate)
         out["scan"] = float(s.scan_weight * (d @ d) * min(1.0, s.scan_subsample / len(P)))
     if markers:
         mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
@@ -1003,6 +1028,8 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
     if scan is not None:
         P, N = scan
         tree = scan_tree if scan_tree is not None else cKDTree(P)
+        cos_min = normal_cos_for(s, N)
+        diag["normal_cos"] = cos_min
         rng = np.random.default_rng(s.seed)
         sub = np.arange(len(P)) if len(P) <= s.scan_subsample else np.sort(rng.choice(len(P), s.scan_subsample, replace=False))
     if init is not None:
@@ -1100,7 +1127,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         calm = 0                    # rounds in a row that met the convergence test
         for rnd in range(s.correspondence_rounds):
             NY = _vertex_normals(Y, mdl.F)
-            c_ids, cP, cN, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
+            c_ids, cP, cN, info = _correspondences(Y, NY, P, N, tree, sub, max_d, cos_min)
             if len(c_ids) < 30:
                 raise InputError(f"the scan matches only {len(c_ids)} model vertices: it covers almost nothing "
                                  "of the body (or is far from where the model can reach)")
@@ -1124,7 +1151,7 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
                 max_d = max(s.min_distance, min(max_d, s.outlier_factor * info["median_mm"] * 1e-3))
         # final coverage and residual
         NY = _vertex_normals(Y, mdl.F)
-        c_ids, _, _, info = _correspondences(Y, NY, P, N, tree, sub, max_d, s.normal_cos)
+        c_ids, _, _, info = _correspondences(Y, NY, P, N, tree, sub, max_d, cos_min)
         cov = len(c_ids) / n
         dist, _ = cKDTree(Y).query(P, k=1, workers=-1 if len(P) > 50000 else 1)   # exact either way
         med, p95 = float(np.median(dist)), float(np.percentile(dist, 95))

@@ -133,6 +133,23 @@ def test_partial_front_scan_completion_fits_the_seen_side_and_completes_the_back
     assert 0.1 < res.diagnostics["coverage"] <= 1.0
 
 
+def test_the_normal_test_follows_the_kind_of_scan_unless_set(setup):
+    """normal_cos None (default): 0.7 for a single view (normals sharing a direction), 0.3 for an
+    all-around scan; a set value applies to both; the fit records what it used."""
+    from scape_core.completion import NORMAL_COS_ALL_AROUND, NORMAL_COS_SINGLE_VIEW, normal_cos_for
+
+    V, F, m = setup["V"], setup["F"], setup["model"]
+    P, N, _ = _front_scan(V, F)
+    around = -N                                    # turned: half point each way, no shared direction
+    around[::2] = N[::2]
+    auto, fixed = CompletionSettings(), CompletionSettings(normal_cos=0.5)
+    assert normal_cos_for(auto, N) == NORMAL_COS_SINGLE_VIEW == 0.7
+    assert normal_cos_for(auto, around) == NORMAL_COS_ALL_AROUND == 0.3
+    assert normal_cos_for(fixed, N) == normal_cos_for(fixed, around) == 0.5
+    res = complete(m, _markers(V, setup["mm"], sigma=0.005), P, N, marker_map=setup["mm"])
+    assert res.diagnostics["normal_cos"] == 0.7
+
+
 def test_scan_points_far_from_the_completed_body_are_flagged(setup):
     """The post-fit check: a clean front scan leaves a unimodal scan-to-mesh distance
     distribution (not flagged); the same scan with a limb-sized cluster where the body has none
@@ -407,7 +424,8 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("refine_tolerance", -1e-5), ("converged_rounds", 0),
                                           ("shape_first_step_only", 1), ("refine_chunk", -1),
                                           ("refine_extrapolation", float("inf")), ("void_distance", 0.0),
-                                          ("void_area", -0.01)])
+                                          ("void_area", -0.01), ("normal_cos", 1.0), ("normal_cos", "0.7"),
+                                          ("normal_cos", True)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
