@@ -197,8 +197,8 @@ class CompletionSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
-        if self.normal_cos is not None and not (isinstance(self.normal_cos, (int, float)) and not isinstance(
-                self.normal_cos, bool) and -1.0 <= self.normal_cos < 1.0):
+        c = self.normal_cos
+        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not -1.0 <= c < 1.0):
             raise InputError(f"completion settings: normal_cos must be null (by the kind of scan) or a number in "
                              f"[-1, 1), got {self.normal_cos!r}")
         for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance",
@@ -840,7 +840,7 @@ def _plane_targets(Y: np.ndarray, ids: np.ndarray, P: np.ndarray, N: np.ndarray,
 #: single depth image's per-pixel normals are noisy (Kinect v1 at 2.4 m: median 38 degrees from the
 #: true normal), yet the stricter test gated out more wrong matches than right ones: 24 held-out
 #: Kinect completions 32.0 -> 21.5 mm mean at 0.7 against 0.3 (docs/completion.md); on all-around
-#: scans 0.7 turned one of 18 WBX fits into a miss (11 -> 114 mm), so they keep 0.3.
+#: scans 0.7 turned two of 24 WBX fits into misses (11 -> 114 and 7.5 -> 81 mm), so they keep 0.3.
 NORMAL_COS_SINGLE_VIEW = 0.7
 NORMAL_COS_ALL_AROUND = 0.3
 

@@ -639,21 +639,18 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         reach = float(np.linalg.norm(art.X0[idx] - art.pivot[parts[0]], axis=1).max()) + sc.tau
         local = np.flatnonzero(np.linalg.norm(sc.S - c, axis=1) <= reach)
 
-        def f(Rc):
-            W, NW = art.pose_parts(Rc, t, parts, sub_members)
-            return sc.score(W, NW, aw, d_fixed, local) + prior(Rc, parts)
-
         def f_rot(Rb, D):
-            """(h,) f of Rb with subtree(parts[0]) rotated by each of D (h, 3, 3) about c, batched."""
+            """(h,) score (data + prior) of Rb with subtree(parts[0]) rotated by each of D (h, 3, 3) about c, batched."""
             W, NW = art.pose_parts(Rb, t, parts, sub_members)
             return sc.score_rotated(W, NW, aw, d_fixed, local, c, D) + prior_rot(Rb, parts, D)
 
         def f_many(configs):
-            """(K,) f of each of K configurations (a list of (L, 3, 3)), batched: the parts posed
+            """(K,) score (data + prior) of each of K configurations (a list of (L, 3, 3)): the
+            same as :meth:`_Scorer.score` + :func:`prior` per configuration, batched: the parts posed
             for all K at once, the model -> scan term from the distance field, the scan -> model
             term with the scan samples carried into each part's own frame and looked up in that
             part's tree (a sample whose distance to the part's box already reaches its bound is
-            not queried). The same score as ``f`` per configuration."""
+            not queried)."""
             if not len(configs):
                 return np.zeros(0)
             Rs = np.asarray(configs, np.float64)
@@ -690,7 +687,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
                         np.minimum(dp, dpp, out=dp)
                 a = a - sc._gain(df, dp)
             return a + prior_many(Rs, parts)
-        return f, f_rot, idx, aw, local, f_many
+        return f_many, f_rot, idx, aw, local
 
     part_area = np.array([art.area[m].sum() for m in art.members])
 
@@ -769,7 +766,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         P = art.posed_pivots(R, t)
         c = P[l]
         scored = art.subtree(l)
-        _, f_all_rot, idx, aw, local, f_all_many = scorer(t, scored, d_fixed, c)
+        f_all_many, f_all_rot, idx, aw, local = scorer(t, scored, d_fixed, c)
         configs = coarse(R, l)
         kids = art.children[l]
         if len(kids) == 1 and s.beam > 0:
@@ -789,8 +786,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             for i in picked:
                 Rb = configs[i]
                 d_b = np.minimum(d_fixed, sc.fixed_distances(art.pose_parts(Rb, t, [l], sub_members)[0]))
-                sk_ = scorer(t, art.subtree(k), d_b, art.posed_pivots(Rb, t)[k])
-                f_k_rot, f_k_many = sk_[1], sk_[5]
+                f_k_many, f_k_rot = scorer(t, art.subtree(k), d_b, art.posed_pivots(Rb, t)[k])[:2]
                 ck = coarse(Rb, k)
                 sk = np.concatenate([f_k_rot(Rb, grid), f_k_many(ck[n_grid:])])
                 looked.append(ck[int(np.argmin(sk))])
