@@ -213,6 +213,8 @@ def main(argv: list[str] | None = None) -> dict:
             entry = {"case": case["name"], "pose": case["pose_name"], "scenario": sc,
                      "wall_s": time.perf_counter() - t, "warnings": comp.warnings,
                      "iterations": comp.diagnostics["iterations"], "retries": comp.diagnostics.get("retries"),
+                     "low_confidence": comp.low_confidence,
+                     "free_space_area_fraction": comp.diagnostics.get("model_free_space_area_fraction"),
                      "methods": {}}
             for meth, r in res.items():
                 met = r["metrics"]

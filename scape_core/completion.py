@@ -44,9 +44,13 @@ repeated from other starts (the search's runner-up hypotheses, then the search r
 fit, in rounds while each explains the scan better), and the first that explains the scan without
 such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``);
 a marker-free fit (or one with markers still unconverged at its round cap) is then continued
-with a tighter convergence test (``refine_rounds``, ``refine_tolerance``). Occluded limbs
-and bodies far from the template's size can still go wrong (measured: docs/completion.md); a
-poor final fit says so (low confidence).
+with a tighter convergence test (``refine_rounds``, ``refine_tolerance``). That whole marker-free
+fit hangs on near-ties (a handful of changed normals can pick another basin), so a single view
+runs it twice by default, with other subsamples, in parallel, and keeps the one
+:func:`completion_objective` scores lowest (``restarts``). With the sensor's position given, a
+single view's free space (:mod:`scape_core.free_space`) is measured on the result: a body placed
+where the camera saw empty space is warned of. Occluded limbs and bodies far from the template's
+size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
 
 All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
 initialisation (animation: the previous frame); ``fixed_shape`` (d,) holds beta fixed.
@@ -134,7 +138,18 @@ class CompletionSettings:
     times the chunk's change further (the pose keeps drifting the same way) when that body explains
     the scan at least as well (0: no extrapolation); converged_rounds: rounds in a row the scan loop's
     convergence test must hold; shape_first_step_only: the scan rounds fit the shape in their
-    first (a)+(b) step only (the pose in all; about a third cheaper per round)."""
+    first (a)+(b) step only (the pose in all; about a third cheaper per round);
+    free_space: a single view whose sensor position is given (``complete``'s ``sensor_position``)
+    also tells where the body is not (:mod:`scape_core.free_space`): the marker-free search pays
+    ``free_space_weight`` x the area it places in that free space, weighted by how deep (beyond
+    the search's 6 cm margin), and a fit with more than ``free_space_area`` of its area over 1 cm
+    into it (beyond the map's 3 cm margin) is warned of, low confidence (0: no warning);
+    restarts: a marker-free scan completion runs this many whole fits (search, fit, retry,
+    continuation), with seeds seed, seed + 1, ... (the subsamples of the search and the fit), and
+    keeps the one :func:`completion_objective` scores lowest (every scan point on one footing);
+    None: :func:`restarts_for`, 2 for a single view and 1 for an all-around scan;
+    restart_workers: processes they run in at once (0: as many as there are restarts and CPUs;
+    1: one after the other)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -175,6 +190,11 @@ class CompletionSettings:
     converged_rounds: int = 1
     min_markers: int = 3
     min_coverage: float = 0.05
+    free_space: bool = True
+    free_space_weight: float = 0.0
+    free_space_area: float = 0.005
+    restarts: int | None = None
+    restart_workers: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -183,11 +203,11 @@ class CompletionSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
-        for name in ("retry_runners_up", "refine_rounds", "refine_chunk"):
+        for name in ("retry_runners_up", "refine_rounds", "refine_chunk", "restart_workers"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
-        for name in ("retry_search_from_fit", "shape_first_step_only"):
+        for name in ("retry_search_from_fit", "shape_first_step_only", "free_space"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"completion settings: {name} must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.pose_iterations, (int, np.integer)) or self.pose_iterations < 0:
@@ -197,12 +217,16 @@ class CompletionSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
+        r = self.restarts
+        if r is not None and (not isinstance(r, (int, np.integer)) or isinstance(r, bool) or r < 1):
+            raise InputError(f"completion settings: restarts must be null (by the kind of scan) or an integer >= 1, "
+                             f"got {r!r}")
         c = self.normal_cos
         if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not -1.0 <= c < 1.0):
             raise InputError(f"completion settings: normal_cos must be null (by the kind of scan) or a number in "
                              f"[-1, 1), got {self.normal_cos!r}")
         for name in ("shape_prior", "pose_prior", "template_pose_prior", "init_fallback_above", "refine_tolerance",
-                     "refine_extrapolation", "void_area"):
+                     "refine_extrapolation", "void_area", "free_space_weight", "free_space_area"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise InputError(f"completion settings: {name} must be a number >= 0, got {v!r}")
@@ -578,7 +602,8 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
                    beta: np.ndarray | None = None, limb_search: bool = False,
                    method: str = "articulated", size_shape: bool = False,
                    learned_prior: bool = True,
-                   fallback_above_mm: float = 100.0) -> tuple[np.ndarray, np.ndarray, dict]:
+                   fallback_above_mm: float = 100.0, free_space: Any = None,
+                   free_space_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
     """Global alignment and coarse pose of the model for a scan without markers.
 
     ``method="articulated"`` (default): the hierarchical articulated search of
@@ -603,7 +628,9 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     for the articulated search, ``info["_runner_up"](k)`` gives the k-th runner-up hypothesis as a
     :class:`CompletionState` (``info["runners_up"]`` of them; searched in full on request) and
     ``info["_search_from"](state)`` the search run again from a state's trunk placement;
-    ``complete`` pops both before it stores ``info``."""
+    ``complete`` pops both before it stores ``info``. ``free_space`` / ``free_space_weight``: the
+    scan's :class:`~scape_core.free_space.FreeSpaceMap` for the articulated search (its
+    ``free_space_weight``); None: none."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
@@ -617,9 +644,11 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
         Rc = None if pose_candidates is None or not len(pose_candidates) else \
             np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
         single = is_single_view(normals)
-        r = articulated_search(model, points, normals, Rc,
-                               PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed),
-                               pose_prior=pose_prior_from_model(model) if learned_prior else None)
+        ps = PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed,
+                                         free_space_weight=free_space_weight if free_space is not None else 0.0)
+        r = articulated_search(model, points, normals, Rc, ps,
+                               pose_prior=pose_prior_from_model(model) if learned_prior else None,
+                               free_space=free_space)
         b_size = shape_for_size(model, r.scale) if size_shape and model.has_shape_model else None
         Y = model.synthesize(r.part_rotations, beta if b_size is None else b_size)
         Y = Y + (r.vertices.mean(0) - Y.mean(0))
@@ -645,9 +674,9 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
 
             R0 = np.asarray(state.part_rotations, np.float64)
             t0 = np.asarray(state.translation, np.float64) - ArticulatedTemplate(model).pose(R0, np.zeros(3))[0].mean(0)
-            r2 = articulated_search(model, points, normals, Rc,
-                                    PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed),
-                                    start=(R0, t0), pose_prior=pose_prior_from_model(model) if learned_prior else None)
+            r2 = articulated_search(model, points, normals, Rc, ps, start=(R0, t0),
+                                    pose_prior=pose_prior_from_model(model) if learned_prior else None,
+                                    free_space=free_space)
             return CompletionState(r2.part_rotations, state.shape, r2.vertices.mean(0))
 
         info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
@@ -855,6 +884,25 @@ def normal_cos_for(settings: "CompletionSettings", normals: np.ndarray) -> float
     return NORMAL_COS_SINGLE_VIEW if is_single_view(normals) else NORMAL_COS_ALL_AROUND
 
 
+#: whole marker-free fits per scan by default (``CompletionSettings.restarts`` None): a single view's
+#: fit hangs on near-ties of its search (2 of 29 448 normals turned toward the camera moved one
+#: held-out Kinect case from 11.1 to 37.3 mm), so two seeds, the objective choosing, on the two
+#: CPUs (24 held-out Kinect cases: 30.8 -> 23.8 mm); an all-around scan's fits are steadier (12
+#: WBX cases: 7.2 mm either way) and keep one
+RESTARTS_SINGLE_VIEW = 2
+RESTARTS_ALL_AROUND = 1
+
+
+def restarts_for(settings: "CompletionSettings", normals: np.ndarray) -> int:
+    """Whole marker-free fits a scan with unit normals (p, 3) gets: the setting when given, else by
+    the kind of scan (:func:`scape_core.pose_search.is_single_view`)."""
+    if settings.restarts is not None:
+        return int(settings.restarts)
+    from scape_core.pose_search import is_single_view
+
+    return RESTARTS_SINGLE_VIEW if is_single_view(normals) else RESTARTS_ALL_AROUND
+
+
 def _check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
     """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.normals`) when
     None; with ``sensor`` (3,) m every normal is turned to face it."""
@@ -922,13 +970,74 @@ def complete(
         if sensor_position is not None:
             source += ", facing the sensor"
     scan = _check_scan(scan_points, scan_normals, sensor_position)   # estimated once, for every fit below
-    result = _fit(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
-                  init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings)
+    free_space = None
+    if scan is not None and sensor_position is not None and settings.free_space:
+        from scape_core.pose_search import is_single_view
+
+        if is_single_view(scan[1]):
+            from scape_core.free_space import FreeSpaceMap
+
+            try:
+                free_space = FreeSpaceMap(scan[0], np.asarray(sensor_position, np.float64))
+            except ValueError as exc:
+                raise InputError(f"sensor position {np.asarray(sensor_position).tolist()}: {exc}") from None
+    if scan is not None and init is None and not markers and restarts_for(settings, scan[1]) > 1:
+        result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space)
+    else:
+        result = _fit(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
+                      init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
+                      free_space=free_space)
     if source is not None:
         result.diagnostics["scan_normals"] = source
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
+
+
+#: what the forked restart workers read (set just before the fork; copy-on-write, nothing pickled in)
+_RESTART_JOB: dict[str, Any] = {}
+
+
+def _restart_fit(seed: int) -> Completion:
+    j = _RESTART_JOB
+    P, N = j["scan"]
+    return _fit(j["model"], None, P, N, marker_map=j["marker_map"], init=None, fixed_shape=j["fixed_shape"],
+                pose_candidates=j["pose_candidates"], settings=replace(j["settings"], seed=seed),
+                free_space=j["free_space"])
+
+
+def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
+                      s: CompletionSettings, free_space: Any) -> Completion:
+    """``s.restarts`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
+    the lowest :func:`completion_objective` wins. The fits run in forked worker processes
+    (``restart_workers``) where the platform forks, else one after the other. The winner's
+    diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh distance,
+    warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
+    import multiprocessing as mp
+    import os
+
+    t0 = time.perf_counter()
+    seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
+    workers = s.restart_workers or min(len(seeds), os.cpu_count() or 1)
+    _RESTART_JOB.update(model=model, scan=scan, marker_map=marker_map, fixed_shape=fixed_shape,
+                        pose_candidates=pose_candidates, settings=s, free_space=free_space)
+    try:
+        if workers > 1 and "fork" in mp.get_all_start_methods():
+            with mp.get_context("fork").Pool(min(workers, len(seeds))) as pool:
+                fits = pool.map(_restart_fit, seeds, chunksize=1)
+        else:
+            fits = [_restart_fit(k) for k in seeds]
+    finally:
+        _RESTART_JOB.clear()
+    P, N = scan
+    objs = [completion_objective(model, c, P, N, settings=s)["total"] for c in fits]
+    k = int(np.argmin(objs))
+    diag = dict(fits[k].diagnostics)
+    diag["restarts"] = [{"seed": sd, "objective": o, "scan_to_model_truncated_mm": c.diagnostics["scan_to_model_truncated_mm"],
+                         "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k}
+                        for i, (sd, o, c) in enumerate(zip(seeds, objs, fits))]
+    diag["seconds"] = time.perf_counter() - t0
+    return replace(fits[k], diagnostics=diag)
 
 
 def completion_objective(model: Any, completion: Completion, scan_points: Any = None, scan_normals: Any = None,
@@ -980,8 +1089,10 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
 def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
          scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
          fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings,
-         scan_tree: cKDTree | None = None) -> Completion:
-    """:func:`complete` without logging its warnings (the retry and the continuation call it).
+         scan_tree: cKDTree | None = None, free_space: Any = None) -> Completion:
+    """:func:`complete` without logging its warnings (the retry and the continuation call it);
+    ``free_space``: the scan's :class:`~scape_core.free_space.FreeSpaceMap` (a single view with a
+    known sensor position), or None.
     ``scan_tree``: a k-d tree of ``scan_points`` already built (the retry and the continuation
     refit the same scan many times; an all-around scan's tree takes about 0.15 s to build)."""
     t_start = time.perf_counter()
@@ -1055,7 +1166,8 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method,
                                     size_shape=s.init_shape_from_size and prob.free,
                                     learned_prior=pose_prior is not None,
-                                    fallback_above_mm=s.init_fallback_above * 1e3)
+                                    fallback_above_mm=s.init_fallback_above * 1e3,
+                                    free_space=free_space, free_space_weight=s.free_space_weight)
         runner_up = info.pop("_runner_up", None)
         search_from = info.pop("_search_from", None)
         if info.get("init_shape") is not None:
@@ -1159,10 +1271,17 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         unexplained = med > 0.02 or (tail > s.unexplained_ratio and p95 > s.unexplained_distance)
         void = _model_void(Y, mdl.F, P, N, tree, s.void_distance)
         in_void = bool(s.void_area > 0 and void is not None and void["area_fraction"] > s.void_area)
+        fs_area = None
+        if free_space is not None:
+            from scape_core.pose_search import _vertex_areas
+
+            fs_area = free_space.area_fraction(Y, _vertex_areas(Y, mdl.F), above=0.01, normals=NY)
+        in_free = bool(s.free_space_area > 0 and fs_area is not None and fs_area > s.free_space_area)
         diag.update({"coverage": cov, "scan_to_model_median_mm": med * 1e3, "scan_to_model_p95_mm": p95 * 1e3,
                      "scan_to_model_tail_ratio": tail, "scan_unexplained": bool(unexplained),
                      "scan_to_model_truncated_mm": float(np.minimum(dist, TRUNCATE_M).mean() * 1e3),
-                     "model_in_void": bool(in_void),
+                     "model_in_void": bool(in_void), "model_in_free_space": in_free,
+                     "model_free_space_area_fraction": fs_area,
                      "model_void_area_fraction": None if void is None else void["area_fraction"],
                      "model_to_scan_truncated_mm": None if void is None else void["truncated_mm"],
                      "final_max_distance_m": max_d, "correspondences": info})
@@ -1178,6 +1297,10 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             warnings.append(f"part of the scan is far from the completed body (95th percentile distance "
                             f"{p95 * 1e3:.0f} mm, {tail:.1f} x the median): a limb is likely misplaced, "
                             "or the scan holds points that are not the body")
+        if in_free:
+            warnings.append(f"part of the completed body lies where the depth camera saw empty space "
+                            f"({100 * fs_area:.2f} % of its area over 1 cm in front of the measured surface or "
+                            "outside the silhouette): a limb is likely misplaced")
         if in_void:
             warnings.append(f"part of the completed body lies where the all-around scan has no data "
                             f"({100 * void['area_fraction']:.1f} % of its area over {s.void_distance * 1e3:.0f} mm "
@@ -1209,19 +1332,20 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         if starts or search_again is not None:
             result = _retry_from_other_starts(result, starts, model, scan, marker_map, fixed_shape,
                                               pose_candidates, s, t_start, search_from=search_again,
-                                              scan_tree=tree)
+                                              scan_tree=tree, free_space=free_space)
     # a marker-free fit is continued even when it met the convergence test: point-to-plane
     # correspondences let limbs slide home only a little per round, so the energy flattens long
     # before the pose stops moving; a fit with markers is continued only if it hit the cap
     if scan is not None and init is None and s.refine_rounds > 0 \
             and (not result.diagnostics["converged"] or not len(m_ids)):
         result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start,
-                               scan_tree=tree)
+                               scan_tree=tree, free_space=free_space)
     return result
 
 
 def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixed_shape, pose_candidates,
-                  s: CompletionSettings, t_start: float, scan_tree: cKDTree | None = None) -> Completion:
+                  s: CompletionSettings, t_start: float, scan_tree: cKDTree | None = None,
+                  free_space: Any = None) -> Completion:
     """A scan fit continued from its pose, shape and last distance gate for up to
     ``s.refine_rounds`` more rounds (limbs slide home only part of the way per round), with the
     tighter ``refine_tolerance`` held for 3 rounds in a row and the shape refitted once per round.
@@ -1244,7 +1368,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
 
     def run(state: CompletionState, settings: CompletionSettings) -> Completion:
         return _fit(model, markers, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
-                    pose_candidates=pose_candidates, settings=settings, scan_tree=scan_tree)
+                    pose_candidates=pose_candidates, settings=settings, scan_tree=scan_tree, free_space=free_space)
 
     while done < s.refine_rounds:
         s_more = replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
@@ -1330,13 +1454,16 @@ def _model_void(Y: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray, tree
 
 def _misfit(d: dict) -> bool:
     """A fit's diagnostics say a limb is likely misplaced: part of the scan is unexplained, or
-    part of the body lies where an all-around scan has no data."""
+    part of the body lies where an all-around scan has no data. (A body in a single view's free
+    space is warned of, not retried: as a retry test it turned down the runners-up that fixed two
+    of 12 held-out Kinect fits, docs/completion.md.)"""
     return bool(d["scan_unexplained"] or d.get("model_in_void"))
 
 
 def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, marker_map,
                              fixed_shape, pose_candidates, s: CompletionSettings, t_start: float,
-                             search_from=None, scan_tree: cKDTree | None = None) -> Completion:
+                             search_from=None, scan_tree: cKDTree | None = None,
+                             free_space: Any = None) -> Completion:
     """A marker-free completion that left part of the scan unexplained, fitted again from other
     starts in turn: ``starts`` ((label, () -> CompletionState), the search's runners-up), then,
     given ``search_from`` (CompletionState -> CompletionState: the articulated search started
@@ -1360,11 +1487,12 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
 
     def attempt(label: str, state: CompletionState, t0: float) -> tuple[Completion, bool]:
         c = _fit(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
-                 pose_candidates=pose_candidates, settings=s_retry, scan_tree=scan_tree)
+                 pose_candidates=pose_candidates, settings=s_retry, scan_tree=scan_tree, free_space=free_space)
         d = c.diagnostics
         ok = not _misfit(d) and distance(d) < first_d
         tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
                       "model_void_area_fraction": d.get("model_void_area_fraction"),
+                      "model_free_space_area_fraction": d.get("model_free_space_area_fraction"),
                       "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
                       "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
                       "seconds": time.perf_counter() - t0})

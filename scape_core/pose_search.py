@@ -48,7 +48,12 @@ vertex counts as facing. Plus the pose prior: with the model's learned prior
 (:mod:`scape_core.pose_prior`) each part costs ``prior_weight * tau * area * min(prior_cap,
 m^2 / prior_sd^2)``, m the Mahalanobis distance of its relative rotation from the learned mean
 (a body built backwards on a flipped trunk needs knees and elbows bent the wrong way: tens of
-SDs); without one, a capped angle to the nearest stored pose candidate.
+SDs); without one, a capped angle to the nearest stored pose candidate. Plus, for a single view
+whose camera position is known, the free space (:mod:`scape_core.free_space`): ``w_f sum_{v in
+part} a_v f(v)``, f(v) how far v lies in front of the measured surface or outside the silhouette
+(a part swung toward the camera, or beside the body where the camera saw the background, is
+near *some* scan point but contradicts the depth image); limbs and head only, not the trunk
+chain, whose misfit there is the template's body shape rather than its pose.
 
 Cost: hypotheses that are one configuration rotated about a joint (the coarse grid, the fine
 grid, a part alone in every candidate's rotation) are scored in one batch
@@ -104,7 +109,11 @@ class PoseSearchSettings:
     root with the quick limbs before the full search; root_polish: every kept trunk placement
     also goes on with its root part re-aligned alone (rigid ICP of the root's vertices, the body
     turning with it) as one more placement, since a chain aligned as one rigid body sits between
-    the tilts of its parts on a strong lean or bend (all-around scans); seed: subsampling.
+    the tilts of its parts on a strong lean or bend (all-around scans); free_space_weight /
+    free_space_margin (m): with the scan's free space given (:func:`articulated_search`), every
+    scored vertex also costs free_space_weight x its area x how far (beyond the margin, capped)
+    it lies in the space the camera saw empty (the margin is wider than the map's own 3 cm: the
+    template's body is not the person's); seed: subsampling.
 
     :meth:`for_view` gives the defaults per kind of scan."""
 
@@ -138,6 +147,8 @@ class PoseSearchSettings:
     prior_sd: float = 3.0
     prior_cap: float = 100.0
     root_polish: bool = True
+    free_space_weight: float = 0.0
+    free_space_margin: float = 0.06
     seed: int = 0
 
     @classmethod
@@ -287,8 +298,9 @@ class _Scorer:
     """The placement score of the module docstring, for one scan."""
 
     def __init__(self, art: ArticulatedTemplate, points: np.ndarray, normals: np.ndarray, s: PoseSearchSettings,
-                 rng: np.random.Generator):
+                 rng: np.random.Generator, free_space: Any = None):
         self.s = s
+        self.free_space = free_space if s.free_space_weight > 0 else None
         self.tree = cKDTree(points, compact_nodes=False, balanced_tree=False)   # see _small_tree
         sub = rng.choice(len(points), min(s.scan_points, len(points)), replace=False)
         self.S = points[sub]
@@ -329,9 +341,21 @@ class _Scorer:
     def facing(self, N: np.ndarray) -> np.ndarray:
         return (N @ self.view > 0.0) if self.single_view else np.ones(len(N), bool)
 
-    def score(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray, d_fixed: np.ndarray, local: np.ndarray) -> float:
+    def free_cost(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray) -> np.ndarray:
+        """(...,) free_space_weight x sum of a_v v(v) over the points W (..., k, 3) with normals NW
+        and areas aw (k,): their area in the scan's free space (:mod:`scape_core.free_space`),
+        weighted by how deep; 0 without a free-space map."""
+        if self.free_space is None:
+            return np.zeros(W.shape[:-2])
+        v = self.free_space.violation(W.reshape(-1, 3), NW.reshape(-1, 3),
+                                      margin=self.s.free_space_margin).reshape(W.shape[:-1])
+        return self.s.free_space_weight * (v * aw).sum(-1)
+
+    def score(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray, d_fixed: np.ndarray, local: np.ndarray,
+              fw: np.ndarray | None = None) -> float:
         """W (k, 3) scored vertices, NW normals, aw (k,) areas; d_fixed (p,) distance of the scan
-        subsample to the fixed parts (truncated); local: indices of scan samples that can be near W."""
+        subsample to the fixed parts (truncated); local: indices of scan samples that can be near W;
+        fw (k,): the areas the free-space term weighs (None: aw)."""
         tau = self.tau
         f = self.facing(NW)
         expected = aw.sum() * (0.5 if self.single_view else 1.0)
@@ -345,7 +369,7 @@ class _Scorer:
             gain = float(self._gain(df, self._near_distances(W, self.S[local], np.minimum(df, tau))))
         else:
             gain = 0.0
-        return a - gain
+        return a - gain + float(self.free_cost(W, NW, aw if fw is None else fw))
 
     def _near_distances(self, W: np.ndarray, Q: np.ndarray, bound: np.ndarray) -> np.ndarray:
         """Distances (..., m) of query points Q (..., m, 3) to the point set W (k, 3), up to tau
@@ -363,7 +387,7 @@ class _Scorer:
         return dp
 
     def score_rotated(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray, d_fixed: np.ndarray, local: np.ndarray,
-                      c: np.ndarray, D: np.ndarray) -> np.ndarray:
+                      c: np.ndarray, D: np.ndarray, fw: np.ndarray | None = None) -> np.ndarray:
         """(h,) :meth:`score` of W (k, 3) rotated by each of D (h, 3, 3) about c (3,), in one pass.
 
         The same score, batched: the model -> scan term looks the rotated vertices up in the
@@ -384,6 +408,8 @@ class _Scorer:
         awf = aw[None, :] * f
         den = awf.sum(1)
         a = np.where(den > 0, (awf * d).sum(1) / np.where(den > 0, den, 1.0) * expected, tau * expected)
+        if self.free_space is not None:
+            a = a + self.free_cost(Wh, np.matmul(NW, Dt), aw if fw is None else fw)
         if not len(local):
             return a
         Sl = self.S[local] - c
@@ -482,19 +508,21 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
                        pose_candidates_R: np.ndarray | None = None,
                        settings: PoseSearchSettings = PoseSearchSettings(),
                        start: tuple[np.ndarray, np.ndarray] | None = None,
-                       pose_prior: Any = None) -> PoseSearchResult:
+                       pose_prior: Any = None, free_space: Any = None) -> PoseSearchResult:
     """Find the model's part rotations and placement for a scan without markers (module docstring).
 
     points, normals (p, 3): the scan (normals towards the sensor); pose_candidates_R (K, L, 3, 3):
     absolute part rotations of candidate poses (e.g. the training poses), whose relative joint
     rotations seed the per-part search; None: the grid alone. pose_prior: the model's learned
     :class:`~scape_core.pose_prior.PosePrior` (see ``learned_prior`` in the settings); start: a given
-    trunk placement (R (L, 3, 3), t (3,)) instead of the heading search."""
+    trunk placement (R (L, 3, 3), t (3,)) instead of the heading search; free_space: the scan's
+    :class:`~scape_core.free_space.FreeSpaceMap` (a single view whose sensor position is known):
+    every placement also pays for its area in the free space the scan saw (``free_space_weight``)."""
     t_start = time.perf_counter()
     s = settings
     rng = np.random.default_rng(s.seed)
     art = ArticulatedTemplate(model)
-    sc = _Scorer(art, np.asarray(points, np.float64), np.asarray(normals, np.float64), s, rng)
+    sc = _Scorer(art, np.asarray(points, np.float64), np.asarray(normals, np.float64), s, rng, free_space)
     L = art.L
     sub_members = [m if len(m) <= s.max_part_vertices else np.sort(rng.choice(m, s.max_part_vertices, replace=False))
                    for m in art.members]
@@ -517,6 +545,11 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     part_trees = [_small_tree(x) if len(x) else None for x in part_frames]
     frame_box = [(x.min(0), x.max(0)) if len(x) else None for x in part_frames]
 
+    # the free-space term weighs the limbs and the head, not the trunk chain: the trunk's own
+    # misfit there is the template's body shape (wider, deeper than the person), not a pose error
+    trunk_set = set(trunk)
+    sub_free = [np.zeros_like(a) if l in trunk_set else a for l, a in enumerate(sub_area)]
+
     def gather(R, t, parts):
         X, N = art.pose(R, t)
         idx = np.concatenate([sub_members[l] for l in parts])
@@ -525,7 +558,8 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
 
     def total_score(R, t):
         W, NW, aw = gather(R, t, range(L))
-        data = sc.score(W, NW, aw, sc.fixed_distances(None), np.arange(len(sc.S)))
+        fw = np.concatenate([sub_free[l] for l in range(L)])
+        data = sc.score(W, NW, aw, sc.fixed_distances(None), np.arange(len(sc.S)), fw)
         return data + prior(R, range(L)) if s.prior_in_total else data
 
     # ---- trunk: headings x tilts, each refined by rigid ICP of the trunk parts (full rotation)
@@ -574,7 +608,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
 
     def trunk_score(R, t):
         W, NW, aw = gather(R, t, trunk)
-        return sc.score(W, NW, aw, d0, allS)
+        return sc.score(W, NW, aw, d0, allS, np.zeros_like(aw))
 
     if start is not None:                                     # a given trunk placement (R (L,3,3), t (3,))
         heads = [(0.0, -1, np.asarray(start[0], np.float64), np.asarray(start[1], np.float64))]
@@ -636,13 +670,14 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     def scorer(t, parts, d_fixed, c):
         idx = np.concatenate([sub_members[p] for p in parts])
         aw = np.concatenate([sub_area[p] for p in parts])
+        fw = np.concatenate([sub_free[p] for p in parts])
         reach = float(np.linalg.norm(art.X0[idx] - art.pivot[parts[0]], axis=1).max()) + sc.tau
         local = np.flatnonzero(np.linalg.norm(sc.S - c, axis=1) <= reach)
 
         def f_rot(Rb, D):
             """(h,) score (data + prior) of Rb with subtree(parts[0]) rotated by each of D (h, 3, 3) about c, batched."""
             W, NW = art.pose_parts(Rb, t, parts, sub_members)
-            return sc.score_rotated(W, NW, aw, d_fixed, local, c, D) + prior_rot(Rb, parts, D)
+            return sc.score_rotated(W, NW, aw, d_fixed, local, c, D, fw) + prior_rot(Rb, parts, D)
 
         def f_many(configs):
             """(K,) score (data + prior) of each of K configurations (a list of (L, 3, 3)): the
@@ -669,6 +704,8 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             awf = aw[None, :] * fac
             den = awf.sum(1)
             a = np.where(den > 0, (awf * d).sum(1) / np.where(den > 0, den, 1.0) * expected, tau * expected)
+            if sc.free_space is not None:
+                a = a + sc.free_cost(W, NW, fw)
             if len(local):
                 Sl, df = sc.S[local], d_fixed[local]
                 bound2 = (np.minimum(df, tau) / k_s) ** 2                     # in the template's units
@@ -687,7 +724,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
                         np.minimum(dp, dpp, out=dp)
                 a = a - sc._gain(df, dp)
             return a + prior_many(Rs, parts)
-        return f_many, f_rot, idx, aw, local
+        return f_many, f_rot, idx, aw, local, fw
 
     part_area = np.array([art.area[m].sum() for m in art.members])
 
@@ -766,7 +803,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         P = art.posed_pivots(R, t)
         c = P[l]
         scored = art.subtree(l)
-        f_all_many, f_all_rot, idx, aw, local = scorer(t, scored, d_fixed, c)
+        f_all_many, f_all_rot, idx, aw, local, fw = scorer(t, scored, d_fixed, c)
         configs = coarse(R, l)
         kids = art.children[l]
         if len(kids) == 1 and s.beam > 0:
@@ -798,11 +835,11 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         for i in ([] if quick else np.argsort(scores)[:3]):
             Rc = configs[i]
             W, NW = art.pose_parts(Rc, t, scored, sub_members)
-            fs = sc.score_rotated(W, NW, aw, d_fixed, local, c, fine) + prior_rot(Rc, [l], fine)
+            fs = sc.score_rotated(W, NW, aw, d_fixed, local, c, fine, fw) + prior_rot(Rc, [l], fine)
             D1 = fine[int(np.argmin(fs))]
             Dicp = _icp_about(_rotate_about(W, D1, c), NW @ D1.T, c, sc, local, d_fixed, s.icp_iterations, s.trim) @ D1
             for D, val in ((D1, float(fs.min())),
-                           (Dicp, sc.score(_rotate_about(W, Dicp, c), NW @ Dicp.T, aw, d_fixed, local)
+                           (Dicp, sc.score(_rotate_about(W, Dicp, c), NW @ Dicp.T, aw, d_fixed, local, fw)
                             + prior(_rotate_subtree(Rc, Dicp, st_sets[l]), [l]))):
                 if val < best_s:
                     best_R, best_s = _rotate_subtree(Rc, D, st_sets[l]), val

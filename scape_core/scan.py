@@ -78,6 +78,23 @@ class Scan:
             out[m] = g[self.grid_index[m, 0], self.grid_index[m, 1]]
         return out
 
+    def camera_position(self) -> np.ndarray | None:
+        """(3,) m: the centre of the depth camera that took this scan, in the scan's frame, when
+        one camera head saw every point (a single depth image), read from the rig recorded in
+        ``settings["rig"]`` (the instrument's calibration, never the subject); None otherwise
+        (several heads, laser-stripe heads, or no rig recorded). ``complete`` uses it to tell
+        the free space the camera saw (:mod:`scape_core.free_space`)."""
+        heads = (self.settings.get("rig") or {}).get("heads") or []
+        seen = set(np.unique(self.head_id).tolist())
+        used = [h for h in heads if isinstance(h, dict) and h.get("name") in self.head_names
+                and self.head_names.index(h["name"]) in seen]
+        if len(used) != 1 or used[0].get("kind") != "camera":
+            return None
+        pos = np.asarray(used[0].get("position", ()), np.float64)
+        if pos.shape != (3,) or not np.isfinite(pos).all():
+            return None
+        return pos                      # heads and points are both in the scanner frame
+
     def head_points(self, head: int | str) -> np.ndarray:
         """Boolean (n,) mask of the points seen by one head (index or name)."""
         h = self.head_names.index(head) if isinstance(head, str) else int(head)

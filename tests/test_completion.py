@@ -150,6 +150,17 @@ def test_the_normal_test_follows_the_kind_of_scan_unless_set(setup):
     assert res.diagnostics["normal_cos"] == 0.7
 
 
+def test_restarts_follow_the_kind_of_scan_unless_set(setup):
+    from scape_core.completion import RESTARTS_ALL_AROUND, RESTARTS_SINGLE_VIEW, restarts_for
+
+    P, N, _ = _front_scan(setup["V"], setup["F"])
+    around = -N
+    around[::2] = N[::2]
+    auto = CompletionSettings()
+    assert restarts_for(auto, N) == RESTARTS_SINGLE_VIEW == 2 and restarts_for(auto, around) == RESTARTS_ALL_AROUND == 1
+    assert restarts_for(CompletionSettings(restarts=3), N) == restarts_for(CompletionSettings(restarts=3), around) == 3
+
+
 def test_scan_points_far_from_the_completed_body_are_flagged(setup):
     """The post-fit check: a clean front scan leaves a unimodal scan-to-mesh distance
     distribution (not flagged); the same scan with a limb-sized cluster where the body has none
@@ -222,6 +233,34 @@ def test_cli_complete_from_markers(setup, tmp_path):
         r = CliRunner().invoke(app, ["complete", "--model", str(mp), "--markers", str(mk), "--out", str(out),
                                      "--sensor", bad])
         assert r.exit_code == 2 and msg in r.output, r.output
+
+
+def test_cli_complete_takes_the_depth_camera_a_scape_scan_records(setup, tmp_path):
+    """A scape-scan from one depth camera records where it stood: ``scape complete SCAN`` uses its
+    free space without being told (and says so); the report carries the body's share there."""
+    from scape_core.io import read_json
+    from scape_core.markers_io import write_markers
+    from scape_sim.cli import app
+    from scape_sim.scanner import load_rig, scan_mesh
+
+    V, F = setup["V"], setup["F"]
+    scan, _ = scan_mesh(V - [0.1, -0.05, 0.0], F, load_rig("kinect_v1_front"), seed=0, compute_coverage=False)
+    assert np.allclose(scan.camera_position(), [0.0, -2.4, 0.95])
+    sp = tmp_path / "scan.ply"
+    scan.save(sp)
+    mp = tmp_path / "model.npz"
+    setup["model"].save(mp)
+    mk = tmp_path / "z.json"
+    write_markers(mk, _markers(V - [0.1, -0.05, 0.0], setup["mm"], sigma=0.005))
+    mmap = tmp_path / "map.json"
+    write_json(mmap, setup["mm"])
+    out = tmp_path / "out.ply"
+    r = CliRunner().invoke(app, ["complete", str(sp), "--model", str(mp), "--markers", str(mk), "--marker-map",
+                                 str(mmap), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "one depth camera at 0.000, -2.400, 0.950 m" in r.output
+    d = read_json(tmp_path / "out.json")["diagnostics"]
+    assert 0.0 <= d["model_free_space_area_fraction"] < 0.005 and d["model_in_free_space"] is False
 
 
 def test_scan_plus_markers_starts_from_the_marker_completion_and_improves_on_it(setup):
@@ -425,7 +464,9 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("shape_first_step_only", 1), ("refine_chunk", -1),
                                           ("refine_extrapolation", float("inf")), ("void_distance", 0.0),
                                           ("void_area", -0.01), ("normal_cos", 1.0), ("normal_cos", "0.7"),
-                                          ("normal_cos", True)])
+                                          ("normal_cos", True), ("free_space", 1), ("free_space_weight", -1.0),
+                                          ("free_space_area", float("nan")), ("restarts", 0), ("restarts", True),
+                                          ("restarts", 1.5), ("restart_workers", -1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
@@ -642,6 +683,14 @@ def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup)
     behind = np.array([V[:, 0].mean(), 2.5, V[:, 2].mean()])
     _, Ns = _check_scan(P, N, behind)
     assert (np.einsum("ij,ij->i", Ns, behind - P) >= 0).all()
+    # the camera known (a single view): the fit says how much of the body lies where it saw empty
+    # space (none of a right fit); free_space off, no map
+    cam = np.array([V[:, 0].mean(), -2.5, V[:, 2].mean()])
+    fs = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam)
+    assert fs.diagnostics["model_free_space_area_fraction"] < 0.002 and not fs.diagnostics["model_in_free_space"]
+    off = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=CompletionSettings(free_space=False))
+    assert off.diagnostics["model_free_space_area_fraction"] is None
+    assert res.diagnostics["model_free_space_area_fraction"] is None       # no camera, no map
     with pytest.raises(InputError, match="sensor position must be 3 finite numbers"):
         complete(m, Z, P, None, marker_map=setup["mm"], sensor_position=[0.0, 1.0])
     with pytest.raises(InputError, match="sensor position given without scan points"):

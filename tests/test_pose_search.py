@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from scape_core.completion import complete
+from scape_core.io import InputError
 from scape_core.pose_search import ArticulatedTemplate, PoseSearchSettings, articulated_search, rotation_grid
 from scape_core.rotations import rotation_angle, rotation_from_twist
 from scape_core.skeleton import part_motions
@@ -79,8 +80,8 @@ def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
     pc = np.stack([model.skeleton.joint_twists(R) for R in setup["cands"]])
     errs = {}
     for method in ("articulated", "candidates"):
-        res = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
-                       settings=CompletionSettings(init_method=method))
+        res = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,   # one fit each (restarts: their own test)
+                       settings=CompletionSettings(init_method=method, restarts=1))
         assert res.diagnostics["init"] == "scan"
         if method == "articulated":
             assert res.diagnostics["init_info"]["learned_prior"] is True
@@ -122,6 +123,77 @@ def test_batched_rotation_scores_equal_one_score_per_rotation(setup, view):
     far = np.array([[50.0, 0.0, 0.0], [0.0, -50.0, 3.0]])
     assert np.all(sc.scan_distance(far) == sc.tau)
     assert sc.scan_distance(P[:5]).max() < 1e-9 + sc.h
+
+
+def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_alike(setup):
+    """With the scan's free space (a front view, its camera known), a part rotated off the scan
+    toward the camera pays for its area there; the right pose pays nothing; the batched scores
+    still equal one score per rotation."""
+    from scape_core.free_space import FreeSpaceMap
+    from scape_core.pose_search import _Scorer
+
+    model = setup["model"]
+    art = ArticulatedTemplate(model)
+    X, N = art.pose(setup["R"], np.zeros(3))
+    P, Np, _ = _front_scan(X, setup["F"])
+    cam = np.array([X[:, 0].mean(), -2.5, X[:, 2].mean()])
+    fs = FreeSpaceMap(P, cam)
+    st = PoseSearchSettings(scan_points=300, free_space_weight=1.0)
+    sc = _Scorer(art, P, Np, st, np.random.default_rng(0), fs)
+    sc0 = _Scorer(art, P, Np, st, np.random.default_rng(0))
+    assert sc0.free_space is None and sc.free_space is fs
+    R = setup["R"]
+    l = next(p for p in art.order if p != art.root and art.children[p] and len(art.subtree(p)) >= 2)
+    parts = art.subtree(l)
+    W, NW = art.pose_parts(R, np.zeros(3), parts, art.members)
+    aw = np.concatenate([art.area[art.members[p]] for p in parts])
+    c = art.posed_pivots(R, np.zeros(3))[l]
+    d_fixed = sc.fixed_distances(art.pose_parts(R, np.zeros(3), [art.root], art.members)[0])
+    local = np.arange(len(sc.S))
+    assert sc.free_cost(W, NW, aw) == pytest.approx(0.0, abs=1e-12)     # the right pose: nothing in free space
+    D = rotation_grid(8, (45.0, 90.0))
+    one = np.array([sc.score((W - c) @ Dk.T + c, NW @ Dk.T, aw, d_fixed, local) for Dk in D])
+    zero = np.array([sc0.score((W - c) @ Dk.T + c, NW @ Dk.T, aw, d_fixed, local) for Dk in D])
+    cost = np.array([sc.free_cost((W - c) @ Dk.T + c, NW @ Dk.T, aw) for Dk in D])
+    assert np.allclose(one - zero, cost, rtol=0, atol=1e-15)
+    assert (cost > 0).sum() >= 3 and cost.max() > 1e-4                # some rotations put the limb in free space
+    assert np.allclose(sc.score_rotated(W, NW, aw, d_fixed, local, c, D), one, rtol=0, atol=1e-15)
+    off = PoseSearchSettings(scan_points=300, free_space_weight=0.0)
+    assert _Scorer(art, P, Np, off, np.random.default_rng(0), fs).free_space is None
+    # the whole search takes the term (every batched path: grid, candidates, look-ahead) only when
+    # weighted: weight 0 with the map is the search without it, weight 1 scores (and here places) otherwise
+    runs = [articulated_search(model, P, Np, setup["cands"], PoseSearchSettings.for_view(True, free_space_weight=w),
+                               free_space=f) for w, f in ((0.0, fs), (0.0, None), (1.0, fs))]
+    assert runs[0].score == runs[1].score and np.array_equal(runs[0].part_rotations, runs[1].part_rotations)
+    assert runs[2].score != runs[0].score
+
+
+def test_restarts_keep_the_fit_the_objective_scores_lowest_in_parallel_or_not(setup):
+    """``restarts``: whole marker-free fits from seeds seed, seed + 1, ...; the one with the lowest
+    completion objective is kept, and the forked workers give the same fits as running them in turn."""
+    from scape_core.completion import CompletionSettings, completion_objective
+
+    model = setup["model"]
+    V = model.synthesize(setup["R"], np.array([0.8, -0.5, 0.3]), translation=np.array([0.1, -0.05, 1.0]))
+    P, N, _ = _front_scan(V, setup["F"])
+    pc = np.stack([model.skeleton.joint_twists(R) for R in setup["cands"]])
+    quick = dict(refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False, correspondence_rounds=6)
+    one = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
+                   settings=CompletionSettings(seed=1, restarts=1, **quick))
+    runs = {w: complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
+                        settings=CompletionSettings(restarts=2, restart_workers=w, **quick)) for w in (1, 2)}
+    for res in runs.values():
+        rs = res.diagnostics["restarts"]
+        assert [r["seed"] for r in rs] == [0, 1] and sum(r["chosen"] for r in rs) == 1
+        best = min(rs, key=lambda r: r["objective"])
+        assert best["chosen"]
+        assert completion_objective(model, res, P, N, settings=CompletionSettings(**quick))["total"] == \
+            pytest.approx(best["objective"], rel=1e-12)
+    assert np.array_equal(runs[1].vertices, runs[2].vertices)
+    assert runs[1].diagnostics["restarts"][1]["objective"] == pytest.approx(
+        completion_objective(model, one, P, N, settings=CompletionSettings(**quick))["total"], rel=1e-12)
+    with pytest.raises(InputError, match="restarts"):
+        CompletionSettings(restarts=0)
 
 
 def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(setup):

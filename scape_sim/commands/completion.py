@@ -89,8 +89,14 @@ def complete_cmd(
     mean_shape: bool = typer.Option(False, "--mean-shape", help="Hold the shape at the PCA mean."),
     sensor: str = typer.Option(None, "--sensor", metavar="X,Y,Z",
                                help="Sensor position (m) in the scan's coordinates: turns the scan's normals "
-                                    "(given or estimated) to face it; '0,0,0' for a depth image in camera "
-                                    "coordinates. Without it a scan without normals is oriented from its shape."),
+                                    "(given or estimated) to face it, and for a single view tells the search "
+                                    "where the camera saw empty space; '0,0,0' for a depth image in camera "
+                                    "coordinates. Default: the camera a scape-scan from one depth camera "
+                                    "records; else none (a scan without normals is oriented from its shape)."),
+    restarts: int = typer.Option(None, "--restarts", min=1,
+                                 help="Marker-free scan: run this many whole fits (seeds 0, 1, ...; in parallel on "
+                                      "the CPUs) and keep the one the completion objective scores lowest. "
+                                      "Default: the settings' (CompletionSettings.restarts)."),
 ) -> None:
     """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
     from scape_core.completion import complete
@@ -123,8 +129,21 @@ def complete_cmd(
             raise InputError(f"--sensor: expected three numbers X,Y,Z in metres, got {sensor!r}")
         if scan is None:
             raise InputError("--sensor needs a SCAN")
+    elif scan is not None and Path(scan).suffix.lower() == ".ply" and Path(scan).with_suffix(".json").exists():
+        from scape_core.scan import Scan
+
+        try:                                  # a scape-scan from one depth camera records where it was
+            sensor_xyz = Scan.load(scan).camera_position()
+        except InputError:
+            sensor_xyz = None
+        if sensor_xyz is not None:
+            typer.echo(f"{scan}: one depth camera at {', '.join(f'{v:.3f}' for v in sensor_xyz)} m (from the "
+                       "scan's rig): its free space is used", err=True)
     fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
-    res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz)
+    from scape_core.completion import CompletionSettings
+
+    st = CompletionSettings() if restarts is None else CompletionSettings(restarts=restarts)
+    res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, settings=st)
     save_ply(out, res.vertices, m.faces)
     rep = {"pose": {"part_rotations": res.part_rotations, "joint_twists": res.joint_twists},
            "shape": None if res.shape is None else res.shape, "translation": res.translation,
@@ -134,7 +153,9 @@ def complete_cmd(
     msg = (f"wrote {out}: {d['iterations']} iterations in {d['seconds']:.2f} s"
            + (f", marker residual {d['marker_residual_mm']['mean']:.1f} mm" if "marker_residual_mm" in d else "")
            + (f", scan coverage {100 * d['coverage']:.0f} %" if "coverage" in d else "")
-           + (f", scan normals {d['scan_normals']}" if "scan_normals" in d else ""))
+           + (f", scan normals {d['scan_normals']}" if "scan_normals" in d else "")
+           + (f", the best of {len(d['restarts'])} fits (seed {next(r['seed'] for r in d['restarts'] if r['chosen'])})"
+              if d.get("restarts") else ""))
     typer.echo(msg)
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)

@@ -208,7 +208,8 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
         seen = seen_mask(V_gt, truth.gt_points[truth.face_id >= 0]) if truth is not None else None
     out: dict[str, Any] = {}
     t = time.perf_counter()
-    comp = complete(model, markers, P, N, marker_map=marker_map, settings=settings)
+    sensor = scan.camera_position() if scan is not None else None
+    comp = complete(model, markers, P, N, marker_map=marker_map, settings=settings, sensor_position=sensor)
     dt = time.perf_counter() - t
     met, err = evaluate_completion(V_gt, F, gt_face_parts, comp.vertices, seen, part_names)
     out["scape"] = {"metrics": met, "seconds": dt, "errors": err, "vertices": comp.vertices}
@@ -221,7 +222,7 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
         t = time.perf_counter()
         state = oracle_state(model, V_gt)
         rounds = settings.correspondence_rounds + (settings.refine_rounds if P is not None else 0)
-        c1 = complete(model, markers, P, N, marker_map=marker_map, init=state,   # gated as a converged fit
+        c1 = complete(model, markers, P, N, marker_map=marker_map, init=state, sensor_position=sensor,   # gated as a converged fit
                       settings=replace(settings, correspondence_rounds=rounds, max_distance=settings.min_distance))
         met, err = evaluate_completion(V_gt, F, gt_face_parts, c1.vertices, seen, part_names)
         out["scape_from_truth"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
@@ -233,7 +234,7 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
         if model.has_shape_model:
             t = time.perf_counter()
             c0 = complete(model, markers, P, N, marker_map=marker_map, settings=settings,
-                          fixed_shape=np.zeros(len(model.shape_basis)))
+                          fixed_shape=np.zeros(len(model.shape_basis)), sensor_position=sensor)
             met, err = evaluate_completion(V_gt, F, gt_face_parts, c0.vertices, seen, part_names)
             out["scape_mean_shape"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
                                        "vertices": c0.vertices}
