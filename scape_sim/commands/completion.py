@@ -89,9 +89,9 @@ def complete_cmd(
     mean_shape: bool = typer.Option(False, "--mean-shape", help="Hold the shape at the PCA mean."),
     sensor: str = typer.Option(None, "--sensor", metavar="X,Y,Z",
                                help="Sensor position (m) in the scan's coordinates: turns the scan's normals "
-                                    "(given or estimated) to face it, and for a single view tells the search "
-                                    "where the camera saw empty space; '0,0,0' for a depth image in camera "
-                                    "coordinates. Default: the camera a scape-scan from one depth camera "
+                                    "(given or estimated) to face it, and for a single view checks whether the "
+                                    "completed body lies where the camera saw empty space; '0,0,0' for a depth "
+                                    "image in camera coordinates. Default: the camera a scape-scan from one depth camera "
                                     "records; else none (a scan without normals is oriented from its shape)."),
     restarts: int = typer.Option(None, "--restarts", min=1,
                                  help="Marker-free scan: run this many whole fits (seeds 0, 1, ...; in parallel on "
@@ -138,7 +138,7 @@ def complete_cmd(
             sensor_xyz = None
         if sensor_xyz is not None:
             typer.echo(f"{scan}: one depth camera at {', '.join(f'{v:.3f}' for v in sensor_xyz)} m (from the "
-                       "scan's rig): its free space is used", err=True)
+                       "scan's rig): the completed body is checked against the space it saw empty", err=True)
     fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
     from scape_core.completion import CompletionSettings
 
