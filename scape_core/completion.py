@@ -126,12 +126,18 @@ class CompletionSettings:
     repeated from its own fit, up to this many rounds in all, while each round explains the scan
     better (lower truncated distance) than the fit it started from but is still flagged;
     refine_rounds: a self-initialised scan completion is continued (from its pose, shape and final
-    distance gate) for up to this many more rounds once the retry has chosen it -- without markers
-    always (the energy flattens long before the limbs stop sliding home: on the benchmark's found
-    poses 60 rounds in all beat 20-40 by 3-8 mm, and 80 continued rounds beat 40 by 1 mm on
-    average), with markers only when it reached
+    distance gate) for up to this many more rounds once the retry has chosen it -- always when
+    ``gauss_newton_iterations`` > 0 or without markers, else only when the fit reached
     ``correspondence_rounds`` unconverged; the retry's tests run on the fits before this
-    continuation (0: off); refine_tolerance: the continuation's convergence tolerance (it also
+    continuation (0: off); gauss_newton_iterations: the continuation begins with up to this many
+    Levenberg-Marquardt iterations on the model's part rotations, shape and translation together
+    (:mod:`scape_core.pose_gn`; also run first by a fit given an ``init``; 0: off), which take the
+    limbs home that the alternation lets slide only a little per round. With it the default
+    continuation is one round: over 12 held-out cases per rig, from the same first fits, 20
+    iterations + 1 round measured WBX 4.7 mm and Kinect 11.9 mm against 7.2 / 15.9 for the 80
+    alternation rounds it replaces (before it: refine_rounds 80, gauss_newton_iterations 0), at
+    4-7 s instead of 12-31 s, and more rounds after it only made it worse (10: 5.8 / 14.1 mm);
+    refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
     round only, ``shape_first_step_only``); refine_chunk / refine_extrapolation: the continuation
     runs in chunks of this many rounds, and after every second chunk moves the state this many
@@ -182,7 +188,7 @@ class CompletionSettings:
     retry_runners_up: int = 3
     retry_search_from_fit: bool = True
     retry_search_rounds: int = 3
-    refine_rounds: int = 80
+    refine_rounds: int = 1
     refine_tolerance: float = 1e-5
     refine_chunk: int = 10
     refine_extrapolation: float = 1.0
@@ -195,6 +201,7 @@ class CompletionSettings:
     free_space_area: float = 0.005
     restarts: int | None = None
     restart_workers: int = 0
+    gauss_newton_iterations: int = 20
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -203,7 +210,8 @@ class CompletionSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
-        for name in ("retry_runners_up", "refine_rounds", "refine_chunk", "restart_workers"):
+        for name in ("retry_runners_up", "refine_rounds", "refine_chunk", "restart_workers",
+                     "gauss_newton_iterations"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
@@ -1236,6 +1244,9 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             Y, R, beta, it, _ = fit_markers(R, beta, it)
         max_d = s.max_distance
         info = {}
+        if s.gauss_newton_iterations > 0 and init is not None:
+            Y, R, beta, max_d = _gauss_newton_stage(mdl, prob, R, beta, Y, P, N, tree, sub, max_d, cos_min,
+                                                    m_ids, Zm, pose_prior, s, diag)
         calm = 0                    # rounds in a row that met the convergence test
         for rnd in range(s.correspondence_rounds):
             NY = _vertex_normals(Y, mdl.F)
@@ -1337,10 +1348,39 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
     # correspondences let limbs slide home only a little per round, so the energy flattens long
     # before the pose stops moving; a fit with markers is continued only if it hit the cap
     if scan is not None and init is None and s.refine_rounds > 0 \
-            and (not result.diagnostics["converged"] or not len(m_ids)):
+            and (not result.diagnostics["converged"] or not len(m_ids) or s.gauss_newton_iterations > 0):
         result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start,
                                scan_tree=tree, free_space=free_space)
     return result
+
+
+def _gauss_newton_stage(mdl, prob, R, beta, Y, P, N, tree, sub, max_d, cos_min, m_ids, Zm, pose_prior,
+                        s: "CompletionSettings", diag: dict):
+    """Levenberg-Marquardt on the model's part rotations, shape and translation together
+    (:mod:`scape_core.pose_gn`) before the alternation's rounds, with the rounds' correspondences
+    and distance gate (shrunk to ``outlier_factor`` x the median each iteration). Returns the model
+    mesh, R, beta and the gate; records ``diagnostics["gauss_newton"]``."""
+    from scape_core.pose_gn import gauss_newton_fit
+
+    t0 = time.perf_counter()
+    gate = [max_d]
+
+    def pairs(Yx):
+        ids, cP, cN, info = _correspondences(Yx, _vertex_normals(Yx, mdl.F), P, N, tree, sub, gate[0], cos_min)
+        if np.isfinite(info["median_mm"]):
+            gate[0] = max(s.min_distance, min(gate[0], s.outlier_factor * info["median_mm"] * 1e-3))
+        return ids, cP, cN
+
+    res = gauss_newton_fit(mdl, R, beta, Y.mean(axis=0), pairs, scan_weight=s.scan_weight,
+                           shape_prior=s.shape_prior, free_shape=prob.free, marker_ids=m_ids, markers=Zm,
+                           marker_weight=s.marker_weight, prior=pose_prior,
+                           prior_weight=s.pose_prior * s.marker_weight, iterations=s.gauss_newton_iterations)
+    diag["gauss_newton"] = {"iterations": len(res.log), "seconds": time.perf_counter() - t0,
+                            "energy": [r["energy"] for r in res.log],
+                            "accepted": sum(r["accepted"] for r in res.log)}
+    if not any(r["accepted"] for r in res.log):
+        return Y, R, beta, max_d
+    return res.Y, res.R, (res.beta if res.beta is not None else beta), gate[0]
 
 
 def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixed_shape, pose_candidates,
@@ -1365,6 +1405,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     c, prev = first, None
     done = extrapolated = rejected = 0
     stopped = False
+    gn_record = None
 
     def run(state: CompletionState, settings: CompletionSettings) -> Completion:
         return _fit(model, markers, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
@@ -1373,6 +1414,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     while done < s.refine_rounds:
         s_more = replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
                          retry_runners_up=0, retry_search_from_fit=False,
+                         gauss_newton_iterations=s.gauss_newton_iterations if done == 0 else 0,
                          max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
                          tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
                          converged_rounds=max(s.converged_rounds, 3))
@@ -1388,10 +1430,13 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
                 extrapolated += 1
             prev = None
         else:
-            prev = c
+            # a chunk that began with the Gauss-Newton stage moved far in one go: no drift to extrapolate
+            prev = None if s_more.gauss_newton_iterations else c
         if _misfit(nxt.diagnostics) and not _misfit(c.diagnostics):
             stopped = True              # refining must not misplace a limb (the scan or body tests): keep c
             break
+        if "gauss_newton" in nxt.diagnostics:
+            gn_record = nxt.diagnostics["gauss_newton"]
         n0 = len(first.log) + len(logs)
         logs.extend({**r, "iteration": r["iteration"] + n0, "stage": "continued: " + r["stage"]} for r in nxt.log)
         done += s_more.correspondence_rounds
@@ -1404,6 +1449,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
             diag[k] = fd[k]
     diag.update({"iterations": len(first.log) + len(logs), "rounds_continued": len(logs),
                  "extrapolations": {"kept": extrapolated, "undone": rejected}, "stopped_at_a_tail": stopped,
+                 "gauss_newton": gn_record,
                  "seconds": time.perf_counter() - t_start,
                  "before_continuing": {k: fd[k] for k in ("scan_to_model_truncated_mm", "scan_to_model_tail_ratio",
                                                           "scan_to_model_p95_mm", "energy")}})
@@ -1473,7 +1519,7 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
     lower truncated scan -> mesh distance than the first completion replaces it. Every try is
     recorded in ``diagnostics["retries"]``; without a better one the first completion stands."""
     P, N = scan
-    s_retry = replace(s, retry_runners_up=0, retry_search_from_fit=False)
+    s_retry = replace(s, retry_runners_up=0, retry_search_from_fit=False, gauss_newton_iterations=0)
     tries = []
     best = first
     two_sided = not first.diagnostics["scan_unexplained"]     # retried for the body test alone

@@ -307,17 +307,21 @@ def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(
 
 def test_the_scan_loop_stops_after_converged_rounds_calm_rounds_in_a_row(setup):
     """converged_rounds: the convergence test must hold that many rounds in a row (a tolerance
-    of 1 makes every round after the first pass it); a fit with markers that converged is not
-    continued."""
+    of 1 makes every round after the first pass it); without the Gauss-Newton stage a fit with
+    markers that converged is not continued, with it (the default) it is, Gauss-Newton first."""
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
     Z = _markers(V, mm, sigma=0.005, seed=3)
     rounds = {}
     for k in (1, 3):
-        res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(tolerance=1.0, converged_rounds=k))
+        s = CompletionSettings(tolerance=1.0, converged_rounds=k, gauss_newton_iterations=0)
+        res = complete(m, Z, P, N, marker_map=mm, settings=s)
         assert res.diagnostics["converged"] and "rounds_continued" not in res.diagnostics
         rounds[k] = len({r["stage"] for r in res.log if r["stage"].startswith("scan round")})
     assert rounds == {1: 2, 3: 4}, rounds
+    res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(tolerance=1.0))
+    d = res.diagnostics
+    assert d["rounds_continued"] > 0 and d["gauss_newton"]["iterations"] > 0 and d["gauss_newton"]["accepted"] > 0
 
 
 def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_test(setup):
@@ -482,7 +486,8 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     m, F = setup["model"], setup["F"]
     R, V = setup["R"], setup["V"]
     P, N, _ = _front_scan(V, F)
-    s = CompletionSettings(correspondence_rounds=8)
+    # without the Gauss-Newton stage, which would swing the limb back (tests/test_pose_gn.py)
+    s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
 
     def swung(part, angle):                         # one limb swung about x: a wrong pose
         from scape_core.pose_search import ArticulatedTemplate
@@ -526,7 +531,8 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
     m, F = setup["model"], setup["F"]
     R, V = setup["R"], setup["V"]
     P, N, _ = _front_scan(V, F)
-    s = CompletionSettings(correspondence_rounds=8)
+    # without the Gauss-Newton stage, which would swing the limb back (tests/test_pose_gn.py)
+    s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
 
     def swung(angle, arm=0.0):                      # the right leg (and an arm) swung about x
         Rw = R.copy()
@@ -707,7 +713,8 @@ def test_the_completion_objective_counts_every_scan_point_and_prefers_the_right_
 
     m, F, R, V, beta = setup["model"], setup["F"], setup["R"], setup["V"], setup["beta"]
     P, N, _ = _front_scan(V, F)
-    s = CompletionSettings(correspondence_rounds=8)
+    # without the Gauss-Newton stage, which would swing the limb back (tests/test_pose_gn.py)
+    s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
     right = complete(m, None, P, N, init=CompletionState(R, beta, V.mean(0)), settings=s)
     Rw = R.copy()
     D = rotation_from_twist(np.array([np.pi / 2, 0.0, 0.0]))

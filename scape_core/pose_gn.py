@@ -1,0 +1,254 @@
+"""Gauss-Newton over the model's parameters: part rotations, shape and translation at once.
+
+The completion's alternation (part rotations by Procrustes given the mesh Y, then Y and the shape
+given the rotations) moves a limb toward the scan only a fraction of the way per step: Y is tied
+to the rotations by the deformation term, so the data pulls Y only a little off the model, and the
+rotations follow only that little. A twist about a limb's axis, which point-to-plane data barely
+sees per vertex, creeps home over hundreds of steps.
+
+Here the mesh *is* the model, Y(R, beta, t) = synthesis (the prefactored linear solve of
+:class:`scape_core.deformation.DeformationSolver`, its vertex mean placed at t), and its
+derivatives are exact through that solve (:func:`rotation_edge_columns`): perturbing part k's
+rotation by exp([w_k]) changes its triangles' edges by w_k x e, and changes the pose deformations
+Q of the triangles next to its joints (Q is linear in the joint twists); dY/dbeta_c =
+solve(R B_c Q v_hat) (the shape enters the edges linearly); dY/dt = I. One back-substitution of
+3 L + d columns per iteration. Levenberg-Marquardt on
+
+    scan_weight sum_i (n_i . (y_i(x) - p_i))^2 + marker_weight sum_l ||y_l(x) - z_l||^2
+    + shape_prior ||beta||^2 + pose_prior_weight sum_l xi_l^T P_l xi_l
+
+(point-to-plane scan pairs re-found each iteration, :func:`scape_core.completion._correspondences`;
+the pose prior's log linearised as in :func:`scape_core.pose_prior.prior_rotation_step`) moves
+every part, the shape and the body together toward the optimum of the *model's* fit.
+
+The completion runs it after its first fit (search, alternation, retry) in place of the 80
+continued alternation rounds it ran before, followed by one alternation round
+(docs/completion.md, "Nineteenth session").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from .pose_prior import PosePrior, _right_jacobian_inv, relative_rotations
+from .rotations import rotation_from_twist, twist
+
+
+#: the steps' Jacobian includes the pose deformations' dependence on the rotations (exact) or
+#: holds Q over the step (``gauss_newton_fit``'s ``pose_deformation`` None uses this)
+POSE_DEFORMATION_JACOBIAN = True
+
+
+@dataclass
+class GNResult:
+    """R (L, 3, 3) part rotations, beta (d,) or None, Y (n, 3) m the model mesh at them;
+    log: one dict per iteration (energy m^2, damping, accepted, pairs)."""
+
+    R: np.ndarray
+    beta: np.ndarray | None
+    Y: np.ndarray
+    log: list
+
+
+def _axes_cross(E: np.ndarray) -> np.ndarray:
+    """E (..., 3) -> (..., 3 axes, 3): e_a x E for a = x, y, z."""
+    out = np.zeros(E.shape[:-1] + (3, 3))
+    x, y, z = E[..., 0], E[..., 1], E[..., 2]
+    out[..., 0, 1], out[..., 0, 2] = -z, y
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
+
+
+def model_mesh(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The model's mesh (n, 3) m at part rotations R, shape beta, with its vertex mean at
+    ``centre`` (3,), and the cached pieces the Jacobian needs (u, the edge columns, the raw solves)."""
+    solver = mdl.m.solver
+    u = mdl.unrotated(R)
+    if mdl.mu is None:
+        E = mdl.edges_fixed(R, u)
+        Y = solver.solve_columns(E.reshape(-1, 3))
+        Yc = None
+    else:
+        EC = mdl.edge_columns(R, u)                                  # (2m, 3 (d + 1))
+        Yc = solver.solve_columns(EC)                                # (n, 3 (d + 1)), unplaced
+        b = np.zeros(mdl.d) if beta is None else beta
+        w = np.concatenate([[1.0], b])
+        Y = np.einsum("nca,c->na", Yc.reshape(len(Yc), mdl.d + 1, 3), w)
+        E = np.einsum("rca,c->ra", EC.reshape(len(EC), mdl.d + 1, 3), w).reshape(-1, 2, 3)
+    Y = Y - Y.mean(axis=0) + centre
+    return Y, {"E": E, "Yc": Yc}
+
+
+def _regression_edges(mdl: Any) -> np.ndarray:
+    """(m, 2 slots, 6, 3): A_kfb v_hat_kj per triangle k, joint slot f, rows (edge j, twist
+    direction b), the pose regression's derivative applied to the template edges (a property of
+    the model, cached on ``mdl``)."""
+    AV = getattr(mdl, "_gn_regression_edges", None)
+    if AV is None:
+        model = mdl.m
+        A = model.regression.reshape(-1, 3, 3, model.regression.shape[-1])   # (m, 3, 3, 7)
+        AV = np.stack([np.einsum("kxyb,kjy->kjbx", A[..., 3 * f:3 * f + 3], mdl.vh).reshape(len(A), 6, 3)
+                       for f in range(2)], axis=1)
+        mdl._gn_regression_edges = AV
+    return AV
+
+
+def rotation_edge_columns(mdl: Any, R: np.ndarray, beta: np.ndarray | None, E: np.ndarray,
+                          pose_deformation: bool = True) -> np.ndarray:
+    """d edges / dw (m, 2, L, 3, 3) [triangle, edge, part, axis a, xyz] for part rotations perturbed
+    as R_l -> exp([w_l]) R_l, at edges E (m, 2, 3) = R S Q v_hat.
+
+    The rigid share: part k's own triangles change by e_a x E. With ``pose_deformation`` also the
+    share through Q(R): Q is linear in the joint twists t_j = log(R_parent^T R_child)
+    (:func:`scape_core.pose_model.predict_deformations`), a twist direction b of joint j changes
+    triangle k's edges by R_k S_k A_kjb v_hat_k, and dt_j = J_r^-1(t_j) R_child^T (w_child - w_parent).
+    Both are combined per triangle before the solve (the solve is linear), so one back-substitution
+    of 3 L columns gives dY/dw."""
+    m = len(mdl.parts)
+    L = mdl.L
+    rows = np.arange(m)
+    cols = np.zeros((m, 2, L, 3, 3))
+    cols[rows, :, mdl.parts] = _axes_cross(E)
+    if not pose_deformation:
+        return cols
+    model = mdl.m
+    sk = model.skeleton
+    tj = np.asarray(model.triangle_joints)
+    AV = _regression_edges(mdl)                                               # (m, 2 slots, 6 (j, b), 3)
+    S = mdl.S(beta)
+    RS = R[mdl.parts] if S is None else R[mdl.parts] @ S                     # (m, 3, 3)
+    Dt = np.swapaxes(_right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)  # (J, a, b)
+    child, par = np.asarray(sk.joint_child)[tj], np.asarray(sk.joint_parent)[tj]         # (m, 2)
+    RSt = np.swapaxes(RS, 1, 2)
+    for slot in range(2):
+        # e[k, j, b, :]: triangle k's edge j for twist direction b of its joint in this slot
+        e = np.matmul(AV[:, slot], RSt).reshape(m, 2, 3, 3)
+        de = np.matmul(Dt[tj[:, slot]][:, None], e)                          # (m, 2, a, xyz)
+        cols[rows, :, child[:, slot]] += de
+        cols[rows, :, par[:, slot]] -= de
+    return cols
+
+
+def gauss_newton_fit(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: np.ndarray,
+                     pairs: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]] | None,
+                     *, scan_weight: float, shape_prior: float, free_shape: bool,
+                     marker_ids: np.ndarray | None = None, markers: np.ndarray | None = None,
+                     marker_weight: float = 0.0, prior: PosePrior | None = None, prior_weight: float = 0.0,
+                     iterations: int = 8, damping: float = 1e-3, tolerance: float = 1e-4,
+                     pose_deformation: bool | None = None) -> GNResult:
+    """Levenberg-Marquardt on the model's part rotations, shape and translation (module docstring).
+
+    mdl: the completion's ``_Model`` cache; R (L, 3, 3), beta (d,) or None, centre (3,) m the start
+    (the mesh's vertex mean); ``pairs(Y) -> (vertex ids (k,), scan points (k, 3), unit normals (k, 3))``
+    the point-to-plane correspondences of mesh Y (re-found every iteration), or None (markers only);
+    markers (l, 3) m at ``marker_ids``. ``free_shape``: fit beta too. ``damping``: the initial LM factor relative to the
+    normal matrix's diagonal. Stops after ``iterations`` or when an accepted step lowers the energy
+    by less than ``tolerance`` of it."""
+    solver = mdl.m.solver
+    L = mdl.L
+    if pose_deformation is None:
+        pose_deformation = POSE_DEFORMATION_JACOBIAN
+    parent = np.asarray(mdl.m.part_parent)
+    free_shape = bool(free_shape and mdl.mu is not None and mdl.d > 0)
+    d = mdl.d if free_shape else 0
+    beta = None if beta is None else np.asarray(beta, np.float64).copy()
+    R = np.asarray(R, np.float64).copy()
+    centre = np.asarray(centre, np.float64).copy()
+    mids = np.zeros(0, np.int64) if marker_ids is None else np.asarray(marker_ids, np.int64)
+    Zm = np.zeros((0, 3)) if markers is None else np.asarray(markers, np.float64)
+    use_prior = prior is not None and prior_weight > 0
+    nonroot = parent >= 0
+    nonroot &= parent != np.arange(L)
+    n_var = 3 * L + 3 + d
+    log: list = []
+    Y, cache = model_mesh(mdl, R, beta, centre)
+    mu = damping
+
+    def prior_terms(Rx):
+        xi = twist(np.einsum("lba,lbc->lac", prior.mean, relative_rotations(Rx, parent)))
+        return xi
+
+    def energy(Yx, bx, Rx, ids, P, N):
+        r = np.einsum("ij,ij->i", Yx[ids] - P, N)
+        e = scan_weight * float(r @ r)
+        if len(mids):
+            e += marker_weight * float(((Yx[mids] - Zm) ** 2).sum())
+        if free_shape and bx is not None:
+            e += shape_prior * float(bx @ bx)
+        if use_prior:
+            xi = prior_terms(Rx)
+            e += prior_weight * float(np.einsum("li,lij,lj->", xi[nonroot], prior.precision[nonroot], xi[nonroot]))
+        return e
+
+    for it in range(iterations):
+        if pairs is None:
+            ids, P, N = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+        else:
+            ids, P, N = pairs(Y)
+        if len(ids) < 30 and not (pairs is None and len(mids)):
+            break
+        E0 = energy(Y, beta, R, ids, P, N)
+        # dY/dx (n, n_var, 3): 3 L rotations (part-major, axis-minor), 3 translations, d shape
+        # coefficients; every column centred (the vertex mean is the translation's alone)
+        cols = rotation_edge_columns(mdl, R, beta, cache["E"], pose_deformation)
+        blocks = [solver.solve_columns(cols.reshape(-1, L * 9)).reshape(len(Y), L * 3, 3)]
+        if d:
+            blocks.append(cache["Yc"].reshape(len(Y), mdl.d + 1, 3)[:, 1:, :])
+        Jall = np.concatenate(blocks, axis=1)
+        Jall -= Jall.mean(axis=0)
+        Jall = np.concatenate([Jall[:, :3 * L], np.broadcast_to(np.eye(3), (len(Y), 3, 3)), Jall[:, 3 * L:]], axis=1)
+        Js = np.einsum("ijc,ic->ij", Jall[ids], N)                  # (k, n_var)
+        r = np.einsum("ij,ij->i", Y[ids] - P, N)
+        A = scan_weight * (Js.T @ Js)
+        g = scan_weight * (Js.T @ r)
+        if len(mids):
+            Jm = Jall[mids].transpose(0, 2, 1).reshape(-1, n_var)   # (3 l, n_var)
+            rm = (Y[mids] - Zm).reshape(-1)
+            A += marker_weight * (Jm.T @ Jm)
+            g += marker_weight * (Jm.T @ rm)
+        if d:
+            b = beta if beta is not None else np.zeros(d)
+            sl = slice(3 * L + 3, n_var)
+            A[sl, sl] += shape_prior * np.eye(d)
+            g[sl] += shape_prior * b
+        if use_prior:
+            xi = prior_terms(R)
+            Jr = _right_jacobian_inv(xi)                             # (L, 3, 3)
+            # d xi_l ~ Jr_l R_l^T (w_l - w_parent)
+            for l in np.flatnonzero(nonroot):
+                p = parent[l]
+                Bl = Jr[l] @ R[l].T                                   # (3, 3)
+                Pl = prior_weight * prior.precision[l]
+                G = np.zeros((3, n_var))
+                G[:, 3 * l:3 * l + 3] = Bl
+                G[:, 3 * p:3 * p + 3] -= Bl
+                A += G.T @ Pl @ G
+                g += G.T @ (Pl @ xi[l])
+        diag = np.maximum(np.diag(A), 1e-12 * max(np.diag(A).max(), 1e-30))
+        accepted = False
+        for _ in range(6):
+            step = -np.linalg.solve(A + mu * np.diag(diag), g)
+            w = step[:3 * L].reshape(L, 3)
+            Rn = rotation_from_twist(w) @ R
+            cn = centre + step[3 * L:3 * L + 3]
+            bn = beta if not d else (beta if beta is not None else np.zeros(d)) + step[3 * L + 3:]
+            Yn, cache_n = model_mesh(mdl, Rn, bn, cn)
+            En = energy(Yn, bn, Rn, ids, P, N)
+            if En < E0:
+                accepted = True
+                break
+            mu *= 10.0
+        log.append({"iteration": it, "energy": float(E0), "energy_after": float(En), "damping": float(mu),
+                    "accepted": accepted, "pairs": int(len(ids)),
+                    "max_rotation_deg": float(np.degrees(np.linalg.norm(w, axis=1).max()))})
+        if not accepted:
+            break
+        R, beta, centre, Y, cache = Rn, bn, cn, Yn, cache_n
+        mu = max(mu / 3.0, 1e-9)
+        if E0 - En < tolerance * E0:
+            break
+    return GNResult(R, beta, Y, log)
