@@ -43,8 +43,10 @@ on an all-around scan puts part of the body where the scan has no data (``void_a
 repeated from other starts (the search's runner-up hypotheses, then the search run again from the
 fit, in rounds while each explains the scan better), and the first that explains the scan without
 such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``);
-a marker-free fit (or one with markers still unconverged at its round cap) is then continued
-with a tighter convergence test (``refine_rounds``, ``refine_tolerance``). That whole marker-free
+every self-initialised scan fit is then continued: Levenberg-Marquardt on the model's part
+rotations, shape and translation at once (:mod:`scape_core.pose_gn`, ``gauss_newton_iterations``),
+which takes home the limbs the alternation lets slide only a little per round, then
+``refine_rounds`` (default 1) alternation rounds with a tighter convergence test. That whole marker-free
 fit hangs on near-ties (a handful of changed normals can pick another basin), so a single view
 runs it twice by default, with other subsamples, in parallel, and keeps the one
 :func:`completion_objective` scores lowest (``restarts``). With the sensor's position given, a
