@@ -136,9 +136,9 @@ class CompletionSettings:
     (:mod:`scape_core.pose_gn`; also run first by a fit given an ``init``; 0: off), which take the
     limbs home that the alternation lets slide only a little per round. With it the default
     continuation is one round: over 12 held-out cases per rig, from the same first fits, 20
-    iterations + 1 round measured WBX 4.7 mm and Kinect 11.9 mm against 7.2 / 15.9 for the 80
+    iterations + 1 round measured WBX 4.7 mm and Kinect 11.8 mm against 7.2 / 15.9 for the 80
     alternation rounds it replaces (before it: refine_rounds 80, gauss_newton_iterations 0), at
-    4-7 s instead of 12-31 s, and more rounds after it only made it worse (10: 5.8 / 14.1 mm);
+    3-7 s instead of 12-32 s, and more rounds after it only made it worse (10: 5.7 / 12.5 mm);
     refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
     round only, ``shape_first_step_only``); refine_chunk / refine_extrapolation: the continuation
@@ -1348,7 +1348,8 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
                                               scan_tree=tree, free_space=free_space)
     # a marker-free fit is continued even when it met the convergence test: point-to-plane
     # correspondences let limbs slide home only a little per round, so the energy flattens long
-    # before the pose stops moving; a fit with markers is continued only if it hit the cap
+    # before the pose stops moving; with the Gauss-Newton stage every self-initialised scan fit is
+    # continued (it begins the continuation), without it a fit with markers only if it hit the cap
     if scan is not None and init is None and s.refine_rounds > 0 \
             and (not result.diagnostics["converged"] or not len(m_ids) or s.gauss_newton_iterations > 0):
         result = _continue_fit(result, model, markers, scan, marker_map, fixed_shape, pose_candidates, s, t_start,
