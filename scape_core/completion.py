@@ -139,6 +139,10 @@ class CompletionSettings:
     iterations + 1 round measured WBX 4.7 mm and Kinect 11.8 mm against 7.2 / 15.9 for the 80
     alternation rounds it replaces (before it: refine_rounds 80, gauss_newton_iterations 0), at
     3-7 s instead of 12-32 s, and more rounds after it only made it worse (10: 5.7 / 12.5 mm);
+    scan_marker_weight: the markers' w_Z (and so the pose prior's weight) in a fit that also has
+    a scan (None: ``marker_weight``); with the Gauss-Newton stage 1 cm marker noise cost more than
+    the markers gave at 3: 12 held-out cases, Kinect + markers 7.6 -> 6.7 mm and WBX + markers
+    5.3 -> 4.2 at 1 (markers alone keep ``marker_weight``: 1 there gave 12.4 against 11.95);
     refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
     round only, ``shape_first_step_only``); refine_chunk / refine_extrapolation: the continuation
@@ -204,6 +208,7 @@ class CompletionSettings:
     restarts: int | None = None
     restart_workers: int = 0
     gauss_newton_iterations: int = 20
+    scan_marker_weight: float | None = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -227,6 +232,10 @@ class CompletionSettings:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise InputError(f"completion settings: {name} must be a positive number, got {v!r}")
+        w = self.scan_marker_weight
+        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w <= 0):
+            raise InputError(f"completion settings: scan_marker_weight must be null (marker_weight) or a positive "
+                             f"number, got {w!r}")
         r = self.restarts
         if r is not None and (not isinstance(r, (int, np.integer)) or isinstance(r, bool) or r < 1):
             raise InputError(f"completion settings: restarts must be null (by the kind of scan) or an integer >= 1, "
@@ -1114,6 +1123,8 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
         mm = validate_marker_map(mm, n)
     m_ids, Zm, m_names = _marker_arrays(markers, mm, n)
     scan = _check_scan(scan_points, scan_normals)
+    if scan is not None and len(m_ids) and s.scan_marker_weight is not None:
+        s = replace(s, marker_weight=s.scan_marker_weight)      # markers beside a scan weigh less
     if scan is None and len(m_ids) == 0:
         raise InputError("nothing to complete from: give markers and/or a scan")
     if scan is None and len(m_ids) < s.min_markers:

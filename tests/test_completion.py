@@ -470,7 +470,9 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("void_area", -0.01), ("normal_cos", 1.0), ("normal_cos", "0.7"),
                                           ("normal_cos", True), ("free_space", 1), ("free_space_weight", -1.0),
                                           ("free_space_area", float("nan")), ("restarts", 0), ("restarts", True),
-                                          ("restarts", 1.5), ("restart_workers", -1)])
+                                          ("restarts", 1.5), ("restart_workers", -1),
+                                          ("gauss_newton_iterations", 1.5), ("scan_marker_weight", 0.0),
+                                          ("scan_marker_weight", True)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
@@ -739,3 +741,18 @@ def test_the_completion_objective_counts_every_scan_point_and_prefers_the_right_
     with pytest.raises(InputError, match="gate"):
         completion_objective(m, right, P, N, gate=0.0)
 
+
+
+def test_markers_beside_a_scan_take_the_scan_marker_weight_and_markers_alone_keep_theirs(setup):
+    """scan_marker_weight replaces marker_weight in a fit with a scan (None keeps it); a
+    markers-only fit is untouched by it."""
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    P, N, _ = _front_scan(V, F)
+    Z = _markers(V, mm, sigma=0.01, seed=3)
+    s = CompletionSettings(correspondence_rounds=3, refine_rounds=0)
+    a = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=1.0))
+    b = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=None, marker_weight=1.0))
+    c = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=None))
+    assert np.allclose(a.vertices, b.vertices) and not np.allclose(a.vertices, c.vertices)
+    mo = [complete(m, Z, marker_map=mm, settings=replace(s, scan_marker_weight=w)).vertices for w in (1.0, 30.0)]
+    assert np.allclose(mo[0], mo[1])
