@@ -33,8 +33,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .pose_prior import PosePrior, _right_jacobian_inv, relative_rotations
-from .rotations import rotation_from_twist, twist
+from .pose_prior import PosePrior, _right_jacobian_inv
+from .rotations import rotation_from_twist
 
 
 #: the steps' Jacobian includes the pose deformations' dependence on the rotations (exact) or
@@ -65,7 +65,8 @@ def _axes_cross(E: np.ndarray) -> np.ndarray:
 
 def model_mesh(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: np.ndarray) -> tuple[np.ndarray, dict]:
     """The model's mesh (n, 3) m at part rotations R, shape beta, with its vertex mean at
-    ``centre`` (3,), and the cached pieces the Jacobian needs (u, the edge columns, the raw solves)."""
+    ``centre`` (3,), and what the Jacobian reuses: "E" the edges (m, 2, 3), "Yc" the raw solves of
+    the edge columns (n, 3 (d + 1)) or None without a shape model."""
     solver = mdl.m.solver
     u = mdl.unrotated(R)
     if mdl.mu is None:
@@ -168,10 +169,6 @@ def gauss_newton_fit(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: n
     Y, cache = model_mesh(mdl, R, beta, centre)
     mu = damping
 
-    def prior_terms(Rx):
-        xi = twist(np.einsum("lba,lbc->lac", prior.mean, relative_rotations(Rx, parent)))
-        return xi
-
     def energy(Yx, bx, Rx, ids, P, N):
         r = np.einsum("ij,ij->i", Yx[ids] - P, N)
         e = scan_weight * float(r @ r)
@@ -180,7 +177,7 @@ def gauss_newton_fit(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: n
         if free_shape and bx is not None:
             e += shape_prior * float(bx @ bx)
         if use_prior:
-            xi = prior_terms(Rx)
+            xi = prior.deviations(Rx, parent)
             e += prior_weight * float(np.einsum("li,lij,lj->", xi[nonroot], prior.precision[nonroot], xi[nonroot]))
         return e
 
@@ -216,7 +213,7 @@ def gauss_newton_fit(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: n
             A[sl, sl] += shape_prior * np.eye(d)
             g[sl] += shape_prior * b
         if use_prior:
-            xi = prior_terms(R)
+            xi = prior.deviations(R, parent)
             Jr = _right_jacobian_inv(xi)                             # (L, 3, 3)
             # d xi_l ~ Jr_l R_l^T (w_l - w_parent)
             for l in np.flatnonzero(nonroot):
