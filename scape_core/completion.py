@@ -46,7 +46,9 @@ such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retr
 every self-initialised scan fit is then continued: Levenberg-Marquardt on the model's part
 rotations, shape and translation at once (:mod:`scape_core.pose_gn`, ``gauss_newton_iterations``),
 which takes home the limbs the alternation lets slide only a little per round, then
-``refine_rounds`` (default 1) alternation rounds with a tighter convergence test. That whole marker-free
+``refine_rounds`` (default 1) alternation rounds with a tighter convergence test; on a single view
+a part hop then tries the part with the most vertices (the head) turned out of its basin and
+keeps a refit that the completion objective prefers (``hop_parts``). That whole marker-free
 fit hangs on near-ties (a handful of changed normals can pick another basin), so a single view
 runs it twice by default, with other subsamples, in parallel, and keeps the one
 :func:`completion_objective` scores lowest (``restarts``). With the sensor's position given, a
@@ -143,6 +145,14 @@ class CompletionSettings:
     a scan (None: ``marker_weight``); with the Gauss-Newton stage 1 cm marker noise cost more than
     the markers gave at 3: 12 held-out cases, Kinect + markers 7.6 -> 6.7 mm and WBX + markers
     5.3 -> 4.2 at 1 (markers alone keep ``marker_weight``: 1 there gave 12.4 against 11.95);
+    hop_parts / hop_angles_deg / hop_refits: a marker-free scan fit's continuation ends with a part
+    hop (:func:`_hop_parts`): the hop_parts parts with the most vertices (None: 1 for a single
+    view, the head on the anny template, 0 for an all-around scan, :func:`hop_parts_for`) are each
+    turned by +-each angle (degrees) about the world axes, the model's meshes there ranked by the
+    completion objective, and the best hop_refits that beat the fit's pose refitted (Gauss-Newton
+    + 1 round); the first that lowers the objective is taken (needs ``gauss_newton_iterations`` >
+    0). A head seen from the front sits in a shallow basin 10-25 degrees off its yaw, which the
+    fit does not leave (docs/completion.md, "Twentieth session"); 0: off;
     refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
     round only, ``shape_first_step_only``); refine_chunk / refine_extrapolation: the continuation
@@ -209,6 +219,9 @@ class CompletionSettings:
     restart_workers: int = 0
     gauss_newton_iterations: int = 20
     scan_marker_weight: float | None = 1.0
+    hop_parts: int | None = None
+    hop_angles_deg: tuple[float, ...] = (10.0, 20.0)
+    hop_refits: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -218,7 +231,7 @@ class CompletionSettings:
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
         for name in ("retry_runners_up", "refine_rounds", "refine_chunk", "restart_workers",
-                     "gauss_newton_iterations"):
+                     "gauss_newton_iterations", "hop_refits"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
@@ -236,10 +249,21 @@ class CompletionSettings:
         if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w <= 0):
             raise InputError(f"completion settings: scan_marker_weight must be null (marker_weight) or a positive "
                              f"number, got {w!r}")
+        h = self.hop_parts
+        if h is not None and (not isinstance(h, (int, np.integer)) or isinstance(h, bool) or h < 0):
+            raise InputError(f"completion settings: hop_parts must be null (by the kind of scan) or an integer >= 0, "
+                             f"got {h!r}")
         r = self.restarts
         if r is not None and (not isinstance(r, (int, np.integer)) or isinstance(r, bool) or r < 1):
             raise InputError(f"completion settings: restarts must be null (by the kind of scan) or an integer >= 1, "
                              f"got {r!r}")
+        a = self.hop_angles_deg
+        if isinstance(a, (list, tuple)) and a and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                      and 0 < x < 180 for x in a):
+            object.__setattr__(self, "hop_angles_deg", tuple(float(x) for x in a))
+        else:
+            raise InputError(f"completion settings: hop_angles_deg must be a non-empty list of angles in (0, 180) "
+                             f"degrees, got {a!r}")
         c = self.normal_cos
         if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not -1.0 <= c < 1.0):
             raise InputError(f"completion settings: normal_cos must be null (by the kind of scan) or a number in "
@@ -922,6 +946,19 @@ def restarts_for(settings: "CompletionSettings", normals: np.ndarray) -> int:
     return RESTARTS_SINGLE_VIEW if is_single_view(normals) else RESTARTS_ALL_AROUND
 
 
+def hop_parts_for(settings: "CompletionSettings", normals: np.ndarray) -> int:
+    """Parts the marker-free continuation's part hop tries (:func:`_hop_parts`) for a scan with unit
+    normals (p, 3): the setting when given, else by the kind of scan: 1 (the part with the most
+    vertices) for a single view, 0 for an all-around scan, whose data decide every part's rotation
+    (12 held-out WBX cases: no hop taken with 1 part, 4.66 -> 4.62 mm with 4 parts at 2-3 times
+    the continuation's time)."""
+    if settings.hop_parts is not None:
+        return int(settings.hop_parts)
+    from scape_core.pose_search import is_single_view
+
+    return 1 if is_single_view(normals) else 0
+
+
 def _check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
     """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.normals`) when
     None; with ``sensor`` (3,) m every normal is turned to face it."""
@@ -1082,14 +1119,26 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
     Y = np.asarray(completion.vertices, np.float64)
     beta = None if completion.shape is None or mdl.mu is None else np.asarray(completion.shape, np.float64)
     e = mdl.edges_fixed(R, mdl.unrotated(R), beta)
+    prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
+    ids, Z = np.zeros(0, np.int64), np.zeros((0, 3))
+    if markers:
+        mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
+        ids, Z, _ = _marker_arrays(markers, mm, model.n_vertices)
+    return _objective_terms(model, R, Y, beta, e, _check_scan(scan_points, scan_normals), ids, Z, prior, s, gate)
+
+
+def _objective_terms(model: Any, R: np.ndarray, Y: np.ndarray, beta: np.ndarray | None, e: np.ndarray,
+                     scan: tuple[np.ndarray, np.ndarray] | None, ids: np.ndarray, Z: np.ndarray,
+                     prior: PosePrior | None, s: CompletionSettings, gate: float) -> dict[str, float]:
+    """The terms of :func:`completion_objective` for mesh Y (n, 3) at part rotations R, shape beta,
+    the model's edges at them e (m, 2, 3) (R S(beta) Q(R) v_hat), a checked scan (P, N) or None,
+    markers Z (k, 3) on vertices ids, the pose prior (or None)."""
     r = model.solver.edges_of(Y) - e
     out = {"deformation": float((r * r).sum()),
            "shape_prior": 0.0 if beta is None else float(s.shape_prior * beta @ beta),
            "pose_prior": 0.0, "scan": 0.0, "markers": 0.0}
-    prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
     if prior is not None:
         out["pose_prior"] = float(s.pose_prior * s.marker_weight * prior.squared_distances(R, model.part_parent).sum())
-    scan = _check_scan(scan_points, scan_normals)
     if scan is not None:
         P, N = scan
         NY = _vertex_normals(Y, model.faces)
@@ -1097,9 +1146,7 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
         d = np.abs(np.einsum("ij,ij->i", P - Y[i], NY[i]))
         d = np.where(np.einsum("ij,ij->i", NY[i], N) > normal_cos_for(s, N), np.minimum(d, gate), gate)
         out["scan"] = float(s.scan_weight * (d @ d) * min(1.0, s.scan_subsample / len(P)))
-    if markers:
-        mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
-        ids, Z, _ = _marker_arrays(markers, mm, model.n_vertices)
+    if len(ids):
         out["markers"] = float(s.marker_weight * ((Y[ids] - Z) ** 2).sum())
     out["total"] = float(sum(out.values()))
     return out
@@ -1457,11 +1504,23 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
         c = nxt
         if c.diagnostics["converged"]:
             break
+    hop = None
+    n_hop = hop_parts_for(s, N)
+    if n_hop > 0 and s.gauss_newton_iterations > 0 and not markers and not stopped:
+        s_hop = replace(s, correspondence_rounds=1, refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False,
+                        max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
+                        tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
+                        converged_rounds=max(s.converged_rounds, 3))
+        c, hop = _hop_parts(c, model, P, N, n_hop, s, lambda st: run(st, s_hop))
+        if hop["accepted"]:
+            n0 = len(first.log) + len(logs)
+            logs.extend({**r, "iteration": r["iteration"] + n0, "stage": "part hop: " + r["stage"]} for r in c.log)
+            gn_record = c.diagnostics.get("gauss_newton", gn_record)
     diag = dict(c.diagnostics)
     for k in ("init", "init_info", "seconds_init", "retries", "retried_from"):
         if k in fd:
             diag[k] = fd[k]
-    diag.update({"iterations": len(first.log) + len(logs), "rounds_continued": len(logs),
+    diag.update({"iterations": len(first.log) + len(logs), "rounds_continued": len(logs), "part_hop": hop,
                  "extrapolations": {"kept": extrapolated, "undone": rejected}, "stopped_at_a_tail": stopped,
                  "gauss_newton": gn_record,
                  "seconds": time.perf_counter() - t_start,
@@ -1472,6 +1531,78 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     diag["warnings"] = list(c.diagnostics["warnings"]) + kept
     diag["low_confidence"] = bool(c.diagnostics["low_confidence"] or kept)
     return replace(c, diagnostics=diag, log=first.log + tuple(logs))
+
+
+def _hop_parts(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: int, s: CompletionSettings,
+               refit: Any) -> tuple[Completion, dict]:
+    """Try the ``n_parts`` parts with the most vertices turned out of the fit's basin.
+
+    A part whose data decide its rotation only weakly (a head seen from the front: a round shape
+    whose face is a few mm of relief in the sensor's noise) can sit 10-25 degrees off in a shallow
+    basin of the fit, which neither the alternation nor the Gauss-Newton stage leaves. Each part
+    alone (its children keep their rotations) is turned by +-each of ``s.hop_angles_deg`` about
+    the world x, y and z axes (its rotation premultiplied; the synthesis keeps the mesh joined at
+    its joints); each candidate is the model's own mesh at that pose (one synthesis, no refit),
+    scored by :func:`completion_objective` (on at most ``scan_subsample`` scan points, one fixed
+    subsample) against the same synthesis at the fit's pose. Each part's best candidate that
+    scores lower joins a list; the best ``s.hop_refits`` of them, best first, are refitted in turn
+    (``refit``: a function of a :class:`CompletionState`, the Gauss-Newton stage and one round
+    from it), and the first whose result scores lower than the fit on the whole scan and leaves no
+    scan tail or void the fit did not replaces it. Returns (the completion, a record: parts,
+    candidates tried, per refit its part / axis / angle, objective changes and verdict, accepted,
+    seconds)."""
+    t0 = time.perf_counter()
+    mdl = _Model(model, None)
+    counts = np.bincount(_vertex_parts(model), minlength=model.n_parts)
+    parts = [int(p) for p in np.argsort(-counts, kind="stable")[:n_parts]]
+    beta = None if c.shape is None or mdl.mu is None else np.asarray(c.shape, np.float64)
+
+    prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
+    no_markers = (np.zeros(0, np.int64), np.zeros((0, 3)))
+    Ps, Ns = P, N
+    if len(P) > s.scan_subsample:              # the candidates are ranked on one fixed subsample
+        keep = np.random.default_rng(s.seed).choice(len(P), s.scan_subsample, replace=False)
+        Ps, Ns = P[keep], N[keep]
+
+    def score(R: np.ndarray) -> float:
+        """completion_objective of the model's mesh at R (pose_gn.model_mesh, with beta fixed: 3 columns)."""
+        e = mdl.edges_fixed(R, mdl.unrotated(R), beta)
+        Y = model.solver.solve_columns(e.reshape(-1, 3))
+        Y += c.translation - Y.mean(axis=0)
+        return _objective_terms(model, R, Y, beta, e, (Ps, Ns), *no_markers, prior, s, 0.02)["total"]
+
+    R0 = np.asarray(c.part_rotations, np.float64)
+    base = score(R0)
+    bests = []                                    # per part: its best candidate that beats the fit's pose
+    tried = 0
+    for part in parts:
+        top = (base, None)
+        for ax in range(3):
+            for a in s.hop_angles_deg:
+                for sgn in (1.0, -1.0):
+                    R = R0.copy()
+                    R[part] = rotation_from_twist(np.radians(sgn * a) * np.eye(3)[ax]) @ R0[part]
+                    v = score(R)
+                    tried += 1
+                    if v < top[0]:
+                        top = (v, {"part": part, "axis": "xyz"[ax], "angle_deg": sgn * a, "R": R})
+        if top[1] is not None:
+            bests.append(top)
+    bests.sort(key=lambda b: b[0])
+    record = {"parts": parts, "candidates": tried, "accepted": False, "refits": []}
+    o_c = completion_objective(model, c, P, N, settings=s)["total"] if bests else None
+    for v, cand in bests[: s.hop_refits]:
+        nxt = refit(CompletionState(cand["R"], c.shape, c.translation))
+        o_n = completion_objective(model, nxt, P, N, settings=s)["total"]
+        ok = o_n < o_c and not (_misfit(nxt.diagnostics) and not _misfit(c.diagnostics))
+        record["refits"].append({k: cand[k] for k in ("part", "axis", "angle_deg")} |
+                                {"candidate_objective_change": v - base, "objective_change": o_n - o_c,
+                                 "accepted": bool(ok)})
+        if ok:
+            c, record["accepted"] = nxt, True
+            break
+    record["seconds"] = time.perf_counter() - t0
+    return c, record
 
 
 def _extrapolate_state(a: CompletionState, b: CompletionState, factor: float) -> CompletionState:

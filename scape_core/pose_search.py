@@ -63,6 +63,8 @@ joint) is scored in one batch too, the scan samples carried into each part's own
 looked up in a tree of that part built once per search; and a scan sample whose distance to a
 hypothesis's bounding box already exceeds what it could gain is not queried. All give the same
 scores as one evaluation per hypothesis (the found poses agreed to 3e-15 on 8 held-out scans).
+The independent stages (trunk starts, quick sweeps, full searches) run in forked worker processes
+(``workers``), with the same result as in one.
 
 Shapes: scan points / normals (p, 3) m; rotations (L, 3, 3); never imports scape_sim.
 """
@@ -113,7 +115,10 @@ class PoseSearchSettings:
     free_space_margin (m): with the scan's free space given (:func:`articulated_search`), every
     scored vertex also costs free_space_weight x its area x how far (beyond the margin, capped)
     it lies in the space the camera saw empty (the margin is wider than the map's own 3 cm: the
-    template's body is not the person's); seed: subsampling.
+    template's body is not the person's); workers: processes the independent stages run in at
+    once (the trunk starts, the quick sweeps, the full searches; forked, so where the platform forks
+    and not inside a worker process already, e.g. a completion restart; 0: as many as CPUs; 1: one
+    after the other; the result is the same either way); seed: subsampling.
 
     :meth:`for_view` gives the defaults per kind of scan."""
 
@@ -149,6 +154,7 @@ class PoseSearchSettings:
     root_polish: bool = True
     free_space_weight: float = 0.0
     free_space_margin: float = 0.06
+    workers: int = 0
     seed: int = 0
 
     @classmethod
@@ -429,6 +435,33 @@ class _Scorer:
         return np.minimum(d, self.tau)
 
 
+#: what the forked search workers run (set just before the fork; copy-on-write, nothing pickled in)
+_FORK_JOB: dict[str, Any] = {}
+
+
+def _fork_job(i: int) -> Any:
+    return _FORK_JOB["fn"](*_FORK_JOB["args"][i])
+
+
+def _fork_map(fn: Callable, args: list, workers: int) -> list:
+    """[fn(*a) for a in args], in up to ``workers`` forked processes (0: as many as CPUs) where
+    that is possible: the platform forks, there are several jobs and CPUs, and this is not a worker
+    process itself (daemonic processes cannot have children). ``fn`` may be a closure: the
+    children inherit it by the fork; only the results are pickled back."""
+    import multiprocessing as mp
+    import os
+
+    n = min(len(args), workers if workers > 0 else (os.cpu_count() or 1))
+    if n <= 1 or "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
+        return [fn(*a) for a in args]
+    _FORK_JOB.update(fn=fn, args=args)
+    try:
+        with mp.get_context("fork").Pool(n) as pool:
+            return pool.map(_fork_job, range(len(args)), chunksize=1)
+    finally:
+        _FORK_JOB.clear()
+
+
 def _small_tree(X: np.ndarray) -> cKDTree:
     """k-d tree of a few hundred posed vertices, built for one score. Built with the sliding
     midpoint rule (``balanced_tree=False``): about half the build-and-query time of the default
@@ -615,16 +648,17 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
     else:
         tilts = [np.zeros(3)] + [np.radians(a) * np.array(v, float) for a in s.tilt_deg
                                  for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
-        heads = []
-        for h in range(max(1, s.headings)):
-            for tilt in tilts:
-                Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, 2 * np.pi * h / max(1, s.headings)]))
-                R = np.tile(Rg, (L, 1, 1))
-                Xall, Nall = art.pose(R, np.zeros(3))
-                f = sc.facing(Nall)
-                t = scan_c - Xall[f].mean(0) if f.any() else scan_c - Xall.mean(0)
-                R, t = trunk_icp(R, t, s.trunk_iterations)
-                heads.append((trunk_score(R, t), h, R, t))
+        def trunk_start(h, tilt):
+            Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, 2 * np.pi * h / max(1, s.headings)]))
+            R = np.tile(Rg, (L, 1, 1))
+            Xall, Nall = art.pose(R, np.zeros(3))
+            f = sc.facing(Nall)
+            t = scan_c - Xall[f].mean(0) if f.any() else scan_c - Xall.mean(0)
+            R, t = trunk_icp(R, t, s.trunk_iterations)
+            return trunk_score(R, t), h, R, t
+
+        starts = [(h, tilt) for h in range(max(1, s.headings)) for tilt in tilts]
+        heads = _fork_map(trunk_start, starts, s.workers)
         heads.sort(key=lambda x: x[0])
         distinct = []
         for hd in heads:                                       # keep placements more than 30 degrees apart
@@ -902,10 +936,25 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
 
     # every kept trunk placement gets a quick first sweep; the best full_searches are searched in full
     times = {"trunk": time.perf_counter() - t_start}
-    results = []
-    for _, h, R, t in heads:
+    def counted(fn):
+        """fn's result and the part searches it ran, the counter left as it was (the same in a
+        forked worker and in this process)."""
+        def run(*a):
+            nonlocal n_evals
+            n0 = n_evals
+            out = fn(*a)
+            k, n_evals = n_evals - n0, n0
+            return out, k
+        return run
+
+    def quick(h, R, t):
         Rq = sweep_first(R, t, quick=True)
-        results.append((total_score(Rq, t), h, Rq if s.root_before_full else R, t))
+        return total_score(Rq, t), h, Rq if s.root_before_full else R, t
+
+    results = []
+    for res, k in _fork_map(counted(quick), [(h, R, t) for _, h, R, t in heads], s.workers):
+        results.append(res)
+        n_evals += k
     quick_scores = [float(v) for v, _, _, _ in results]
     results.sort(key=lambda x: x[0])
     times["quick"] = time.perf_counter() - t_start - sum(times.values())
@@ -928,7 +977,11 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         return total_score(R, t), first, R, t, art.scale, scale_scores
 
     # the best quick ones are searched in full (with the refining sweeps); the best result wins
-    full = [(*finish(R, t), h) for _, h, R, t in results[: max(1, s.full_searches)]]
+    full = []
+    for f, k in _fork_map(counted(lambda R, t, h: (*finish(R, t), h)),
+                          [(R, t, h) for _, h, R, t in results[: max(1, s.full_searches)]], s.workers):
+        full.append(f)
+        n_evals += k
     full_scores = [[float(f[1]), float(f[0])] for f in full]
     ranked = sorted(full, key=lambda f: f[0])
     _, _, R, t, art.scale, scale_scores, h = ranked[0]

@@ -161,6 +161,16 @@ def test_restarts_follow_the_kind_of_scan_unless_set(setup):
     assert restarts_for(CompletionSettings(restarts=3), N) == restarts_for(CompletionSettings(restarts=3), around) == 3
 
 
+def test_the_part_hop_follows_the_kind_of_scan_unless_set(setup):
+    from scape_core.completion import hop_parts_for
+
+    P, N, _ = _front_scan(setup["V"], setup["F"])
+    around = -N
+    around[::2] = N[::2]
+    assert hop_parts_for(CompletionSettings(), N) == 1 and hop_parts_for(CompletionSettings(), around) == 0
+    assert hop_parts_for(CompletionSettings(hop_parts=4), around) == 4 and hop_parts_for(CompletionSettings(hop_parts=0), N) == 0
+
+
 def test_scan_points_far_from_the_completed_body_are_flagged(setup):
     """The post-fit check: a clean front scan leaves a unimodal scan-to-mesh distance
     distribution (not flagged); the same scan with a limb-sized cluster where the body has none
@@ -337,11 +347,13 @@ def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_te
     on = complete(m, None, P, N, settings=s)
     d = on.diagnostics
     assert d["init"] == "scan" and d["rounds_continued"] > 0
+    assert d["part_hop"]["candidates"] == 12 and "accepted" in d["part_hop"]   # the largest part, 2 angles x 3 axes x 2
     assert d["before_continuing"]["energy"] == pytest.approx(off.diagnostics["energy"])
     assert any(r["stage"].startswith("continued: scan round") for r in on.log)
     assert np.linalg.norm(on.vertices - V, axis=1).mean() < np.linalg.norm(off.vertices - V, axis=1).mean()
 
 
+@pytest.mark.slow   # 45 s; the default continuation (Gauss-Newton + 1 round) never extrapolates
 def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad_jump(setup):
     """The continuation runs in chunks; every second chunk starts from the state extrapolated from
     the two before (a jump is kept only if its chunk explains the scan no worse); the jump itself
@@ -472,7 +484,9 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("free_space_area", float("nan")), ("restarts", 0), ("restarts", True),
                                           ("restarts", 1.5), ("restart_workers", -1),
                                           ("gauss_newton_iterations", 1.5), ("scan_marker_weight", 0.0),
-                                          ("scan_marker_weight", True)])
+                                          ("scan_marker_weight", True), ("hop_parts", -1), ("hop_parts", 1.5),
+                                          ("hop_angles_deg", ()), ("hop_angles_deg", (10.0, 180.0)),
+                                          ("hop_angles_deg", 10.0), ("hop_refits", -1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})

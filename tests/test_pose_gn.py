@@ -143,3 +143,44 @@ def test_gauss_newton_swings_a_misplaced_leg_back_onto_the_scan(sm):
         out[gn] = (c.diagnostics["scan_unexplained"], np.linalg.norm(c.vertices - V, axis=1).mean())
     assert out[0][0] and not out[20][0], out
     assert out[20][1] < 0.3 * out[0][1], out
+
+
+def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_right_one(sm):
+    """The largest part turned 20 degrees about the vertical, in a fit that keeps it there: the
+    hop's best candidate turns it back, its refit lowers the objective and the error, and it is
+    taken. From the right pose no candidate is taken unless it lowers the objective."""
+    from scape_core.skeleton import part_motions
+    from tests.test_completion import _front_scan
+
+    model = sm["model"]
+    R, _ = part_motions(model.template_vertices, sm["poses"][3], model.faces, model.face_parts, model.n_parts)
+    beta = np.array([1.0, -0.6, 0.4])
+    V = model.synthesize(R, beta, translation=np.array([0.1, -0.05, 1.0]))
+    P, N, _ = _front_scan(V, model.faces)
+    big = int(np.argmax(np.bincount(C._vertex_parts(model), minlength=model.n_parts)))
+    s = C.CompletionSettings(gauss_newton_iterations=0, correspondence_rounds=1)
+    refit_s = C.CompletionSettings(correspondence_rounds=1, gauss_newton_iterations=10)
+
+    def refit(state):
+        return C.complete(model, None, P, N, init=state, settings=refit_s)
+
+    def err(c):
+        return np.linalg.norm(c.vertices - V, axis=1).mean()
+
+    Rw = R.copy()
+    Rw[big] = rotation_from_twist(np.array([0.0, 0.0, np.radians(20)])) @ R[big]
+    c = C.complete(model, None, P, N, init=C.CompletionState(Rw, beta, V.mean(0)), settings=s)
+    out, rec = C._hop_parts(c, model, P, N, 1, C.CompletionSettings(), refit)
+    assert rec["parts"] == [big] and rec["candidates"] == 12
+    first = rec["refits"][0]
+    assert first["part"] == big and first["axis"] == "z" and first["angle_deg"] < 0, rec   # turned back, not further
+    assert rec["accepted"] and first["accepted"] and first["objective_change"] < 0, rec
+    assert err(out) < 0.5 * err(c), (err(c), err(out))
+    ang = np.degrees(np.arccos(np.clip((np.trace(out.part_rotations[big] @ R[big].T) - 1) / 2, -1, 1)))
+    assert ang < 5.0, ang
+
+    good = C.complete(model, None, P, N, init=C.CompletionState(R, beta, V.mean(0)), settings=s)
+    o0 = C.completion_objective(model, good, P, N)["total"]
+    out2, rec2 = C._hop_parts(good, model, P, N, 1, C.CompletionSettings(), refit)
+    assert C.completion_objective(model, out2, P, N)["total"] <= o0
+    assert rec2["accepted"] == (out2 is not good)

@@ -60,11 +60,16 @@ def test_search_recovers_a_pose_from_an_all_around_scan(setup):
     art = ArticulatedTemplate(model)
     t_true = np.array([0.2, -0.1, 0.0])
     X, N = art.pose(setup["R"], t_true)
-    res = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(headings=4))
+    res = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(headings=4, workers=2))
     err = np.linalg.norm(res.vertices - X, axis=1)
     assert err.mean() < 0.025 and np.median(err) < 0.01, (err.mean(), np.median(err))
     assert res.part_rotations.shape == (model.n_parts, 3, 3)
     assert not res.info["single_view"]
+    # the trunk starts, quick sweeps and full searches in two forked workers find what one process does
+    one = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(headings=4, workers=1))
+    assert np.array_equal(one.part_rotations, res.part_rotations) and np.array_equal(one.translation, res.translation)
+    for k in ("trunk_scores", "quick_scores", "full_scores", "part_searches", "scale"):
+        assert one.info[k] == res.info[k], k
 
 
 def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
@@ -125,6 +130,7 @@ def test_batched_rotation_scores_equal_one_score_per_rotation(setup, view):
     assert sc.scan_distance(P[:5]).max() < 1e-9 + sc.h
 
 
+@pytest.mark.slow   # 28 s; the search's free-space weight is 0 by default
 def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_alike(setup):
     """With the scan's free space (a front view, its camera known), a part rotated off the scan
     toward the camera pays for its area there; the right pose pays nothing; the batched scores
@@ -216,6 +222,7 @@ def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(s
     assert info[0.0]["candidates_score_mm"] is not None and info[0.0]["candidates_score_mm"] > 0
 
 
+@pytest.mark.slow   # 25 s; an option test (pose_prior = 0)
 def test_pose_prior_zero_turns_the_learned_prior_off_in_the_marker_free_search_too(setup):
     from scape_core.completion import CompletionSettings
 
