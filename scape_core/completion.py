@@ -1050,18 +1050,6 @@ def complete(
     return result
 
 
-#: what the forked restart workers read (set just before the fork; copy-on-write, nothing pickled in)
-_RESTART_JOB: dict[str, Any] = {}
-
-
-def _restart_fit(seed: int) -> Completion:
-    j = _RESTART_JOB
-    P, N = j["scan"]
-    return _fit(j["model"], None, P, N, marker_map=j["marker_map"], init=None, fixed_shape=j["fixed_shape"],
-                pose_candidates=j["pose_candidates"], settings=replace(j["settings"], seed=seed),
-                free_space=j["free_space"])
-
-
 def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
                       s: CompletionSettings, free_space: Any) -> Completion:
     """``s.restarts`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
@@ -1069,23 +1057,17 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     (``restart_workers``) where the platform forks, else one after the other. The winner's
     diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh distance,
     warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
-    import multiprocessing as mp
-    import os
+    from scape_core.parallel import fork_map
 
     t0 = time.perf_counter()
     seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
-    workers = s.restart_workers or min(len(seeds), os.cpu_count() or 1)
-    _RESTART_JOB.update(model=model, scan=scan, marker_map=marker_map, fixed_shape=fixed_shape,
-                        pose_candidates=pose_candidates, settings=s, free_space=free_space)
-    try:
-        if workers > 1 and "fork" in mp.get_all_start_methods():
-            with mp.get_context("fork").Pool(min(workers, len(seeds))) as pool:
-                fits = pool.map(_restart_fit, seeds, chunksize=1)
-        else:
-            fits = [_restart_fit(k) for k in seeds]
-    finally:
-        _RESTART_JOB.clear()
     P, N = scan
+
+    def fit(seed: int) -> Completion:
+        return _fit(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
+                    pose_candidates=pose_candidates, settings=replace(s, seed=seed), free_space=free_space)
+
+    fits = fork_map(fit, [(k,) for k in seeds], s.restart_workers)
     objs = [completion_objective(model, c, P, N, settings=s)["total"] for c in fits]
     k = int(np.argmin(objs))
     diag = dict(fits[k].diagnostics)

@@ -78,6 +78,7 @@ from typing import Any, Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from scape_core.parallel import fork_map
 from scape_core.rotations import rotation_from_covariance, rotation_from_twist
 
 
@@ -435,33 +436,6 @@ class _Scorer:
         return np.minimum(d, self.tau)
 
 
-#: what the forked search workers run (set just before the fork; copy-on-write, nothing pickled in)
-_FORK_JOB: dict[str, Any] = {}
-
-
-def _fork_job(i: int) -> Any:
-    return _FORK_JOB["fn"](*_FORK_JOB["args"][i])
-
-
-def _fork_map(fn: Callable, args: list, workers: int) -> list:
-    """[fn(*a) for a in args], in up to ``workers`` forked processes (0: as many as CPUs) where
-    that is possible: the platform forks, there are several jobs and CPUs, and this is not a worker
-    process itself (daemonic processes cannot have children). ``fn`` may be a closure: the
-    children inherit it by the fork; only the results are pickled back."""
-    import multiprocessing as mp
-    import os
-
-    n = min(len(args), workers if workers > 0 else (os.cpu_count() or 1))
-    if n <= 1 or "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
-        return [fn(*a) for a in args]
-    _FORK_JOB.update(fn=fn, args=args)
-    try:
-        with mp.get_context("fork").Pool(n) as pool:
-            return pool.map(_fork_job, range(len(args)), chunksize=1)
-    finally:
-        _FORK_JOB.clear()
-
-
 def _small_tree(X: np.ndarray) -> cKDTree:
     """k-d tree of a few hundred posed vertices, built for one score. Built with the sliding
     midpoint rule (``balanced_tree=False``): about half the build-and-query time of the default
@@ -658,7 +632,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
             return trunk_score(R, t), h, R, t
 
         starts = [(h, tilt) for h in range(max(1, s.headings)) for tilt in tilts]
-        heads = _fork_map(trunk_start, starts, s.workers)
+        heads = fork_map(trunk_start, starts, s.workers)
         heads.sort(key=lambda x: x[0])
         distinct = []
         for hd in heads:                                       # keep placements more than 30 degrees apart
@@ -952,7 +926,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
         return total_score(Rq, t), h, Rq if s.root_before_full else R, t
 
     results = []
-    for res, k in _fork_map(counted(quick), [(h, R, t) for _, h, R, t in heads], s.workers):
+    for res, k in fork_map(counted(quick), [(h, R, t) for _, h, R, t in heads], s.workers):
         results.append(res)
         n_evals += k
     quick_scores = [float(v) for v, _, _, _ in results]
@@ -978,7 +952,7 @@ def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
 
     # the best quick ones are searched in full (with the refining sweeps); the best result wins
     full = []
-    for f, k in _fork_map(counted(lambda R, t, h: (*finish(R, t), h)),
+    for f, k in fork_map(counted(lambda R, t, h: (*finish(R, t), h)),
                           [(R, t, h) for _, h, R, t in results[: max(1, s.full_searches)]], s.workers):
         full.append(f)
         n_evals += k

@@ -1,0 +1,34 @@
+"""Independent jobs in forked worker processes (the completion's restarts, the pose search's stages).
+
+Shapes: none; never imports scape_sim.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+#: what the forked workers run (set just before the fork; copy-on-write, nothing pickled in)
+_FORK_JOB: dict[str, Any] = {}
+
+
+def _fork_job(i: int) -> Any:
+    return _FORK_JOB["fn"](*_FORK_JOB["args"][i])
+
+
+def fork_map(fn: Callable, args: list, workers: int) -> list:
+    """[fn(*a) for a in args], in up to ``workers`` forked processes (0: as many as CPUs) where
+    that is possible: the platform forks, there are several jobs and CPUs, and this is not a worker
+    process itself (daemonic processes cannot have children). ``fn`` may be a closure: the
+    children inherit it by the fork; only the results are pickled back."""
+    import multiprocessing as mp
+    import os
+
+    n = min(len(args), workers if workers > 0 else (os.cpu_count() or 1))
+    if n <= 1 or "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
+        return [fn(*a) for a in args]
+    _FORK_JOB.update(fn=fn, args=args)
+    try:
+        with mp.get_context("fork").Pool(n) as pool:
+            return pool.map(_fork_job, range(len(args)), chunksize=1)
+    finally:
+        _FORK_JOB.clear()
