@@ -389,7 +389,12 @@ class RegistrationConfig:
     """Knobs of :func:`register`. Lengths in metres; one entry per level in the tuples.
 
     stiffness        ARAP weight per level (coarse -> fine), relative to a data weight of 1
-    marker_weight    marker weight per level (multiplies each marker's confidence)
+    marker_weight    marker weight per level (multiplies each marker's confidence: 1 for a hand
+                     click, ``cc_weight`` x the CC confidence for a Correlated Correspondence
+                     marker). Constant 30 by default: the clicks hold through the fine levels (with
+                     a schedule fading to 0.1 the fit ended 15 mm from exact elbow clicks on
+                     average, up to 39; docs/registration.md, "Twenty-first session")
+    cc_weight        :func:`register_scan` only: the CC markers' confidences are scaled by this
     max_distance     data pairs further than this are rejected, per level
     iterations       ICP iterations per level (early exit when the largest vertex move < tol)
     marker_only_iterations  ARAP iterations driven by markers alone before any data is used
@@ -415,7 +420,9 @@ class RegistrationConfig:
     voxel            the scan is averaged on this voxel grid first (0 = off): less noise, faster search
     remove_outliers  drop isolated scan points first
     refine_passes    :func:`register_scan` only: run the whole schedule this many more times, each
-                     from the previous fit with the hand markers only (CC markers off)
+                     from the previous fit with the hand markers only (CC markers off); 3 by
+                     default (about 1.5 s each; 12 noise-free benchmark scans 9.95 / 9.27 / 8.87 /
+                     8.46 mm after 1 / 2 / 3 / 5 passes, docs/registration.md)
     rotation_smoothing  the ARAP local step fits each vertex's rotation to its edge covariance
                      averaged over this many random-walk steps on the mesh (about sqrt(steps)
                      rings): limb-sized rigidity, and rotations that travel further per
@@ -423,7 +430,8 @@ class RegistrationConfig:
     """
 
     stiffness: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
-    marker_weight: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
+    marker_weight: tuple[float, ...] = (30.0, 30.0, 30.0, 30.0, 30.0)
+    cc_weight: float = 0.3
     max_distance: tuple[float, ...] = (0.08, 0.04, 0.02, 0.015, 0.01)
     iterations: int = 4
     marker_only_iterations: int = 8
@@ -445,7 +453,7 @@ class RegistrationConfig:
     mls_coarse: bool = True
     mls_hand_weight: float = 1.0
     voxel: float = 0.003
-    refine_passes: int = 1
+    refine_passes: int = 3
     rotation_smoothing: int = 8
 
     def __post_init__(self):
@@ -454,6 +462,8 @@ class RegistrationConfig:
             raise InputError("registration config: stiffness, marker_weight and max_distance need one entry per level")
         if min(self.stiffness) <= 0 or min(self.max_distance) <= 0 or min(self.marker_weight) < 0:
             raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
+        if not self.cc_weight >= 0:
+            raise InputError(f"registration config: cc_weight {self.cc_weight}, expected >= 0")
         if self.refine_passes < 0:
             raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
         if self.rotation_smoothing < 0:
@@ -812,7 +822,7 @@ def register_scan(
     template_markers: dict[str, Any],
     scan_markers: dict[str, Any],
     use_cc: bool = True,
-    cc_weight: float = 1.0,
+    cc_weight: float | None = None,
     config: RegistrationConfig = RegistrationConfig(),
     cc_config=None,
 ) -> tuple[RegistrationResult, Any]:
@@ -820,7 +830,8 @@ def register_scan(
     non-rigid registration. Returns (RegistrationResult, CCResult or None).
 
     template_markers / scan_markers: name -> (3,) positions (scan names must be template names).
-    cc_weight scales the CC markers' confidences relative to the hand markers (weight 1).
+    cc_weight scales the CC markers' confidences relative to the hand markers (weight 1); None:
+    ``config.cc_weight``.
     """
     points, normals = validate_scan(points, normals)
     if config.remove_outliers:                  # once, for CC and registration
@@ -837,7 +848,8 @@ def register_scan(
         cc = correlated_correspondence(template_V, template_F, points, normals, hand,
                                        replace(cc_config or CCConfig(), remove_outliers=False))
         ccm = cc.markers
-        ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * cc_weight, ccm.names)
+        w_cc = config.cc_weight if cc_weight is None else cc_weight
+        ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * w_cc, ccm.names)
     cfg = replace(config, remove_outliers=False)
     if config.refine_passes and config.voxel > 0:
         # every pass fits the same voxel-averaged scan: average it once (CC above used the raw points)

@@ -51,7 +51,7 @@ class RegisterConfig:
     cc: bool = field(default=True, metadata=spec(doc="Correlated Correspondence markers (else hand markers only)"))
     datasets: tuple[str, ...] = field(default=("pose",), metadata=spec(choices=("pose", "body")))
     max_scans: int = field(default=0, metadata=spec(min=0, doc="register only the first N scans (0 = all)"))
-    refine_passes: int = field(default=1, metadata=spec(
+    refine_passes: int = field(default=3, metadata=spec(
         min=0, max=5, doc="the registration schedule again from the fit, hand markers only (0 = one pass; ~1.5 s each)"))
 
 

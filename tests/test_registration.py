@@ -50,6 +50,17 @@ def marker_vertices(V, k=10, seed=0):
     return farthest_point_sampling(V, k, seed)
 
 
+def tangential_slide(X: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(n, 3) m: a smooth displacement of up to ~15 mm along the surface (normal part removed),
+    which point-to-plane data cannot see."""
+    from scape_core.registration import vertex_normals
+
+    Nx = vertex_normals(X, F)
+    z = X[:, 2]
+    d = np.column_stack([np.sin(9 * z), np.cos(7 * z), np.sin(5 * z + 1)]) * 0.015
+    return d - (d * Nx).sum(1, keepdims=True) * Nx
+
+
 @pytest.fixture(scope="module")
 def body():
     V, F = small_body()
@@ -78,14 +89,9 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     """Point-to-plane data cannot see sliding; only the regulariser can. With the template as the
     ARAP rest shape a start whose vertices slid ~14 mm along the surface is pulled back, with the
     start itself as the rest shape the slide stays."""
-    from scape_core.registration import vertex_normals
-
     V, F, X, ids = body
     P, N = samples(X, F, seed=1)
-    Nx = vertex_normals(X, F)
-    z = X[:, 2]
-    d = np.column_stack([np.sin(9 * z), np.cos(7 * z), np.sin(5 * z + 1)]) * 0.015
-    d -= (d * Nx).sum(1, keepdims=True) * Nx
+    d = tangential_slide(X, F)
     start = X + d
     errs = {}
     for rest in ("template", "init"):
@@ -97,6 +103,28 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     assert errs["init"] > 0.7 * start_err
     with pytest.raises(InputError, match="rest_shape"):
         RegistrationConfig(rest_shape="previous")
+
+
+def test_clicks_hold_through_the_fine_levels(body):
+    """Exact clicks are honoured at the end: with the default constant marker weight the fit from a
+    start that slid along the surface ends within 2 mm of every click, and closer to the truth than
+    with the old schedule fading the clicks to 0.1 at the finest level."""
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=1)
+    d = tangential_slide(X, F)
+    m = _markers(F, ids, X)
+    out = {}
+    for name, cfg in (("default", RegistrationConfig()),
+                      ("fading", RegistrationConfig(marker_weight=(10.0, 3.0, 1.0, 0.3, 0.1)))):
+        r = register(V, F, P, N, m, initial_vertices=X + d, config=cfg)
+        assert r.converged, r.message
+        out[name] = (float(np.linalg.norm(m.positions(r.vertices, F) - m.targets, axis=1).max()),
+                     float(np.linalg.norm(r.vertices - X, axis=1).mean()))
+    assert out["default"][0] < 0.002 < out["fading"][0], out
+    assert out["default"][1] < out["fading"][1], out
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(InputError, match="cc_weight"):
+            RegistrationConfig(cc_weight=bad)
 
 
 def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(body):
@@ -225,9 +253,8 @@ def test_register_scan_stage_with_named_markers(body):
     r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=0))
     assert cc is None and r.converged
     assert np.linalg.norm(r.vertices - X, axis=1).mean() < 0.005
-    # a refining pass (the default: one) runs the whole schedule again from the fit and does not make it worse
-    assert RegistrationConfig().refine_passes == 1
-    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False)
+    # a refining pass runs the whole schedule again from the fit and does not make it worse
+    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=1))
     n_levels = len(RegistrationConfig().stiffness)
     assert r2.converged and len([lv for lv in r2.levels if "level" in lv]) == 2 * n_levels
     assert r2.iterations > r.iterations and "refine_pass_1" in r2.times
