@@ -822,7 +822,6 @@ def register_scan(
     template_markers: dict[str, Any],
     scan_markers: dict[str, Any],
     use_cc: bool = True,
-    cc_weight: float | None = None,
     config: RegistrationConfig = RegistrationConfig(),
     cc_config=None,
 ) -> tuple[RegistrationResult, Any]:
@@ -830,8 +829,7 @@ def register_scan(
     non-rigid registration. Returns (RegistrationResult, CCResult or None).
 
     template_markers / scan_markers: name -> (3,) positions (scan names must be template names).
-    cc_weight scales the CC markers' confidences relative to the hand markers (weight 1); None:
-    ``config.cc_weight``.
+    ``config.cc_weight`` scales the CC markers' confidences relative to the hand markers (weight 1).
     """
     points, normals = validate_scan(points, normals)
     if config.remove_outliers:                  # once, for CC and registration
@@ -848,8 +846,7 @@ def register_scan(
         cc = correlated_correspondence(template_V, template_F, points, normals, hand,
                                        replace(cc_config or CCConfig(), remove_outliers=False))
         ccm = cc.markers
-        w_cc = config.cc_weight if cc_weight is None else cc_weight
-        ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * w_cc, ccm.names)
+        ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * config.cc_weight, ccm.names)
     cfg = replace(config, remove_outliers=False)
     if config.refine_passes and config.voxel > 0:
         # every pass fits the same voxel-averaged scan: average it once (CC above used the raw points)
