@@ -45,7 +45,7 @@ def main(argv=None) -> None:
     import trimesh
 
     from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.registration import bind_markers, register, register_scan
+    from scape_core.registration import bind_markers, register, register_scan, registration_distortion
     from scape_core.template import build_template
     from scape_sim import markers as SM
     from scape_sim.evaluate import registration as EV
@@ -98,14 +98,17 @@ def main(argv=None) -> None:
             gtV, _ = load_mesh(data / "pose" / f"pose_{k:03d}.ply")
             scan, _ = scan_mesh(gtV, gtF, rig, seed=k, compute_coverage=False)
             smk = SM.markers_for_scan(scan.points, truth, gtV, names=names, click_noise=click, seed=k)
-            row = {"scan": f"pose_{k:03d}", "pose": truth.pose_names[k]}
+            # the truth's own stretch against the template pose (its topology): how far from an
+            # isometry the skin really moved (docs/registration.md, "Flagging a misregistration")
+            row = {"scan": f"pose_{k:03d}", "pose": truth.pose_names[k],
+                   "gt_distortion": registration_distortion(gtV, gtV0, gtF)[0]}
             # ours, full
             t0 = time.perf_counter()
             res, cc = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=True, config=cfg, cc_config=cccfg)
             t_ours = time.perf_counter() - t0
             m = EV.evaluate_registration(res.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals, truth.face_parts, PARTS)
             mc = EV.evaluate_cc(cc, face, bary, gtV, gtF)
-            row["ours"] = {**m, **mc, "time_s": t_ours, "converged": res.converged}
+            row["ours"] = {**m, **mc, "time_s": t_ours, "converged": res.converged, "distortion": res.distortion}
             # ours, hand markers only
             if not a.no_baseline_no_cc:
                 t0 = time.perf_counter()
@@ -132,6 +135,7 @@ def main(argv=None) -> None:
                     r = row[meth]
                     line += (f" | {meth}: corr {r['corr_mean_mm']:.1f}/{r['corr_median_mm']:.1f}/{r['corr_p95_mm']:.1f} mm"
                              f" m2s {r['mesh_to_scan_mean_mm']:.2f} t {r['time_s']:.1f}s")
+            line += f" | distortion {row['ours']['distortion']:.3f} (truth {row['gt_distortion']:.3f})"
             line += (f" | CC {row['ours']['cc_markers']} med {row['ours']['cc_median_mm']:.1f} p95 "
                      f"{row['ours']['cc_p95_mm']:.1f} out {row['ours']['cc_outlier_rate']:.2f}")
             print(line, flush=True)
@@ -156,6 +160,15 @@ def main(argv=None) -> None:
         print(f"CC markers: {np.mean([r['cc_markers'] for r in cc_rows]):.0f} per scan, median "
               f"{np.mean([r['cc_median_mm'] for r in cc_rows]):.1f} mm, p95 {np.mean([r['cc_p95_mm'] for r in cc_rows]):.1f} mm, "
               f"outlier rate (>30 mm) {np.mean([r['cc_outlier_rate'] for r in cc_rows]):.2f}")
+        flagged = [r for r in rows if not r["ours"]["converged"]]
+        print(f"ours, flagged unconverged: {len(flagged)} of {len(rows)}"
+              + "".join(f"; {r['scan']} {r['pose']} distortion {r['ours']['distortion']:.3f}, corr "
+                        f"{r['ours']['corr_mean_mm']:.1f} mm" for r in flagged)
+              + f" (largest distortion kept: {max([r['ours']['distortion'] for r in rows if r['ours']['converged']], default=float('nan')):.3f})")
+        per_part = {p: float(np.mean([r["ours"]["corr_mean_mm_per_part"][p] for r in rows]))
+                    for p in rows[0]["ours"]["corr_mean_mm_per_part"]}
+        print("ours, per part (mean over the scans, mm): "
+              + ", ".join(f"{p} {v:.1f}" for p, v in sorted(per_part.items(), key=lambda kv: -kv[1])))
         # diagnosis (truth only): how much of the error is whole parts placed rigidly wrong / twisted
         rig = np.mean([r["corr_mean_mm_part_rigid"] for r in cc_rows])
         unt = np.mean([r["corr_mean_mm_part_untwisted"] for r in cc_rows])
@@ -164,7 +177,7 @@ def main(argv=None) -> None:
         print(f"ours, oracle diagnosis: every GT part moved rigidly onto its truth {rig:.1f} mm; only each "
               f"part's twist about its long axis undone {unt:.1f} mm; mean |twist| "
               + ", ".join(f"{p} {v:.0f}" for p, v in worst) + " deg")
-        summ["ours"].update({"corr_mean_mm_part_rigid": float(rig), "corr_mean_mm_part_untwisted": float(unt),
+        summ["ours"].update({"corr_mean_mm_per_part": per_part, "corr_mean_mm_part_rigid": float(rig), "corr_mean_mm_part_untwisted": float(unt),
                              "part_twist_deg": tw})
         tgt = 5.0 if cond == "noise_free" else 8.0
         o = summ["ours"]

@@ -103,6 +103,27 @@ def check_triangles(V: np.ndarray, F: np.ndarray, where: str = "mesh") -> None:
         )
 
 
+def triangle_stretch(V: np.ndarray, V0: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(m, 2) principal stretches s1 >= s2 >= 0 of every triangle from rest V0 (n, 3) to V (n, 3).
+
+    The singular values of the in-plane deformation gradient J (3 x 2) that maps the rest
+    triangle's edges onto the deformed ones: 1, 1 for a rigid motion, c, c for a uniform scale by
+    c, (2, 1) for a stretch to twice the length along one direction. Unitless. Computed in closed
+    form from the eigenvalues of J^T J (no per-triangle SVD)."""
+    e = template_edges(V, F)                                     # (m, 2, 3) deformed
+    e0 = template_edges(V0, F)                                   # (m, 2, 3) rest
+    # an orthonormal frame (u, w) of each rest triangle's plane; rest edges in it: (m, 2, 2)
+    u = e0[:, 0] / np.linalg.norm(e0[:, 0], axis=1, keepdims=True)
+    n = np.cross(e0[:, 0], e0[:, 1])
+    w = np.cross(n / np.linalg.norm(n, axis=1, keepdims=True), u)
+    R = np.stack([np.einsum("mjd,md->mj", e0, u), np.einsum("mjd,md->mj", e0, w)], axis=1)   # columns: edges
+    J = np.swapaxes(e, 1, 2) @ np.linalg.inv(R)                  # (m, 3, 2)
+    G = np.swapaxes(J, 1, 2) @ J                                 # (m, 2, 2) = J^T J
+    a, b, c = G[:, 0, 0], G[:, 0, 1], G[:, 1, 1]
+    mid, rad = 0.5 * (a + c), np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    return np.sqrt(np.maximum(np.column_stack([mid + rad, mid - rad]), 0.0))
+
+
 def edges_from_transforms(T: np.ndarray, edges_hat: np.ndarray) -> np.ndarray:
     """Apply per-triangle 3x3 transforms to template edges: T (m, 3, 3), edges_hat (m, 2, 3) -> (m, 2, 3)."""
     return np.matmul(edges_hat, np.swapaxes(T, -1, -2))          # batched: ~2.5x faster than einsum

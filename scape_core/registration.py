@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from scape_core.deformation import triangle_areas
+from scape_core.deformation import triangle_areas, triangle_stretch
 from scape_core.io import InputError
 from scape_core.rotations import nearest_rotation
 
@@ -114,7 +114,7 @@ def check_template(V: np.ndarray, F: np.ndarray, where: str = "template") -> Non
     if F.min() < 0 or F.max() >= V.shape[0]:
         raise InputError(f"{where}: face indices out of range [0, {V.shape[0]})")
     e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
+    _, counts = np.unique(e[:, 0] * np.int64(V.shape[0]) + e[:, 1], return_counts=True)   # 1-D edge keys
     if (counts > 2).any():
         raise InputError(f"{where}: not manifold ({int((counts > 2).sum())} edges shared by more than 2 triangles)")
     used = np.zeros(V.shape[0], bool)
@@ -128,9 +128,8 @@ def check_template(V: np.ndarray, F: np.ndarray, where: str = "template") -> Non
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (n, 3)."""
     fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for a in range(3):
-        np.add.at(N, F[:, a], fn)
+    idx = np.asarray(F).ravel()               # each face's normal onto its 3 corners (bincount: no ufunc.at)
+    N = np.column_stack([np.bincount(idx, weights=np.repeat(fn[:, d], 3), minlength=len(V)) for d in range(3)])
     nrm = np.linalg.norm(N, axis=1, keepdims=True)
     return N / np.maximum(nrm, 1e-20)
 
@@ -315,7 +314,9 @@ def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "
 def mesh_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
     """(n, n) symmetric sparse matrix of edge lengths (for Dijkstra geodesics)."""
     e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    e = np.unique(e, axis=0)
+    n = V.shape[0]
+    key = np.unique(e[:, 0] * np.int64(n) + e[:, 1])          # 1-D keys: the rows of unique(axis=0), same order
+    e = np.column_stack([key // n, key % n])
     w = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
     n = V.shape[0]
     G = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
@@ -407,6 +408,16 @@ class RegistrationConfig:
     tol              convergence: largest vertex move (m) within a level
     fail_residual    the run fails (converged=False) when the median data residual exceeds this (m)
     fail_coverage    ... or when fewer than this fraction of vertices have data at the end
+    fail_distortion  ... or when the fit's distortion (:func:`registration_distortion`: area-weighted
+                     mean of (s1 - 1)^2 + (s2 - 1)^2 over the triangles' principal stretches against
+                     the template at the fit's size) exceeds this. The surface can fit while a limb
+                     is misplaced (a squat registered 85 mm from the truth with a 0.4 mm residual);
+                     such fits stretch the template far more than good fits do. 0.045 separates them
+                     on the benchmark: registrations within 29 mm of the truth come to 0.004-0.031,
+                     the three beyond to 0.051-0.127. A symptom test tied to this regulariser: real
+                     skin stretches too (the anny ground truth beyond 0.045 in 23 of 69 poses), and
+                     a fit that reproduced such stretch would be flagged (docs/registration.md,
+                     "Flagging a misregistration")
     allow_scale      the initial marker alignment may scale the template
     mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
     rest_shape       the ARAP rest shape: "template" (the scaled template), "init" (the marker-driven
@@ -443,6 +454,7 @@ class RegistrationConfig:
     tol: float = 2e-4
     fail_residual: float = 0.005
     fail_coverage: float = 0.3
+    fail_distortion: float = 0.045
     allow_scale: bool = True
     remove_outliers: bool = True
     mls_init: bool = True
@@ -464,6 +476,9 @@ class RegistrationConfig:
             raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
         if not self.cc_weight >= 0:
             raise InputError(f"registration config: cc_weight {self.cc_weight}, expected >= 0")
+        if not self.fail_distortion > 0:
+            raise InputError(f"registration config: fail_distortion {self.fail_distortion}, expected > 0 "
+                             "(a large value switches the test off)")
         if self.refine_passes < 0:
             raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
         if self.rotation_smoothing < 0:
@@ -481,6 +496,8 @@ class RegistrationResult:
     vertices (n, 3) the deformed template (the template's topology); converged; message;
     residual_median / residual_p95 (m): |normal distance| of the accepted data pairs at the end;
     coverage: fraction of vertices with an accepted data pair at the end; marker_rms (m);
+    distortion: :func:`registration_distortion` of the result (unitless; nan when not measured);
+    stretched_area: the share of the template's area stretched beyond 1.5x;
     levels: per-level diagnostics; times (s); iterations (total ICP iterations).
     """
 
@@ -495,13 +512,16 @@ class RegistrationResult:
     levels: tuple[dict, ...] = ()
     times: dict = field(default_factory=dict)
     solver: str = ""
+    distortion: float = float("nan")
+    stretched_area: float = float("nan")
 
     def diagnostics(self) -> dict:
         """JSON-able summary (no arrays)."""
         return {
             "converged": self.converged, "message": self.message, "iterations": self.iterations,
             "residual_median_m": self.residual_median, "residual_p95_m": self.residual_p95,
-            "coverage": self.coverage, "marker_rms_m": self.marker_rms, "levels": list(self.levels),
+            "coverage": self.coverage, "marker_rms_m": self.marker_rms, "distortion": self.distortion,
+            "stretched_area": self.stretched_area, "levels": list(self.levels),
             "times_s": dict(self.times), "solver": self.solver, "n_vertices": int(len(self.vertices)),
         }
 
@@ -755,6 +775,10 @@ def register(
         problems.append(f"median residual {r_med * 1000:.1f} mm > {cfg.fail_residual * 1000:.1f} mm")
     if coverage < cfg.fail_coverage:
         problems.append(f"only {coverage:.0%} of vertices near the scan (< {cfg.fail_coverage:.0%})")
+    distortion, stretched = (registration_distortion(X, X0, F) if np.isfinite(X).all() else (float("inf"), 1.0))
+    if distortion > cfg.fail_distortion:
+        problems.append(f"distortion {distortion:.3f} > {cfg.fail_distortion:.3f}: the fit stretches the template far "
+                        f"more than good fits do ({stretched:.1%} of its area beyond 1.5x), likely misregistered")
     converged = not problems
     msg = ("converged" if converged else "did not converge: " + "; ".join(problems)) + \
         f" (median residual {r_med * 1000:.2f} mm, coverage {coverage:.0%}, {total_it} ICP iterations)"
@@ -764,7 +788,22 @@ def register(
         residual_p95=r_p95, coverage=coverage, marker_rms=m_rms,
         levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
                                  "n_markers": k_m, "factorisations": factor.n_factor if factor else 0},),
-        times=times, solver=factor.backend if factor else "")
+        times=times, solver=factor.backend if factor else "", distortion=distortion, stretched_area=stretched)
+
+
+def registration_distortion(X: np.ndarray, X0: np.ndarray, F: np.ndarray, stretch_limit: float = 1.5
+                            ) -> tuple[float, float]:
+    """How far a registered mesh X (n, 3) is stretched from the template X0 (n, 3), F (m, 3).
+
+    The template is first scaled to X's surface area (a bigger person is not a distortion); then
+    per triangle the principal stretches s1 >= s2 (:func:`scape_core.deformation.triangle_stretch`).
+    Returns (distortion, stretched): the area-weighted mean of (s1 - 1)^2 + (s2 - 1)^2 (0 for an
+    isometry; unitless) and the share of the template's area with s1 > ``stretch_limit``."""
+    a0 = triangle_areas(X0, F)
+    scale = float(np.sqrt(triangle_areas(X, F).sum() / a0.sum()))
+    s = triangle_stretch(X, X0 * scale, F)
+    w = a0 / a0.sum()
+    return float((w * ((s[:, 0] - 1) ** 2 + (s[:, 1] - 1) ** 2)).sum()), float(w[s[:, 0] > stretch_limit].sum())
 
 
 # ------------------------------------------------------------------------------- scan adapters

@@ -170,7 +170,7 @@ def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
         cap += f"; the registration of {ex['name']} coloured by correspondence error (0 to {vmax * 1000:.0f} mm), front and back"
     _save_png(img_dir / "register.png", render.montage(imgs))
     out.append(figure(img_dir, "register.png", cap))
-    cols = ["scan", "converged", "seconds", "corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_10mm",
+    cols = ["scan", "converged", "distortion", "seconds", "corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_10mm",
             "mesh_to_scan_mean_mm", "mesh_to_gt_mean_mm"]
     out.append("<h3>Per scan</h3>" + table(rep["scans"], cols, left=("scan",)))
     return "".join(out)

@@ -133,6 +133,7 @@ def stage_register(ctx: StageContext) -> dict:
         ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
                                    truth.face_parts, list(PARTS))
         rows.append({"scan": f"{kind}/{f.stem}", "seconds": round(secs, 2), "converged": bool(diag.get("converged")),
+                     "message": diag.get("message", ""), "distortion": diag.get("distortion"),
                      **{k2: v for k2, v in ev.items() if not isinstance(v, dict)}})
         if heat is None:
             heat = (V, per_vertex_error(V, face, bary, gtV, gtF), f"{kind}/{f.stem}")

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from scape_core.deformation import (
-    HAVE_CHOLMOD, DeformationSolver, edge_operator, edges_from_transforms, template_edges,
+    HAVE_CHOLMOD, DeformationSolver, edge_operator, edges_from_transforms, template_edges, triangle_stretch,
 )
 from scape_core.io import InputError
 from scape_core.rotations import rotation_from_twist
@@ -31,6 +31,22 @@ def test_template_edges_reproduce_the_template(sphere, anchor):
     s = DeformationSolver.build(V, F, anchor=anchor, anchor_vertex=5)
     Y = s.solve(s.edges_hat)
     assert np.abs(Y - V).max() < 1e-10
+
+
+def test_triangle_stretch_of_rigid_scaled_and_stretched_meshes(sphere):
+    """Principal stretches: (1, 1) under a rigid motion, (c, c) under a scale by c; a flat sheet
+    stretched to twice its length along x gives (2, 1) on every triangle."""
+    V, F = sphere
+    R = rotation_from_twist(np.array([0.3, -1.2, 0.7]))
+    assert np.allclose(triangle_stretch(V @ R.T + 0.2, V, F), 1.0)
+    assert np.allclose(triangle_stretch(1.7 * V @ R.T, V, F), 1.7)
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0), indexing="ij"), -1).reshape(-1, 2)
+    P = np.column_stack([g, np.zeros(len(g))])
+    Fs = np.array(
+        [[i * 4 + j, (i + 1) * 4 + j, i * 4 + j + 1] for i in range(4) for j in range(3)]
+        + [[(i + 1) * 4 + j, (i + 1) * 4 + j + 1, i * 4 + j + 1] for i in range(4) for j in range(3)])
+    s = triangle_stretch(P * [2.0, 1.0, 1.0] @ R.T, P, Fs)
+    assert np.allclose(s, [2.0, 1.0])
 
 
 def test_rigid_transform_of_every_triangle_gives_the_rigidly_moved_mesh(sphere):

@@ -88,7 +88,8 @@ def test_recovers_deformed_copy(body):
 def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     """Point-to-plane data cannot see sliding; only the regulariser can. With the template as the
     ARAP rest shape a start whose vertices slid ~14 mm along the surface is pulled back, with the
-    start itself as the rest shape the slide stays."""
+    start itself as the rest shape the slide stays, and the distortion test reports that fit
+    unconverged (the slide stretches the template: distortion about 0.065 against 0.001)."""
     V, F, X, ids = body
     P, N = samples(X, F, seed=1)
     d = tangential_slide(X, F)
@@ -96,7 +97,10 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     errs = {}
     for rest in ("template", "init"):
         r = register(V, F, P, N, _markers(F, ids, X), initial_vertices=start, config=RegistrationConfig(rest_shape=rest))
-        assert r.converged, r.message
+        if rest == "template":
+            assert r.converged, r.message
+        else:
+            assert not r.converged and "distortion" in r.message and r.residual_median < 0.002
         errs[rest] = float(np.linalg.norm(r.vertices - X, axis=1).mean())
     start_err = float(np.linalg.norm(d, axis=1).mean())
     assert errs["template"] < 0.4 * start_err
@@ -225,6 +229,30 @@ def test_unconverged_is_reported(body):
     assert "did not converge" in r.message
     assert np.isfinite(r.residual_median) or r.coverage < 0.3
     assert r.diagnostics()["converged"] is False
+
+
+def test_a_fit_that_stretches_the_template_far_from_its_shape_is_flagged(body):
+    """The surface can fit while the correspondence is wrong, and such fits stretch the template
+    (docs/registration.md calibrates the default threshold on the benchmark's scans). A body 1.3x
+    taller at the same width is fitted closely and stretched (distortion about 0.02): reported
+    unconverged, with its distortion, under fail_distortion 0.01, and converged under the
+    default; the near-isometric deformed copy passes both."""
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=1)
+    strict = RegistrationConfig(fail_distortion=0.01)
+    ok = register(V, F, P, N, _markers(F, ids, X), strict)
+    assert ok.converged and ok.distortion < 0.005
+    assert ok.diagnostics()["distortion"] == ok.distortion
+    tall = V * np.array([1.0, 1.0, 1.3])
+    Pt, Nt = samples(tall, F, seed=2)
+    bad = register(V, F, Pt, Nt, _markers(F, ids, tall), strict)
+    assert bad.residual_median < 0.002 and bad.coverage > 0.9       # the surface fits ...
+    assert not bad.converged and "distortion" in bad.message and bad.distortion > 0.01
+    assert np.isfinite(bad.vertices).all() and bad.vertices.shape == V.shape
+    default = register(V, F, Pt, Nt, _markers(F, ids, tall))
+    assert default.converged and default.distortion == pytest.approx(bad.distortion)
+    with pytest.raises(InputError, match="fail_distortion"):
+        RegistrationConfig(fail_distortion=0.0)
 
 
 def test_bad_inputs(body):
