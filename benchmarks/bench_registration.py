@@ -4,7 +4,7 @@ in the same run. Prints one table per scanner condition and the targets of ISSUE
 
     python -m benchmarks.bench_registration [--data /tmp/scape_data_default]
         [--scans 1,2,5,8,10,12,15,18,23,30,40,50] [--conditions noise_free,default] [--no-amberg]
-        [--template-cache /tmp/bench_T.ply] [--config '{"rest_shape": "level"}']
+        [--template-cache /tmp/bench_T.ply] [--config '{"rest_shape": "level"}'] [--oracle-start]
 
 The default scans are 12 of the 70 poses: the scripted extremes (arms raised, arms up, akimbo,
 flexing, knees bent, lunge, leg lifted, bend back, head turn) and three random poses.
@@ -38,6 +38,9 @@ def main(argv=None) -> None:
     ap.add_argument("--config", default="{}", help="JSON overrides of RegistrationConfig (lists for tuples)")
     ap.add_argument("--cc-config", default="{}", help="JSON overrides of CCConfig")
     ap.add_argument("--no-baseline-no-cc", action="store_true", help="skip the 'ours without CC' row")
+    ap.add_argument("--oracle-start", action="store_true",
+                    help="add 'ours_from_truth': the same passes (clicks only) started from the truth carried to "
+                         "the template, a diagnosis of how far the objective's own minimum lies from the truth")
     ap.add_argument("--landmarks", default=None,
                     help="comma-separated landmarks a person clicks (4-10; default scape_sim.markers.DEFAULT_MARKERS)")
     a = ap.parse_args(argv)
@@ -116,6 +119,20 @@ def main(argv=None) -> None:
                 t2 = time.perf_counter() - t0
                 m2 = EV.evaluate_registration(res2.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals)
                 row["ours_no_cc"] = {**m2, "time_s": t2, "converged": res2.converged}
+            if a.oracle_start:
+                # truth only (a diagnosis): start at the GT carried to the template, run the first pass
+                # and the refining passes with the clicks, and see where the objective takes it
+                from dataclasses import replace as _replace
+
+                X = np.einsum("nk,nkd->nd", bary, gtV[gtF[face]])
+                hand = bind_markers(TV, TF, tmk, smk)
+                one = _replace(cfg, refine_passes=0)
+                t0 = time.perf_counter()
+                for _ in range(1 + cfg.refine_passes):
+                    X = register(TV, TF, scan.points, scan.normals, hand, one, initial_vertices=X).vertices
+                to = time.perf_counter() - t0
+                mo = EV.evaluate_registration(X, TF, face, bary, gtV, gtF, scan.points, scan.normals)
+                row["ours_from_truth"] = {**mo, "time_s": to}
             if not a.no_amberg:
                 hand = bind_markers(TV, TF, tmk, smk)
                 rng = np.random.default_rng(k)
@@ -130,7 +147,7 @@ def main(argv=None) -> None:
                 row["amberg"] = {**mb, "time_s": tb}
             rows.append(row)
             line = f"  {row['scan']} {row['pose']:<16}"
-            for meth in ("ours", "ours_no_cc", "amberg"):
+            for meth in ("ours", "ours_no_cc", "ours_from_truth", "amberg"):
                 if meth in row:
                     r = row[meth]
                     line += (f" | {meth}: corr {r['corr_mean_mm']:.1f}/{r['corr_median_mm']:.1f}/{r['corr_p95_mm']:.1f} mm"
@@ -141,10 +158,10 @@ def main(argv=None) -> None:
             print(line, flush=True)
         results["conditions"][cond] = rows
         print(f"\n== {cond} (click noise {click * 1000:.0f} mm), {len(rows)} scans, template {len(TV)} vertices ==")
-        hdr = f"{'method':<12}{'corr mean':>10}{'median':>8}{'p95':>8}{'<5mm':>7}{'<10mm':>7}{'m2scan':>8}{'scan2m':>8}{'m2gt':>8}{'time s':>8}"
+        hdr = f"{'method':<16}{'corr mean':>10}{'median':>8}{'p95':>8}{'<5mm':>7}{'<10mm':>7}{'m2scan':>8}{'scan2m':>8}{'m2gt':>8}{'time s':>8}"
         print(hdr)
         summ = {}
-        for meth in ("ours", "ours_no_cc", "amberg"):
+        for meth in ("ours", "ours_no_cc", "ours_from_truth", "amberg"):
             rr = [r[meth] for r in rows if meth in r]
             if not rr:
                 continue
@@ -153,7 +170,7 @@ def main(argv=None) -> None:
                                                 "corr_within_10mm", "mesh_to_scan_mean_mm", "scan_to_mesh_mean_mm",
                                                 "mesh_to_gt_mean_mm", "time_s")}
             s = summ[meth]
-            print(f"{meth:<12}{s['corr_mean_mm']:>10.2f}{s['corr_median_mm']:>8.2f}{s['corr_p95_mm']:>8.2f}"
+            print(f"{meth:<16}{s['corr_mean_mm']:>10.2f}{s['corr_median_mm']:>8.2f}{s['corr_p95_mm']:>8.2f}"
                   f"{s['corr_within_5mm']:>7.2f}{s['corr_within_10mm']:>7.2f}{s['mesh_to_scan_mean_mm']:>8.2f}"
                   f"{s['scan_to_mesh_mean_mm']:>8.2f}{s['mesh_to_gt_mean_mm']:>8.2f}{s['time_s']:>8.1f}")
         cc_rows = [r["ours"] for r in rows]
