@@ -349,13 +349,13 @@ def correlated_correspondence(
     # search radius of the scan geodesics: enough for 95 % of the node pairs (the rest, long
     # pairs, saturate at the truncation and constrain nothing)
     dmax = float(np.percentile(ge[np.isfinite(ge)], 95)) * 1.5 + 0.03
-    Gs = dijkstra(G, directed=False, indices=uniq, limit=dmax)   # (u, S)
-    Gs = np.where(np.isfinite(Gs), Gs, 10.0)
+    Gs = dijkstra(G, directed=False, indices=uniq, limit=dmax)   # (u, S); beyond the limit: inf
     gt_ab = g_t_nn[e[:, 0], e[:, 1]]                              # (E,)
     et_ab = np.linalg.norm(V[nodes[e[:, 0]]] - V[nodes[e[:, 1]]], axis=1)
     ga = cand_u[e[:, 0]]                                          # (E, C) rows into Gs
     gb = cand[e[:, 1]]                                            # (E, C) columns (scan ids)
     gs_ab = Gs[ga[:, :, None], gb[:, None, :]]                   # (E, C, C)
+    gs_ab[~np.isfinite(gs_ab)] = 10.0                            # unreached pairs (only these are read)
     es_ab = np.linalg.norm(Q[cand[e[:, 0]]][:, :, None, :] - Q[cand[e[:, 1]]][:, None, :, :], axis=-1)
     sig = cfg.sigma_pair_rel * gt_ab + cfg.sigma_pair_abs
     sig_e = cfg.sigma_pair_rel * et_ab + cfg.sigma_pair_abs

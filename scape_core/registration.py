@@ -433,8 +433,17 @@ class RegistrationConfig:
     remove_outliers  drop isolated scan points first
     refine_passes    :func:`register_scan` only: run the whole schedule this many more times, each
                      from the previous fit with the hand markers only (CC markers off); 3 by
-                     default (about 1.5 s each; 12 noise-free benchmark scans 9.95 / 9.27 / 8.87 /
-                     8.46 mm after 1 / 2 / 3 / 5 passes, docs/registration.md)
+                     default (about 1 s each; 12 noise-free benchmark scans 9.95 / 9.27 / 8.87 /
+                     8.46 mm after 1 / 2 / 3 / 5 passes before the joint softening, 7.60 after 3 with it;
+                     docs/registration.md)
+    joint_softening_deg  in a pass started from a fit (``initial_vertices``: the refining passes),
+                     each ARAP edge's weight is divided by 1 + (theta / this)^2, theta the angle
+                     between the fit's local rotations (against the template) at the edge's two
+                     ends: where the fit bends (the joints) the skin may stretch and shear as the
+                     truth's does, the limbs between stay stiff; not when the start's own
+                     distortion exceeds ``fail_distortion`` (0 = off; docs/registration.md,
+                     "Joint-softened refining passes")
+    joint_softening_floor  ... but never below this fraction of the edge's weight
     rotation_smoothing  the ARAP local step fits each vertex's rotation to its edge covariance
                      averaged over this many random-walk steps on the mesh (about sqrt(steps)
                      rings): limb-sized rigidity, and rotations that travel further per
@@ -468,6 +477,8 @@ class RegistrationConfig:
     voxel: float = 0.003
     refine_passes: int = 3
     rotation_smoothing: int = 8
+    joint_softening_deg: float = 3.0
+    joint_softening_floor: float = 0.1
 
     def __post_init__(self):
         L = len(self.stiffness)
@@ -482,6 +493,10 @@ class RegistrationConfig:
                              "(a large value switches the test off)")
         if self.refine_passes < 0:
             raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
+        if not self.joint_softening_deg >= 0:
+            raise InputError(f"registration config: joint_softening_deg {self.joint_softening_deg}, expected >= 0 (0 = off)")
+        if not 0 < self.joint_softening_floor <= 1:
+            raise InputError(f"registration config: joint_softening_floor {self.joint_softening_floor}, expected in (0, 1]")
         if self.rotation_smoothing < 0:
             raise InputError(f"registration config: rotation_smoothing {self.rotation_smoothing}, expected >= 0")
         if self.iterations < 1 or self.inner < 1:
@@ -557,6 +572,21 @@ class _ARAP:
             A = (self.inc @ self.inc.T).tocsr()
             A.data[:] = 1.0
             self.walk = sp.diags(1.0 / np.asarray(A.sum(1)).ravel()) @ A
+
+    def scale_edges(self, factor: np.ndarray) -> None:
+        """Multiply every edge's ARAP weight by ``factor`` (E,) (in the energy and in the local step)."""
+        self.w2 = self.w2 * factor
+        self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
+
+    def joint_factors(self, X: np.ndarray, theta0: float, floor: float) -> np.ndarray:
+        """(E,) edge-weight factors 1 / (1 + (theta / theta0)^2), at least ``floor``: theta (rad) is
+        the angle between the local rotations (rest -> X, :meth:`rotations`) at an edge's two ends,
+        large where X bends (a joint) and near 0 along a limb that moved rigidly."""
+        R = self.rotations(X)
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        cos = (np.einsum("eab,eab->e", R[i], R[j]) - 1.0) / 2.0       # (trace(R_i^T R_j) - 1) / 2
+        theta = np.arccos(np.clip(cos, -1.0, 1.0))
+        return np.maximum(1.0 / (1.0 + (theta / theta0) ** 2), floor)
 
     def matrix(self, ws: float, wd: np.ndarray, wm: np.ndarray | float, Bw: sp.spmatrix | None) -> sp.csc_matrix:
         # identity * 0 keeps the diagonal in the pattern whatever wd is
@@ -665,6 +695,14 @@ def register(
         X = X0.copy()
     # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
     solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
+    edge_factor = None
+    if initial_vertices is not None and cfg.joint_softening_deg > 0 and \
+            registration_distortion(X, X0, F)[0] <= cfg.fail_distortion:
+        # the start is a fit: soften the regulariser where it bends (rotations against the
+        # template). Not from a start already too distorted to pass: its bends are not joints
+        edge_factor = _ARAP(X0, F, None, cfg.rotation_smoothing).joint_factors(
+            X, np.radians(cfg.joint_softening_deg), cfg.joint_softening_floor)
+        solver_A.scale_edges(edge_factor)
     k_m = len(markers) if markers is not None else 0
 
     def solve_level(ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
@@ -713,6 +751,8 @@ def register(
             # the ARAP rest shape becomes the previous level's fit: each level regularises the
             # *change* it makes, so stiffness never pulls back toward the template's pose
             solver_A = _ARAP(X, F, B, cfg.rotation_smoothing)
+            if edge_factor is not None:
+                solver_A.scale_edges(edge_factor)
             factor = None
         moved = np.inf
         it = 0
@@ -790,7 +830,9 @@ def register(
         vertices=X, converged=converged, message=msg, iterations=total_it, residual_median=r_med,
         residual_p95=r_p95, coverage=coverage, marker_rms=m_rms,
         levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
-                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0},),
+                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0,
+                                 "softened_edge_share": float((edge_factor < 0.5).mean()) if edge_factor is not None
+                                 else 0.0},),
         times=times, solver=factor.backend if factor else "", distortion=distortion, stretched_area=stretched)
 
 

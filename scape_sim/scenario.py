@@ -52,7 +52,10 @@ class RegisterConfig:
     datasets: tuple[str, ...] = field(default=("pose",), metadata=spec(choices=("pose", "body")))
     max_scans: int = field(default=0, metadata=spec(min=0, doc="register only the first N scans (0 = all)"))
     refine_passes: int = field(default=3, metadata=spec(
-        min=0, max=5, doc="the registration schedule again from the fit, hand markers only (0 = one pass; ~1.5 s each)"))
+        min=0, max=5, doc="the registration schedule again from the fit, hand markers only (0 = one pass; ~1 s each)"))
+    fail_distortion: float = field(default=0.045, metadata=spec(
+        min=0.0, min_exclusive=True,
+        doc="a fit whose distortion of the template exceeds this is reported unconverged (docs/registration.md)"))
 
 
 @dataclass(frozen=True)

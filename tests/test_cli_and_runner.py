@@ -56,6 +56,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("name = 'a/b'\n", r"name: must not contain path separators"),
         ("seed = = 1\n", r"not valid TOML"),
         ("[register]\nrefine_passes = -1\n", r"register.refine_passes: -1 is out of range; must be >= 0"),
+        ("[register]\nfail_distortion = 0.0\n", r"register.fail_distortion: 0.0 is out of range; must be > 0.0"),
     ],
 )
 def test_bad_scenarios_fail_before_any_work_naming_file_and_key(tmp_path, text, message):

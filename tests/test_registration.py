@@ -231,6 +231,40 @@ def test_unconverged_is_reported(body):
     assert r.diagnostics()["converged"] is False
 
 
+def _bent(V: np.ndarray, degrees: float = 40.0, width: float = 0.04) -> np.ndarray:
+    """The body bent forward about a horizontal axis at 55 % of its height, the bend spread over
+    ``width`` (m): stiff above and below, the skin stretched and squeezed across the crease."""
+    z = V[:, 2]
+    zc = np.percentile(z, 55)
+    t = np.clip((z - zc) / width * 0.5 + 0.5, 0.0, 1.0)
+    ang = np.radians(degrees) * t * t * (3 - 2 * t)
+    X = V.copy()
+    X[:, 1] = np.cos(ang) * V[:, 1] - np.sin(ang) * (z - zc)
+    X[:, 2] = zc + np.sin(ang) * V[:, 1] + np.cos(ang) * (z - zc)
+    return X
+
+
+def test_joint_softening_lets_a_pass_from_a_bent_fit_keep_its_crease(body):
+    """Started from the truth of a bend (a fit), the isometric ARAP term pulls the crease's
+    stretched skin back toward the template's shape; with the edges softened where the fit's
+    rotations change (the default) the pass drifts about half as far (measured 6.0 against
+    11.7 mm), and only there (about 9 % of the edges softened below half their weight)."""
+    V, F, X, ids = body
+    B = _bent(V)
+    P, N = samples(B, F, seed=3)
+    drift = {}
+    for th in (0.0, RegistrationConfig().joint_softening_deg):
+        r = register(V, F, P, N, _markers(F, ids, B), RegistrationConfig(joint_softening_deg=th), initial_vertices=B)
+        assert r.converged, r.message
+        drift[th] = float(np.linalg.norm(r.vertices - B, axis=1).mean())
+        share = r.levels[-1]["softened_edge_share"]
+        assert (share == 0.0) if th == 0 else (0.02 < share < 0.3)
+    assert drift[3.0] < 0.7 * drift[0.0]
+    for bad in ({"joint_softening_deg": -1.0}, {"joint_softening_floor": 0.0}, {"joint_softening_floor": 1.5}):
+        with pytest.raises(InputError, match="joint_softening"):
+            RegistrationConfig(**bad)
+
+
 def test_a_fit_that_stretches_the_template_far_from_its_shape_is_flagged(body):
     """The surface can fit while the correspondence is wrong, and such fits stretch the template
     (docs/registration.md calibrates the default threshold on the benchmark's scans). A body 1.3x
