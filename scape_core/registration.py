@@ -434,8 +434,8 @@ class RegistrationConfig:
     refine_passes    :func:`register_scan` only: run the whole schedule this many more times, each
                      from the previous fit with the hand markers only (CC markers off); 3 by
                      default (about 1 s each; 12 noise-free benchmark scans 9.95 / 9.27 / 8.87 /
-                     8.46 mm after 1 / 2 / 3 / 5 passes before the joint softening, 7.60 after 3 with it;
-                     docs/registration.md)
+                     8.46 mm after 1 / 2 / 3 / 5 passes before the joint softening, 7.60 / 7.12 /
+                     6.76 after 3 / 4 / 5 with it, each pass about 1 s more; docs/registration.md)
     joint_softening_deg  in a pass started from a fit (``initial_vertices``: the refining passes),
                      each ARAP edge's weight is divided by 1 + (theta / this)^2, theta the angle
                      between the fit's local rotations (against the template) at the edge's two
