@@ -572,11 +572,40 @@ class _ARAP:
             A = (self.inc @ self.inc.T).tocsr()
             A.data[:] = 1.0
             self.walk = sp.diags(1.0 / np.asarray(A.sum(1)).ravel()) @ A
+        self._K = self._J = None                      # built on first use (_linear_ops)
+
+    def _linear_ops(self) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """The local step's covariances and the global step's right-hand side are linear in X and
+        in R: fold the rest edges and weights into one-ring sparse matrices once.
+
+        K (3n, n): block a is inc diag(w2/2 e0[:, a]) D, so (K X) block a row v, column b is
+        sum over v's edges of w2/2 e0[e, a] (X_i - X_j)[b] (vertex v's covariance entry (a, b)).
+        J (n, 3n): block b is D^T diag(w2/2 e0[:, b]) |D|, so J applied to R stacked by column b
+        gives D^T (w2 * (R_i + R_j) e0 / 2)."""
+        n = self.n
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        g = (0.5 * self.w2)[:, None] * self.e0                        # (E, 3)
+        off = (np.arange(3) * n)[:, None]                             # (3, 1) block offsets
+        # per edge and block: K (i, i) +g, (i, j) -g, (j, i) +g, (j, j) -g; J (i, i) +g, (i, j) +g,
+        # (j, i) -g, (j, j) -g, J's columns offset by the block
+        r4 = np.stack([i, i, j, j])                                   # (4, E)
+        c4 = np.stack([i, j, i, j])
+        sK = np.array([1.0, -1.0, 1.0, -1.0])[:, None, None]
+        sJ = np.array([1.0, 1.0, -1.0, -1.0])[:, None, None]
+        vals = g.T[None, :, :]                                        # (1, 3, E)
+        self._K = sp.csr_matrix(((sK * vals).ravel(), ((r4[:, None, :] + off[None]).ravel(),
+                                                       np.broadcast_to(c4[:, None, :], (4, 3, len(i))).ravel())),
+                                shape=(3 * n, n))
+        self._J = sp.csr_matrix(((sJ * vals).ravel(), (np.broadcast_to(r4[:, None, :], (4, 3, len(i))).ravel(),
+                                                       (c4[:, None, :] + off[None]).ravel())),
+                                shape=(n, 3 * n))
+        return self._K, self._J
 
     def scale_edges(self, factor: np.ndarray) -> None:
         """Multiply every edge's ARAP weight by ``factor`` (E,) (in the energy and in the local step)."""
         self.w2 = self.w2 * factor
         self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
+        self._K = self._J = None
 
     def joint_factors(self, X: np.ndarray, theta0: float, floor: float) -> np.ndarray:
         """(E,) edge-weight factors 1 / (1 + (theta / theta0)^2), at least ``floor``: theta (rad) is
@@ -595,19 +624,19 @@ class _ARAP:
 
     def rotations(self, X: np.ndarray) -> np.ndarray:
         """Local step: per-vertex best rotations (n, 3, 3) mapping rest edges onto current edges."""
-        i, j = self.edges[:, 0], self.edges[:, 1]
-        d = X[i] - X[j]
-        outer = (self.w2 / 2)[:, None, None] * self.e0[:, :, None] * d[:, None, :]     # (E, 3, 3)
-        Sf = self.inc @ outer.reshape(-1, 9)                                           # (n, 9)
+        n = self.n
+        # (n, 9) covariances, entry 3a + b = sum over the edges of w2/2 e0[a] (X_i - X_j)[b]
+        K = self._K if self._K is not None else self._linear_ops()[0]
+        Sf = (K @ X).reshape(3, n, 3).transpose(1, 0, 2).reshape(n, 9)
         for _ in range(self.smoothing):
             Sf = self.walk @ Sf
         # S = U s V^T -> R = V U^T (det +1), the polar factor of S^T
         return nearest_rotation(Sf.reshape(-1, 3, 3).transpose(0, 2, 1))
 
     def rhs_arap(self, R: np.ndarray) -> np.ndarray:
-        i, j = self.edges[:, 0], self.edges[:, 1]
-        r = 0.5 * np.einsum("eab,eb->ea", R[i] + R[j], self.e0)       # (E, 3)
-        return self.D.T @ (self.w2[:, None] * r)
+        """(n, 3) D^T (w2 * (R_i + R_j) e0 / 2) for rotations R (n, 3, 3)."""
+        J = self._J if self._J is not None else self._linear_ops()[1]
+        return J @ np.ascontiguousarray(R.transpose(2, 0, 1)).reshape(3 * self.n, 3)
 
 
 def register(

@@ -155,6 +155,34 @@ def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(bod
         RegistrationConfig(rotation_smoothing=-1)
 
 
+
+def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
+    """The covariances and the right-hand side are computed by one-ring sparse products folded
+    from the rest edges and weights; they equal the per-edge sums they stand for, also after
+    the edge weights are scaled (joint softening)."""
+    from scape_core.registration import _ARAP
+    from scape_core.rotations import nearest_rotation
+
+    V, F, _, _ = body
+    rng = np.random.default_rng(5)
+    X = V + rng.normal(scale=0.005, size=V.shape)
+    a = _ARAP(V, F, None, 0)
+    for scaled in (False, True):
+        if scaled:
+            a.scale_edges(rng.uniform(0.1, 1.0, len(a.edges)))
+        i, j = a.edges[:, 0], a.edges[:, 1]
+        outer = (a.w2 / 2)[:, None, None] * a.e0[:, :, None] * (X[i] - X[j])[:, None, :]   # (E, 3, 3)
+        S = np.zeros((len(V), 3, 3))
+        np.add.at(S, i, outer)
+        np.add.at(S, j, outer)
+        assert np.abs(a.rotations(X) - nearest_rotation(S.transpose(0, 2, 1))).max() < 1e-9
+        R = nearest_rotation(rng.normal(size=(len(V), 3, 3)))
+        r = (a.w2 / 2)[:, None] * np.einsum("eab,eb->ea", R[i] + R[j], a.e0)             # (E, 3)
+        rhs = np.zeros((len(V), 3))
+        np.add.at(rhs, i, r)
+        np.add.at(rhs, j, -r)
+        assert np.abs(a.rhs_arap(R) - rhs).max() < 1e-12 * max(1.0, np.abs(rhs).max())
+
 def test_template_geodesics_match_dijkstra_and_are_memoised(body):
     """The per-template geodesic rows (shared by CC and the MLS start) equal a fresh Dijkstra,
     in the order asked, repeats included; a second call computes nothing new."""
