@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -119,14 +120,12 @@ def main(argv=None) -> None:
                 t2 = time.perf_counter() - t0
                 m2 = EV.evaluate_registration(res2.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals)
                 row["ours_no_cc"] = {**m2, "time_s": t2, "converged": res2.converged}
+            hand = bind_markers(TV, TF, tmk, smk)       # the clicks, for the oracle row and nricp_amberg
             if a.oracle_start:
                 # truth only (a diagnosis): start at the GT carried to the template, run the first pass
                 # and the refining passes with the clicks, and see where the objective takes it
-                from dataclasses import replace as _replace
-
                 X = np.einsum("nk,nkd->nd", bary, gtV[gtF[face]])
-                hand = bind_markers(TV, TF, tmk, smk)
-                one = _replace(cfg, refine_passes=0)
+                one = replace(cfg, refine_passes=0)
                 t0 = time.perf_counter()
                 for _ in range(1 + cfg.refine_passes):
                     X = register(TV, TF, scan.points, scan.normals, hand, one, initial_vertices=X).vertices
@@ -134,7 +133,6 @@ def main(argv=None) -> None:
                 mo = EV.evaluate_registration(X, TF, face, bary, gtV, gtF, scan.points, scan.normals)
                 row["ours_from_truth"] = {**mo, "time_s": to}
             if not a.no_amberg:
-                hand = bind_markers(TV, TF, tmk, smk)
                 rng = np.random.default_rng(k)
                 sub = rng.choice(len(scan.points), size=min(a.amberg_points, len(scan.points)), replace=False)
                 t0 = time.perf_counter()

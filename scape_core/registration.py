@@ -729,8 +729,10 @@ def register(
             registration_distortion(X, X0, F)[0] <= cfg.fail_distortion:
         # the start is a fit: soften the regulariser where it bends (rotations against the
         # template). Not from a start already too distorted to pass: its bends are not joints
-        edge_factor = _ARAP(X0, F, None, cfg.rotation_smoothing).joint_factors(
-            X, np.radians(cfg.joint_softening_deg), cfg.joint_softening_floor)
+        # rotations against the template: the solver's own when its rest shape is the (scaled)
+        # template (a uniform scale leaves the rotations as they are), else the template's
+        ref = solver_A if cfg.rest_shape == "template" else _ARAP(X0, F, None, cfg.rotation_smoothing)
+        edge_factor = ref.joint_factors(X, np.radians(cfg.joint_softening_deg), cfg.joint_softening_floor)
         solver_A.scale_edges(edge_factor)
     k_m = len(markers) if markers is not None else 0
 

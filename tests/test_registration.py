@@ -155,7 +155,6 @@ def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(bod
         RegistrationConfig(rotation_smoothing=-1)
 
 
-
 def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
     """The covariances and the right-hand side are computed by one-ring sparse products folded
     from the rest edges and weights; they equal the per-edge sums they stand for, also after
@@ -182,6 +181,7 @@ def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
         np.add.at(rhs, i, r)
         np.add.at(rhs, j, -r)
         assert np.abs(a.rhs_arap(R) - rhs).max() < 1e-12 * max(1.0, np.abs(rhs).max())
+
 
 def test_template_geodesics_match_dijkstra_and_are_memoised(body):
     """The per-template geodesic rows (shared by CC and the MLS start) equal a fresh Dijkstra,
