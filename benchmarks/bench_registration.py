@@ -49,7 +49,7 @@ def main(argv=None) -> None:
     import trimesh
 
     from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.registration import bind_markers, register, register_scan, registration_distortion
+    from scape_core.registration import bind_markers, refine, register, register_scan, registration_distortion
     from scape_core.template import build_template
     from scape_sim import markers as SM
     from scape_sim.evaluate import registration as EV
@@ -125,10 +125,10 @@ def main(argv=None) -> None:
                 # truth only (a diagnosis): start at the GT carried to the template, run the first pass
                 # and the refining passes with the clicks, and see where the objective takes it
                 X = np.einsum("nk,nkd->nd", bary, gtV[gtF[face]])
-                one = replace(cfg, refine_passes=0)
+                one = replace(cfg, refine_passes=0, stiff_passes=0)
                 t0 = time.perf_counter()
-                for _ in range(1 + cfg.refine_passes):
-                    X = register(TV, TF, scan.points, scan.normals, hand, one, initial_vertices=X).vertices
+                first = register(TV, TF, scan.points, scan.normals, hand, one, initial_vertices=X)
+                X = refine(TV, TF, scan.points, scan.normals, hand, cfg, first).vertices
                 to = time.perf_counter() - t0
                 mo = EV.evaluate_registration(X, TF, face, bary, gtV, gtF, scan.points, scan.normals)
                 row["ours_from_truth"] = {**mo, "time_s": to}

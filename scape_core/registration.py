@@ -279,6 +279,47 @@ def remove_outliers(points: np.ndarray, k: int = 8, ratio: float = 4.0) -> np.nd
     return md <= ratio * np.median(md)
 
 
+@dataclass(frozen=True)
+class PreparedScan:
+    """A scan ready for :func:`register` (see :func:`prepare_scan`): points (p, 3) m after the
+    outlier test and voxel averaging, normals (p, 3) unit (estimated when not given:
+    ``normals_given`` False, then oriented against the fit), the closest-point tree, the median
+    point spacing (m) and how many points the outlier test dropped."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    normals_given: bool
+    tree: cKDTree
+    spacing: float
+    n_removed: int
+
+
+def prepare_scan(points: np.ndarray, normals: np.ndarray | None,
+                 config: "RegistrationConfig | None" = None) -> PreparedScan:
+    """Validate a scan and apply ``config.remove_outliers`` and ``config.voxel`` once, build its
+    search tree: what every :func:`register` pass over the scan needs."""
+    cfg = config if config is not None else RegistrationConfig()
+    P, N = validate_scan(points, normals)
+    n_in = len(P)
+    if cfg.remove_outliers:
+        keep = remove_outliers(P)
+        P = P[keep]
+        N = N[keep] if N is not None else None
+    n_removed = int(n_in - len(P))
+    if cfg.voxel > 0:
+        from scape_core.correspondence import voxel_downsample
+
+        P, N = voxel_downsample(P, N, cfg.voxel)
+    normals_given = N is not None
+    if N is None:
+        N = estimate_normals(P)
+    # sliding-midpoint tree without compact nodes: the same (exact) neighbours, ~4x faster to build
+    # and ~35 % faster per closest-point query than the default balanced tree on a scan
+    tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
+    dnn, _ = tree.query(P[:: max(1, len(P) // 5000)], k=2, workers=-1)
+    return PreparedScan(P, N, normals_given, tree, float(np.median(dnn[:, 1])), n_removed)
+
+
 def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     """Unoriented unit normals by local PCA (open3d); orientation is fixed later against the template."""
     import open3d as o3d
@@ -431,11 +472,19 @@ class RegistrationConfig:
     mls_hand_weight  weight of the (fine) hand markers relative to the coarse ones in the MLS start
     voxel            the scan is averaged on this voxel grid first (0 = off): less noise, faster search
     remove_outliers  drop isolated scan points first
-    refine_passes    :func:`register_scan` only: run the whole schedule this many more times, each
-                     from the previous fit with the hand markers only (CC markers off); 3 by
-                     default (about 1 s each; 12 noise-free benchmark scans 9.95 / 9.27 / 8.87 /
-                     8.46 mm after 1 / 2 / 3 / 5 passes before the joint softening, 7.60 / 7.12 /
-                     6.76 after 3 / 4 / 5 with it, each pass about 1 s more; docs/registration.md)
+    stiff_passes     :func:`register_scan` only: after the first pass, this many stiff passes from
+                     the fit, hand markers only (CC markers off): one level at ``stiff_stiffness``
+                     with data pairs within ``stiff_max_distance``, ``stiff_iterations`` ICP
+                     iterations, Anderson-accelerated (``refine_anderson``). Each starts from the
+                     last fit, so its joints are softened afresh (``joint_softening_deg``); what
+                     they fix is whole limbs placed or twisted wrong, which the plain stiff ICP
+                     moves only slowly (docs/registration.md, "Accelerated stiff passes")
+    refine_passes    :func:`register_scan` only: then run the whole schedule this many more
+                     times from the fit, hand markers only, Anderson-accelerated; 1 by default
+                     (about 1 s each)
+    anderson         Anderson acceleration depth of the ICP iterations of a :func:`register` call
+                     (0 = plain iterations; the history restarts at every level)
+    refine_anderson  the depth :func:`register_scan` uses in its stiff and refining passes
     joint_softening_deg  in a pass started from a fit (``initial_vertices``: the refining passes),
                      each ARAP edge's weight is divided by 1 + (theta / this)^2, theta the angle
                      between the fit's local rotations (against the template) at the edge's two
@@ -475,10 +524,16 @@ class RegistrationConfig:
     mls_coarse: bool = True
     mls_hand_weight: float = 1.0
     voxel: float = 0.003
-    refine_passes: int = 3
+    refine_passes: int = 1
     rotation_smoothing: int = 8
     joint_softening_deg: float = 3.0
     joint_softening_floor: float = 0.1
+    anderson: int = 0
+    stiff_passes: int = 5
+    stiff_stiffness: float = 10.0
+    stiff_max_distance: float = 0.04
+    stiff_iterations: int = 12
+    refine_anderson: int = 5
 
     def __post_init__(self):
         L = len(self.stiffness)
@@ -493,6 +548,16 @@ class RegistrationConfig:
                              "(a large value switches the test off)")
         if self.refine_passes < 0:
             raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
+        if self.stiff_passes < 0:
+            raise InputError(f"registration config: stiff_passes {self.stiff_passes}, expected >= 0")
+        if not (self.stiff_stiffness > 0 and self.stiff_max_distance > 0):
+            raise InputError(f"registration config: stiff_stiffness {self.stiff_stiffness} and stiff_max_distance "
+                             f"{self.stiff_max_distance}, expected > 0")
+        if self.stiff_iterations < 1:
+            raise InputError(f"registration config: stiff_iterations {self.stiff_iterations}, expected >= 1")
+        if self.anderson < 0 or self.refine_anderson < 0:
+            raise InputError(f"registration config: anderson {self.anderson} / refine_anderson {self.refine_anderson}, "
+                             "expected >= 0 (0 = off)")
         if not self.joint_softening_deg >= 0:
             raise InputError(f"registration config: joint_softening_deg {self.joint_softening_deg}, expected >= 0 (0 = off)")
         if not 0 < self.joint_softening_floor <= 1:
@@ -543,6 +608,46 @@ class RegistrationResult:
 
 
 # ------------------------------------------------------------------------------- the solver core
+class Anderson:
+    """Anderson acceleration of a fixed-point iteration x <- G(x) (Walker & Ni 2011, type II; as
+    Peng et al. 2018 use it for local-global geometry solvers), with a restart safeguard.
+
+    ``step(x, g)`` takes the current iterate x and its plain update g = G(x) (arrays of one shape)
+    and returns the next iterate: g minus the combination of the last ``depth`` update differences
+    that best cancels the residual f = g - x (a small least-squares problem). When a residual
+    grows more than ``restart`` times (squared norm) over the previous one the history is dropped
+    and the plain update g is taken, so a step that the extrapolation spoilt costs one iteration.
+    """
+
+    def __init__(self, depth: int, restart: float = 4.0):
+        if depth < 1:
+            raise ValueError(f"Anderson depth {depth}, expected >= 1")
+        self.depth = int(depth)
+        self.restart = float(restart)
+        self.hist: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self.restarts = 0
+
+    def step(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        gv = np.array(g, dtype=np.float64).ravel()
+        f = gv - np.asarray(x, dtype=np.float64).ravel()
+        fn = float(f @ f)
+        if not np.isfinite(fn):                     # nothing to extrapolate from
+            self.hist.clear()
+            return np.asarray(g)
+        if self.hist and fn > self.restart * self.hist[-1][2]:
+            self.hist.clear()
+            self.restarts += 1
+        self.hist.append((gv, f, fn))
+        if len(self.hist) > self.depth + 1:
+            self.hist.pop(0)
+        if len(self.hist) < 2:
+            return np.asarray(g)
+        dF = np.stack([b[1] - a[1] for a, b in zip(self.hist[:-1], self.hist[1:])], 1)    # (d, m)
+        dG = np.stack([b[0] - a[0] for a, b in zip(self.hist[:-1], self.hist[1:])], 1)
+        gamma = np.linalg.lstsq(dF, f, rcond=None)[0]
+        return (gv - dG @ gamma).reshape(np.shape(g))
+
+
 class _ARAP:
     """Sparse ARAP + soft constraints; one pattern for every matrix it builds.
 
@@ -649,11 +754,17 @@ def register(
     coarse_markers: MarkerPairs | None = None,
     initial_vertices: np.ndarray | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    initial_distortion: float | None = None,
 ) -> RegistrationResult:
     """Deform the template onto a scan.
 
     template_V (n, 3), template_F (m, 3): the template (checked manifold).
-    points (p, 3), normals (p, 3) or None (estimated and oriented against the template).
+    points (p, 3), normals (p, 3) or None (estimated and oriented against the template); or
+    points a :class:`PreparedScan` (from :func:`prepare_scan`, then ``normals`` is ignored and
+    ``config.remove_outliers`` / ``voxel`` were applied when it was prepared): passes over one
+    scan share its outlier test, averaging and search tree.
+    initial_distortion: :func:`registration_distortion` of ``initial_vertices`` when the caller
+    has it (a previous pass's result), else it is computed for the joint-softening gate.
     markers: template surface points paired with scan positions (>= 3 for the initial
     similarity alignment; without markers the template must already be roughly aligned).
     initial_vertices (n, 3): start from this instead of the marker-aligned template.
@@ -667,7 +778,6 @@ def register(
     X0 = np.asarray(template_V, dtype=np.float64)
     F = np.asarray(template_F, dtype=np.int64)
     check_template(X0, F)
-    P, N = validate_scan(points, normals)
     n = X0.shape[0]
     cfg = config
     n_fine = len(markers) if markers is not None else 0
@@ -677,23 +787,9 @@ def register(
         raise InputError("markers: NaN or infinite target positions")
 
     t0 = time.perf_counter()
-    if cfg.remove_outliers:
-        keep = remove_outliers(P)
-        P = P[keep]
-        N = N[keep] if N is not None else None
-    n_removed = int(len(points) - len(P))
-    if cfg.voxel > 0:
-        from scape_core.correspondence import voxel_downsample
-
-        P, N = voxel_downsample(P, N, cfg.voxel)
-    normals_given = N is not None
-    if N is None:
-        N = estimate_normals(P)
-    # sliding-midpoint tree without compact nodes: the same (exact) neighbours, ~4x faster to build
-    # and ~35 % faster per closest-point query than the default balanced tree on a scan
-    tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
-    dnn, _ = tree.query(P[:: max(1, len(P) // 5000)], k=2, workers=-1)
-    spacing = float(np.median(dnn[:, 1]))
+    scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, cfg)
+    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
+    normals_given, n_removed = scan.normals_given, scan.n_removed
     times["scan_prep"] = time.perf_counter() - t0
 
     # ---- initial alignment from markers (similarity)
@@ -726,7 +822,8 @@ def register(
     solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
     edge_factor = None
     if initial_vertices is not None and cfg.joint_softening_deg > 0 and \
-            registration_distortion(X, X0, F)[0] <= cfg.fail_distortion:
+            (initial_distortion if initial_distortion is not None and np.isfinite(initial_distortion)
+             else registration_distortion(X, X0, F)[0]) <= cfg.fail_distortion:
         # the start is a fit: soften the regulariser where it bends (rotations against the
         # template). Not from a start already too distorted to pass: its bends are not joints
         # rotations against the template: the solver's own when its rest shape is the (scaled)
@@ -787,6 +884,7 @@ def register(
             factor = None
         moved = np.inf
         it = 0
+        accel = Anderson(cfg.anderson) if cfg.anderson > 0 else None   # history restarts every level
         for it in range(cfg.iterations):
             Nx = vertex_normals(X, F)
             d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=dmax)
@@ -811,6 +909,8 @@ def register(
                 fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)] * \
                     tau ** 2 / (tau ** 2 + rm ** 2)
             Xn, factor = solve_level(ws, wd, T, wm, X, cfg.inner, factor)
+            if accel is not None:
+                Xn = accel.step(X, Xn)
             moved = float(np.sqrt(((Xn - X) ** 2).sum(1)).max())
             X = Xn
             total_it += 1
@@ -822,6 +922,7 @@ def register(
                 break
         levels.append({"level": lev, "stiffness": ws, "marker_weight": wm, "max_distance_m": dmax,
                        "iterations": it + 1, "last_move_m": moved, "coverage": float(acc.mean()),
+                       "anderson_restarts": accel.restarts if accel is not None else 0,
                        "residual_median_m": float(np.median(res)) if len(res) else float("nan")})
     times["icp"] = time.perf_counter() - t0
 
@@ -962,23 +1063,43 @@ def register_scan(
                                        replace(cc_config or CCConfig(), remove_outliers=False))
         ccm = cc.markers
         ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * config.cc_weight, ccm.names)
-    cfg = replace(config, remove_outliers=False)
-    if config.refine_passes and config.voxel > 0:
-        # every pass fits the same voxel-averaged scan: average it once (CC above used the raw points)
-        from scape_core.correspondence import voxel_downsample
+    # every pass fits the same voxel-averaged scan with one search tree (CC above used the raw points)
+    t0 = time.perf_counter()
+    scan = prepare_scan(points, normals, replace(config, remove_outliers=False))
+    t_prep = time.perf_counter() - t0
+    res = register(template_V, template_F, scan, None, hand, config, coarse_markers=None if cc is None else ccm)
+    res = refine(template_V, template_F, scan, None, hand, config, res)
+    res = replace(res, times={**res.times, "scan_prep": res.times.get("scan_prep", 0.0) + t_prep})
+    return res, cc
 
-        points, normals = voxel_downsample(points, normals, config.voxel)
-        cfg = replace(cfg, voxel=0.0)
-    res = register(template_V, template_F, points, normals, hand, cfg, coarse_markers=None if cc is None else ccm)
-    for p in range(config.refine_passes):
-        # the whole schedule again from the fit, hand markers only: with the template as the
-        # ARAP rest shape each pass pulls out more of the slide the CC-driven start left
-        nxt = register(template_V, template_F, points, normals, hand, cfg, initial_vertices=res.vertices)
+
+def refine_schedule(config: RegistrationConfig) -> list[RegistrationConfig]:
+    """The configs of the passes that follow the first one in :func:`register_scan`:
+    ``config.stiff_passes`` stiff one-level passes, then ``config.refine_passes`` whole schedules,
+    each Anderson-accelerated at depth ``config.refine_anderson``."""
+    full = replace(config, anderson=config.refine_anderson)
+    stiff = replace(full, stiffness=(config.stiff_stiffness,), marker_weight=(config.marker_weight[0],),
+                    max_distance=(config.stiff_max_distance,), iterations=config.stiff_iterations)
+    return [stiff] * config.stiff_passes + [full] * config.refine_passes
+
+
+def refine(template_V: np.ndarray, template_F: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
+           hand: MarkerPairs, config: RegistrationConfig, first: RegistrationResult) -> RegistrationResult:
+    """Run :func:`refine_schedule`'s passes from the fit ``first`` with the hand markers ``hand``
+    only (the CC markers are off: the fit now says more than they do). With the template as the
+    ARAP rest shape each pass pulls out more of the slide the CC-driven start left, and each
+    softens the prior afresh at the joints its start shows. Returns the last pass's result with
+    the iterations, times and levels of all of them."""
+    res = first
+    scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
+    for p, cfg in enumerate(refine_schedule(config)):
+        nxt = register(template_V, template_F, scan, None, hand, cfg, initial_vertices=res.vertices,
+                       initial_distortion=res.distortion)
         times = {k: res.times.get(k, 0.0) + nxt.times.get(k, 0.0) for k in set(res.times) | set(nxt.times)}
         times[f"refine_pass_{p + 1}"] = nxt.times.get("total", 0.0)
         res = replace(nxt, iterations=res.iterations + nxt.iterations, times=times,
                       levels=tuple(lv for lv in res.levels if "level" in lv) + nxt.levels)
-    return res, cc
+    return res
 
 
 def register_one_scan(template_V: np.ndarray, template_F: np.ndarray, scan: Any, template_markers: dict[str, Any],

@@ -51,8 +51,10 @@ class RegisterConfig:
     cc: bool = field(default=True, metadata=spec(doc="Correlated Correspondence markers (else hand markers only)"))
     datasets: tuple[str, ...] = field(default=("pose",), metadata=spec(choices=("pose", "body")))
     max_scans: int = field(default=0, metadata=spec(min=0, doc="register only the first N scans (0 = all)"))
-    refine_passes: int = field(default=3, metadata=spec(
-        min=0, max=5, doc="the registration schedule again from the fit, hand markers only (0 = one pass; ~1 s each)"))
+    stiff_passes: int = field(default=5, metadata=spec(
+        min=0, max=10, doc="stiff Anderson-accelerated passes from the first fit, hand markers only (~0.5 s each)"))
+    refine_passes: int = field(default=1, metadata=spec(
+        min=0, max=5, doc="then the whole registration schedule again from the fit, hand markers only (~1 s each)"))
     fail_distortion: float = field(default=0.045, metadata=spec(
         min=0.0, min_exclusive=True,
         doc="a fit whose distortion of the template exceeds this is reported unconverged (docs/registration.md)"))

@@ -127,7 +127,7 @@ def stage_register(ctx: StageContext) -> dict:
         write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
         t1 = time.time()
         V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc,
-                                    config=RegistrationConfig(refine_passes=cfg.refine_passes,
+                                    config=RegistrationConfig(stiff_passes=cfg.stiff_passes, refine_passes=cfg.refine_passes,
                                                                fail_distortion=cfg.fail_distortion))
         secs = time.time() - t1
         save_ply(ctx.stage_dir / kind / f.name, V, TF)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from scape_core.io import InputError
-from scape_core.registration import (MarkerPairs, RegistrationConfig, bind_markers, check_template, register,
-                                     register_scan)
+from scape_core.registration import (Anderson, MarkerPairs, RegistrationConfig, bind_markers, check_template,
+                                     refine_schedule, register, register_scan)
 import functools
 
 
@@ -340,19 +340,73 @@ def test_register_scan_stage_with_named_markers(body):
     P, N = samples(X, F, seed=7)
     tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
     sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
-    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=0))
+    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(stiff_passes=0, refine_passes=0))
     assert cc is None and r.converged
     assert np.linalg.norm(r.vertices - X, axis=1).mean() < 0.005
     # a refining pass runs the whole schedule again from the fit and does not make it worse
-    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(refine_passes=1))
+    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(stiff_passes=0, refine_passes=1))
     n_levels = len(RegistrationConfig().stiffness)
     assert r2.converged and len([lv for lv in r2.levels if "level" in lv]) == 2 * n_levels
     assert r2.iterations > r.iterations and "refine_pass_1" in r2.times
     # (within 10 %: on this small body the pass is about neutral, 1.59 -> 1.68 mm on an AMD EPYC
     # machine, within 5 % on the machine the test was written on)
     assert np.linalg.norm(r2.vertices - X, axis=1).mean() <= np.linalg.norm(r.vertices - X, axis=1).mean() * 1.10
-    with pytest.raises(InputError, match="refine_passes"):
-        RegistrationConfig(refine_passes=-1)
+    # stiff passes: one level each at the stiff settings, before the refining passes
+    cfg = RegistrationConfig(stiff_passes=2, refine_passes=1)
+    r3, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=cfg)
+    lv3 = [lv for lv in r3.levels if "level" in lv]
+    assert r3.converged and len(lv3) == 2 * n_levels + 2
+    assert [lv["stiffness"] for lv in lv3[n_levels:n_levels + 2]] == [cfg.stiff_stiffness] * 2
+    assert lv3[n_levels]["max_distance_m"] == cfg.stiff_max_distance and "refine_pass_3" in r3.times
+    assert np.linalg.norm(r3.vertices - X, axis=1).mean() <= np.linalg.norm(r.vertices - X, axis=1).mean() * 1.10
+    for bad in ({"refine_passes": -1}, {"stiff_passes": -1}, {"stiff_stiffness": 0.0}, {"stiff_iterations": 0},
+                {"refine_anderson": -1}):
+        with pytest.raises(InputError, match=next(iter(bad)).split("_")[0]):
+            RegistrationConfig(**bad)
+
+
+def test_anderson_acceleration_reaches_a_slowly_contracting_fixed_point_much_sooner():
+    """x <- M x + b with M's eigenvalues spread over [0, 0.98]: after 25 steps plain iterations are
+    still 42 % of the fixed point's norm away from it, Anderson (depth 5) 1.4 % (measured).
+    A residual that jumps (a spoilt step) drops the history."""
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(40, 40)))
+    M = Q @ np.diag(np.linspace(0.0, 0.98, 40)) @ Q.T
+    b = rng.normal(size=40)
+    x_star = np.linalg.solve(np.eye(40) - M, b)
+    err = {}
+    for depth in (0, 5):
+        x = np.zeros(40)
+        acc = Anderson(depth) if depth else None
+        for _ in range(25):
+            g = M @ x + b
+            x = acc.step(x, g) if acc else g
+        err[depth] = np.linalg.norm(x - x_star) / np.linalg.norm(x_star)
+    assert err[0] > 0.3 and err[5] < 0.05 * err[0], err
+    acc = Anderson(3)
+    acc.step(np.zeros(3), np.ones(3))
+    acc.step(np.ones(3), np.full(3, 1.5))
+    out = acc.step(np.full(3, 1.5), np.full(3, 100.0))     # residual 98.5^2 * 3 >> 0.5^2 * 3
+    assert acc.restarts == 1 and np.allclose(out, 100.0)
+    with pytest.raises(ValueError, match="depth"):
+        Anderson(0)
+
+
+def test_accelerated_stiff_pass_moves_a_misplaced_body_further_in_the_same_iterations(body):
+    """From the unbent template onto the bent body's scan, one stiff pass (the default stiff
+    settings, 12 ICP iterations) ends closer with Anderson acceleration than without (measured
+    20.7 against 31.0 mm mean vertex error)."""
+    V, F, X, ids = body
+    B = _bent(V)
+    P, N = samples(B, F, seed=3)
+    err = {}
+    for depth in (0, RegistrationConfig().refine_anderson):
+        cfg = refine_schedule(RegistrationConfig(refine_anderson=depth, stiff_passes=1, refine_passes=0))[0]
+        assert cfg.stiffness == (cfg.stiff_stiffness,) and cfg.iterations == cfg.stiff_iterations
+        r = register(V, F, P, N, _markers(F, ids, B), cfg, initial_vertices=V.copy())
+        assert r.converged, r.message
+        err[depth] = float(np.linalg.norm(r.vertices - B, axis=1).mean())
+    assert err[5] < 0.8 * err[0], err
 
 
 def test_cli_register_end_to_end(tmp_path, body):
@@ -411,7 +465,8 @@ def test_cli_register_config_file_is_validated_and_recorded(tmp_path, body):
     diag = json.loads((tmp_path / "out" / "s1.json").read_text())
     assert diag["settings"]["registration"]["rest_shape"] == "level"
     assert diag["settings"]["registration"]["stiffness"] == [10.0, 1.0, 0.1]
-    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == 3 * (1 + RegistrationConfig().refine_passes)
+    d = RegistrationConfig()
+    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == 3 * (1 + d.refine_passes) + d.stiff_passes
     for text, expected in (('[registration]\nrest_shap = "level"\n', "registration.rest_shap: unknown key"),
                            ('[registration]\nrest_shape = "previous"\n', "rest_shape 'previous', expected one of"),
                            ('[registration]\nstiffness = [10, 1]\n', "one entry per level"),
