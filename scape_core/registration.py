@@ -474,7 +474,8 @@ class RegistrationConfig:
     remove_outliers  drop isolated scan points first
     stiff_passes     :func:`register_scan` only: after the first pass, this many stiff passes from
                      the fit, hand markers only (CC markers off): one level at ``stiff_stiffness``
-                     with data pairs within ``stiff_max_distance``, ``stiff_iterations`` ICP
+                     (clicks at the first level's ``marker_weight``) with data pairs within
+                     ``stiff_max_distance``, ``stiff_iterations`` ICP
                      iterations, Anderson-accelerated (``refine_anderson``). Each starts from the
                      last fit, so its joints are softened afresh (``joint_softening_deg``); what
                      they fix is whole limbs placed or twisted wrong, which the plain stiff ICP
@@ -747,7 +748,7 @@ class _ARAP:
 def register(
     template_V: np.ndarray,
     template_F: np.ndarray,
-    points: np.ndarray,
+    points: "np.ndarray | PreparedScan",
     normals: np.ndarray | None = None,
     markers: MarkerPairs | None = None,
     config: RegistrationConfig = RegistrationConfig(),
@@ -1048,10 +1049,12 @@ def register_scan(
     ``config.cc_weight`` scales the CC markers' confidences relative to the hand markers (weight 1).
     """
     points, normals = validate_scan(points, normals)
+    n_raw = len(points)
     if config.remove_outliers:                  # once, for CC and registration
         keep = remove_outliers(points)
         points = points[keep]
         normals = normals[keep] if normals is not None else None
+    n_removed = n_raw - len(points)
     hand = bind_markers(template_V, template_F, template_markers, scan_markers)
     if len(hand) < 3:
         raise InputError(f"scan markers: {len(hand)} usable markers, need at least 3")
@@ -1065,7 +1068,7 @@ def register_scan(
         ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * config.cc_weight, ccm.names)
     # every pass fits the same voxel-averaged scan with one search tree (CC above used the raw points)
     t0 = time.perf_counter()
-    scan = prepare_scan(points, normals, replace(config, remove_outliers=False))
+    scan = replace(prepare_scan(points, normals, replace(config, remove_outliers=False)), n_removed=n_removed)
     t_prep = time.perf_counter() - t0
     res = register(template_V, template_F, scan, None, hand, config, coarse_markers=None if cc is None else ccm)
     res = refine(template_V, template_F, scan, None, hand, config, res)
@@ -1083,7 +1086,8 @@ def refine_schedule(config: RegistrationConfig) -> list[RegistrationConfig]:
     return [stiff] * config.stiff_passes + [full] * config.refine_passes
 
 
-def refine(template_V: np.ndarray, template_F: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
+def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray | PreparedScan",
+           normals: np.ndarray | None,
            hand: MarkerPairs, config: RegistrationConfig, first: RegistrationResult) -> RegistrationResult:
     """Run :func:`refine_schedule`'s passes from the fit ``first`` with the hand markers ``hand``
     only (the CC markers are off: the fit now says more than they do). With the template as the

@@ -244,6 +244,12 @@ def test_outliers_do_not_pull_vertices(body):
     assert r.converged
     assert err.mean() < 0.005
     assert err.max() < 0.03
+    assert r.levels[-1]["outliers_removed"] >= 1000
+    # register_scan drops them once, before CC and every pass, and reports how many it dropped
+    tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
+    sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
+    r2, _ = register_scan(V, F, PP, NN, tm, sm, use_cc=False, config=RegistrationConfig(stiff_passes=1, refine_passes=0))
+    assert r2.levels[-1]["outliers_removed"] == r.levels[-1]["outliers_removed"]
 
 
 def test_unconverged_is_reported(body):
