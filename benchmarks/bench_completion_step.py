@@ -23,8 +23,14 @@ rotations are random (0.3 rad per axis). Prints the time per step of each, their
 largest difference between the two Y (m). Then the factorization a completion makes once per
 correspondence round: a fresh ``DeformationSolver.build`` with the point set against
 ``with_points`` (the assembled edge matrix and CHOLMOD's symbolic factorization reused), best of
-``--repeats`` random point sets, and the largest difference between their solves. Needs a model with a shape space (``--model``, else
-one is learned from the data set as in ``bench_completion``).
+``--repeats`` random point sets, and the largest difference between their solves. Last, the
+Jacobian one Gauss-Newton iteration of :mod:`scape_core.pose_gn` solves for, dY/dw of every part
+rotation (the rigid share and the pose deformations' through Q): ``sparse rows`` (what the fit
+uses: the edge columns as a CSR matrix with the model's fixed pattern, a triangle moving with at
+most 5 parts, then one back-substitution) against ``dense columns`` (the baseline, the
+implementation before 2026-12-22: a (m, 2, L, 3, 3) array filled by fancy indexing, mostly zeros),
+and the largest difference between the two Jacobians. Needs a model with a shape space
+(``--model``, else one is learned from the data set as in ``bench_completion``).
 """
 
 from __future__ import annotations
@@ -58,6 +64,31 @@ def per_basis_step(mdl, solver, R, ids, w, Z, u, lam):
     g = rc @ r0 + pcf @ p0w
     beta = -np.linalg.solve(M, g)
     return Y0 + np.einsum("c,cna->na", beta, Yc), beta
+
+
+def dense_rotation_columns(mdl, R, beta, E):
+    """The baseline: d edges / dw (m, 2, L, 3, 3) as a dense array (pose_gn before 2026-12-22)."""
+    from scape_core.pose_gn import _axes_cross, _regression_edges
+    from scape_core.pose_prior import _right_jacobian_inv
+
+    m, L = len(mdl.parts), mdl.L
+    rows = np.arange(m)
+    cols = np.zeros((m, 2, L, 3, 3))
+    cols[rows, :, mdl.parts] = _axes_cross(E)
+    model = mdl.m
+    sk = model.skeleton
+    tj = np.asarray(model.triangle_joints)
+    AV = _regression_edges(mdl)
+    S = mdl.S(beta)
+    RSt = np.swapaxes(R[mdl.parts] @ S, 1, 2)
+    Dt = np.swapaxes(_right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)
+    child, par = np.asarray(sk.joint_child)[tj], np.asarray(sk.joint_parent)[tj]
+    for slot in range(2):
+        e = np.matmul(AV[:, slot], RSt).reshape(m, 2, 3, 3)
+        de = np.matmul(Dt[tj[:, slot]][:, None], e)
+        cols[rows, :, child[:, slot]] += de
+        cols[rows, :, par[:, slot]] -= de
+    return cols
 
 
 def _time(f, repeats):
@@ -130,8 +161,28 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'fresh build':>18s} {t_fresh * 1e3:10.1f} {1.0:6.2f}")
     print(f"{'with_points':>18s} {t_reuse * 1e3:10.1f} {t_reuse / t_fresh:6.2f}")
     print(f"largest |Y difference| between the two solvers' solves {dF:.2e} m")
+
+    # the Gauss-Newton iteration's Jacobian: every part rotation's columns, built and solved
+    from scape_core.pose_gn import model_mesh, rotation_edge_columns
+
+    beta = 0.5 * rng.normal(size=mdl.d)
+    _, cache = model_mesh(mdl, R, beta, np.zeros(3))
+    L = mdl.L
+    t_dense, J_dense = _time(lambda: base.solve_columns(dense_rotation_columns(mdl, R, beta, cache["E"])
+                                                       .reshape(-1, 9 * L)), args.repeats)
+    t_sparse, J_sparse = _time(lambda: base.solve_columns(rotation_edge_columns(mdl, R, beta, cache["E"],
+                                                                                sparse=True)), args.repeats)
+    dJ = float(np.abs(J_dense - J_sparse).max())
+    C = rotation_edge_columns(mdl, R, beta, cache["E"], sparse=True)
+    print(f"\nGauss-Newton Jacobian dY/dw ({L} parts, {9 * L} right-hand sides, "
+          f"{C.nnz} of {C.shape[0] * C.shape[1]} edge entries non-zero), mean of {args.repeats}")
+    print(f"{'implementation':>18s} {'ms':>10s} {'ratio':>6s}")
+    print(f"{'dense columns':>18s} {t_dense * 1e3:10.1f} {1.0:6.2f}")
+    print(f"{'sparse rows':>18s} {t_sparse * 1e3:10.1f} {t_sparse / t_dense:6.2f}")
+    print(f"largest |dY/dw difference| {dJ:.2e} m/rad")
     return {"per_basis_ms": t_old * 1e3, "column_blocks_ms": t_new * 1e3, "max_dY_m": dY,
-            "fresh_build_ms": t_fresh * 1e3, "with_points_ms": t_reuse * 1e3, "max_factor_dY_m": dF}
+            "fresh_build_ms": t_fresh * 1e3, "with_points_ms": t_reuse * 1e3, "max_factor_dY_m": dF,
+            "jacobian_dense_ms": t_dense * 1e3, "jacobian_sparse_ms": t_sparse * 1e3, "max_dJ": dJ}
 
 
 if __name__ == "__main__":

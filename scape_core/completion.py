@@ -412,7 +412,7 @@ class _Model:
             return None
         if beta is None or len(beta) == 0:
             return self.mu
-        return self.mu + np.einsum("c,ckab->kab", beta, self.B)
+        return self.mu + (np.asarray(beta, np.float64) @ self.B.reshape(self.d, -1)).reshape(self.mu.shape)
 
     def unrotated(self, R: np.ndarray) -> np.ndarray:
         """u = Q(R) v_hat (m, 2, 3)."""

@@ -394,15 +394,18 @@ class DeformationSolver:
         holding edge j of triangle k (the layout of ``template_edges(...).reshape(2m, 3)``, with
         several such column blocks next to each other) -> (n, r).
 
-        ``point_rhs`` (L, r) or None: w_l z_l-style targets added at the solver's constrained
+        ``edges`` may be a scipy sparse matrix (most of a Jacobian's columns are zero on most
+        triangles). ``point_rhs`` (L, r) or None: w_l z_l-style targets added at the solver's constrained
         vertices (a column block without point targets passes zeros there). No anchor placement:
         each component without point constraints keeps its eliminated vertex at the origin, which
         makes the solve linear in (edges, point_rhs), so solutions of separate column blocks can
         be combined linearly and then placed once with :meth:`place`."""
-        E = np.asarray(edges, dtype=np.float64)
+        E = edges if sp.issparse(edges) else np.asarray(edges, dtype=np.float64)
         if E.ndim != 2 or E.shape[0] != 2 * self.n_faces:
             raise ValueError(f"edges must be (2m = {2 * self.n_faces}, r), got {E.shape}")
         rhs = self._GtC @ E
+        if sp.issparse(rhs):
+            rhs = rhs.toarray()
         if point_rhs is not None and self.point_indices.size:
             Pz = np.asarray(point_rhs, dtype=np.float64)
             if Pz.shape != (len(self.point_indices), E.shape[1]):

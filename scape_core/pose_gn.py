@@ -98,10 +98,53 @@ def _regression_edges(mdl: Any) -> np.ndarray:
     return AV
 
 
+def _column_pattern(mdl: Any) -> dict:
+    """The sparsity of d edges / dw, a property of the model (cached on ``mdl``): triangle k's
+    edges move with its own part (rigidly) and, through Q, with the child and parent parts of its
+    two joints, at most 5 roles over U <= 5 distinct parts (ascending, padded with parts the
+    triangle does not touch). "coef": three (m, U) weights, how the rigid share and each joint
+    slot's Q share (+1 on the joint's child part, -1 on its parent) fall on those distinct parts
+    (0 or +-1; parts that coincide add); "indices" / "indptr": the CSR layout of the
+    (2m, 9 L) matrix, row (k, edge j), per distinct part p its 9 columns 9 p + 3 a + xyz."""
+    pat = getattr(mdl, "_gn_pattern", None)
+    if pat is not None:
+        return pat
+    model = mdl.m
+    sk = model.skeleton
+    tj = np.asarray(model.triangle_joints)
+    child, par = np.asarray(sk.joint_child)[tj], np.asarray(sk.joint_parent)[tj]       # (m, 2)
+    roles = np.stack([np.asarray(mdl.parts), child[:, 0], par[:, 0], child[:, 1], par[:, 1]], axis=1)
+    m, L = len(roles), mdl.L
+    srt = np.sort(roles, axis=1)
+    first = np.ones_like(srt, bool)
+    first[:, 1:] = srt[:, 1:] != srt[:, :-1]
+    U = int(first.sum(axis=1).max())
+    parts = np.full((m, U), -1, np.int64)
+    rank = np.cumsum(first, axis=1) - 1
+    parts[np.nonzero(first)[0], rank[first]] = srt[first]
+    # pad with parts the triangle does not touch (explicit zeros keep one row length)
+    for k in np.flatnonzero((parts < 0).any(axis=1)):
+        spare = [q for q in range(L) if q not in parts[k]]
+        parts[k, parts[k] < 0] = spare[: int((parts[k] < 0).sum())]
+    order = np.argsort(parts, axis=1, kind="stable")
+    parts = np.take_along_axis(parts, order, axis=1)
+    slot = np.argmax(parts[:, None, :] == roles[:, :, None], axis=2)                  # (m, 5)
+    onehot = (slot[:, :, None] == np.arange(U)).astype(np.float64)                      # (m, 5, U)
+    coef = (onehot[:, 0], onehot[:, 1] - onehot[:, 2], onehot[:, 3] - onehot[:, 4])    # rigid, slot 0, slot 1
+    cols = (parts[:, None, :, None] * 9 + np.arange(9)).repeat(2, axis=1)               # (m, 2, U, 9)
+    pat = {"U": U, "coef": coef, "tj": tj,
+           "indices": cols.reshape(-1).astype(np.int32),
+           "indptr": (np.arange(2 * m + 1) * 9 * U).astype(np.int64), "shape": (2 * m, 9 * L)}
+    mdl._gn_pattern = pat
+    return pat
+
+
 def rotation_edge_columns(mdl: Any, R: np.ndarray, beta: np.ndarray | None, E: np.ndarray,
-                          pose_deformation: bool = True) -> np.ndarray:
-    """d edges / dw (m, 2, L, 3, 3) [triangle, edge, part, axis a, xyz] for part rotations perturbed
-    as R_l -> exp([w_l]) R_l, at edges E (m, 2, 3) = R S Q v_hat.
+                          pose_deformation: bool = True, sparse: bool = False):
+    """d edges / dw [triangle, edge, part, axis a, xyz] for part rotations perturbed as
+    R_l -> exp([w_l]) R_l, at edges E (m, 2, 3) = R S Q v_hat: (m, 2, L, 3, 3), or with ``sparse``
+    the same as a CSR matrix (2m, 9 L) (row 2k + j, column 9 l + 3 a + xyz; the layout of the
+    dense one reshaped, about a fifth of its entries: a triangle moves with at most 5 parts).
 
     The rigid share: part k's own triangles change by e_a x E. With ``pose_deformation`` also the
     share through Q(R): Q is linear in the joint twists t_j = log(R_parent^T R_child)
@@ -109,29 +152,32 @@ def rotation_edge_columns(mdl: Any, R: np.ndarray, beta: np.ndarray | None, E: n
     triangle k's edges by R_k S_k A_kjb v_hat_k, and dt_j = J_r^-1(t_j) R_child^T (w_child - w_parent).
     Both are combined per triangle before the solve (the solve is linear), so one back-substitution
     of 3 L columns gives dY/dw."""
+    import scipy.sparse as sp
+
     m = len(mdl.parts)
     L = mdl.L
-    rows = np.arange(m)
-    cols = np.zeros((m, 2, L, 3, 3))
-    cols[rows, :, mdl.parts] = _axes_cross(E)
-    if not pose_deformation:
-        return cols
-    model = mdl.m
-    sk = model.skeleton
-    tj = np.asarray(model.triangle_joints)
-    AV = _regression_edges(mdl)                                               # (m, 2 slots, 6 (j, b), 3)
-    S = mdl.S(beta)
-    RS = R[mdl.parts] if S is None else R[mdl.parts] @ S                     # (m, 3, 3)
-    Dt = np.swapaxes(_right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)  # (J, a, b)
-    child, par = np.asarray(sk.joint_child)[tj], np.asarray(sk.joint_parent)[tj]         # (m, 2)
-    RSt = np.swapaxes(RS, 1, 2)
-    for slot in range(2):
-        # e[k, j, b, :]: triangle k's edge j for twist direction b of its joint in this slot
-        e = np.matmul(AV[:, slot], RSt).reshape(m, 2, 3, 3)
-        de = np.matmul(Dt[tj[:, slot]][:, None], e)                          # (m, 2, a, xyz)
-        cols[rows, :, child[:, slot]] += de
-        cols[rows, :, par[:, slot]] -= de
-    return cols
+    pat = _column_pattern(mdl)
+    # per triangle and edge (m, 2, 9): the rigid share, then the Q share of each joint slot (it
+    # moves the joint's child part by +de and its parent by -de)
+    data = pat["coef"][0][:, None, :, None] * _axes_cross(E).reshape(m, 2, 1, 9)      # (m, 2, U, 9)
+    if pose_deformation:
+        model = mdl.m
+        sk = model.skeleton
+        tj = pat["tj"]
+        AV = _regression_edges(mdl)                                               # (m, 2 slots, 6 (j, b), 3)
+        S = mdl.S(beta)
+        RS = R[mdl.parts] if S is None else R[mdl.parts] @ S                     # (m, 3, 3)
+        Dt = np.swapaxes(_right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)
+        RSt = np.swapaxes(RS, 1, 2)
+        for jslot in range(2):
+            # e[k, j, b, :]: triangle k's edge j for twist direction b of its joint in this slot
+            e = np.matmul(AV[:, jslot], RSt).reshape(m, 2, 3, 3)
+            de = np.matmul(Dt[tj[:, jslot]][:, None], e)                         # (m, 2, a, xyz)
+            data += pat["coef"][1 + jslot][:, None, :, None] * de.reshape(m, 2, 1, 9)
+    C = sp.csr_matrix((data.reshape(-1), pat["indices"], pat["indptr"]), shape=pat["shape"])
+    if sparse:
+        return C
+    return C.toarray().reshape(m, 2, L, 3, 3)
 
 
 def gauss_newton_fit(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: np.ndarray,
@@ -191,19 +237,28 @@ def gauss_newton_fit(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: n
         E0 = energy(Y, beta, R, ids, P, N)
         # dY/dx (n, n_var, 3): 3 L rotations (part-major, axis-minor), 3 translations, d shape
         # coefficients; every column centred (the vertex mean is the translation's alone)
-        cols = rotation_edge_columns(mdl, R, beta, cache["E"], pose_deformation)
-        blocks = [solver.solve_columns(cols.reshape(-1, L * 9)).reshape(len(Y), L * 3, 3)]
-        if d:
-            blocks.append(cache["Yc"].reshape(len(Y), mdl.d + 1, 3)[:, 1:, :])
-        Jall = np.concatenate(blocks, axis=1)
-        Jall -= Jall.mean(axis=0)
-        Jall = np.concatenate([Jall[:, :3 * L], np.broadcast_to(np.eye(3), (len(Y), 3, 3)), Jall[:, 3 * L:]], axis=1)
-        Js = np.einsum("ijc,ic->ij", Jall[ids], N)                  # (k, n_var)
+        cols = rotation_edge_columns(mdl, R, beta, cache["E"], pose_deformation, sparse=True)
+        Jw = solver.solve_columns(cols).reshape(len(Y), L * 3, 3)
+        Jb = cache["Yc"].reshape(len(Y), mdl.d + 1, 3)[:, 1:, :] if d else None
+
+        def rows(idx: np.ndarray) -> np.ndarray:
+            """dY/dx at vertices idx (k, n_var, 3), every column centred (the vertex mean moves
+            with the translation alone)."""
+            out = np.empty((len(idx), n_var, 3))
+            out[:, :3 * L] = Jw[idx] - Jw_mean
+            out[:, 3 * L:3 * L + 3] = np.eye(3)
+            if d:
+                out[:, 3 * L + 3:] = Jb[idx] - Jb_mean
+            return out
+
+        Jw_mean = Jw.mean(axis=0)
+        Jb_mean = Jb.mean(axis=0) if d else None
+        Js = np.einsum("ijc,ic->ij", rows(ids), N)                  # (k, n_var)
         r = np.einsum("ij,ij->i", Y[ids] - P, N)
         A = scan_weight * (Js.T @ Js)
         g = scan_weight * (Js.T @ r)
         if len(mids):
-            Jm = Jall[mids].transpose(0, 2, 1).reshape(-1, n_var)   # (3 l, n_var)
+            Jm = rows(mids).transpose(0, 2, 1).reshape(-1, n_var)   # (3 l, n_var)
             rm = (Y[mids] - Zm).reshape(-1)
             A += marker_weight * (Jm.T @ Jm)
             g += marker_weight * (Jm.T @ rm)

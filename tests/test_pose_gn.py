@@ -63,6 +63,11 @@ def test_jacobian_matches_finite_differences_through_the_pose_deformations(sm):
 
     J, Jr = jac(True), jac(False)
     assert np.abs(J - Jr).max() > 0.05 * np.abs(J).max()        # the pose deformations matter here
+    # the sparse layout the fit solves with (a triangle moves with at most 5 parts) is the same
+    Cs = rotation_edge_columns(mdl, R, beta, cache["E"], True, sparse=True)
+    assert Cs.shape == (2 * model.n_faces, 9 * L) and Cs.nnz < 0.5 * Cs.shape[0] * Cs.shape[1]
+    Js = model.solver.solve_columns(Cs).reshape(-1, 3 * L, 3)
+    assert np.abs((Js - Js.mean(axis=0)) - J).max() < 1e-12 * max(1.0, np.abs(J).max())
     h = 1e-5
     for k in range(L):
         for a in range(3):
