@@ -46,12 +46,12 @@ such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retr
 every self-initialised scan fit is then continued: Levenberg-Marquardt on the model's part
 rotations, shape and translation at once (:mod:`scape_core.pose_gn`, ``gauss_newton_iterations``),
 which takes home the limbs the alternation lets slide only a little per round, then
-``refine_rounds`` (default 1) alternation rounds with a tighter convergence test; on a single view
-a part hop then tries the part with the most vertices (the head) turned out of its basin and
-keeps a refit that the completion objective prefers (``hop_parts``). That whole marker-free
-fit hangs on near-ties (a handful of changed normals can pick another basin), so a single view
-runs it twice by default, with other subsamples, in parallel, and keeps the one
-:func:`completion_objective` scores lowest (``restarts``). With the sensor's position given, a
+``refine_rounds`` (default 1) alternation rounds with a tighter convergence test. That whole
+marker-free fit hangs on near-ties (a handful of changed normals can pick another basin), so a
+single view runs it twice by default, with other subsamples, in parallel, and keeps the one
+:func:`completion_objective` scores lowest (``restarts``); on a single view a part hop then turns
+the part with the most vertices (the head) out of its basin, refits every turned candidate and
+keeps the refit that the completion objective prefers, if it beats the fit (``hop_parts``). With the sensor's position given, a
 single view's free space (:mod:`scape_core.free_space`) is measured on the result: a body placed
 where the camera saw empty space is warned of. Occluded limbs and bodies far from the template's
 size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
@@ -145,14 +145,17 @@ class CompletionSettings:
     a scan (None: ``marker_weight``); with the Gauss-Newton stage 1 cm marker noise cost more than
     the markers gave at 3: 12 held-out cases, Kinect + markers 7.6 -> 6.7 mm and WBX + markers
     5.3 -> 4.2 at 1 (markers alone keep ``marker_weight``: 1 there gave 12.4 against 11.95);
-    hop_parts / hop_angles_deg / hop_refits: a marker-free scan fit's continuation ends with a part
-    hop (:func:`_hop_parts`): the hop_parts parts with the most vertices (None: 1 for a single
-    view, the head on the anny template, 0 for an all-around scan, :func:`hop_parts_for`) are each
-    turned by +-each angle (degrees) about the world axes, the model's meshes there ranked by the
-    completion objective, and the best hop_refits that beat the fit's pose refitted (Gauss-Newton
-    + 1 round); the first that lowers the objective is taken (needs ``gauss_newton_iterations`` >
-    0). A head seen from the front sits in a shallow basin 10-25 degrees off its yaw, which the
-    fit does not leave (docs/completion.md, "Twentieth session"); 0: off;
+    hop_parts / hop_angles_deg / hop_gauss_newton_iterations: a marker-free scan fit's continuation
+    (with restarts: the chosen fit) ends with a part hop (:func:`_hop_parts`): the hop_parts parts
+    with the most vertices (None: 1 for a single view, the head on the anny template, 0 for an
+    all-around scan, :func:`hop_parts_for`) are each turned by +-each angle (degrees) about the
+    world axes, every such candidate is refitted (hop_gauss_newton_iterations Gauss-Newton
+    iterations + 1 round, in worker processes on the CPUs), and the refit with the lowest
+    completion objective is taken when it scores below the fit (needs ``gauss_newton_iterations``
+    > 0). A head seen from the front sits in a shallow basin 10-25 degrees off, which the fit does
+    not leave (docs/completion.md, "Twentieth session"); ranking the turned heads before their
+    refit missed most of the refits that win (12 Kinect dev cases 10.2 -> 8.6 mm with every
+    candidate refitted, "Twenty-fifth session"); 0: off;
     refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
     round only, ``shape_first_step_only``); refine_chunk / refine_extrapolation: the continuation
@@ -170,8 +173,8 @@ class CompletionSettings:
     continuation), with seeds seed, seed + 1, ... (the subsamples of the search and the fit), and
     keeps the one :func:`completion_objective` scores lowest (every scan point on one footing);
     None: :func:`restarts_for`, 2 for a single view and 1 for an all-around scan;
-    restart_workers: processes they run in at once (0: as many as there are restarts and CPUs;
-    1: one after the other)."""
+    restart_workers: processes they, and the part hop's refits, run in at once (0: as many as
+    there are jobs and CPUs; 1: one after the other)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -221,7 +224,7 @@ class CompletionSettings:
     scan_marker_weight: float | None = 1.0
     hop_parts: int | None = None
     hop_angles_deg: tuple[float, ...] = (10.0, 20.0)
-    hop_refits: int = 2
+    hop_gauss_newton_iterations: int = 4
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -231,7 +234,7 @@ class CompletionSettings:
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise InputError(f"completion settings: {name} must be an integer >= 1, got {v!r}")
         for name in ("retry_runners_up", "refine_rounds", "refine_chunk", "restart_workers",
-                     "gauss_newton_iterations", "hop_refits"):
+                     "gauss_newton_iterations", "hop_gauss_newton_iterations"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise InputError(f"completion settings: {name} must be an integer >= 0, got {v!r}")
@@ -1054,28 +1057,53 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
                       s: CompletionSettings, free_space: Any) -> Completion:
     """``s.restarts`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
     the lowest :func:`completion_objective` wins. The fits run in forked worker processes
-    (``restart_workers``) where the platform forks, else one after the other. The winner's
-    diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh distance,
-    warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
+    (``restart_workers``) where the platform forks, else one after the other. The part hop
+    (:func:`_hop_parts`) runs once, on the winner, its refits on the CPUs the fits used. The
+    winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
+    distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
     from scape_core.parallel import fork_map
 
     t0 = time.perf_counter()
     seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
     P, N = scan
+    s_fit = replace(s, hop_parts=0)                        # the hop comes after the choice
 
     def fit(seed: int) -> Completion:
         return _fit(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
-                    pose_candidates=pose_candidates, settings=replace(s, seed=seed), free_space=free_space)
+                    pose_candidates=pose_candidates, settings=replace(s_fit, seed=seed), free_space=free_space)
 
     fits = fork_map(fit, [(k,) for k in seeds], s.restart_workers)
     objs = [completion_objective(model, c, P, N, settings=s)["total"] for c in fits]
     k = int(np.argmin(objs))
-    diag = dict(fits[k].diagnostics)
+    best = fits[k]
+    diag = dict(best.diagnostics)
+    log = best.log
+    n_hop = hop_parts_for(s, N)
+    if n_hop > 0 and s.gauss_newton_iterations > 0 and s.refine_rounds > 0 and not diag.get("stopped_at_a_tail"):
+        tree = cKDTree(P)
+        s_hop = _hop_settings(s, best)
+        hopped, hop = _hop_parts(best, model, P, N, n_hop, s, lambda st: _fit(
+            model, None, P, N, marker_map=marker_map, init=st, fixed_shape=fixed_shape, pose_candidates=pose_candidates,
+            settings=s_hop, scan_tree=tree, free_space=free_space))
+        if hop["accepted"]:
+            hd = hopped.diagnostics
+            kept = [w for w in diag["warnings"] if w.startswith(("no other start", "the automatic initialisation"))]
+            diag.update({key: hd[key] for key in hd if key not in (
+                "init", "init_info", "seconds_init", "retries", "retried_from", "rounds_continued", "extrapolations",
+                "stopped_at_a_tail", "before_continuing", "scan_normals")})
+            diag["warnings"] = list(hd["warnings"]) + kept
+            diag["low_confidence"] = bool(hd["low_confidence"] or kept)
+            n0 = len(best.log)
+            log = best.log + tuple({**r, "iteration": r["iteration"] + n0, "stage": "part hop: " + r["stage"]}
+                                   for r in hopped.log)
+            diag["iterations"] = len(log)
+            best = hopped
+        diag["part_hop"] = hop
     diag["restarts"] = [{"seed": sd, "objective": o, "scan_to_model_truncated_mm": c.diagnostics["scan_to_model_truncated_mm"],
                          "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k}
                         for i, (sd, o, c) in enumerate(zip(seeds, objs, fits))]
     diag["seconds"] = time.perf_counter() - t0
-    return replace(fits[k], diagnostics=diag)
+    return replace(best, diagnostics=diag, log=log)
 
 
 def completion_objective(model: Any, completion: Completion, scan_points: Any = None, scan_normals: Any = None,
@@ -1489,10 +1517,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
     hop = None
     n_hop = hop_parts_for(s, N)
     if n_hop > 0 and s.gauss_newton_iterations > 0 and not markers and not stopped:
-        s_hop = replace(s, correspondence_rounds=1, refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False,
-                        max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
-                        tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
-                        converged_rounds=max(s.converged_rounds, 3))
+        s_hop = _hop_settings(s, c)
         c, hop = _hop_parts(c, model, P, N, n_hop, s, lambda st: run(st, s_hop))
         if hop["accepted"]:
             n0 = len(first.log) + len(logs)
@@ -1524,67 +1549,59 @@ def _hop_parts(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts:
     basin of the fit, which neither the alternation nor the Gauss-Newton stage leaves. Each part
     alone (its children keep their rotations) is turned by +-each of ``s.hop_angles_deg`` about
     the world x, y and z axes (its rotation premultiplied; the synthesis keeps the mesh joined at
-    its joints); each candidate is the model's own mesh at that pose (one synthesis, no refit),
-    scored by :func:`completion_objective` (on at most ``scan_subsample`` scan points, one fixed
-    subsample) against the same synthesis at the fit's pose. Each part's best candidate that
-    scores lower joins a list; the best ``s.hop_refits`` of them, best first, are refitted in turn
-    (``refit``: a function of a :class:`CompletionState`, the Gauss-Newton stage and one round
-    from it), and the first whose result scores lower than the fit on the whole scan and leaves no
-    scan tail or void the fit did not replaces it. Returns (the completion, a record: parts,
-    candidates tried, per refit its part / axis / angle, objective changes and verdict, accepted,
+    its joints), and every candidate is refitted (``refit``: a function of a
+    :class:`CompletionState`, a short Gauss-Newton stage and one round from it), in forked worker
+    processes (``s.restart_workers``; one after the other inside a worker already). A candidate
+    turned alone, before its refit, ranks poorly even where its refit wins: the neck and the
+    shape settle around the new head (docs/completion.md, "Twenty-fifth session"). The refit
+    with the lowest :func:`completion_objective` on the whole scan among those that leave no scan
+    tail or void the fit did not replaces the fit when it scores lower than the fit. Returns (the
+    completion, a record: parts, candidates tried, per candidate its part / axis / angle,
+    objective change against the fit, misfit and whether it was taken (best first), accepted,
     seconds)."""
+    from scape_core.parallel import fork_map
+
     t0 = time.perf_counter()
-    mdl = _Model(model, None)
     counts = np.bincount(_vertex_parts(model), minlength=model.n_parts)
     parts = [int(p) for p in np.argsort(-counts, kind="stable")[:n_parts]]
-    beta = None if c.shape is None or mdl.mu is None else np.asarray(c.shape, np.float64)
-
-    prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
-    no_markers = (np.zeros(0, np.int64), np.zeros((0, 3)))
-    Ps, Ns = P, N
-    if len(P) > s.scan_subsample:              # the candidates are ranked on one fixed subsample
-        keep = np.random.default_rng(s.seed).choice(len(P), s.scan_subsample, replace=False)
-        Ps, Ns = P[keep], N[keep]
-
-    def score(R: np.ndarray) -> float:
-        """completion_objective of the model's mesh at R (pose_gn.model_mesh, with beta fixed: 3 columns)."""
-        e = mdl.edges_fixed(R, mdl.unrotated(R), beta)
-        Y = model.solver.solve_columns(e.reshape(-1, 3))
-        Y += c.translation - Y.mean(axis=0)
-        return _objective_terms(model, R, Y, beta, e, (Ps, Ns), *no_markers, prior, s, 0.02)["total"]
-
     R0 = np.asarray(c.part_rotations, np.float64)
-    base = score(R0)
-    bests = []                                    # per part: its best candidate that beats the fit's pose
-    tried = 0
+    cands = []
     for part in parts:
-        top = (base, None)
         for ax in range(3):
             for a in s.hop_angles_deg:
                 for sgn in (1.0, -1.0):
                     R = R0.copy()
                     R[part] = rotation_from_twist(np.radians(sgn * a) * np.eye(3)[ax]) @ R0[part]
-                    v = score(R)
-                    tried += 1
-                    if v < top[0]:
-                        top = (v, {"part": part, "axis": "xyz"[ax], "angle_deg": sgn * a, "R": R})
-        if top[1] is not None:
-            bests.append(top)
-    bests.sort(key=lambda b: b[0])
-    record = {"parts": parts, "candidates": tried, "accepted": False, "refits": []}
-    o_c = completion_objective(model, c, P, N, settings=s)["total"] if bests else None
-    for v, cand in bests[: s.hop_refits]:
-        nxt = refit(CompletionState(cand["R"], c.shape, c.translation))
-        o_n = completion_objective(model, nxt, P, N, settings=s)["total"]
-        ok = o_n < o_c and not (_misfit(nxt.diagnostics) and not _misfit(c.diagnostics))
-        record["refits"].append({k: cand[k] for k in ("part", "axis", "angle_deg")} |
-                                {"candidate_objective_change": v - base, "objective_change": o_n - o_c,
-                                 "accepted": bool(ok)})
-        if ok:
-            c, record["accepted"] = nxt, True
-            break
+                    cands.append(({"part": part, "axis": "xyz"[ax], "angle_deg": sgn * a}, R))
+
+    def one(i: int) -> tuple[Completion, float]:
+        nxt = refit(CompletionState(cands[i][1], c.shape, c.translation))
+        return nxt, float(completion_objective(model, nxt, P, N, settings=s)["total"])
+
+    results = fork_map(one, [(i,) for i in range(len(cands))], s.restart_workers)
+    o_c = float(completion_objective(model, c, P, N, settings=s)["total"])
+    was_misfit = _misfit(c.diagnostics)
+    rows = []
+    for (info, _), (nxt, o_n) in zip(cands, results):
+        rows.append({**info, "objective_change": o_n - o_c,
+                     "misfit": bool(_misfit(nxt.diagnostics) and not was_misfit), "accepted": False})
+    order = sorted(range(len(rows)), key=lambda i: rows[i]["objective_change"])
+    record = {"parts": parts, "candidates": len(cands), "accepted": False, "refits": [rows[i] for i in order]}
+    best = next((i for i in order if not rows[i]["misfit"]), None)
+    if best is not None and rows[best]["objective_change"] < 0:
+        rows[best]["accepted"] = record["accepted"] = True
+        c = results[best][0]
     record["seconds"] = time.perf_counter() - t0
     return c, record
+
+
+def _hop_settings(s: CompletionSettings, c: Completion) -> CompletionSettings:
+    """The part hop's refit: ``hop_gauss_newton_iterations`` Gauss-Newton iterations and one
+    round from the candidate, gated as the converged fit ``c`` was."""
+    return replace(s, correspondence_rounds=1, refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False,
+                   max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
+                   tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
+                   converged_rounds=max(s.converged_rounds, 3), gauss_newton_iterations=s.hop_gauss_newton_iterations)
 
 
 def _extrapolate_state(a: CompletionState, b: CompletionState, factor: float) -> CompletionState:

@@ -486,7 +486,7 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("gauss_newton_iterations", 1.5), ("scan_marker_weight", 0.0),
                                           ("scan_marker_weight", True), ("hop_parts", -1), ("hop_parts", 1.5),
                                           ("hop_angles_deg", ()), ("hop_angles_deg", (10.0, 180.0)),
-                                          ("hop_angles_deg", 10.0), ("hop_refits", -1)])
+                                          ("hop_angles_deg", 10.0), ("hop_gauss_newton_iterations", -1)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})

@@ -151,9 +151,10 @@ def test_gauss_newton_swings_a_misplaced_leg_back_onto_the_scan(sm):
 
 
 def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_right_one(sm):
-    """The largest part turned 20 degrees about the vertical, in a fit that keeps it there: the
-    hop's best candidate turns it back, its refit lowers the objective and the error, and it is
-    taken. From the right pose no candidate is taken unless it lowers the objective."""
+    """The largest part turned 20 degrees about the vertical, in a fit that keeps it there: every
+    candidate is refitted, the best by the objective turns it back, lowers the objective and the
+    error, and it is taken. From the right pose no candidate is taken unless it lowers the
+    objective."""
     from scape_core.skeleton import part_motions
     from tests.test_completion import _front_scan
 
@@ -164,7 +165,9 @@ def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_righ
     P, N, _ = _front_scan(V, model.faces)
     big = int(np.argmax(np.bincount(C._vertex_parts(model), minlength=model.n_parts)))
     s = C.CompletionSettings(gauss_newton_iterations=0, correspondence_rounds=1)
-    refit_s = C.CompletionSettings(correspondence_rounds=1, gauss_newton_iterations=10)
+    # a refit that cannot go home by itself (one alternation round, no Gauss-Newton): only the
+    # candidate turned back lands there, so the hop's choice among the refits is what is tested
+    refit_s = C.CompletionSettings(correspondence_rounds=1, gauss_newton_iterations=0)
 
     def refit(state):
         return C.complete(model, None, P, N, init=state, settings=refit_s)
@@ -189,3 +192,4 @@ def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_righ
     out2, rec2 = C._hop_parts(good, model, P, N, 1, C.CompletionSettings(), refit)
     assert C.completion_objective(model, out2, P, N)["total"] <= o0
     assert rec2["accepted"] == (out2 is not good)
+    assert len(rec2["refits"]) == 12 and sum(r["accepted"] for r in rec2["refits"]) == int(rec2["accepted"])
