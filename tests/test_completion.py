@@ -341,7 +341,9 @@ def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_te
     m, F = setup["model"], setup["F"]
     V = m.synthesize(setup["R"], np.array([0.6, -0.4, 0.2]), translation=np.array([0.0, 0.0, 1.0]))
     P, N, _ = _front_scan(V, F)
-    s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=6)
+    # (one Gauss-Newton iteration per hop refit: the hop's choice is tested in test_pose_gn.py)
+    s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=6,
+                           hop_gauss_newton_iterations=1)
     off = complete(m, None, P, N, settings=replace(s, refine_rounds=0))
     assert off.diagnostics["converged"] and "rounds_continued" not in off.diagnostics
     on = complete(m, None, P, N, settings=s)
