@@ -154,7 +154,7 @@ class CompletionSettings:
     completion objective is taken when it scores below the fit (needs ``gauss_newton_iterations``
     > 0). A head seen from the front sits in a shallow basin 10-25 degrees off, which the fit does
     not leave (docs/completion.md, "Twentieth session"); ranking the turned heads before their
-    refit missed most of the refits that win (12 Kinect dev cases 10.2 -> 8.6 mm with every
+    refit missed most of the refits that win (12 Kinect dev cases 10.2 -> 9.2 mm with every
     candidate refitted, "Twenty-fifth session"); 0: off;
     refine_tolerance: the continuation's convergence tolerance (it also
     needs ``converged_rounds`` >= 3 rounds in a row, and refits the shape in the first step of each
