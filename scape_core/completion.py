@@ -1087,7 +1087,7 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
             settings=s_hop, scan_tree=tree, free_space=free_space))
         if hop["accepted"]:
             hd = hopped.diagnostics
-            kept = [w for w in diag["warnings"] if w.startswith(("no other start", "the automatic initialisation"))]
+            kept = _standing_warnings(diag)
             diag.update({key: hd[key] for key in hd if key not in (
                 "init", "init_info", "seconds_init", "retries", "retried_from", "rounds_continued", "extrapolations",
                 "stopped_at_a_tail", "before_continuing", "scan_normals")})
@@ -1534,7 +1534,7 @@ def _continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixe
                  "before_continuing": {k: fd[k] for k in ("scan_to_model_truncated_mm", "scan_to_model_tail_ratio",
                                                           "scan_to_model_p95_mm", "energy")}})
     # the initialisation's and the retry's verdicts still stand
-    kept = [w for w in fd["warnings"] if w.startswith(("no other start", "the automatic initialisation"))]
+    kept = _standing_warnings(fd)
     diag["warnings"] = list(c.diagnostics["warnings"]) + kept
     diag["low_confidence"] = bool(c.diagnostics["low_confidence"] or kept)
     return replace(c, diagnostics=diag, log=first.log + tuple(logs))
@@ -1593,6 +1593,12 @@ def _hop_parts(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts:
         c = results[best][0]
     record["seconds"] = time.perf_counter() - t0
     return c, record
+
+
+def _standing_warnings(d: dict) -> list[str]:
+    """The warnings of a fit's initialisation and retry (no start explained the scan, the search
+    found no good pose): they still stand after the fit is refined from its state."""
+    return [w for w in d["warnings"] if w.startswith(("no other start", "the automatic initialisation"))]
 
 
 def _hop_settings(s: CompletionSettings, c: Completion) -> CompletionSettings:

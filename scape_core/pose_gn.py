@@ -28,6 +28,7 @@ continued alternation rounds it ran before, followed by one alternation round
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -84,29 +85,41 @@ def model_mesh(mdl: Any, R: np.ndarray, beta: np.ndarray | None, centre: np.ndar
     return Y, {"E": E, "Yc": Yc}
 
 
+#: arrays that depend on the model alone, per model object: a completion builds a fresh ``_Model``
+#: for every fit (each hop candidate's refit, each retry), so they are kept with the model itself
+_MODEL_ARRAYS: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+
+
+def _model_arrays(mdl: Any) -> dict:
+    """The cache of model-only arrays for ``mdl``'s model (filled by the functions below)."""
+    return _MODEL_ARRAYS.setdefault(mdl.m, {})
+
+
 def _regression_edges(mdl: Any) -> np.ndarray:
     """(m, 2 slots, 6, 3): A_kfb v_hat_kj per triangle k, joint slot f, rows (edge j, twist
     direction b), the pose regression's derivative applied to the template edges (a property of
-    the model, cached on ``mdl``)."""
-    AV = getattr(mdl, "_gn_regression_edges", None)
+    the model, cached with it)."""
+    cache = _model_arrays(mdl)
+    AV = cache.get("regression_edges")
     if AV is None:
         model = mdl.m
         A = model.regression.reshape(-1, 3, 3, model.regression.shape[-1])   # (m, 3, 3, 7)
         AV = np.stack([np.einsum("kxyb,kjy->kjbx", A[..., 3 * f:3 * f + 3], mdl.vh).reshape(len(A), 6, 3)
                        for f in range(2)], axis=1)
-        mdl._gn_regression_edges = AV
+        cache["regression_edges"] = AV
     return AV
 
 
 def _column_pattern(mdl: Any) -> dict:
-    """The sparsity of d edges / dw, a property of the model (cached on ``mdl``): triangle k's
+    """The sparsity of d edges / dw, a property of the model (cached with it): triangle k's
     edges move with its own part (rigidly) and, through Q, with the child and parent parts of its
     two joints, at most 5 roles over U <= 5 distinct parts (ascending, padded with parts the
     triangle does not touch). "coef": three (m, U) weights, how the rigid share and each joint
     slot's Q share (+1 on the joint's child part, -1 on its parent) fall on those distinct parts
     (0 or +-1; parts that coincide add); "indices" / "indptr": the CSR layout of the
     (2m, 9 L) matrix, row (k, edge j), per distinct part p its 9 columns 9 p + 3 a + xyz."""
-    pat = getattr(mdl, "_gn_pattern", None)
+    cache = _model_arrays(mdl)
+    pat = cache.get("column_pattern")
     if pat is not None:
         return pat
     model = mdl.m
@@ -135,7 +148,7 @@ def _column_pattern(mdl: Any) -> dict:
     pat = {"U": U, "coef": coef, "tj": tj,
            "indices": cols.reshape(-1).astype(np.int32),
            "indptr": (np.arange(2 * m + 1) * 9 * U).astype(np.int64), "shape": (2 * m, 9 * L)}
-    mdl._gn_pattern = pat
+    cache["column_pattern"] = pat
     return pat
 
 
