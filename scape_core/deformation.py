@@ -112,15 +112,18 @@ def triangle_stretch(V: np.ndarray, V0: np.ndarray, F: np.ndarray) -> np.ndarray
     form from the eigenvalues of J^T J (no per-triangle SVD)."""
     e = template_edges(V, F)                                     # (m, 2, 3) deformed
     e0 = template_edges(V0, F)                                   # (m, 2, 3) rest
-    # an orthonormal frame (u, w) of each rest triangle's plane; rest edges in it: (m, 2, 2)
-    u = e0[:, 0] / np.linalg.norm(e0[:, 0], axis=1, keepdims=True)
+    # the rest edges in an orthonormal frame (u, w) of their plane, u along the first edge:
+    # R = [[a, b], [0, c]] (columns: edges), so J = [e_1, e_2] R^-1 in closed form
+    a = np.sqrt(np.einsum("md,md->m", e0[:, 0], e0[:, 0]))
+    b = np.einsum("md,md->m", e0[:, 1], e0[:, 0]) / a
     n = np.cross(e0[:, 0], e0[:, 1])
-    w = np.cross(n / np.linalg.norm(n, axis=1, keepdims=True), u)
-    R = np.stack([np.einsum("mjd,md->mj", e0, u), np.einsum("mjd,md->mj", e0, w)], axis=1)   # columns: edges
-    J = np.swapaxes(e, 1, 2) @ np.linalg.inv(R)                  # (m, 3, 2)
-    G = np.swapaxes(J, 1, 2) @ J                                 # (m, 2, 2) = J^T J
-    a, b, c = G[:, 0, 0], G[:, 0, 1], G[:, 1, 1]
-    mid, rad = 0.5 * (a + c), np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    c = np.sqrt(np.einsum("md,md->m", n, n)) / a                # |e0_1 x e0_2| / a: the height
+    j0 = e[:, 0] / a[:, None]                                    # J's columns (m, 3)
+    j1 = (e[:, 1] - b[:, None] * j0) / c[:, None]
+    g00 = np.einsum("md,md->m", j0, j0)                          # G = J^T J
+    g01 = np.einsum("md,md->m", j0, j1)
+    g11 = np.einsum("md,md->m", j1, j1)
+    mid, rad = 0.5 * (g00 + g11), np.sqrt(0.25 * (g00 - g11) ** 2 + g01 * g01)
     return np.sqrt(np.maximum(np.column_stack([mid + rad, mid - rad]), 0.0))
 
 

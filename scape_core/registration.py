@@ -32,6 +32,7 @@ Never imports scape_sim; knows nothing about ground truth.
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from dataclasses import dataclass, field, replace
@@ -454,12 +455,15 @@ class RegistrationConfig:
                      mean of (s1 - 1)^2 + (s2 - 1)^2 over the triangles' principal stretches against
                      the template at the fit's size) exceeds this. The surface can fit while a limb
                      is misplaced (a squat registered 85 mm from the truth with a 0.4 mm residual);
-                     such fits stretch the template far more than good fits do. 0.045 separates them
-                     on the benchmark: registrations within 29 mm of the truth come to 0.004-0.031,
-                     the three beyond to 0.051-0.127. A symptom test tied to this regulariser: real
-                     skin stretches too (the anny ground truth beyond 0.045 in 23 of 69 poses), and
-                     a fit that reproduced such stretch would be flagged (docs/registration.md,
-                     "Flagging a misregistration")
+                     such fits stretch the template far more than good fits do. 0.07 separates them
+                     on the benchmark's 24 noise-free scans since the joints are softened further
+                     (twenty-sixth session): registrations within 10 mm of the truth come to
+                     0.005-0.059, the squat (44 mm) and random_013 (16 mm) to 0.127 and 0.105;
+                     random_006 (16 mm, 0.063) passes. A symptom test tied to this regulariser:
+                     real skin stretches too (the anny ground truth beyond 0.07 in some extreme
+                     poses, 0.185 with the arms raised straight), and a fit that reproduced such
+                     stretch would be flagged (docs/registration.md, "Flagging a misregistration",
+                     "Softer joints")
     allow_scale      the initial marker alignment may scale the template
     mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
     rest_shape       the ARAP rest shape: "template" (the scaled template), "init" (the marker-driven
@@ -492,7 +496,10 @@ class RegistrationConfig:
                      ends: where the fit bends (the joints) the skin may stretch and shear as the
                      truth's does, the limbs between stay stiff; not when the start's own
                      distortion exceeds ``fail_distortion`` (0 = off; docs/registration.md,
-                     "Joint-softened refining passes")
+                     "Joint-softened refining passes"). 1.5 deg with the floor 0.02 since the
+                     twenty-sixth session (3 deg and 0.1 before): the truth stretches its skin
+                     up to 3.7x at the shoulders (95th percentile, arms raised), and a fit that
+                     may do the same holds 4.1 mm from the truth against 5.2 ("Softer joints")
     joint_softening_floor  ... but never below this fraction of the edge's weight
     rotation_smoothing  the ARAP local step fits each vertex's rotation to its edge covariance
                      averaged over this many random-walk steps on the mesh (about sqrt(steps)
@@ -514,7 +521,7 @@ class RegistrationConfig:
     tol: float = 2e-4
     fail_residual: float = 0.005
     fail_coverage: float = 0.3
-    fail_distortion: float = 0.045
+    fail_distortion: float = 0.07
     allow_scale: bool = True
     remove_outliers: bool = True
     mls_init: bool = True
@@ -527,10 +534,10 @@ class RegistrationConfig:
     voxel: float = 0.003
     refine_passes: int = 1
     rotation_smoothing: int = 8
-    joint_softening_deg: float = 3.0
-    joint_softening_floor: float = 0.1
+    joint_softening_deg: float = 1.5
+    joint_softening_floor: float = 0.02
     anderson: int = 0
-    stiff_passes: int = 5
+    stiff_passes: int = 7
     stiff_stiffness: float = 10.0
     stiff_max_distance: float = 0.04
     stiff_iterations: int = 12
@@ -707,6 +714,17 @@ class _ARAP:
                                 shape=(n, 3 * n))
         return self._K, self._J
 
+    def rescaled(self, scale: float) -> "_ARAP":
+        """The same ARAP term with its rest shape scaled by ``scale``: the cotangent weights, the
+        Laplacian, the incidence and the random walk do not change with scale and are shared; the
+        rest edges scale (the passes of :func:`refine` build the template's term once)."""
+        new = copy.copy(self)
+        new.X0 = self.X0 * scale
+        new.e0 = self.e0 * scale
+        new.solver = None
+        new._K = new._J = None
+        return new
+
     def scale_edges(self, factor: np.ndarray) -> None:
         """Multiply every edge's ARAP weight by ``factor`` (E,) (in the energy and in the local step)."""
         self.w2 = self.w2 * factor
@@ -756,6 +774,8 @@ def register(
     initial_vertices: np.ndarray | None = None,
     progress: Callable[[str, int, int], None] | None = None,
     initial_distortion: float | None = None,
+    template_checked: bool = False,
+    arap_template: "_ARAP | None" = None,
 ) -> RegistrationResult:
     """Deform the template onto a scan.
 
@@ -766,6 +786,9 @@ def register(
     scan share its outlier test, averaging and search tree.
     initial_distortion: :func:`registration_distortion` of ``initial_vertices`` when the caller
     has it (a previous pass's result), else it is computed for the joint-softening gate.
+    template_checked: the caller has run :func:`check_template` on this template already;
+    arap_template: the ARAP term of the unscaled template with these ``markers`` (built once by
+    :func:`refine` for all its passes; used when ``config.rest_shape`` is "template").
     markers: template surface points paired with scan positions (>= 3 for the initial
     similarity alignment; without markers the template must already be roughly aligned).
     initial_vertices (n, 3): start from this instead of the marker-aligned template.
@@ -778,7 +801,8 @@ def register(
     times: dict[str, float] = {}
     X0 = np.asarray(template_V, dtype=np.float64)
     F = np.asarray(template_F, dtype=np.int64)
-    check_template(X0, F)
+    if not template_checked:
+        check_template(X0, F)
     n = X0.shape[0]
     cfg = config
     n_fine = len(markers) if markers is not None else 0
@@ -820,7 +844,11 @@ def register(
     else:
         X = X0.copy()
     # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
-    solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
+    if cfg.rest_shape == "template" and arap_template is not None and arap_template.n == n \
+            and arap_template.smoothing == cfg.rotation_smoothing:
+        solver_A = arap_template.rescaled(scale)
+    else:
+        solver_A = _ARAP(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
     edge_factor = None
     if initial_vertices is not None and cfg.joint_softening_deg > 0 and \
             (initial_distortion if initial_distortion is not None and np.isfinite(initial_distortion)
@@ -1096,9 +1124,16 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     the iterations, times and levels of all of them."""
     res = first
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
+    X0 = np.asarray(template_V, dtype=np.float64)
+    F = np.asarray(template_F, dtype=np.int64)
+    check_template(X0, F)
+    # every pass has the template (scaled) as its ARAP rest shape and the same clicks: build the
+    # term once (cotangent weights, Laplacian, random walk) and rescale it per pass
+    B = hand.matrix(F, len(X0)) if hand is not None and len(hand) else None
+    arap = _ARAP(X0, F, B, config.rotation_smoothing) if config.rest_shape == "template" else None
     for p, cfg in enumerate(refine_schedule(config)):
-        nxt = register(template_V, template_F, scan, None, hand, cfg, initial_vertices=res.vertices,
-                       initial_distortion=res.distortion)
+        nxt = register(X0, F, scan, None, hand, cfg, initial_vertices=res.vertices,
+                       initial_distortion=res.distortion, template_checked=True, arap_template=arap)
         times = {k: res.times.get(k, 0.0) + nxt.times.get(k, 0.0) for k in set(res.times) | set(nxt.times)}
         times[f"refine_pass_{p + 1}"] = nxt.times.get("total", 0.0)
         res = replace(nxt, iterations=res.iterations + nxt.iterations, times=times,

@@ -51,11 +51,11 @@ class RegisterConfig:
     cc: bool = field(default=True, metadata=spec(doc="Correlated Correspondence markers (else hand markers only)"))
     datasets: tuple[str, ...] = field(default=("pose",), metadata=spec(choices=("pose", "body")))
     max_scans: int = field(default=0, metadata=spec(min=0, doc="register only the first N scans (0 = all)"))
-    stiff_passes: int = field(default=5, metadata=spec(
+    stiff_passes: int = field(default=7, metadata=spec(
         min=0, max=10, doc="stiff Anderson-accelerated passes from the first fit, hand markers only (~0.5 s each)"))
     refine_passes: int = field(default=1, metadata=spec(
         min=0, max=5, doc="then the whole registration schedule again from the fit, hand markers only (~1 s each)"))
-    fail_distortion: float = field(default=0.045, metadata=spec(
+    fail_distortion: float = field(default=0.07, metadata=spec(
         min=0.0, min_exclusive=True,
         doc="a fit whose distortion of the template exceeds this is reported unconverged (docs/registration.md)"))
 

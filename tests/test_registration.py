@@ -89,14 +89,17 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     """Point-to-plane data cannot see sliding; only the regulariser can. With the template as the
     ARAP rest shape a start whose vertices slid ~14 mm along the surface is pulled back, with the
     start itself as the rest shape the slide stays, and the distortion test reports that fit
-    unconverged (the slide stretches the template: distortion about 0.065 against 0.001)."""
+    unconverged (the slide stretches the template: distortion about 0.065 against 0.001; the test
+    uses the threshold 0.045 of the twenty-fifth session: the default, 0.07, is set for whole-body
+    fits whose joints are softened, and a 14 mm slide of this small body passes it)."""
     V, F, X, ids = body
     P, N = samples(X, F, seed=1)
     d = tangential_slide(X, F)
     start = X + d
     errs = {}
     for rest in ("template", "init"):
-        r = register(V, F, P, N, _markers(F, ids, X), initial_vertices=start, config=RegistrationConfig(rest_shape=rest))
+        cfg = RegistrationConfig(rest_shape=rest, fail_distortion=0.045)
+        r = register(V, F, P, N, _markers(F, ids, X), initial_vertices=start, config=cfg)
         if rest == "template":
             assert r.converged, r.message
         else:
@@ -281,19 +284,21 @@ def _bent(V: np.ndarray, degrees: float = 40.0, width: float = 0.04) -> np.ndarr
 def test_joint_softening_lets_a_pass_from_a_bent_fit_keep_its_crease(body):
     """Started from the truth of a bend (a fit), the isometric ARAP term pulls the crease's
     stretched skin back toward the template's shape; with the edges softened where the fit's
-    rotations change (the default) the pass drifts about half as far (measured 6.0 against
-    11.7 mm), and only there (about 9 % of the edges softened below half their weight)."""
+    rotations change (the default, 1.5 deg with the floor 0.02) the pass drifts a quarter as far
+    (measured 2.7 against 11.7 mm; 6.0 with the old 3 deg / 0.1), and only there (about 16 % of the
+    edges softened below half their weight; 9 % with the old setting)."""
     V, F, X, ids = body
     B = _bent(V)
     P, N = samples(B, F, seed=3)
     drift = {}
-    for th in (0.0, RegistrationConfig().joint_softening_deg):
+    soft = RegistrationConfig().joint_softening_deg
+    for th in (0.0, soft):
         r = register(V, F, P, N, _markers(F, ids, B), RegistrationConfig(joint_softening_deg=th), initial_vertices=B)
         assert r.converged, r.message
         drift[th] = float(np.linalg.norm(r.vertices - B, axis=1).mean())
         share = r.levels[-1]["softened_edge_share"]
         assert (share == 0.0) if th == 0 else (0.02 < share < 0.3)
-    assert drift[3.0] < 0.7 * drift[0.0]
+    assert drift[soft] < 0.7 * drift[0.0]
     for bad in ({"joint_softening_deg": -1.0}, {"joint_softening_floor": 0.0}, {"joint_softening_floor": 1.5}):
         with pytest.raises(InputError, match="joint_softening"):
             RegistrationConfig(**bad)
@@ -506,3 +511,21 @@ def test_part_placement_error_separates_twist_from_other_rigid_errors():
     assert out["corr_mean_mm_part_rigid"] < 1e-6
     # the shift of part a (10 mm) stays after undoing the twist; part b is then exact
     assert abs(out["corr_mean_mm_part_untwisted"] - 5.0) < 0.1
+
+
+def test_a_pass_with_the_shared_template_term_matches_one_that_builds_its_own(body):
+    """refine builds the template's ARAP term once and rescales it per pass (the cotangent weights,
+    Laplacian and random walk do not change with scale): the pass ends where one that builds the
+    term at the scaled rest shape ends, to rounding."""
+    from scape_core.registration import _ARAP
+
+    V, F, X, ids = body
+    B = _bent(V)
+    P, N = samples(B, F, seed=5)
+    m = _markers(F, ids, B)
+    cfg = RegistrationConfig(stiffness=(10.0,), marker_weight=(30.0,), max_distance=(0.04,), iterations=6)
+    own = register(V, F, P, N, m, cfg, initial_vertices=1.05 * B)
+    shared = register(V, F, P, N, m, cfg, initial_vertices=1.05 * B, template_checked=True,
+                      arap_template=_ARAP(V, F, m.matrix(F, len(V)), cfg.rotation_smoothing))
+    assert np.abs(own.vertices - shared.vertices).max() < 1e-9
+    assert own.distortion == pytest.approx(shared.distortion, rel=1e-9)
