@@ -459,7 +459,7 @@ class RegistrationConfig:
                      on the benchmark's 24 noise-free scans since the joints are softened further
                      (twenty-sixth session): registrations within 10 mm of the truth come to
                      0.005-0.059, the squat (44 mm) and random_013 (16 mm) to 0.127 and 0.105;
-                     random_006 (16 mm, 0.063) passes. A symptom test tied to this regulariser:
+                     random_006 (15.8 mm, 0.062) passes. A symptom test tied to this regulariser:
                      real skin stretches too (the anny ground truth beyond 0.07 in some extreme
                      poses, 0.185 with the arms raised straight), and a fit that reproduced such
                      stretch would be flagged (docs/registration.md, "Flagging a misregistration",
