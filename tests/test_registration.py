@@ -529,3 +529,13 @@ def test_a_pass_with_the_shared_template_term_matches_one_that_builds_its_own(bo
                       arap_template=_ARAP(V, F, m.matrix(F, len(V)), cfg.rotation_smoothing))
     assert np.abs(own.vertices - shared.vertices).max() < 1e-9
     assert own.distortion == pytest.approx(shared.distortion, rel=1e-9)
+
+
+def test_the_scenario_register_defaults_are_the_registration_defaults():
+    """The scenario's [register] table repeats three RegistrationConfig knobs with their own defaults
+    (scape_sim/scenario.py): a scenario that leaves them out must run what `scape register` runs."""
+    from scape_sim.scenario import RegisterConfig
+
+    scen, reg = RegisterConfig(), RegistrationConfig()
+    for name in ("stiff_passes", "refine_passes", "fail_distortion"):
+        assert getattr(scen, name) == getattr(reg, name), name
