@@ -458,9 +458,9 @@ class RegistrationConfig:
                      such fits stretch the template far more than good fits do. 0.07 separates them
                      on the benchmark's 24 noise-free scans since the joints are softened further
                      (twenty-sixth session): registrations within 10 mm of the truth come to
-                     0.005-0.059, the squat (44 mm) and random_013 (16 mm) to 0.127 and 0.105;
-                     random_006 (15.8 mm, 0.062) passes. A symptom test tied to this regulariser:
-                     real skin stretches too (the anny ground truth beyond 0.07 in some extreme
+                     0.005-0.064 (twenty-seventh session's passes), the squat (40 mm) and
+                     random_013 (19 mm) to 0.103 and 0.105; random_006 (13.3 mm, 0.057) passes.
+                     A symptom test tied to this regulariser: real skin stretches too (the anny ground truth beyond 0.07 in some extreme
                      poses, 0.185 with the arms raised straight), and a fit that reproduced such
                      stretch would be flagged (docs/registration.md, "Flagging a misregistration",
                      "Softer joints")
@@ -483,7 +483,19 @@ class RegistrationConfig:
                      iterations, Anderson-accelerated (``refine_anderson``). Each starts from the
                      last fit, so its joints are softened afresh (``joint_softening_deg``); what
                      they fix is whole limbs placed or twisted wrong, which the plain stiff ICP
-                     moves only slowly (docs/registration.md, "Accelerated stiff passes")
+                     moves only slowly (docs/registration.md, "Accelerated stiff passes"). All
+                     but the last ``fine_stiff_passes`` run on the template's decimated proxy
+                     (``coarse_vertices``): 16 passes, 14 of them on the proxy, for about the
+                     cost of 7 on the full template
+    coarse_vertices  the stiff passes run on the template decimated to about this many vertices
+                     (:mod:`scape_core.proxy`), their stiffness ``stiff_stiffness`` times the
+                     proxy's share of the template's vertices (the data term sums over vertices,
+                     the ARAP term does not grow with resolution); the fit is carried back to the
+                     full template after them. 0, or a template with fewer than twice as many
+                     vertices: on the full template (docs/registration.md, "Stiff passes on a
+                     proxy")
+    fine_stiff_passes  with a proxy, the last this many of the stiff passes run on the full
+                     template (the proxy's fit is coarse where the surface curves most)
     refine_passes    :func:`register_scan` only: then run the whole schedule this many more
                      times from the fit, hand markers only, Anderson-accelerated; 1 by default
                      (about 1 s each)
@@ -537,7 +549,9 @@ class RegistrationConfig:
     joint_softening_deg: float = 1.5
     joint_softening_floor: float = 0.02
     anderson: int = 0
-    stiff_passes: int = 7
+    stiff_passes: int = 16
+    coarse_vertices: int = 3000
+    fine_stiff_passes: int = 2
     stiff_stiffness: float = 10.0
     stiff_max_distance: float = 0.04
     stiff_iterations: int = 12
@@ -556,8 +570,11 @@ class RegistrationConfig:
                              "(a large value switches the test off)")
         if self.refine_passes < 0:
             raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
-        if self.stiff_passes < 0:
-            raise InputError(f"registration config: stiff_passes {self.stiff_passes}, expected >= 0")
+        if self.stiff_passes < 0 or self.fine_stiff_passes < 0:
+            raise InputError(f"registration config: stiff_passes {self.stiff_passes} / fine_stiff_passes "
+                             f"{self.fine_stiff_passes}, expected >= 0")
+        if self.coarse_vertices != 0 and self.coarse_vertices < 100:
+            raise InputError(f"registration config: coarse_vertices {self.coarse_vertices}, expected 0 (off) or >= 100")
         if not (self.stiff_stiffness > 0 and self.stiff_max_distance > 0):
             raise InputError(f"registration config: stiff_stiffness {self.stiff_stiffness} and stiff_max_distance "
                              f"{self.stiff_max_distance}, expected > 0")
@@ -956,12 +973,37 @@ def register(
     times["icp"] = time.perf_counter() - t0
 
     # ---- final diagnostics: exact point-to-plane residual of the final mesh
+    fit = assess_fit(X, X0, F, scan, markers, cfg)
+    converged = not fit["problems"]
+    msg = ("converged" if converged else "did not converge: " + "; ".join(fit["problems"])) + \
+        f" (median residual {fit['residual_median'] * 1000:.2f} mm, coverage {fit['coverage']:.0%}, {total_it} ICP iterations)"
+    times["total"] = time.perf_counter() - t_start
+    return RegistrationResult(
+        vertices=X, converged=converged, message=msg, iterations=total_it, residual_median=fit["residual_median"],
+        residual_p95=fit["residual_p95"], coverage=fit["coverage"], marker_rms=fit["marker_rms"],
+        levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
+                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0,
+                                 "softened_edge_share": float((edge_factor < 0.5).mean()) if edge_factor is not None
+                                 else 0.0},),
+        times=times, solver=factor.backend if factor else "", distortion=fit["distortion"],
+        stretched_area=fit["stretched_area"])
+
+
+def assess_fit(X: np.ndarray, X0: np.ndarray, F: np.ndarray, scan: PreparedScan, markers: MarkerPairs | None,
+               cfg: RegistrationConfig) -> dict:
+    """The end-of-fit diagnostics of :func:`register` for vertices ``X`` (n, 3) of the template
+    ``(X0, F)`` on ``scan``: the exact point-to-plane residual of the accepted data pairs (median,
+    p95, m; the finest level's pair tests), the coverage, the markers' RMS (m), the distortion
+    against the template and the list of ``problems`` that make the fit unconverged."""
+    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
+    cos_max = np.cos(np.radians(cfg.normal_angle_deg))
+    tang_max = max(cfg.tangential_factor * spacing, 0.003)
     Nx = vertex_normals(X, F)
     d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=cfg.max_distance[-1])
     ok = np.isfinite(d)
     idx_c = np.where(ok, idx, 0)
     nq = N[idx_c]
-    if not normals_given:
+    if not scan.normals_given:
         nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
     diff = X - P[idx_c]
     dn = np.einsum("ij,ij->i", diff, nq)
@@ -971,6 +1013,7 @@ def register(
     coverage = float(ok.mean())
     r_med = float(np.median(res)) if len(res) else float("inf")
     r_p95 = float(np.percentile(res, 95)) if len(res) else float("inf")
+    k_m = len(markers) if markers is not None else 0
     m_rms = float(np.sqrt(((markers.positions(X, F) - markers.targets) ** 2).sum(1).mean())) if k_m else float("nan")
     problems = []
     if not np.isfinite(X).all():
@@ -983,18 +1026,8 @@ def register(
     if distortion > cfg.fail_distortion:
         problems.append(f"distortion {distortion:.3f} > {cfg.fail_distortion:.3f}: the fit stretches the template far "
                         f"more than good fits do ({stretched:.1%} of its area beyond 1.5x), likely misregistered")
-    converged = not problems
-    msg = ("converged" if converged else "did not converge: " + "; ".join(problems)) + \
-        f" (median residual {r_med * 1000:.2f} mm, coverage {coverage:.0%}, {total_it} ICP iterations)"
-    times["total"] = time.perf_counter() - t_start
-    return RegistrationResult(
-        vertices=X, converged=converged, message=msg, iterations=total_it, residual_median=r_med,
-        residual_p95=r_p95, coverage=coverage, marker_rms=m_rms,
-        levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
-                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0,
-                                 "softened_edge_share": float((edge_factor < 0.5).mean()) if edge_factor is not None
-                                 else 0.0},),
-        times=times, solver=factor.backend if factor else "", distortion=distortion, stretched_area=stretched)
+    return {"residual_median": r_med, "residual_p95": r_p95, "coverage": coverage, "marker_rms": m_rms,
+            "distortion": distortion, "stretched_area": stretched, "problems": problems}
 
 
 def registration_distortion(X: np.ndarray, X0: np.ndarray, F: np.ndarray, stretch_limit: float = 1.5
@@ -1106,12 +1139,32 @@ def register_scan(
 
 def refine_schedule(config: RegistrationConfig) -> list[RegistrationConfig]:
     """The configs of the passes that follow the first one in :func:`register_scan`:
-    ``config.stiff_passes`` stiff one-level passes, then ``config.refine_passes`` whole schedules,
-    each Anderson-accelerated at depth ``config.refine_anderson``."""
+    ``config.stiff_passes`` stiff one-level passes, then ``config.refine_passes`` whole
+    schedules, each Anderson-accelerated at depth ``config.refine_anderson``. (:func:`refine`
+    runs all but the last ``fine_stiff_passes`` of the stiff ones on the template's proxy when it
+    uses one, their stiffness scaled by the proxy's vertex share.)"""
     full = replace(config, anderson=config.refine_anderson)
     stiff = replace(full, stiffness=(config.stiff_stiffness,), marker_weight=(config.marker_weight[0],),
                     max_distance=(config.stiff_max_distance,), iterations=config.stiff_iterations)
     return [stiff] * config.stiff_passes + [full] * config.refine_passes
+
+
+def _proxy_for(X0: np.ndarray, F: np.ndarray, config: RegistrationConfig):
+    """The template's proxy for the stiff passes (:mod:`scape_core.proxy`), or None: not asked
+    for, no stiff passes, a template too small to gain from one, or decimation failed (then the
+    passes run on the full template, with a warning)."""
+    if not config.coarse_vertices or config.stiff_passes <= config.fine_stiff_passes or \
+            len(X0) < 2 * config.coarse_vertices:
+        return None
+    from scape_core.proxy import template_proxy
+
+    try:
+        proxy = template_proxy(X0, F, config.coarse_vertices)
+        check_template(proxy.V, proxy.F, where="template proxy")
+    except InputError as e:
+        log.warning("registration: no proxy of the template (%s); the stiff passes run on the full template", e)
+        return None
+    return proxy
 
 
 def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray | PreparedScan",
@@ -1120,20 +1173,55 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     """Run :func:`refine_schedule`'s passes from the fit ``first`` with the hand markers ``hand``
     only (the CC markers are off: the fit now says more than they do). With the template as the
     ARAP rest shape each pass pulls out more of the slide the CC-driven start left, and each
-    softens the prior afresh at the joints its start shows. Returns the last pass's result with
-    the iterations, times and levels of all of them."""
+    softens the prior afresh at the joints its start shows. The stiff passes but the last
+    ``config.fine_stiff_passes`` run on the template's proxy (``config.coarse_vertices``): the fit is restricted to it, the
+    passes move its limbs, and the proxy's fit is prolonged back to the full template, which the
+    remaining passes refine. Returns the last pass's result with the iterations, times and
+    levels of all of them (a proxy pass's levels carry ``proxy_vertices``)."""
     res = first
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
     X0 = np.asarray(template_V, dtype=np.float64)
     F = np.asarray(template_F, dtype=np.int64)
     check_template(X0, F)
+    t0 = time.perf_counter()
+    proxy = _proxy_for(X0, F, config)
+    t_proxy = time.perf_counter() - t0
     # every pass has the template (scaled) as its ARAP rest shape and the same clicks: build the
-    # term once (cotangent weights, Laplacian, random walk) and rescale it per pass
+    # term once per mesh (cotangent weights, Laplacian, random walk) and rescale it per pass
     B = hand.matrix(F, len(X0)) if hand is not None and len(hand) else None
     arap = _ARAP(X0, F, B, config.rotation_smoothing) if config.rest_shape == "template" else None
+    n_proxy = config.stiff_passes - config.fine_stiff_passes if proxy is not None else 0
+    if n_proxy:
+        hand_c = proxy.markers(hand, X0)
+        Bc = hand_c.matrix(proxy.F, proxy.n_vertices) if hand_c is not None and len(hand_c) else None
+        arap_c = _ARAP(np.asarray(proxy.V), np.asarray(proxy.F), Bc, config.rotation_smoothing) \
+            if config.rest_shape == "template" else None
+        Xc, dist_c = proxy.restrict(res.vertices), None
+        ratio = proxy.n_vertices / len(X0)
     for p, cfg in enumerate(refine_schedule(config)):
-        nxt = register(X0, F, scan, None, hand, cfg, initial_vertices=res.vertices,
-                       initial_distortion=res.distortion, template_checked=True, arap_template=arap)
+        if p < n_proxy:
+            cfg_c = replace(cfg, stiffness=(cfg.stiffness[0] * ratio,))
+            nxt = register(proxy.V, proxy.F, scan, None, hand_c, cfg_c, initial_vertices=Xc,
+                           initial_distortion=dist_c, template_checked=True, arap_template=arap_c)
+            Xc, dist_c = nxt.vertices, nxt.distortion
+            nxt = replace(nxt, levels=tuple({**lv, "proxy_vertices": proxy.n_vertices} for lv in nxt.levels
+                                            if "level" in lv))
+            if p == n_proxy - 1:
+                # back to the full template: the proxy's fit prolonged, assessed as a fit of it
+                t1 = time.perf_counter()
+                X = proxy.prolong(Xc)
+                fit = assess_fit(X, X0, F, scan, hand, cfg)
+                ok = not fit["problems"]
+                nxt = replace(nxt, vertices=X, converged=ok, distortion=fit["distortion"],
+                              stretched_area=fit["stretched_area"], residual_median=fit["residual_median"],
+                              residual_p95=fit["residual_p95"], coverage=fit["coverage"],
+                              marker_rms=fit["marker_rms"],
+                              message=("converged" if ok else "did not converge: " + "; ".join(fit["problems"]))
+                              + " (prolonged from the template proxy)",
+                              times={**nxt.times, "proxy": t_proxy + time.perf_counter() - t1})
+        else:
+            nxt = register(X0, F, scan, None, hand, cfg, initial_vertices=res.vertices,
+                           initial_distortion=res.distortion, template_checked=True, arap_template=arap)
         times = {k: res.times.get(k, 0.0) + nxt.times.get(k, 0.0) for k in set(res.times) | set(nxt.times)}
         times[f"refine_pass_{p + 1}"] = nxt.times.get("total", 0.0)
         res = replace(nxt, iterations=res.iterations + nxt.iterations, times=times,

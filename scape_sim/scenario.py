@@ -51,8 +51,15 @@ class RegisterConfig:
     cc: bool = field(default=True, metadata=spec(doc="Correlated Correspondence markers (else hand markers only)"))
     datasets: tuple[str, ...] = field(default=("pose",), metadata=spec(choices=("pose", "body")))
     max_scans: int = field(default=0, metadata=spec(min=0, doc="register only the first N scans (0 = all)"))
-    stiff_passes: int = field(default=7, metadata=spec(
-        min=0, max=10, doc="stiff Anderson-accelerated passes from the first fit, hand markers only (~0.5 s each)"))
+    stiff_passes: int = field(default=16, metadata=spec(
+        min=0, max=40, doc="stiff Anderson-accelerated passes from the first fit, hand markers only; all but the "
+                           "last fine_stiff_passes on the template's decimated proxy (~0.25 s each there, ~0.9 s "
+                           "on the full template)"))
+    fine_stiff_passes: int = field(default=2, metadata=spec(
+        min=0, max=40, doc="with a proxy, the last this many stiff passes run on the full template"))
+    coarse_vertices: int = field(default=3000, metadata=spec(
+        min=0, max=200000, doc="the template proxy's size for the stiff passes (0 = no proxy: every pass on the "
+                               "full template)"))
     refine_passes: int = field(default=1, metadata=spec(
         min=0, max=5, doc="then the whole registration schedule again from the fit, hand markers only (~1 s each)"))
     fail_distortion: float = field(default=0.07, metadata=spec(

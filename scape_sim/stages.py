@@ -128,6 +128,8 @@ def stage_register(ctx: StageContext) -> dict:
         t1 = time.time()
         V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc,
                                     config=RegistrationConfig(stiff_passes=cfg.stiff_passes, refine_passes=cfg.refine_passes,
+                                                               fine_stiff_passes=cfg.fine_stiff_passes,
+                                                               coarse_vertices=cfg.coarse_vertices,
                                                                fail_distortion=cfg.fail_distortion))
         secs = time.time() - t1
         save_ply(ctx.stage_dir / kind / f.name, V, TF)

@@ -532,10 +532,73 @@ def test_a_pass_with_the_shared_template_term_matches_one_that_builds_its_own(bo
 
 
 def test_the_scenario_register_defaults_are_the_registration_defaults():
-    """The scenario's [register] table repeats three RegistrationConfig knobs with their own defaults
+    """The scenario's [register] table repeats five RegistrationConfig knobs with their own defaults
     (scape_sim/scenario.py): a scenario that leaves them out must run what `scape register` runs."""
     from scape_sim.scenario import RegisterConfig
 
     scen, reg = RegisterConfig(), RegistrationConfig()
-    for name in ("stiff_passes", "refine_passes", "fail_distortion"):
+    for name in ("stiff_passes", "fine_stiff_passes", "coarse_vertices", "refine_passes", "fail_distortion"):
         assert getattr(scen, name) == getattr(reg, name), name
+
+
+def test_the_template_proxy_carries_fits_both_ways(body):
+    """The decimated proxy of the stiff passes (scape_core.proxy): a rigid motion of the template
+    restricted to the proxy and prolonged back is the same motion (to rounding), a smooth non-rigid deformation comes back
+    within a few millimetres, and markers move to the proxy's closest surface points."""
+    from scape_core.proxy import template_proxy
+    from scape_core.rotations import rotation_from_twist
+
+    V, F, X, ids = body
+    proxy = template_proxy(V, F, 800)
+    assert 700 <= proxy.n_vertices <= 900 and proxy is template_proxy(V, F, 800)     # memoised
+    check_template(proxy.V, proxy.F)
+    Rm = rotation_from_twist(np.array([0.3, -0.5, 0.8]))
+    moved = V @ Rm.T + np.array([0.2, -0.1, 0.4])
+    assert np.abs(proxy.restrict(V) - proxy.V).max() < 1e-12
+    back = proxy.prolong(proxy.restrict(moved))
+    assert np.abs(back - moved).max() < 1e-9
+    back = proxy.prolong(proxy.restrict(X))
+    assert np.linalg.norm(back - X, axis=1).mean() < 0.002
+    mk = _markers(F, ids, X)
+    mc = proxy.markers(mk, V)
+    assert mc.names == mk.names and np.array_equal(mc.targets, mk.targets)
+    # these markers sit on template vertices: on the proxy they are as far from them as the
+    # prolongation's offsets of those vertices (the proxy's distance from the template there)
+    moved_by = np.linalg.norm(mc.positions(np.asarray(proxy.V), np.asarray(proxy.F)) - mk.positions(V, F), axis=1)
+    assert np.allclose(moved_by, np.linalg.norm(proxy.offsets[ids], axis=1), atol=1e-9)
+
+
+def test_stiff_passes_on_the_proxy_end_on_the_full_template(body):
+    """With a proxy (coarse_vertices), all but the last fine_stiff_passes stiff passes run on it:
+    their levels say so, their stiffness is scaled by the proxy's vertex share, the result has
+    the template's topology and fits the scan as well as passes on the full template do."""
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=7)
+    tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
+    sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
+    err = {}
+    for coarse in (0, 800):
+        cfg = RegistrationConfig(stiff_passes=4, fine_stiff_passes=1, coarse_vertices=coarse, refine_passes=1)
+        r, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=cfg)
+        assert r.converged, r.message
+        assert r.vertices.shape == V.shape
+        lv = [x for x in r.levels if "level" in x]
+        on_proxy = [x for x in lv if "proxy_vertices" in x]
+        n_levels = len(cfg.stiffness)
+        assert len(lv) == 2 * n_levels + 4
+        if coarse:
+            assert len(on_proxy) == 3 and "proxy" in r.times
+            share = on_proxy[0]["proxy_vertices"] / len(V)
+            assert on_proxy[0]["stiffness"] == pytest.approx(cfg.stiff_stiffness * share)
+            assert lv[n_levels + 3]["stiffness"] == cfg.stiff_stiffness and "proxy_vertices" not in lv[n_levels + 3]
+        else:
+            assert not on_proxy
+        err[coarse] = float(np.linalg.norm(r.vertices - X, axis=1).mean())
+    assert err[800] < 0.005 and err[800] < 1.5 * err[0], err
+    # a proxy too large for the template is not used: the passes run on the full template
+    r, _ = register_scan(V, F, P, N, tm, sm, use_cc=False,
+                         config=RegistrationConfig(stiff_passes=2, fine_stiff_passes=1, coarse_vertices=2000, refine_passes=0))
+    assert not any("proxy_vertices" in x for x in r.levels)
+    for bad in ({"coarse_vertices": 50}, {"fine_stiff_passes": -1}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            RegistrationConfig(**bad)
