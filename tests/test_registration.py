@@ -441,6 +441,21 @@ def test_cli_register_end_to_end(tmp_path, body):
     Vr, Fr = load_mesh(tmp_path / "out" / "s1.ply")
     assert np.array_equal(Fr, F)
     assert np.linalg.norm(Vr - X, axis=1).mean() < 0.005
+    # resumable: the same inputs and settings again skip the scan, --force and a changed scan redo it
+    args = ["register", "--template", str(tmp_path / "T.ply"), "--template-markers", str(tmp_path / "TM.json"),
+            str(tmp_path / "scans" / "s1.ply"), "--scan-markers", str(tmp_path / "mk"), "--out", str(tmp_path / "out"),
+            "--no-cc"]
+    stamp = (tmp_path / "out" / "s1.json").stat().st_mtime_ns
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "already registered" in res.output, res.output
+    assert (tmp_path / "out" / "s1.json").stat().st_mtime_ns == stamp
+    res = runner.invoke(app, args + ["--force"])
+    assert res.exit_code == 0 and "already registered" not in res.output, res.output
+    assert (tmp_path / "out" / "s1.json").stat().st_mtime_ns != stamp
+    save_ply(tmp_path / "scans" / "s1.ply", P[::2], None,
+             vertex_attributes={"nx": N[::2, 0], "ny": N[::2, 1], "nz": N[::2, 2]})
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "already registered" not in res.output, res.output
     # a scan marker naming a landmark the template lacks: one-line error, exit 2
     write_markers(tmp_path / "mk" / "s1.json", {"nose": X[0], "m1": X[ids[1]], "m2": X[ids[2]]})
     res = runner.invoke(app, ["register", "--template", str(tmp_path / "T.ply"), "--template-markers",

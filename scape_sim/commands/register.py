@@ -10,16 +10,47 @@ Settings: ``--config FILE.toml`` with a ``[registration]`` table (fields of
 :class:`scape_core.registration.RegistrationConfig`) and a ``[cc]`` table (fields of
 :class:`scape_core.correspondence.CCConfig`); unknown keys, wrong types and invalid values are a
 one-line error naming the file and key. The settings used go into every ``NAME.json``.
+Resumable: ``NAME.json`` is written last, and records digests of the template, its markers, the
+scan and its markers; a scan whose ``NAME.json`` and mesh are there with the same inputs and
+settings is skipped (``--force`` registers it again), so an interrupted run over many scans goes
+on where it stopped.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import typer
 
 from scape_core.io import InputError
 from scape_sim.cli import command
+
+
+def _digest(path: Path) -> str:
+    """BLAKE2b digest (hex, 16 bytes) of a file's bytes."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _finished(out: Path, stem: str, inputs: dict, settings: dict) -> Path | None:
+    """The mesh of an earlier registration of ``stem`` in ``out`` with the same inputs and
+    settings (its ``stem.json`` says so and the mesh is there), else None."""
+    js = out / f"{stem}.json"
+    if not js.exists():
+        return None
+    try:
+        diag = json.loads(js.read_text())
+    except (OSError, ValueError):
+        return None
+    if diag.get("inputs") != inputs or diag.get("settings") != settings:
+        return None
+    mesh = out / (f"{stem}.ply" if diag.get("converged") else f"{stem}.unconverged.ply")
+    return mesh if mesh.exists() else None
 
 
 def load_register_settings(path: Path | None):
@@ -49,6 +80,7 @@ def register_cmd(
     out: Path = typer.Option(..., "--out", help="Output folder."),
     cc: bool = typer.Option(True, "--cc/--no-cc", help="Add Correlated Correspondence markers."),
     config: Path = typer.Option(None, "--config", help="TOML settings: [registration] and [cc] tables (see docs/registration.md)."),
+    force: bool = typer.Option(False, "--force", help="Register every scan again, even one already done with the same inputs."),
 ) -> None:
     """Register the template to every scan (hand markers -> CC markers -> coarse-to-fine non-rigid ICP)."""
     from scape_core.io import write_json
@@ -73,22 +105,34 @@ def register_cmd(
     if not files:
         raise InputError("no scans given")
     failed = []
+    settings = json.loads(json.dumps({"registration": to_dict(reg_cfg), "cc": to_dict(cc_cfg) if cc else None}))
+    t_digest = {"template": _digest(template), "template_markers": _digest(template_markers)}
     for f in files:
         mk_path = (scan_markers / f"{f.stem}.json") if scan_markers else f.with_name(f"{f.stem}.markers.json")
         smk = read_markers(mk_path)
+        inputs = {**t_digest, "scan": _digest(f), "scan_markers": _digest(mk_path)}
+        done = None if force else _finished(out, f.stem, inputs, settings)
+        if done is not None:
+            typer.echo(f"{f.name}: already registered with these inputs and settings -> {done} (--force to redo)")
+            if done.name.endswith(".unconverged.ply"):
+                failed.append(f.name)
+            continue
         P, N = load_scan_file(f)
         res, ccr = register_scan(TV, TF, P, N, tmk, smk, use_cc=cc, config=reg_cfg, cc_config=cc_cfg)
         diag = res.diagnostics()
         diag["scan"] = str(f)
-        diag["settings"] = {"registration": to_dict(reg_cfg), "cc": to_dict(cc_cfg) if cc else None}
+        diag["inputs"] = inputs
+        diag["settings"] = settings
         if ccr is not None:
             diag["correlated_correspondence"] = ccr.diagnostics
             write_markers(out / f"{f.stem}.cc.json",
                           {n: t for n, t in zip(ccr.markers.names, ccr.markers.targets)},
                           comment="Correlated Correspondence markers: cc_<template vertex> -> scan position")
         target = out / (f"{f.stem}.ply" if res.converged else f"{f.stem}.unconverged.ply")
+        other = out / (f"{f.stem}.unconverged.ply" if res.converged else f"{f.stem}.ply")
         save_ply(target, res.vertices, TF)
-        write_json(out / f"{f.stem}.json", diag)
+        other.unlink(missing_ok=True)                  # a stale mesh of an earlier run
+        write_json(out / f"{f.stem}.json", diag)       # last: it marks the scan done
         typer.echo(f"{f.name}: {res.message} in {res.times['total']:.1f} s -> {target}")
         if not res.converged:
             failed.append(f.name)
