@@ -156,6 +156,29 @@ def cotangent_edges(V: np.ndarray, F: np.ndarray, floor: float = 1e-3) -> tuple[
     return edges, w
 
 
+_SURFACE_CACHE: dict = {}
+
+
+def _surface_mesh(V: np.ndarray, F: np.ndarray):
+    """A trimesh of ``(V, F)`` memoised on their bytes (the last four): its triangles' r-tree,
+    built on the first closest-point query (0.2 s at 25k triangles), is kept with it, so the
+    template's and its proxy's are built once for all the scans registered to them."""
+    import hashlib
+
+    import trimesh
+
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape)
+    mesh = _SURFACE_CACHE.get(key)
+    if mesh is None:
+        mesh = trimesh.Trimesh(V.copy(), F.copy(), process=False)
+        if len(_SURFACE_CACHE) >= 4:
+            _SURFACE_CACHE.pop(next(iter(_SURFACE_CACHE)))
+        _SURFACE_CACHE[key] = mesh
+    return mesh
+
+
 def closest_surface_points(V: np.ndarray, F: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest point on the mesh surface for each query point.
 
@@ -163,7 +186,7 @@ def closest_surface_points(V: np.ndarray, F: np.ndarray, points: np.ndarray) -> 
     """
     import trimesh
 
-    mesh = trimesh.Trimesh(V, F, process=False)
+    mesh = _surface_mesh(V, F)
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     closest, dist, tri = trimesh.proximity.closest_point(mesh, P)
     bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], closest)
