@@ -1197,9 +1197,9 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     only (the CC markers are off: the fit now says more than they do). With the template as the
     ARAP rest shape each pass pulls out more of the slide the CC-driven start left, and each
     softens the prior afresh at the joints its start shows. The stiff passes but the last
-    ``config.fine_stiff_passes`` run on the template's proxy (``config.coarse_vertices``): the fit is restricted to it, the
-    passes move its limbs, and the proxy's fit is prolonged back to the full template, which the
-    remaining passes refine. Returns the last pass's result with the iterations, times and
+    ``config.fine_stiff_passes`` run on the template's proxy (``config.coarse_vertices``): the
+    fit is restricted to it, the passes move its limbs, and the proxy's fit is prolonged back to
+    the full template, which the remaining passes refine. Returns the last pass's result with the iterations, times and
     levels of all of them (a proxy pass's levels carry ``proxy_vertices``)."""
     res = first
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
