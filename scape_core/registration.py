@@ -483,9 +483,9 @@ class RegistrationConfig:
                      (twenty-sixth session): registrations within 10 mm of the truth come to
                      0.005-0.064 (twenty-seventh session's passes), the squat (40 mm) and
                      random_013 (19 mm) to 0.103 and 0.105; random_006 (13.3 mm, 0.057) passes.
-                     A symptom test tied to this regulariser: real skin stretches too (the anny ground truth beyond 0.07 in some extreme
-                     poses, 0.185 with the arms raised straight), and a fit that reproduced such
-                     stretch would be flagged (docs/registration.md, "Flagging a misregistration",
+                     A symptom test tied to this regulariser: real skin stretches too (the anny
+                     ground truth beyond 0.07 in some extreme poses, 0.185 with the arms raised
+                     straight), and a fit that reproduced such stretch would be flagged (docs/registration.md, "Flagging a misregistration",
                      "Softer joints")
     allow_scale      the initial marker alignment may scale the template
     mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
