@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from scape_core.io import InputError
-from scape_core.registration import (MarkerPairs, remove_outliers, template_geodesics, validate_scan,
+from scape_core.registration import (MarkerPairs, mesh_key, remove_outliers, template_geodesics, validate_scan,
                                      vertex_normals)
 
 log = logging.getLogger(__name__)
@@ -210,10 +210,7 @@ def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndar
     Nodes and FPFH are memoised on the template's bytes and the knobs that matter (the last two
     templates); the geodesic rows come from :func:`template_geodesics`, whose cache the
     registration's MLS start shares (the CC markers sit on these nodes)."""
-    import hashlib
-
-    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape,
-           cfg.n_nodes, cfg.seed, cfg.descriptor_radius if cfg.descriptor_weight > 0 else None)
+    key = (*mesh_key(V, F), cfg.n_nodes, cfg.seed, cfg.descriptor_radius if cfg.descriptor_weight > 0 else None)
     hit = _TEMPLATE_CACHE.get(key)
     if hit is None:
         nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)

@@ -25,13 +25,12 @@ Never imports scape_sim.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass
 
 import numpy as np
 
-from scape_core.registration import MarkerPairs, closest_surface_points
+from scape_core.registration import MarkerPairs, check_template, closest_surface_points, mesh_key
 
 log = logging.getLogger(__name__)
 
@@ -110,16 +109,18 @@ _CACHE: dict = {}
 def template_proxy(V: np.ndarray, F: np.ndarray, n_vertices: int) -> TemplateProxy:
     """The template ``(V, F)`` decimated to about ``n_vertices`` vertices with its maps,
     memoised on the template's bytes and ``n_vertices`` (the last two). Raises
-    :class:`scape_core.io.InputError` when decimation does not give a closed manifold."""
+    :class:`scape_core.io.InputError` when decimation does not give a closed manifold (checked
+    once, when the proxy is built, with :func:`scape_core.registration.check_template`)."""
     from scape_core.template import decimate
 
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape, int(n_vertices))
+    key = (*mesh_key(V, F), int(n_vertices))
     hit = _CACHE.get(key)
     if hit is not None:
         return hit
     Vc, Fc = decimate(V, F, int(n_vertices))
+    check_template(Vc, Fc, where="template proxy")
     fine_face, fine_bary, _ = closest_surface_points(V, F, Vc)
     fine_offsets = Vc - np.einsum("ka,kad->kd", fine_bary, V[F[fine_face]])
     proxy_face, proxy_bary, _ = closest_surface_points(Vc, Fc, V)

@@ -156,6 +156,16 @@ def cotangent_edges(V: np.ndarray, F: np.ndarray, floor: float = 1e-3) -> tuple[
     return edges, w
 
 
+def mesh_key(V: np.ndarray, F: np.ndarray) -> tuple:
+    """A hashable key of a mesh's contents (BLAKE2b of its float64 vertices and int64 faces, and
+    their shapes): the per-template memos (geodesics, CC nodes, the proxy, the r-tree) use it."""
+    import hashlib
+
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    return hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape
+
+
 _SURFACE_CACHE: dict = {}
 
 
@@ -163,13 +173,11 @@ def _surface_mesh(V: np.ndarray, F: np.ndarray):
     """A trimesh of ``(V, F)`` memoised on their bytes (the last four): its triangles' r-tree,
     built on the first closest-point query (0.2 s at 25k triangles), is kept with it, so the
     template's and its proxy's are built once for all the scans registered to them."""
-    import hashlib
-
     import trimesh
 
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
-    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape)
+    key = mesh_key(V, F)
     mesh = _SURFACE_CACHE.get(key)
     if mesh is None:
         mesh = trimesh.Trimesh(V.copy(), F.copy(), process=False)
@@ -403,11 +411,9 @@ def template_geodesics(V: np.ndarray, F: np.ndarray, sources: np.ndarray) -> np.
     """(k, n) :func:`geodesic_from` rows for vertex ``sources`` (k,), memoised per template (the
     last two, keyed on their bytes): the CC nodes and the markers of one template are the same
     for every scan, so each row is computed once (identical values, read-only cache)."""
-    import hashlib
-
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
-    key = (hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape)
+    key = mesh_key(V, F)
     rows = _GEODESIC_ROWS.get(key)
     if rows is None:
         if len(_GEODESIC_ROWS) >= 2:
@@ -485,8 +491,8 @@ class RegistrationConfig:
                      random_013 (19 mm) to 0.103 and 0.105; random_006 (13.3 mm, 0.057) passes.
                      A symptom test tied to this regulariser: real skin stretches too (the anny
                      ground truth beyond 0.07 in some extreme poses, 0.185 with the arms raised
-                     straight), and a fit that reproduced such stretch would be flagged (docs/registration.md, "Flagging a misregistration",
-                     "Softer joints")
+                     straight), and a fit that reproduced such stretch would be flagged
+                     (docs/registration.md, "Flagging a misregistration", "Softer joints")
     allow_scale      the initial marker alignment may scale the template
     mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
     rest_shape       the ARAP rest shape: "template" (the scaled template), "init" (the marker-driven
@@ -1155,7 +1161,7 @@ def register_scan(
     scan = replace(prepare_scan(points, normals, replace(config, remove_outliers=False)), n_removed=n_removed)
     t_prep = time.perf_counter() - t0
     res = register(template_V, template_F, scan, None, hand, config, coarse_markers=None if cc is None else ccm)
-    res = refine(template_V, template_F, scan, None, hand, config, res)
+    res = refine(template_V, template_F, scan, None, hand, config, res, template_checked=True)
     res = replace(res, times={**res.times, "scan_prep": res.times.get("scan_prep", 0.0) + t_prep})
     return res, cc
 
@@ -1183,7 +1189,6 @@ def _proxy_for(X0: np.ndarray, F: np.ndarray, config: RegistrationConfig):
 
     try:
         proxy = template_proxy(X0, F, config.coarse_vertices)
-        check_template(proxy.V, proxy.F, where="template proxy")
     except InputError as e:
         log.warning("registration: no proxy of the template (%s); the stiff passes run on the full template", e)
         return None
@@ -1192,7 +1197,8 @@ def _proxy_for(X0: np.ndarray, F: np.ndarray, config: RegistrationConfig):
 
 def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray | PreparedScan",
            normals: np.ndarray | None,
-           hand: MarkerPairs, config: RegistrationConfig, first: RegistrationResult) -> RegistrationResult:
+           hand: MarkerPairs, config: RegistrationConfig, first: RegistrationResult,
+           template_checked: bool = False) -> RegistrationResult:
     """Run :func:`refine_schedule`'s passes from the fit ``first`` with the hand markers ``hand``
     only (the CC markers are off: the fit now says more than they do). With the template as the
     ARAP rest shape each pass pulls out more of the slide the CC-driven start left, and each
@@ -1200,12 +1206,14 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     ``config.fine_stiff_passes`` run on the template's proxy (``config.coarse_vertices``): the
     fit is restricted to it, the passes move its limbs, and the proxy's fit is prolonged back to
     the full template, which the remaining passes refine. Returns the last pass's result with the iterations, times and
-    levels of all of them (a proxy pass's levels carry ``proxy_vertices``)."""
+    levels of all of them (a proxy pass's levels carry ``proxy_vertices``). ``template_checked``:
+    the caller has run :func:`check_template` on this template already."""
     res = first
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
     X0 = np.asarray(template_V, dtype=np.float64)
     F = np.asarray(template_F, dtype=np.int64)
-    check_template(X0, F)
+    if not template_checked:
+        check_template(X0, F)
     t0 = time.perf_counter()
     proxy = _proxy_for(X0, F, config)
     t_proxy = time.perf_counter() - t0
