@@ -72,6 +72,7 @@ from scipy.spatial import cKDTree
 
 from scape_core.deformation import DeformationSolver, edges_from_transforms, template_edges
 from scape_core.io import InputError
+from scape_core.parallel import fork_map, fork_slots
 from scape_core.pose_prior import PosePrior, prior_rotation_step
 from scape_core.rotations import nearest_rotation, procrustes, rotation_from_twist, twist
 
@@ -867,13 +868,16 @@ def _correspondences(Y: np.ndarray, NY: np.ndarray, pts: np.ndarray, nrm: np.nda
     positions, scan normals, info); one entry per constrained vertex (scan->model pulls
     averaged per vertex)."""
     n = len(Y)
-    d1, j1 = tree.query(Y, k=1, distance_upper_bound=max_d)
+    # the queries on the CPUs, but not inside a worker process (a restart, a hop refit), whose
+    # siblings already fill them; the same neighbours either way
+    w = -1 if fork_slots(0, 2) > 1 else 1
+    d1, j1 = tree.query(Y, k=1, distance_upper_bound=max_d, workers=w)
     ok1 = np.isfinite(d1)
     j1c = np.where(ok1, j1, 0)
     ok1 &= np.einsum("ij,ij->i", NY, nrm[j1c]) > cos_min
     # scan -> model
     ytree = cKDTree(Y)
-    d2, i2 = ytree.query(pts[sub], k=1, distance_upper_bound=max_d)
+    d2, i2 = ytree.query(pts[sub], k=1, distance_upper_bound=max_d, workers=w)
     ok2 = np.isfinite(d2)
     i2c = np.where(ok2, i2, 0)
     ok2 &= np.einsum("ij,ij->i", NY[i2c], nrm[sub]) > cos_min
@@ -1061,8 +1065,6 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     (:func:`_hop_parts`) runs once, on the winner, its refits on the CPUs the fits used. The
     winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
     distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
-    from scape_core.parallel import fork_map
-
     t0 = time.perf_counter()
     seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
     P, N = scan
@@ -1559,7 +1561,6 @@ def _hop_parts(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts:
     completion, a record: parts, candidates tried, per candidate its part / axis / angle,
     objective change against the fit, misfit and whether it was taken (best first), accepted,
     seconds)."""
-    from scape_core.parallel import fork_map
 
     t0 = time.perf_counter()
     counts = np.bincount(_vertex_parts(model), minlength=model.n_parts)
@@ -1681,37 +1682,52 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
 
     first_d = distance(first.diagnostics)
 
-    def attempt(label: str, state: CompletionState, t0: float) -> tuple[Completion, bool]:
-        c = _fit(model, None, P, N, marker_map=marker_map, init=state, fixed_shape=fixed_shape,
+    def attempt(label: str, make_state) -> tuple[Completion, bool, dict]:
+        t0 = time.perf_counter()
+        c = _fit(model, None, P, N, marker_map=marker_map, init=make_state(), fixed_shape=fixed_shape,
                  pose_candidates=pose_candidates, settings=s_retry, scan_tree=scan_tree, free_space=free_space)
         d = c.diagnostics
         ok = not _misfit(d) and distance(d) < first_d
-        tries.append({"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
-                      "model_void_area_fraction": d.get("model_void_area_fraction"),
-                      "model_free_space_area_fraction": d.get("model_free_space_area_fraction"),
-                      "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
-                      "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
-                      "seconds": time.perf_counter() - t0})
-        return c, ok
+        return c, ok, {"start": label, "scan_to_model_truncated_mm": d["scan_to_model_truncated_mm"],
+                       "model_void_area_fraction": d.get("model_void_area_fraction"),
+                       "model_free_space_area_fraction": d.get("model_free_space_area_fraction"),
+                       "scan_to_model_tail_ratio": d["scan_to_model_tail_ratio"],
+                       "scan_to_model_p95_mm": d["scan_to_model_p95_mm"], "accepted": bool(ok),
+                       "seconds": time.perf_counter() - t0}
 
-    for label, make_state in starts:
-        t0 = time.perf_counter()
-        c, ok = attempt(label, make_state(), t0)
-        if ok:
-            best = c
-            break
-    if best is first and search_from is not None:
-        base = first
-        for rnd in range(s.retry_search_rounds):
-            t0 = time.perf_counter()
-            label = "search from the fit" + ("" if rnd == 0 else f", round {rnd + 1}")
-            c, ok = attempt(label, search_from(base.state), t0)
+    # the independent tries (the runners-up, then the first search from the fit) run in batches
+    # on the CPUs (forked; in turn inside a worker already, e.g. a restart); they are taken in
+    # order, so the outcome and the record are those of trying them one after the other, and a
+    # batch's tries after the first accepted one are dropped unrecorded
+    search_rounds = s.retry_search_rounds if search_from is not None else 0
+    jobs = list(starts) + ([("search from the fit", lambda: search_from(first.state))] if search_rounds else [])
+    n_slots = fork_slots(s.restart_workers, len(jobs))
+    searched = None                             # the first search from the fit, when it was tried
+    for i in range(0, len(jobs), n_slots):
+        batch = jobs[i:i + n_slots]
+        outs = fork_map(attempt, batch, s.restart_workers) if len(batch) > 1 else [attempt(*batch[0])]
+        for k, (c, ok, record) in enumerate(outs):
+            tries.append(record)
             if ok:
                 best = c
                 break
+            if i + k == len(starts):
+                searched = c
+        if best is not first:
+            break
+    if best is first and searched is not None:
+        base, c = first, searched
+        for rnd in range(1, search_rounds + 1):
             if distance(c.diagnostics) >= distance(base.diagnostics):
                 break                           # the round did not move the fit closer: stop
             base = c
+            if rnd == search_rounds:
+                break
+            c, ok, record = attempt(f"search from the fit, round {rnd + 1}", lambda b=base: search_from(b.state))
+            tries.append(record)
+            if ok:
+                best = c
+                break
     diag = dict(best.diagnostics)
     fd = first.diagnostics
     diag.update({"init": fd["init"], "init_info": fd["init_info"], "seconds_init": fd["seconds_init"],

@@ -341,9 +341,10 @@ def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_te
     m, F = setup["model"], setup["F"]
     V = m.synthesize(setup["R"], np.array([0.6, -0.4, 0.2]), translation=np.array([0.0, 0.0, 1.0]))
     P, N, _ = _front_scan(V, F)
-    # (one Gauss-Newton iteration per hop refit: the hop's choice is tested in test_pose_gn.py)
+    # (one Gauss-Newton iteration per hop refit: the hop's choice is tested in test_pose_gn.py;
+    # one fit, not the single view's two restarts: those have their own test)
     s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=6,
-                           hop_gauss_newton_iterations=1)
+                           hop_gauss_newton_iterations=1, restarts=1)
     off = complete(m, None, P, N, settings=replace(s, refine_rounds=0))
     assert off.diagnostics["converged"] and "rounds_continued" not in off.diagnostics
     on = complete(m, None, P, N, settings=s)
@@ -536,6 +537,18 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert np.array_equal(kept.vertices, first.vertices)
     assert kept.low_confidence and any("no other start" in w for w in kept.warnings), kept.warnings
     assert [t["accepted"] for t in kept.diagnostics["retries"]] == [False]
+    # the tries run in batches on the CPUs (forked here where the platform forks), taken in order:
+    # the same outcome and record as one after the other, with the first search from the fit in
+    # the runners-up's last batch
+    def record(c):
+        return [(t["start"], t["accepted"], round(t["scan_to_model_truncated_mm"], 9)) for t in c.diagnostics["retries"]]
+
+    one_by_one, batched = (_retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None,
+                                                    replace(s, restart_workers=w), 0.0, search_from=lambda st: right)
+                           for w in (1, 2))
+    assert record(one_by_one) == record(batched), (record(one_by_one), record(batched))
+    assert np.array_equal(one_by_one.vertices, batched.vertices)
+    assert [t[:2] for t in record(batched)] == [("runner-up 0", False), ("search from the fit", True)]
 
 
 def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_closer(setup):
@@ -710,9 +723,11 @@ def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup)
     # the camera known (a single view): the fit says how much of the body lies where it saw empty
     # space (none of a right fit); free_space off, no map
     cam = np.array([V[:, 0].mean(), -2.5, V[:, 2].mean()])
-    fs = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam)
+    # (a shorter fit from the markers: these only read the free-space figure of a right fit)
+    quick = CompletionSettings(correspondence_rounds=4, refine_rounds=0)
+    fs = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=quick)
     assert fs.diagnostics["model_free_space_area_fraction"] < 0.002 and not fs.diagnostics["model_in_free_space"]
-    off = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=CompletionSettings(free_space=False))
+    off = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=replace(quick, free_space=False))
     assert off.diagnostics["model_free_space_area_fraction"] is None
     assert res.diagnostics["model_free_space_area_fraction"] is None       # no camera, no map
     with pytest.raises(InputError, match="sensor position must be 3 finite numbers"):
