@@ -3,7 +3,9 @@
 #   make test   install what is needed (with test extras), then run the test suite
 VENV ?= .venv
 OUT ?= runs/quickstart
-PYTEST_ARGS ?=
+# the suite runs on every CPU (pytest-xdist), one test file per worker at a time (a file's
+# module fixtures are built once); pass PYTEST_ARGS= to run it in one process
+PYTEST_ARGS ?= -n auto --dist loadfile
 
 .PHONY: demo test test-all install install-test bench clean
 
