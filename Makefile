@@ -4,8 +4,9 @@
 VENV ?= .venv
 OUT ?= runs/quickstart
 # the suite runs on every CPU (pytest-xdist), one test file per worker at a time (a file's
-# module fixtures are built once); pass PYTEST_ARGS= to run it in one process
-PYTEST_ARGS ?= -n auto --dist loadfile
+# module fixtures are built once), the longest files first (tests/conftest.py); pass
+# PYTEST_ARGS= to run it in one process
+PYTEST_ARGS ?= -n auto --dist loadfile --no-loadscope-reorder
 
 .PHONY: demo test test-all install install-test bench clean
 

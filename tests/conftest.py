@@ -21,11 +21,14 @@ def pytest_configure(config):
     body_model()
 
 
-@pytest.fixture(scope="session")
-def small_dataset(tmp_path_factory):
-    """4 poses + 2 bodies, seed 3, default tissue: (folder, manifest)."""
-    from scape_sim.subjects import generate_datasets
+#: the test files that take longest, longest first (the quickstart scenario end to end, about 4-5
+#: min; the marker-free searches and completions, 5-7 min each in one process)
+LONGEST_FIRST = ("tests/test_regression.py", "tests/test_pose_search.py", "tests/test_completion.py")
 
-    out = tmp_path_factory.mktemp("subjects")
-    manifest = generate_datasets(out, n_poses=4, n_bodies=2, seed=3)
-    return out, manifest
+
+def pytest_collection_modifyitems(config, items):
+    """The longest files first, the rest in their order: ``make test`` hands whole files to the
+    workers in this order (``--dist loadfile --no-loadscope-reorder``), so the long ones start at
+    once on their own workers instead of one of them starting last."""
+    rank = {f: i for i, f in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
