@@ -42,7 +42,9 @@ there. A fit that leaves part of the scan unexplained (a limb placed where the s
 on an all-around scan puts part of the body where the scan has no data (``void_area``), is
 repeated from other starts (the search's runner-up hypotheses, then the search run again from the
 fit, in rounds while each explains the scan better), and the first that explains the scan without
-such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``);
+such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``;
+the independent tries run in batches on the CPUs, taken in order, with the result of trying them
+in turn);
 every self-initialised scan fit is then continued: Levenberg-Marquardt on the model's part
 rotations, shape and translation at once (:mod:`scape_core.pose_gn`, ``gauss_newton_iterations``),
 which takes home the limbs the alternation lets slide only a little per round, then
@@ -174,8 +176,9 @@ class CompletionSettings:
     continuation), with seeds seed, seed + 1, ... (the subsamples of the search and the fit), and
     keeps the one :func:`completion_objective` scores lowest (every scan point on one footing);
     None: :func:`restarts_for`, 2 for a single view and 1 for an all-around scan;
-    restart_workers: processes they, and the part hop's refits, run in at once (0: as many as
-    there are jobs and CPUs; 1: one after the other)."""
+    restart_workers: processes they, the part hop's refits and a retry's independent tries run
+    in at once (0: as many as there are jobs and CPUs; 1: one after the other; the results are
+    the same either way)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0

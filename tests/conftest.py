@@ -32,3 +32,13 @@ def pytest_collection_modifyitems(config, items):
     once on their own workers instead of one of them starting last."""
     rank = {f: i for i, f in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory):
+    """4 poses + 2 bodies, seed 3, default tissue: (folder, manifest)."""
+    from scape_sim.subjects import generate_datasets
+
+    out = tmp_path_factory.mktemp("subjects")
+    manifest = generate_datasets(out, n_poses=4, n_bodies=2, seed=3)
+    return out, manifest
