@@ -1708,7 +1708,7 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
     searched = None                             # the first search from the fit, when it was tried
     for i in range(0, len(jobs), n_slots):
         batch = jobs[i:i + n_slots]
-        outs = fork_map(attempt, batch, s.restart_workers) if len(batch) > 1 else [attempt(*batch[0])]
+        outs = fork_map(attempt, batch, s.restart_workers)       # a batch of one runs here
         for k, (c, ok, record) in enumerate(outs):
             tries.append(record)
             if ok:
