@@ -178,7 +178,8 @@ class CompletionSettings:
     None: :func:`restarts_for`, 2 for a single view and 1 for an all-around scan;
     restart_workers: processes they, the part hop's refits and a retry's independent tries run
     in at once (0: as many as there are jobs and CPUs; 1: one after the other; the results are
-    the same either way)."""
+    the same either way); a restart that finishes first leaves its CPU to the others' searches
+    and retries (:func:`scape_core.parallel.fork_map`'s ``share``)."""
 
     marker_weight: float = 3.0
     pose_marker_weight: float = 30.0
@@ -1064,7 +1065,8 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
                       s: CompletionSettings, free_space: Any) -> Completion:
     """``s.restarts`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
     the lowest :func:`completion_objective` wins. The fits run in forked worker processes
-    (``restart_workers``) where the platform forks, else one after the other. The part hop
+    (``restart_workers``) where the platform forks, else one after the other; a fit that finishes
+    first leaves its CPU to the others (``fork_map(share=True)``). The part hop
     (:func:`_hop_parts`) runs once, on the winner, its refits on the CPUs the fits used. The
     winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
     distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
@@ -1077,7 +1079,8 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
         return _fit(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
                     pose_candidates=pose_candidates, settings=replace(s_fit, seed=seed), free_space=free_space)
 
-    fits = fork_map(fit, [(k,) for k in seeds], s.restart_workers)
+    # share: a fit that finishes first leaves its CPU to the others (their retries, their searches)
+    fits = fork_map(fit, [(k,) for k in seeds], s.restart_workers, share=True)
     objs = [completion_objective(model, c, P, N, settings=s)["total"] for c in fits]
     k = int(np.argmin(objs))
     best = fits[k]
@@ -1699,15 +1702,16 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
                        "seconds": time.perf_counter() - t0}
 
     # the independent tries (the runners-up, then the first search from the fit) run in batches
-    # on the CPUs (forked; in turn inside a worker already, e.g. a restart); they are taken in
-    # order, so the outcome and the record are those of trying them one after the other, and a
-    # batch's tries after the first accepted one are dropped unrecorded
+    # on the free CPUs (forked; in a restart's worker once its siblings have finished, else in
+    # turn); they are taken in order, so the outcome and the record are those of trying them one
+    # after the other, and a batch's tries after the first accepted one are dropped unrecorded
     search_rounds = s.retry_search_rounds if search_from is not None else 0
     jobs = list(starts) + ([("search from the fit", lambda: search_from(first.state))] if search_rounds else [])
-    n_slots = fork_slots(s.restart_workers, len(jobs))
     searched = None                             # the first search from the fit, when it was tried
-    for i in range(0, len(jobs), n_slots):
-        batch = jobs[i:i + n_slots]
+    i = 0
+    while i < len(jobs):
+        # as many as there are CPUs free now (a restart's sibling may have finished meanwhile)
+        batch = jobs[i:i + fork_slots(s.restart_workers, len(jobs) - i)]
         outs = fork_map(attempt, batch, s.restart_workers)       # a batch of one runs here
         for k, (c, ok, record) in enumerate(outs):
             tries.append(record)
@@ -1718,6 +1722,7 @@ def _retry_from_other_starts(first: Completion, starts: list, model: Any, scan, 
                 searched = c
         if best is not first:
             break
+        i += len(batch)
     if best is first and searched is not None:
         base, c = first, searched
         for rnd in range(1, search_rounds + 1):
