@@ -148,6 +148,13 @@ class CompletionSettings:
     a scan (None: ``marker_weight``); with the Gauss-Newton stage 1 cm marker noise cost more than
     the markers gave at 3: 12 held-out cases, Kinect + markers 7.6 -> 6.7 mm and WBX + markers
     5.3 -> 4.2 at 1 (markers alone keep ``marker_weight``: 1 there gave 12.4 against 11.95);
+    marker_scan_rounds: the correspondence rounds of the first fit of a scan *with* markers, when
+    the Gauss-Newton continuation follows it (``gauss_newton_iterations`` and ``refine_rounds``
+    > 0; None: ``correspondence_rounds``): the markers-only
+    fit before it has set the pose, and the continuation moves the limbs home faster than more
+    rounds do (20 -> 5 rounds over the benchmark's 12 held-out cases: WBX + markers 4.24 ->
+    4.31 mm at 7.4 -> 6.0 s per scan, Kinect + markers 6.68 -> 6.67 mm at 7.0 -> 6.1 s; on
+    12 other held-out scans 4.50 -> 4.32 and 6.88 -> 6.73 mm);
     hop_parts / hop_angles_deg / hop_gauss_newton_iterations: a marker-free scan fit's continuation
     (with restarts: the chosen fit) ends with a part hop (:func:`_hop_parts`): the hop_parts parts
     with the most vertices (None: 1 for a single view, the head on the anny template, 0 for an
@@ -227,6 +234,7 @@ class CompletionSettings:
     restart_workers: int = 0
     gauss_newton_iterations: int = 20
     scan_marker_weight: float | None = 1.0
+    marker_scan_rounds: int | None = 5
     hop_parts: int | None = None
     hop_angles_deg: tuple[float, ...] = (10.0, 20.0)
     hop_gauss_newton_iterations: int = 4
@@ -257,6 +265,10 @@ class CompletionSettings:
         if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w <= 0):
             raise InputError(f"completion settings: scan_marker_weight must be null (marker_weight) or a positive "
                              f"number, got {w!r}")
+        r = self.marker_scan_rounds
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 1):
+            raise InputError(f"completion settings: marker_scan_rounds must be null (correspondence_rounds) or an "
+                             f"integer >= 1, got {r!r}")
         h = self.hop_parts
         if h is not None and (not isinstance(h, (int, np.integer)) or isinstance(h, bool) or h < 0):
             raise InputError(f"completion settings: hop_parts must be null (by the kind of scan) or an integer >= 0, "
@@ -1326,7 +1338,11 @@ def _fit(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray 
             Y, R, beta, max_d = _gauss_newton_stage(mdl, prob, R, beta, Y, P, N, tree, sub, max_d, cos_min,
                                                     m_ids, Zm, pose_prior, s, diag)
         calm = 0                    # rounds in a row that met the convergence test
-        for rnd in range(s.correspondence_rounds):
+        rounds = s.correspondence_rounds
+        if len(m_ids) and init is None and s.marker_scan_rounds is not None and s.gauss_newton_iterations > 0 \
+                and s.refine_rounds > 0:
+            rounds = s.marker_scan_rounds   # the markers set the pose; the continuation's Gauss-Newton does the rest
+        for rnd in range(rounds):
             NY = _vertex_normals(Y, mdl.F)
             c_ids, cP, cN, info = _correspondences(Y, NY, P, N, tree, sub, max_d, cos_min)
             if len(c_ids) < 30:

@@ -298,9 +298,11 @@ def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
     Z = _markers(V, mm, sigma=0.01, seed=3)
-    short = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=0))
+    short = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=0,
+                                                                          marker_scan_rounds=None))
     assert not short.diagnostics["converged"] and "rounds_continued" not in short.diagnostics
-    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=10))
+    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=10,
+                                                                         marker_scan_rounds=None))
     d = more.diagnostics
     assert d["rounds_continued"] > 0 and d["iterations"] == len(more.log)
     def no_time(log):
@@ -313,6 +315,25 @@ def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(
     e_short = np.linalg.norm(short.vertices - V, axis=1).mean()
     e_more = np.linalg.norm(more.vertices - V, axis=1).mean()
     assert e_more < e_short, (e_more, e_short)
+
+
+def test_a_scan_fit_with_markers_runs_marker_scan_rounds_before_its_continuation(setup):
+    """With markers and the Gauss-Newton continuation, the first fit of a scan runs
+    marker_scan_rounds correspondence rounds (None: correspondence_rounds); without the
+    Gauss-Newton stage or without the continuation it keeps correspondence_rounds."""
+    V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
+    P, N, _ = _front_scan(V, F)
+    Z = _markers(V, mm, sigma=0.01, seed=3)
+
+    def first_rounds(**kw):
+        s = CompletionSettings(**{"tolerance": 1e-30, "correspondence_rounds": 4, "refine_rounds": 1, **kw})
+        res = complete(m, Z, P, N, marker_map=mm, settings=s)
+        return len({r["stage"] for r in res.log if r["stage"].startswith("scan round")})
+
+    assert first_rounds(marker_scan_rounds=2) == 2
+    assert first_rounds(marker_scan_rounds=None) == 4
+    assert first_rounds(marker_scan_rounds=2, gauss_newton_iterations=0) == 4
+    assert first_rounds(marker_scan_rounds=2, refine_rounds=0) == 4
 
 
 def test_the_scan_loop_stops_after_converged_rounds_calm_rounds_in_a_row(setup):
@@ -489,7 +510,9 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
                                           ("gauss_newton_iterations", 1.5), ("scan_marker_weight", 0.0),
                                           ("scan_marker_weight", True), ("hop_parts", -1), ("hop_parts", 1.5),
                                           ("hop_angles_deg", ()), ("hop_angles_deg", (10.0, 180.0)),
-                                          ("hop_angles_deg", 10.0), ("hop_gauss_newton_iterations", -1)])
+                                          ("hop_angles_deg", 10.0), ("hop_gauss_newton_iterations", -1),
+                                          ("marker_scan_rounds", 0), ("marker_scan_rounds", 2.0),
+                                          ("marker_scan_rounds", True)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
     with pytest.raises(InputError, match=field):
         CompletionSettings(**{field: value})
@@ -780,7 +803,7 @@ def test_markers_beside_a_scan_take_the_scan_marker_weight_and_markers_alone_kee
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
     Z = _markers(V, mm, sigma=0.01, seed=3)
-    s = CompletionSettings(correspondence_rounds=3, refine_rounds=0)
+    s = CompletionSettings(correspondence_rounds=3, refine_rounds=0, marker_scan_rounds=None)
     a = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=1.0))
     b = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=None, marker_weight=1.0))
     c = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=None))
