@@ -33,8 +33,8 @@ import numpy as np
 
 
 def _model(arg: str | None, out: Path):
-    from scape_core.completion import marker_map_from_model, with_marker_map
-    from scape_core.model import ScapeModel
+    from scape_core.completion.marker_map import marker_map_from_model, with_marker_map
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
 
     cached = Path("/tmp/scape_completion_bench/model.npz")
@@ -63,8 +63,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--gif", action="store_true", help="Also render animation.gif per motion (slow).")
     args = ap.parse_args(argv)
 
-    from scape_core.animation import AnimationSettings, animate
-    from scape_core.completion import marker_map_from_model
+    from scape_core.animation.animate import AnimationSettings, animate
+    from scape_core.completion.marker_map import marker_map_from_model
     from scape_sim.evaluate.animation import evaluate_animation, lbs_baseline, plot_errors, summary
     from scape_sim.mocap import CaptureTruth, capture_motion, load_mocap
 

@@ -102,10 +102,11 @@ def add_training_args(ap: argparse.ArgumentParser) -> None:
 
 def learn_models(data: Path, components: int):
     """Pose model (all poses), shape model (all bodies), the mocap marker map and pose candidates."""
-    from scape_core.completion import select_pose_candidates, with_marker_map
-    from scape_core.model import learn_pose_model, load_registered_meshes
-    from scape_core.shape_model import learn_shape_model
-    from scape_core.skeleton import part_motions
+    from scape_core.completion.init import select_pose_candidates
+    from scape_core.completion.marker_map import with_marker_map
+    from scape_core.model.scape_model import learn_pose_model, load_registered_meshes
+    from scape_core.model.shape_model import learn_shape_model
+    from scape_core.model.skeleton import part_motions
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
 
     t0 = time.perf_counter()
@@ -146,14 +147,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--oracle-start", action="store_true",
                     help="Also run the fit from the truth (the model fitted to the GT mesh): the fit's own floor.")
     args = ap.parse_args(argv)
-    from scape_core.completion import CompletionSettings
+    from scape_core.completion.settings import CompletionSettings
 
     try:
         settings = replace(CompletionSettings(), **json.loads(args.settings))
     except (TypeError, ValueError) as e:
         raise SystemExit(f"error: --settings: {e} (expected a JSON object of CompletionSettings fields)")
 
-    from scape_core.model import ScapeModel
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
     from scape_sim.scanner import load_rig, scan_mesh
     from scape_sim.subjects import PARTS, body_model
@@ -163,7 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     scen = [s for s in args.scenarios.split(",") if s]
     if args.model:
         model = ScapeModel.load(args.model)
-        from scape_core.completion import marker_map_from_model
+        from scape_core.completion.marker_map import marker_map_from_model
 
         mm, stats, learn_s = marker_map_from_model(model), None, {}
     else:

@@ -43,7 +43,7 @@ import numpy as np
 
 def per_basis_step(mdl, solver, R, ids, w, Z, u, lam):
     """The baseline: the (b) step with one batched solve over the d basis edge sets."""
-    from scape_core.deformation import edges_from_transforms
+    from scape_core.model.deformation import edges_from_transforms
 
     Rk = R[mdl.parts]
     m, d = len(Rk), mdl.d
@@ -68,8 +68,8 @@ def per_basis_step(mdl, solver, R, ids, w, Z, u, lam):
 
 def dense_rotation_columns(mdl, R, beta, E):
     """The baseline: d edges / dw (m, 2, L, 3, 3) as a dense array (pose_gn before 2026-12-22)."""
-    from scape_core.pose_gn import _axes_cross, _regression_edges
-    from scape_core.pose_prior import _right_jacobian_inv
+    from scape_core.completion.gauss_newton import _axes_cross, _regression_edges
+    from scape_core.geometry.rotations import right_jacobian_inv
 
     m, L = len(mdl.parts), mdl.L
     rows = np.arange(m)
@@ -81,7 +81,7 @@ def dense_rotation_columns(mdl, R, beta, E):
     AV = _regression_edges(mdl)
     S = mdl.S(beta)
     RSt = np.swapaxes(R[mdl.parts] @ S, 1, 2)
-    Dt = np.swapaxes(_right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)
+    Dt = np.swapaxes(right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)
     child, par = np.asarray(sk.joint_child)[tj], np.asarray(sk.joint_parent)[tj]
     for slot in range(2):
         e = np.matmul(AV[:, slot], RSt).reshape(m, 2, 3, 3)
@@ -108,9 +108,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args(argv)
 
-    from scape_core.completion import _Model, _Problem
-    from scape_core.model import ScapeModel
-    from scape_core.rotations import rotation_from_twist
+    from scape_core.completion.alternation import CompletionModel, AlternationProblem
+    from scape_core.model.scape_model import ScapeModel
+    from scape_core.geometry.rotations import rotation_from_twist
 
     if args.model:
         model = ScapeModel.load(args.model)
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not model.has_shape_model:
         raise SystemExit(f"{args.model}: the model has no shape space; the (b) step then solves Y alone")
     rng = np.random.default_rng(0)
-    mdl = _Model(model, None)
+    mdl = CompletionModel(model, None)
     R = np.stack([rotation_from_twist(rng.normal(size=3) * 0.3) for _ in range(mdl.L)])
     k = min(args.constrained, model.n_vertices)
     ids = np.sort(rng.choice(model.n_vertices, k, replace=False))
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> dict:
     Z = model.template_vertices[ids] + 0.01 * rng.normal(size=(k, 3))
     solver = model.solver.with_points(ids, w)
     lam = 1e-3
-    prob = _Problem(mdl, lam, True)
+    prob = AlternationProblem(mdl, lam, True)
     u = mdl.unrotated(R)
     t_new, (Y_new, b_new, _) = _time(lambda: prob.solve_b(solver, R, ids, w, Z, u, None), args.repeats)
     t_old, (Y_old, b_old) = _time(lambda: per_basis_step(mdl, solver, R, ids, w, Z, u, lam), args.repeats)
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     # the factorization each correspondence round makes: a fresh build against with_points, which
     # reuses the assembled edge matrix and (CHOLMOD) the symbolic factorization
-    from scape_core.deformation import DeformationSolver
+    from scape_core.model.deformation import DeformationSolver
 
     sets = [np.sort(rng.choice(model.n_vertices, k, replace=False)) for _ in range(args.repeats)]
     base = model.solver
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"largest |Y difference| between the two solvers' solves {dF:.2e} m")
 
     # the Gauss-Newton iteration's Jacobian: every part rotation's columns, built and solved
-    from scape_core.pose_gn import model_mesh, rotation_edge_columns
+    from scape_core.completion.gauss_newton import model_mesh, rotation_edge_columns
 
     beta = 0.5 * rng.normal(size=mdl.d)
     _, cache = model_mesh(mdl, R, beta, np.zeros(3))

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"error: --cases must be >= 1, got {args.cases}")
 
     from benchmarks.bench_completion import _dataset, learn_models
-    from scape_core.model import ScapeModel
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim.evaluate.capacity import CASE_KINDS, capacity_case, make_capacity_cases
     from scape_sim.subjects import PARTS, body_model
 
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{kind:>6} {agg['synth_mean_mm']:7.1f} {agg['synth_p95_mm']:7.1f} {agg['part_rigid_mean_mm']:11.1f} "
               f"{'-' if p is None else f'{p:.1f}':>13}")
     report = {"cases": rows, "summary": summary, "model": args.model, "seed": args.seed}
-    from scape_core.io import write_json
+    from scape_core.io.files import write_json
 
     write_json(out / "report.json", report)
     print(f"\nwrote {out / 'report.json'}")

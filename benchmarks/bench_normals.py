@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--rigs", default=",".join(RIGS))
     args = ap.parse_args(argv)
 
-    from scape_core.normals import estimate_oriented_normals, view_direction
+    from scape_core.geometry.normals import estimate_oriented_normals, view_direction
     from scape_sim.evaluate.completion import make_heldout_cases
     from scape_sim.scanner import load_rig, scan_mesh
     from scape_sim.subjects import body_model

@@ -46,9 +46,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--synth-reps", type=int, default=50)
     args = ap.parse_args(argv)
 
-    from scape_core.deformation import HAVE_CHOLMOD, DeformationSolver, edges_from_transforms
-    from scape_core.model import PoseLearningSettings, learn_pose_model, load_registered_meshes
-    from scape_core.skeleton import part_motions
+    from scape_core.geometry.sparse import HAVE_CHOLMOD
+    from scape_core.model.deformation import DeformationSolver, edges_from_transforms
+    from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model, load_registered_meshes
+    from scape_core.model.skeleton import part_motions
     from scape_sim.evaluate.pose_model import evaluate_pose_model, format_report
 
     with tempfile.TemporaryDirectory() as tmp:

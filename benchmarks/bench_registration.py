@@ -48,16 +48,18 @@ def main(argv=None) -> None:
 
     import trimesh
 
-    from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.registration import bind_markers, refine, register, register_scan, registration_distortion
-    from scape_core.template import build_template
+    from scape_core.io.mesh import load_mesh, save_ply
+    from scape_core.registration.markers import bind_markers
+    from scape_core.registration.pipeline import refine, register_scan
+    from scape_core.registration.nonrigid import register, registration_distortion
+    from scape_core.registration.template import build_template
     from scape_sim import markers as SM
     from scape_sim.evaluate import registration as EV
     from scape_sim.scanner import load_rig, scan_mesh
     from scape_sim.subjects import PARTS, DatasetTruth
 
-    from scape_core.correspondence import CCConfig
-    from scape_core.registration import RegistrationConfig
+    from scape_core.registration.correspondence import CCConfig
+    from scape_core.registration.config import RegistrationConfig
 
     cfg = RegistrationConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()})
     cccfg = CCConfig(**json.loads(a.cc_config))
@@ -208,7 +210,7 @@ def main(argv=None) -> None:
         results["conditions"][cond + "_summary"] = summ
         print()
     if a.json:
-        from scape_core.io import write_json
+        from scape_core.io.files import write_json
 
         write_json(a.json, results)
 

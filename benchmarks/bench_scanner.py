@@ -24,7 +24,7 @@ import numpy as np
 
 
 def _load_mesh(path: str | None):
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.mesh import load_mesh
 
     if path:
         return load_mesh(path), path

@@ -16,6 +16,8 @@ from typing import Any, Callable
 
 #: what the forked workers run (set just before the fork; copy-on-write, nothing pickled in)
 _FORK_JOB: dict[str, Any] = {}
+
+
 #: in a worker of ``fork_map(share=True)``: the count of its siblings' jobs still running, itself
 #: included (a shared ``multiprocessing.Value``); None elsewhere
 _SIBLINGS: Any = None

@@ -21,7 +21,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 
 class ConfigError(InputError):

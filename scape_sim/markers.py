@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 DEFAULT_MARKERS = ("top_of_head", "navel", "elbow_l", "elbow_r", "wrist_l", "wrist_r",
                    "knee_l", "knee_r", "ankle_l", "ankle_r")

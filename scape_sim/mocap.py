@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scape_core.io import InputError, atomic_write_text, load_npz, save_npz
+from scape_core.errors import InputError
+from scape_core.io.files import atomic_write_text, load_npz, save_npz
 
 # name -> (bone, direction, allowed parts, fraction along the bone's segment)
 

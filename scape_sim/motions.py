@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 from scape_sim import poses as P
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scape_core.io import atomic_path
+from scape_core.io.files import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +109,7 @@ def _render_mitsuba(V, F, colors, view, size, spp, point_radius, frame) -> np.nd
 
     import mitsuba as mi
 
-    from scape_core.mesh_io import save_ply
+    from scape_core.io.mesh import save_ply
 
     if mi.variant() != "llvm_ad_rgb":
         mi.set_variant("llvm_ad_rgb")

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from scape_core.io import atomic_write_text, read_json
+from scape_core.io.files import atomic_write_text, read_json
 from scape_sim.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,7 @@ def figure(img_dir: Path, name: str, caption: str) -> str:
 
 
 def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.mesh import load_mesh
     from scape_sim import render
     from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
 
@@ -123,7 +123,7 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
 
 
 def _section_scan(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.scan import Scan
+    from scape_core.io.scan import Scan
     from scape_sim import render
 
     sdir = run_dir / "stages" / "scan"
@@ -149,8 +149,8 @@ def _section_scan(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) ->
 
 
 def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.io import load_npz
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.files import load_npz
+    from scape_core.io.mesh import load_mesh
     from scape_sim import render
 
     sdir = run_dir / "stages" / "register"
@@ -239,8 +239,8 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from scape_core.io import load_npz
-    from scape_core.model import ScapeModel
+    from scape_core.io.files import load_npz
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim import render
     from scape_sim.subjects import DatasetTruth, vertex_parts
 
@@ -385,7 +385,7 @@ TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual sc
 def _save_png(path: Path, img: np.ndarray) -> None:
     import imageio.v3 as iio
 
-    from scape_core.io import atomic_path
+    from scape_core.io.files import atomic_path
 
     with atomic_path(path, suffix=".png") as tmp:
         iio.imwrite(tmp, img, extension=".png")

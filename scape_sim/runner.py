@@ -25,50 +25,16 @@ import logging
 import platform
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
-from scape_core.io import InputError, read_json, write_json
+from scape_core.errors import InputError
+from scape_core.io.files import read_json, write_json
 from scape_sim.scenario import Scenario
+from scape_sim.stage import Stage, StageContext
+from scape_sim.stages import STAGES
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class StageContext:
-    """What a stage function gets: the scenario, its own folder, and its inputs' folders."""
-
-    scenario: Scenario
-    run_dir: Path
-    stage_dir: Path
-    inputs: dict[str, Path]
-    seed: int
-
-    def input(self, name: str) -> Path:
-        if name not in self.inputs:
-            raise InputError(f"stage needs the output of stage {name!r}, which is not enabled in the scenario")
-        return self.inputs[name]
-
-
-@dataclass(frozen=True)
-class Stage:
-    """A named step: ``run(ctx) -> metrics dict``; ``config(scn)`` is hashed into its key."""
-
-    name: str
-    run: Callable[[StageContext], dict]
-    config: Callable[[Scenario], Any]
-    enabled: Callable[[Scenario], bool]
-    needs: tuple[str, ...] = ()
-
-
-def __getattr__(name: str):
-    # the stage list lives in scape_sim.stages (imported lazily: it imports the heavy modules)
-    if name == "STAGES":
-        from scape_sim.stages import STAGES
-
-        return STAGES
-    raise AttributeError(name)
 
 
 def _key(stage: Stage, scn: Scenario, upstream: dict[str, str]) -> str:
@@ -136,8 +102,6 @@ def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
         stage_metrics: dict[str, dict] = {}
         dirty = force
         t_run = time.time()
-        from scape_sim.stages import STAGES
-
         for stage in STAGES:
             if not stage.enabled(scn):
                 continue

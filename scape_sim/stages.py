@@ -1,6 +1,6 @@
 """The scenario stages, in order: each reads its inputs' folders and writes its own.
 
-A stage function takes a :class:`~scape_sim.runner.StageContext` and returns a flat-ish
+A stage function takes a :class:`~scape_sim.stage.StageContext` and returns a flat-ish
 dict of figures (it lands in ``stage.json`` and ``metrics.json``); large arrays go to
 files in the stage's folder, written atomically.
 """
@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from scape_core.io import save_npz, write_json
-from scape_sim.runner import Stage, StageContext
+from scape_core.io.files import save_npz, write_json
+from scape_sim.stage import Stage, StageContext
 
 log = logging.getLogger(__name__)
 
@@ -22,7 +22,7 @@ def stage_subjects(ctx: StageContext) -> dict:
     """GT pose and body data sets (scape_sim.subjects)."""
     import trimesh
 
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.mesh import load_mesh
     from scape_sim.subjects import generate_datasets
 
     cfg = ctx.scenario.subjects
@@ -56,7 +56,7 @@ def stage_scan(ctx: StageContext) -> dict:
 
     Writes ``KIND/NAME.ply`` + ``.json`` (the scan, what the method sees) and
     ``KIND/NAME.truth.npz`` (evaluation only)."""
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.mesh import load_mesh
     from scape_sim.scanner import load_rig, scan_mesh, truth_path
     from scape_sim.scenario import resolve_rig
 
@@ -88,11 +88,12 @@ def stage_register(ctx: StageContext) -> dict:
     """Template from the template-pose scan, simulated hand clicks, Correlated Correspondence
     and non-rigid registration of the template to scans, evaluated against GT
     (scape_core.template/correspondence/registration; scape_sim.markers, evaluate.registration)."""
-    from scape_core.markers_io import write_markers
-    from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.registration import RegistrationConfig, register_one_scan
-    from scape_core.scan import Scan
-    from scape_core.template import template_from_mesh, template_from_scan
+    from scape_core.io.markers import write_markers
+    from scape_core.io.mesh import load_mesh, save_ply
+    from scape_core.registration.config import RegistrationConfig
+    from scape_core.registration.pipeline import register_one_scan
+    from scape_core.io.scan import Scan
+    from scape_core.registration.template import template_from_mesh, template_from_scan
     from scape_sim.evaluate.registration import (dense_correspondence, evaluate_registration, evaluate_template,
                                                  per_vertex_error)
     from scape_sim.markers import markers_for_scan, markers_for_template
@@ -158,7 +159,7 @@ def stage_register(ctx: StageContext) -> dict:
 def stage_pose_model(ctx: StageContext) -> dict:
     """Skeleton + SCAPE pose model learned on the pose data set minus held-out poses, with
     rigid-parts and fitted-LBS baselines on the held-out poses (scape_sim.evaluate.pose_model)."""
-    from scape_core.model import PoseLearningSettings, fit_pose
+    from scape_core.model.scape_model import PoseLearningSettings, fit_pose
     from scape_sim.evaluate.pose_model import evaluate_pose_model
 
     cfg = ctx.scenario.pose_model
@@ -168,7 +169,7 @@ def stage_pose_model(ctx: StageContext) -> dict:
     model = rep.pop("model")
     model.save(ctx.stage_dir / "pose_model.npz")
     # per-vertex errors of the first held-out pose, for the report's heat maps
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.mesh import load_mesh
 
     from pathlib import Path
 
@@ -229,9 +230,9 @@ def stage_completion(ctx: StageContext) -> dict:
     """Body-shape model (PCA over the body data set) on top of the run's pose model, then
     completion of held-out people in held-out poses from markers and/or scans, against GT and
     the baselines (scape_core.shape_model/completion, scape_sim.evaluate.completion)."""
-    from scape_core.completion import with_marker_map
-    from scape_core.model import ScapeModel, load_registered_meshes
-    from scape_core.shape_model import learn_shape_model
+    from scape_core.completion.marker_map import with_marker_map
+    from scape_core.model.scape_model import ScapeModel, load_registered_meshes
+    from scape_core.model.shape_model import learn_shape_model
     from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
     from scape_sim.scanner import load_rig, scan_mesh
@@ -293,9 +294,9 @@ def stage_animation(ctx: StageContext) -> dict:
     """GT motions of a new person, simulated mocap, SCAPE animation from the markers, and an
     LBS baseline driven by the same markers (scape_sim.mocap, scape_core.animation,
     scape_sim.evaluate.animation)."""
-    from scape_core.animation import AnimationSettings, animate
-    from scape_core.completion import marker_map_from_model
-    from scape_core.model import ScapeModel
+    from scape_core.animation.animate import AnimationSettings, animate
+    from scape_core.completion.marker_map import marker_map_from_model
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim.evaluate.animation import evaluate_animation, lbs_baseline, plot_errors, summary
     from scape_sim.mocap import CaptureTruth, MocapSettings, capture_motion, load_mocap
 

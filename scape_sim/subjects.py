@@ -30,8 +30,9 @@ from typing import Callable
 
 import numpy as np
 
-from scape_core.io import InputError, load_npz, save_npz, write_json
-from scape_core.mesh_io import save_ply
+from scape_core.errors import InputError
+from scape_core.io.files import load_npz, save_npz, write_json
+from scape_core.io.mesh import save_ply
 from scape_sim import poses as P
 from scape_sim.tissue import TissueRig, build_tissue_rig, tissue_offsets
 

@@ -85,7 +85,7 @@ def run_cases(fn: Callable[[dict], dict], cases: list[dict], scheduler: str = "l
     elif scheduler.startswith("tcp://"):
         client = Client(scheduler)
     else:
-        from scape_core.io import InputError
+        from scape_core.errors import InputError
 
         raise InputError(f"--scheduler: {scheduler!r} is not allowed; allowed: serial, local, tcp://HOST:PORT")
     try:

@@ -9,11 +9,19 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from scape_core.animation import (Animation, AnimationSettings, animate, check_marker_sequence,
-                                  fill_missing_markers, neighbour_table, predict_state)
-from scape_core.completion import CompletionState, with_marker_map
-from scape_core.io import InputError
-from scape_core.rotations import rotation_from_twist
+from scape_core.animation.animate import (
+    Animation,
+    AnimationSettings,
+    animate,
+    check_marker_sequence,
+    fill_missing_markers,
+    neighbour_table,
+    predict_state,
+)
+from scape_core.completion.state import CompletionState
+from scape_core.completion.marker_map import with_marker_map
+from scape_core.errors import InputError
+from scape_core.geometry.rotations import rotation_from_twist
 from tests.test_shape_model import small_models
 
 DROP_MARKER, DROP_FRAMES = 7, slice(3, 9)   # one marker lost for six frames of a 5 fps clip

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scape_core.skeleton import part_motions
+from scape_core.model.skeleton import part_motions
 from scape_sim.evaluate.capacity import capacity_case
 from tests.test_shape_model import small_models
 

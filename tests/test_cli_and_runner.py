@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 from scape_sim.config import ConfigError
 from scape_sim.scenario import load_scenario
 

@@ -8,9 +8,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from scape_core.completion import (Completion, CompletionSettings, CompletionState, complete, with_marker_map)
-from scape_core.io import InputError, write_json
-from scape_core.skeleton import part_motions
+from scape_core.completion.state import Completion, CompletionState
+from scape_core.completion.settings import CompletionSettings
+from scape_core.completion.complete import complete
+from scape_core.completion.marker_map import with_marker_map
+from scape_core.errors import InputError
+from scape_core.io.files import write_json
+from scape_core.model.skeleton import part_motions
 from tests.test_shape_model import small_models
 
 
@@ -136,7 +140,7 @@ def test_partial_front_scan_completion_fits_the_seen_side_and_completes_the_back
 def test_the_normal_test_follows_the_kind_of_scan_unless_set(setup):
     """normal_cos None (default): 0.7 for a single view (normals sharing a direction), 0.3 for an
     all-around scan; a set value applies to both; the fit records what it used."""
-    from scape_core.completion import NORMAL_COS_ALL_AROUND, NORMAL_COS_SINGLE_VIEW, normal_cos_for
+    from scape_core.completion.settings import NORMAL_COS_ALL_AROUND, NORMAL_COS_SINGLE_VIEW, normal_cos_for
 
     V, F, m = setup["V"], setup["F"], setup["model"]
     P, N, _ = _front_scan(V, F)
@@ -151,7 +155,7 @@ def test_the_normal_test_follows_the_kind_of_scan_unless_set(setup):
 
 
 def test_restarts_follow_the_kind_of_scan_unless_set(setup):
-    from scape_core.completion import RESTARTS_ALL_AROUND, RESTARTS_SINGLE_VIEW, restarts_for
+    from scape_core.completion.settings import RESTARTS_ALL_AROUND, RESTARTS_SINGLE_VIEW, restarts_for
 
     P, N, _ = _front_scan(setup["V"], setup["F"])
     around = -N
@@ -162,7 +166,7 @@ def test_restarts_follow_the_kind_of_scan_unless_set(setup):
 
 
 def test_the_part_hop_follows_the_kind_of_scan_unless_set(setup):
-    from scape_core.completion import hop_parts_for
+    from scape_core.completion.settings import hop_parts_for
 
     P, N, _ = _front_scan(setup["V"], setup["F"])
     around = -N
@@ -216,8 +220,8 @@ def test_scan_far_from_any_body_raises_or_is_flagged(setup):
 
 
 def test_cli_complete_from_markers(setup, tmp_path):
-    from scape_core.markers_io import write_markers
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.markers import write_markers
+    from scape_core.io.mesh import load_mesh
     from scape_sim.cli import app
 
     mp = tmp_path / "model.npz"
@@ -248,8 +252,8 @@ def test_cli_complete_from_markers(setup, tmp_path):
 def test_cli_complete_takes_the_depth_camera_a_scape_scan_records(setup, tmp_path):
     """A scape-scan from one depth camera records where it stood: ``scape complete SCAN`` uses its
     free space without being told (and says so); the report carries the body's share there."""
-    from scape_core.io import read_json
-    from scape_core.markers_io import write_markers
+    from scape_core.io.files import read_json
+    from scape_core.io.markers import write_markers
     from scape_sim.cli import app
     from scape_sim.scanner import load_rig, scan_mesh
 
@@ -382,18 +386,18 @@ def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad
     """The continuation runs in chunks; every second chunk starts from the state extrapolated from
     the two before (a jump is kept only if its chunk explains the scan no worse); the jump itself
     doubles each part's last relative rotation, shape and translation change."""
-    from scape_core.completion import _extrapolate_state
-    from scape_core.rotations import rotation_from_twist
+    from scape_core.completion.fit import extrapolate_state
+    from scape_core.geometry.rotations import rotation_from_twist
 
     rng = np.random.default_rng(0)
     Ra = rotation_from_twist(rng.normal(scale=0.5, size=(4, 3)))
     D = rotation_from_twist(rng.normal(scale=0.2, size=(4, 3)))
     a = CompletionState(Ra, np.zeros(3), np.zeros(3))
     b = CompletionState(D @ Ra, np.array([1.0, 0.0, -2.0]), np.array([0.1, 0.0, 0.0]))
-    c = _extrapolate_state(a, b, 1.0)
+    c = extrapolate_state(a, b, 1.0)
     assert np.allclose(c.part_rotations, D @ D @ Ra) and np.allclose(c.shape, [2.0, 0.0, -4.0])
     assert np.allclose(c.translation, [0.2, 0.0, 0.0])
-    same = _extrapolate_state(a, b, 0.0)
+    same = extrapolate_state(a, b, 0.0)
     assert np.allclose(same.part_rotations, b.part_rotations) and np.allclose(same.shape, b.shape)
 
     m, F = setup["model"], setup["F"]
@@ -414,15 +418,16 @@ def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad
 def test_a_continuation_chunk_that_leaves_the_scan_unexplained_is_not_taken(setup, monkeypatch):
     """Refining an unflagged fit must not end flagged: the first chunk that leaves part of the
     scan unexplained ends the continuation and the fit before it stands."""
-    import scape_core.completion as C
+    import scape_core.completion.fit as C
+    from scape_core.completion.complete import complete
 
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
     s = CompletionSettings(correspondence_rounds=2, refine_rounds=30, refine_chunk=5, refine_tolerance=1e-12,
                            refine_extrapolation=0.0)
-    first = C.complete(m, None, P, N, init=CompletionState(setup["R"], setup["beta"], V.mean(0)), settings=s)
+    first = complete(m, None, P, N, init=CompletionState(setup["R"], setup["beta"], V.mean(0)), settings=s)
     assert not first.diagnostics["scan_unexplained"]
-    real_fit, calls = C._fit, []
+    real_fit, calls = C.fit_once, []
 
     def fit_that_goes_wrong_on_the_second_chunk(*args, **kwargs):
         c = real_fit(*args, **kwargs)
@@ -431,7 +436,7 @@ def test_a_continuation_chunk_that_leaves_the_scan_unexplained_is_not_taken(setu
             c = replace(c, diagnostics={**c.diagnostics, "scan_unexplained": True})
         return c
 
-    monkeypatch.setattr(C, "_fit", fit_that_goes_wrong_on_the_second_chunk)
+    monkeypatch.setattr(C, "fit_once", fit_that_goes_wrong_on_the_second_chunk)
     res = C._continue_fit(first, m, None, (P, N), None, None, None, s, 0.0)
     assert res.diagnostics["stopped_at_a_tail"] and len(calls) == 2
     assert np.array_equal(res.vertices, calls[0].vertices)          # the first chunk stands
@@ -453,8 +458,8 @@ def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(set
 def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_markers_leave_free(setup):
     from dataclasses import replace
 
-    from scape_core.completion import pose_prior_from_model
-    from scape_core.pose_prior import PosePrior
+    from scape_core.completion.marker_map import pose_prior_from_model
+    from scape_core.model.pose_prior import PosePrior
 
     model, mm = setup["model"], setup["mm"]
     pp = pose_prior_from_model(model)
@@ -479,7 +484,7 @@ def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_marker
 
 
 def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
-    from scape_core.completion import shape_for_size
+    from scape_core.completion.init import shape_for_size
 
     model = setup["model"]
     R = np.tile(np.eye(3), (model.n_parts, 1, 1))
@@ -522,8 +527,8 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     """The retry of a marker-free completion whose fit left part of the scan unexplained: a
     runner-up that fits no better is rejected, the next one that explains the scan is taken (and
     every try recorded); when none is better the first completion stands, flagged."""
-    from scape_core.completion import _retry_from_other_starts
-    from scape_core.rotations import rotation_from_twist
+    from scape_core.completion.fit import _retry_from_other_starts
+    from scape_core.geometry.rotations import rotation_from_twist
 
     m, F = setup["model"], setup["F"]
     R, V = setup["R"], setup["V"]
@@ -532,7 +537,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
 
     def swung(part, angle):                         # one limb swung about x: a wrong pose
-        from scape_core.pose_search import ArticulatedTemplate
+        from scape_core.completion.articulated import ArticulatedTemplate
 
         Rw = R.copy()
         D = rotation_from_twist(np.array([angle, 0.0, 0.0]))
@@ -578,9 +583,9 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
     """The last retry start (the search run again from a fit) goes in rounds: a round that
     explains the scan better than the fit it started from but is still flagged is searched from
     again; one that explains it worse ends the rounds; the first round that passes is taken."""
-    from scape_core.completion import _retry_from_other_starts
-    from scape_core.pose_search import ArticulatedTemplate
-    from scape_core.rotations import rotation_from_twist
+    from scape_core.completion.fit import _retry_from_other_starts
+    from scape_core.completion.articulated import ArticulatedTemplate
+    from scape_core.geometry.rotations import rotation_from_twist
 
     m, F = setup["model"], setup["F"]
     R, V = setup["R"], setup["V"]
@@ -633,27 +638,27 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
 
 
 def test_model_void_measures_the_body_where_an_all_around_scan_has_no_data():
-    """``_model_void``: the share of a mesh's area farther than the void distance from every scan
+    """``model_void``: the share of a mesh's area farther than the void distance from every scan
     point, counted inside the scan's bounding box only (a raised hand above the scanner's range is
     missing, not misplaced); None for a single view, whose far side is unseen by design."""
     import trimesh
     from scipy.spatial import cKDTree
 
-    from scape_core.completion import _model_void
+    from scape_core.completion.objective import model_void
 
     box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
     P, fid = trimesh.sample.sample_surface(box, 6000, seed=1)
     N = box.face_normals[fid]
     tree = cKDTree(P)
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
-    inside = _model_void(ball.vertices, ball.faces, P, N, tree)            # 0.9 m from every wall
+    inside = model_void(ball.vertices, ball.faces, P, N, tree)            # 0.9 m from every wall
     assert inside["area_fraction"] == pytest.approx(1.0) and inside["truncated_mm"] == pytest.approx(80.0)
-    near = _model_void(ball.vertices + [0.93, 0.0, 0.0], ball.faces, P, N, tree)   # at the wall: 0-0.17 m
+    near = model_void(ball.vertices + [0.93, 0.0, 0.0], ball.faces, P, N, tree)   # at the wall: 0-0.17 m
     assert 0.0 < near["area_fraction"] < 0.6, near
-    above = _model_void(ball.vertices + [0.0, 0.0, 1.5], ball.faces, P, N, tree)   # out of the scanned volume
+    above = model_void(ball.vertices + [0.0, 0.0, 1.5], ball.faces, P, N, tree)   # out of the scanned volume
     assert above["area_fraction"] == 0.0 and above["truncated_mm"] == 0.0
     front = P[:, 1] < -0.99                                                # one face seen: a single view
-    assert _model_void(ball.vertices, ball.faces, P[front], np.tile([0.0, -1.0, 0.0], (int(front.sum()), 1)),
+    assert model_void(ball.vertices, ball.faces, P[front], np.tile([0.0, -1.0, 0.0], (int(front.sum()), 1)),
                        cKDTree(P[front])) is None
 
 
@@ -726,13 +731,13 @@ def test_run_case_reports_surface_errors_and_the_fit_from_the_truth(setup):
 
 
 def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup):
-    from scape_core.pose_search import is_single_view
-    from scape_core.completion import _check_scan
+    from scape_core.geometry.pointcloud import is_single_view
+    from scape_core.completion.scan_terms import check_scan
 
     V, F, m = setup["V"], setup["F"], setup["model"]
     P, N, vis = _front_scan(V, F)
     # the estimate faces the camera (-y) as the given normals do: still a single view
-    _, Ne = _check_scan(P, None)
+    _, Ne = check_scan(P, None)
     assert is_single_view(Ne) and np.mean(np.einsum("ij,ij->i", Ne, N) > 0) > 0.9
     Z = _markers(V, setup["mm"], sigma=0.005)
     res = complete(m, Z, P, None, marker_map=setup["mm"])
@@ -741,7 +746,7 @@ def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup)
     assert err[vis].mean() < 0.012 and err[~vis].mean() < 0.02, (err[vis].mean(), err[~vis].mean())
     # a sensor position turns every normal, given or estimated, to face it
     behind = np.array([V[:, 0].mean(), 2.5, V[:, 2].mean()])
-    _, Ns = _check_scan(P, N, behind)
+    _, Ns = check_scan(P, N, behind)
     assert (np.einsum("ij,ij->i", Ns, behind - P) >= 0).all()
     # the camera known (a single view): the fit says how much of the body lies where it saw empty
     # space (none of a right fit); free_space off, no map
@@ -763,9 +768,9 @@ def test_the_completion_objective_counts_every_scan_point_and_prefers_the_right_
     """``completion_objective`` scores completions of one scan on one footing: every scan point
     counts (truncated at the gate), so a fit that leaves a limb off its data scores worse than the
     right body although its logged energy counts fewer correspondences."""
-    from scape_core.completion import completion_objective
-    from scape_core.pose_search import ArticulatedTemplate
-    from scape_core.rotations import rotation_from_twist
+    from scape_core.completion.objective import completion_objective
+    from scape_core.completion.articulated import ArticulatedTemplate
+    from scape_core.geometry.rotations import rotation_from_twist
 
     m, F, R, V, beta = setup["model"], setup["F"], setup["R"], setup["V"], setup["beta"]
     P, N, _ = _front_scan(V, F)

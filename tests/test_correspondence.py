@@ -7,11 +7,17 @@ import itertools
 import numpy as np
 import pytest
 
-from scape_core.registration import _GEODESIC_ROWS
-from scape_core.correspondence import (_TEMPLATE_CACHE, CCConfig, _greedy_vertex_cover, _loopy_bp,
-                                      correlated_correspondence, farthest_point_sampling)
-from scape_core.io import InputError
-from scape_core.registration import MarkerPairs
+from scape_core.registration.geodesics import _GEODESIC_ROWS
+from scape_core.registration.correspondence import (
+    _TEMPLATE_CACHE,
+    CCConfig,
+    _greedy_vertex_cover,
+    _loopy_bp,
+    correlated_correspondence,
+)
+from scape_core.geometry.pointcloud import farthest_point_sampling
+from scape_core.errors import InputError
+from scape_core.registration.markers import MarkerPairs
 from tests.test_registration import deform, marker_vertices, samples, small_body
 
 

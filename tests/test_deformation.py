@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from scape_core.deformation import (
-    HAVE_CHOLMOD, DeformationSolver, edge_operator, edges_from_transforms, template_edges, triangle_stretch,
-)
-from scape_core.io import InputError
-from scape_core.rotations import rotation_from_twist
+from scape_core.geometry.sparse import HAVE_CHOLMOD
+from scape_core.model.deformation import DeformationSolver, edge_operator, edges_from_transforms
+from scape_core.geometry.mesh import template_edges, triangle_stretch
+from scape_core.errors import InputError
+from scape_core.geometry.rotations import rotation_from_twist
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scape_core.free_space import FreeSpaceMap, FreeSpaceSettings
-from scape_core.scan import Scan
+from scape_core.completion.free_space import FreeSpaceMap, FreeSpaceSettings
+from scape_core.io.scan import Scan
 
 SENSOR = np.array([0.0, -2.0, 0.0])
 TOWARD = np.array([0.0, -1.0, 0.0])          # a normal facing the sensor

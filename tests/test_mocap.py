@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 from scape_sim import mocap, motions
 from scape_sim import poses as P
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from scape_core.normals import convexity_vote, estimate_oriented_normals, view_direction
+from scape_core.geometry.normals import convexity_vote, estimate_oriented_normals, view_direction
 from tests.test_shape_model import small_models
 
 

@@ -6,9 +6,17 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from scape_core import completion as C
-from scape_core.pose_gn import gauss_newton_fit, model_mesh
-from scape_core.rotations import rotation_from_twist
+from scape_core.completion.alternation import CompletionModel, vertex_part_labels
+from scape_core.completion.complete import complete
+from scape_core.completion.hops import part_hop
+from scape_core.completion.objective import completion_objective
+from scape_core.completion.scan_terms import scan_correspondences
+from scape_core.completion.settings import CompletionSettings
+from scape_core.completion.state import CompletionState
+from scape_core.errors import InputError
+from scape_core.geometry.mesh import vertex_normals
+from scape_core.completion.gauss_newton import gauss_newton_fit, model_mesh
+from scape_core.geometry.rotations import rotation_from_twist
 from tests.test_shape_model import small_models
 
 
@@ -23,7 +31,7 @@ def _pairs_for(model, P, N):
     gate = [0.1]
 
     def pairs(Y):
-        ids, cP, cN, info = C._correspondences(Y, C._vertex_normals(Y, model.faces), P, N, tree, sub, gate[0], 0.3)
+        ids, cP, cN, info = scan_correspondences(Y, vertex_normals(Y, model.faces), P, N, tree, sub, gate[0], 0.3)
         gate[0] = max(0.01, min(gate[0], 3.0 * info["median_mm"] * 1e-3))
         return ids, cP, cN
 
@@ -32,7 +40,7 @@ def _pairs_for(model, P, N):
 
 def test_model_mesh_is_the_models_synthesis(sm):
     model = sm["model"]
-    mdl = C._Model(model, None)
+    mdl = CompletionModel(model, None)
     rng = np.random.default_rng(1)
     R = np.stack([rotation_from_twist(rng.normal(size=3) * 0.2) for _ in range(model.n_parts)])
     beta = np.array([0.7, -0.3, 0.2])
@@ -45,10 +53,10 @@ def test_model_mesh_is_the_models_synthesis(sm):
 def test_jacobian_matches_finite_differences_through_the_pose_deformations(sm):
     """dY/dw (rigid part plus the pose deformations' share) against central differences of the
     model's synthesis: the derivative the Gauss-Newton steps rest on is exact, Q(R) included."""
-    from scape_core.pose_gn import rotation_edge_columns
+    from scape_core.completion.gauss_newton import rotation_edge_columns
 
     model = sm["model"]
-    mdl = C._Model(model, None)
+    mdl = CompletionModel(model, None)
     rng = np.random.default_rng(3)
     L = model.n_parts
     R = np.stack([rotation_from_twist(rng.normal(size=3) * 0.3) for _ in range(L)])
@@ -84,12 +92,12 @@ def test_gauss_newton_recovers_perturbed_pose_shape_and_place(sm):
     represents exactly: the fit lands within a few mm, every accepted step lowers the energy, and
     it does so in far fewer steps than the alternation needs for the same gain."""
     model = sm["model"]
-    mdl = C._Model(model, None)
+    mdl = CompletionModel(model, None)
     rng = np.random.default_rng(0)
     L = model.n_parts
     beta_t = np.array([1.0, -0.6, 0.4])
     Vt = model.synthesize(np.stack([np.eye(3)] * L), beta_t, translation=np.array([0.0, 0.0, 1.0]))
-    Nt = C._vertex_normals(Vt, model.faces)
+    Nt = vertex_normals(Vt, model.faces)
     R0 = np.stack([rotation_from_twist(rng.normal(size=3) * np.radians(8)) for _ in range(L)])
     c0 = Vt.mean(axis=0) + np.array([0.03, -0.02, 0.01])
     Y0, _ = model_mesh(mdl, R0, np.zeros(3), c0)
@@ -108,27 +116,27 @@ def test_gauss_newton_stage_in_a_fit_is_recorded_and_optional(sm):
     model = sm["model"]
     L = model.n_parts
     Vt = model.synthesize(np.stack([np.eye(3)] * L), np.array([0.5, 0.2, -0.3]))
-    Nt = C._vertex_normals(Vt, model.faces)
+    Nt = vertex_normals(Vt, model.faces)
     rng = np.random.default_rng(2)
     R0 = np.stack([rotation_from_twist(rng.normal(size=3) * np.radians(6)) for _ in range(L)])
-    st = C.CompletionState(R0, np.zeros(3), Vt.mean(axis=0))
+    st = CompletionState(R0, np.zeros(3), Vt.mean(axis=0))
     errs = {}
     for gn in (0, 8):
-        s = C.CompletionSettings(gauss_newton_iterations=gn, correspondence_rounds=4, refine_rounds=0)
-        c = C.complete(model, None, Vt, Nt, init=st, settings=s)
+        s = CompletionSettings(gauss_newton_iterations=gn, correspondence_rounds=4, refine_rounds=0)
+        c = complete(model, None, Vt, Nt, init=st, settings=s)
         assert ("gauss_newton" in c.diagnostics) == (gn > 0)
         errs[gn] = np.linalg.norm(c.vertices - Vt, axis=1).mean()
     assert errs[8] < errs[0], errs
-    with pytest.raises(C.InputError, match="gauss_newton_iterations"):
-        C.CompletionSettings(gauss_newton_iterations=-1)
+    with pytest.raises(InputError, match="gauss_newton_iterations"):
+        CompletionSettings(gauss_newton_iterations=-1)
 
 
 def test_gauss_newton_swings_a_misplaced_leg_back_onto_the_scan(sm):
     """A fit started with the right leg swung 90 degrees forward leaves the scan's leg unexplained
     with the alternation alone (the retry's test flags it); with the Gauss-Newton stage first the
     leg goes back onto its data and the scan is explained."""
-    from scape_core.pose_search import ArticulatedTemplate
-    from scape_core.skeleton import part_motions
+    from scape_core.completion.articulated import ArticulatedTemplate
+    from scape_core.model.skeleton import part_motions
     from tests.test_completion import _front_scan
 
     model = sm["model"]
@@ -140,10 +148,10 @@ def test_gauss_newton_swings_a_misplaced_leg_back_onto_the_scan(sm):
     D = rotation_from_twist(np.array([np.pi / 2, 0.0, 0.0]))
     for p in ArticulatedTemplate(model).subtree(15):
         Rw[p] = D @ R[p]
-    st = C.CompletionState(Rw, np.zeros(3), V.mean(0))
+    st = CompletionState(Rw, np.zeros(3), V.mean(0))
     out = {}
     for gn in (0, 20):
-        c = C.complete(model, None, P, N, init=st, settings=C.CompletionSettings(correspondence_rounds=8,
+        c = complete(model, None, P, N, init=st, settings=CompletionSettings(correspondence_rounds=8,
                                                                                  gauss_newton_iterations=gn))
         out[gn] = (c.diagnostics["scan_unexplained"], np.linalg.norm(c.vertices - V, axis=1).mean())
     assert out[0][0] and not out[20][0], out
@@ -155,7 +163,7 @@ def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_righ
     candidate is refitted, the best by the objective turns it back, lowers the objective and the
     error, and it is taken. From the right pose no candidate is taken unless it lowers the
     objective."""
-    from scape_core.skeleton import part_motions
+    from scape_core.model.skeleton import part_motions
     from tests.test_completion import _front_scan
 
     model = sm["model"]
@@ -163,22 +171,22 @@ def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_righ
     beta = np.array([1.0, -0.6, 0.4])
     V = model.synthesize(R, beta, translation=np.array([0.1, -0.05, 1.0]))
     P, N, _ = _front_scan(V, model.faces)
-    big = int(np.argmax(np.bincount(C._vertex_parts(model), minlength=model.n_parts)))
-    s = C.CompletionSettings(gauss_newton_iterations=0, correspondence_rounds=1)
+    big = int(np.argmax(np.bincount(vertex_part_labels(model), minlength=model.n_parts)))
+    s = CompletionSettings(gauss_newton_iterations=0, correspondence_rounds=1)
     # a refit that cannot go home by itself (one alternation round, no Gauss-Newton): only the
     # candidate turned back lands there, so the hop's choice among the refits is what is tested
-    refit_s = C.CompletionSettings(correspondence_rounds=1, gauss_newton_iterations=0)
+    refit_s = CompletionSettings(correspondence_rounds=1, gauss_newton_iterations=0)
 
     def refit(state):
-        return C.complete(model, None, P, N, init=state, settings=refit_s)
+        return complete(model, None, P, N, init=state, settings=refit_s)
 
     def err(c):
         return np.linalg.norm(c.vertices - V, axis=1).mean()
 
     Rw = R.copy()
     Rw[big] = rotation_from_twist(np.array([0.0, 0.0, np.radians(20)])) @ R[big]
-    c = C.complete(model, None, P, N, init=C.CompletionState(Rw, beta, V.mean(0)), settings=s)
-    out, rec = C._hop_parts(c, model, P, N, 1, C.CompletionSettings(), refit)
+    c = complete(model, None, P, N, init=CompletionState(Rw, beta, V.mean(0)), settings=s)
+    out, rec = part_hop(c, model, P, N, 1, CompletionSettings(), refit)
     assert rec["parts"] == [big] and rec["candidates"] == 12
     first = rec["refits"][0]
     assert first["part"] == big and first["axis"] == "z" and first["angle_deg"] < 0, rec   # turned back, not further
@@ -187,9 +195,9 @@ def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_righ
     ang = np.degrees(np.arccos(np.clip((np.trace(out.part_rotations[big] @ R[big].T) - 1) / 2, -1, 1)))
     assert ang < 5.0, ang
 
-    good = C.complete(model, None, P, N, init=C.CompletionState(R, beta, V.mean(0)), settings=s)
-    o0 = C.completion_objective(model, good, P, N)["total"]
-    out2, rec2 = C._hop_parts(good, model, P, N, 1, C.CompletionSettings(), refit)
-    assert C.completion_objective(model, out2, P, N)["total"] <= o0
+    good = complete(model, None, P, N, init=CompletionState(R, beta, V.mean(0)), settings=s)
+    o0 = completion_objective(model, good, P, N)["total"]
+    out2, rec2 = part_hop(good, model, P, N, 1, CompletionSettings(), refit)
+    assert completion_objective(model, out2, P, N)["total"] <= o0
     assert rec2["accepted"] == (out2 is not good)
     assert len(rec2["refits"]) == 12 and sum(r["accepted"] for r in rec2["refits"]) == int(rec2["accepted"])

@@ -8,12 +8,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from scape_core.io import InputError, load_npz, save_npz
-from scape_core.mesh_io import load_mesh, read_ply_vertex_attributes, save_ply
-from scape_core.model import ScapeModel, fit_pose, learn_pose_model, load_registered_meshes
-from scape_core.pose_model import MIN_POSES, fit_regression, predict_deformations
-from scape_core.rotations import nearest_rotation, procrustes, rotation_from_twist, twist
-from scape_core.skeleton import face_adjacency, part_motions
+from scape_core.errors import InputError
+from scape_core.io.files import load_npz, save_npz
+from scape_core.io.mesh import load_mesh, read_ply_vertex_attributes, save_ply
+from scape_core.model.scape_model import ScapeModel, fit_pose, learn_pose_model, load_registered_meshes
+from scape_core.model.pose_model import MIN_POSES, fit_regression, predict_deformations
+from scape_core.geometry.rotations import nearest_rotation, rotation_from_twist, twist
+from scape_core.geometry.rigid import procrustes
+from scape_core.geometry.mesh import face_adjacency
+from scape_core.model.skeleton import part_motions
 
 N_POSES = 12
 
@@ -74,7 +77,7 @@ def test_procrustes_recovers_a_rigid_motion_and_nearest_rotation_is_proper():
 def test_nearest_rotation_newton_path_matches_the_svd_on_large_stacks():
     """Stacks of >= 64 go through the Newton polar iteration; reflections and singular
     matrices fall back to the SVD. Both must give the same proper rotation."""
-    from scape_core.rotations import _svd_nearest_rotation
+    from scape_core.geometry.rotations import _svd_nearest_rotation
 
     rng = np.random.default_rng(3)
     A = rng.normal(size=(500, 3, 3))                   # about half have det < 0

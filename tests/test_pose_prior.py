@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from scape_core.io import InputError
-from scape_core.pose_prior import PosePrior, learn_pose_prior, prior_rotation_step, relative_rotations
-from scape_core.rotations import nearest_rotation, rotation_from_twist, twist
+from scape_core.errors import InputError
+from scape_core.model.pose_prior import PosePrior, learn_pose_prior, prior_rotation_step, relative_rotations
+from scape_core.geometry.rotations import nearest_rotation, rotation_from_twist, twist
 
 PARENT = np.array([-1, 0, 1])   # a chain of three parts
 

@@ -5,11 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scape_core.completion import complete
-from scape_core.io import InputError
-from scape_core.pose_search import ArticulatedTemplate, PoseSearchSettings, articulated_search, rotation_grid
-from scape_core.rotations import rotation_angle, rotation_from_twist
-from scape_core.skeleton import part_motions
+from scape_core.completion.complete import complete
+from scape_core.errors import InputError
+from scape_core.completion.articulated import ArticulatedTemplate
+from scape_core.completion.search_settings import PoseSearchSettings
+from scape_core.completion.pose_search import articulated_search
+from scape_core.geometry.rotations import rotation_grid
+from scape_core.geometry.rotations import rotation_angle, rotation_from_twist
+from scape_core.model.skeleton import part_motions
 from tests.test_completion import _front_scan
 from tests.test_shape_model import small_models
 
@@ -76,7 +79,7 @@ def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
     """A single front view of a mesh the model represents, no markers: automatic initialisation
     then the SCAPE alternation. The pose is not among the candidates (the other training poses);
     the articulated search must beat the whole-body candidate search it extends."""
-    from scape_core.completion import CompletionSettings
+    from scape_core.completion.settings import CompletionSettings
 
     model = setup["model"]
     beta = np.array([0.8, -0.5, 0.3])
@@ -102,7 +105,7 @@ def test_batched_rotation_scores_equal_one_score_per_rotation(setup, view):
     """The search scores a configuration rotated about a joint in batches (one k-d tree, the scan
     samples rotated the other way, samples that cannot gain skipped): the same scores as one
     evaluation per rotation, and points outside the distance field's grid read the truncation."""
-    from scape_core.pose_search import _Scorer
+    from scape_core.completion.articulated import PartScorer
 
     model = setup["model"]
     art = ArticulatedTemplate(model)
@@ -112,7 +115,7 @@ def test_batched_rotation_scores_equal_one_score_per_rotation(setup, view):
     else:
         P = X
     st = PoseSearchSettings(scan_points=300)
-    sc = _Scorer(art, P, N, st, np.random.default_rng(0))
+    sc = PartScorer(art, P, N, st, np.random.default_rng(0))
     assert sc.single_view == (view == "front")
     R = np.tile(np.eye(3), (art.L, 1, 1))
     l = next(p for p in art.order if p != art.root and art.children[p])
@@ -137,8 +140,8 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
     """With the scan's free space (a front view, its camera known), a part rotated off the scan
     toward the camera pays for its area there; the right pose pays nothing; the batched scores
     still equal one score per rotation."""
-    from scape_core.free_space import FreeSpaceMap
-    from scape_core.pose_search import _Scorer
+    from scape_core.completion.free_space import FreeSpaceMap
+    from scape_core.completion.articulated import PartScorer
 
     model = setup["model"]
     art = ArticulatedTemplate(model)
@@ -147,8 +150,8 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
     cam = np.array([X[:, 0].mean(), -2.5, X[:, 2].mean()])
     fs = FreeSpaceMap(P, cam)
     st = PoseSearchSettings(scan_points=300, free_space_weight=1.0)
-    sc = _Scorer(art, P, Np, st, np.random.default_rng(0), fs)
-    sc0 = _Scorer(art, P, Np, st, np.random.default_rng(0))
+    sc = PartScorer(art, P, Np, st, np.random.default_rng(0), fs)
+    sc0 = PartScorer(art, P, Np, st, np.random.default_rng(0))
     assert sc0.free_space is None and sc.free_space is fs
     R = setup["R"]
     l = next(p for p in art.order if p != art.root and art.children[p] and len(art.subtree(p)) >= 2)
@@ -167,7 +170,7 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
     assert (cost > 0).sum() >= 3 and cost.max() > 1e-4                # some rotations put the limb in free space
     assert np.allclose(sc.score_rotated(W, NW, aw, d_fixed, local, c, D), one, rtol=0, atol=1e-15)
     off = PoseSearchSettings(scan_points=300, free_space_weight=0.0)
-    assert _Scorer(art, P, Np, off, np.random.default_rng(0), fs).free_space is None
+    assert PartScorer(art, P, Np, off, np.random.default_rng(0), fs).free_space is None
     # the whole search takes the term (every batched path: grid, candidates, look-ahead) only when
     # weighted: weight 0 with the map is the search without it, weight 1 scores (and here places) otherwise
     runs = [articulated_search(model, P, Np, setup["cands"], PoseSearchSettings.for_view(True, free_space_weight=w),
@@ -179,7 +182,8 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
 def test_restarts_keep_the_fit_the_objective_scores_lowest_in_parallel_or_not(setup):
     """``restarts``: whole marker-free fits from seeds seed, seed + 1, ...; the one with the lowest
     completion objective is kept, and the forked workers give the same fits as running them in turn."""
-    from scape_core.completion import CompletionSettings, completion_objective
+    from scape_core.completion.settings import CompletionSettings
+    from scape_core.completion.objective import completion_objective
 
     model = setup["model"]
     V = model.synthesize(setup["R"], np.array([0.8, -0.5, 0.3]), translation=np.array([0.1, -0.05, 1.0]))
@@ -209,7 +213,7 @@ def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(s
     """The whole-body candidate search is a fallback: skipped when the articulated search already
     explains the scan (its two-sided score under ``init_fallback_above``), run (and recorded)
     when the threshold is 0."""
-    from scape_core.completion import CompletionSettings
+    from scape_core.completion.settings import CompletionSettings
 
     model = setup["model"]
     V = model.synthesize(setup["R"], np.zeros(3), translation=np.array([0.0, 0.0, 1.0]))
@@ -227,7 +231,7 @@ def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(s
 
 @pytest.mark.slow   # 25 s; an option test (pose_prior = 0)
 def test_pose_prior_zero_turns_the_learned_prior_off_in_the_marker_free_search_too(setup):
-    from scape_core.completion import CompletionSettings
+    from scape_core.completion.settings import CompletionSettings
 
     model = setup["model"]
     V = model.synthesize(setup["R"], np.zeros(3), translation=np.array([0.0, 0.0, 1.0]))
@@ -242,7 +246,7 @@ def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
     """A torso is nearly front-back symmetric: from a single start heading the trunk fit alone
     cannot tell the body from its twin turned 180 degrees. The search tries the twin and the
     whole-body score with the learned pose prior picks the right one."""
-    from scape_core.completion import pose_prior_from_model
+    from scape_core.completion.marker_map import pose_prior_from_model
 
     model = setup["model"]
     prior = pose_prior_from_model(model)
@@ -266,7 +270,7 @@ def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(s
     """``alternative(k)``: the hypotheses that lost, for a caller that can reject the winner. A
     runner-up searched in full on request equals the same one searched in full up front, and the
     facing-away body's runner-up is its twin turned about the up axis."""
-    from scape_core.completion import pose_prior_from_model
+    from scape_core.completion.marker_map import pose_prior_from_model
 
     model = setup["model"]
     art = ArticulatedTemplate(model)
@@ -294,7 +298,8 @@ def test_search_from_a_fitted_state_keeps_a_right_pose_and_the_state_shape(setup
     placement. From the true state it stays at the true pose, with the state's shape."""
     from scipy.spatial import cKDTree
 
-    from scape_core.completion import CompletionState, init_from_scan, pose_candidates_from_model
+    from scape_core.completion.state import CompletionState
+    from scape_core.completion.init import init_from_scan, pose_candidates_from_model
 
     model = setup["model"]
     beta = np.array([0.5, 0.0, -0.3])

@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scape_core.io import InputError
-from scape_core.registration import (Anderson, MarkerPairs, RegistrationConfig, bind_markers, check_template,
-                                     refine_schedule, register, register_scan)
+from scape_core.errors import InputError
+from scape_core.registration.nonrigid import Anderson, register
+from scape_core.registration.markers import MarkerPairs, bind_markers
+from scape_core.registration.config import RegistrationConfig
+from scape_core.geometry.mesh import check_template
+from scape_core.registration.pipeline import refine_schedule, register_scan
 import functools
 
 
@@ -16,7 +19,7 @@ import functools
 
 @functools.lru_cache(maxsize=1)
 def small_body(n_vertices: int = 2500):
-    from scape_core.template import decimate
+    from scape_core.registration.template import decimate
     from scape_sim.subjects import template_body
 
     V, F = template_body()
@@ -45,7 +48,7 @@ def samples(V, F, n=60000, seed=0, noise=0.0):
 
 
 def marker_vertices(V, k=10, seed=0):
-    from scape_core.correspondence import farthest_point_sampling
+    from scape_core.geometry.pointcloud import farthest_point_sampling
 
     return farthest_point_sampling(V, k, seed)
 
@@ -53,7 +56,7 @@ def marker_vertices(V, k=10, seed=0):
 def tangential_slide(X: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(n, 3) m: a smooth displacement of up to ~15 mm along the surface (normal part removed),
     which point-to-plane data cannot see."""
-    from scape_core.registration import vertex_normals
+    from scape_core.geometry.mesh import vertex_normals
 
     Nx = vertex_normals(X, F)
     z = X[:, 2]
@@ -139,7 +142,7 @@ def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(bod
     rotation of a rigid motion, and gives a smoother rotation field on a noisy deformation."""
     from scipy.spatial.transform import Rotation
 
-    from scape_core.registration import _ARAP
+    from scape_core.registration.nonrigid import ArapSolver
 
     V, F, _, _ = body
     Rg = Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix()
@@ -148,7 +151,7 @@ def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(bod
     Xn = V + rng.normal(scale=0.002, size=V.shape)
     spread = {}
     for steps in (0, 8):
-        a = _ARAP(V, F, None, steps)
+        a = ArapSolver(V, F, None, steps)
         assert np.abs(a.rotations(Xr) - Rg).max() < 1e-9
         R = a.rotations(Xn)
         i, j = a.edges[:, 0], a.edges[:, 1]
@@ -162,13 +165,13 @@ def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
     """The covariances and the right-hand side are computed by one-ring sparse products folded
     from the rest edges and weights; they equal the per-edge sums they stand for, also after
     the edge weights are scaled (joint softening)."""
-    from scape_core.registration import _ARAP
-    from scape_core.rotations import nearest_rotation
+    from scape_core.registration.nonrigid import ArapSolver
+    from scape_core.geometry.rotations import nearest_rotation
 
     V, F, _, _ = body
     rng = np.random.default_rng(5)
     X = V + rng.normal(scale=0.005, size=V.shape)
-    a = _ARAP(V, F, None, 0)
+    a = ArapSolver(V, F, None, 0)
     for scaled in (False, True):
         if scaled:
             a.scale_edges(rng.uniform(0.1, 1.0, len(a.edges)))
@@ -189,13 +192,14 @@ def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
 def test_template_geodesics_match_dijkstra_and_are_memoised(body):
     """The per-template geodesic rows (shared by CC and the MLS start) equal a fresh Dijkstra,
     in the order asked, repeats included; a second call computes nothing new."""
-    from scape_core import registration as RG
+    from scape_core.geometry.mesh import geodesic_from
+    from scape_core.registration import geodesics as RG
 
     V, F, _, _ = body
     RG._GEODESIC_ROWS.clear()
     src = np.array([5, 17, 5, 400])
     G = RG.template_geodesics(V, F, src)
-    assert np.array_equal(G, RG.geodesic_from(V, F, src))
+    assert np.array_equal(G, geodesic_from(V, F, src))
     (rows,) = RG._GEODESIC_ROWS.values()
     assert sorted(rows) == [5, 17, 400] and not rows[5].flags.writeable
     G2 = RG.template_geodesics(V, F, src[::-1])
@@ -423,8 +427,8 @@ def test_accelerated_stiff_pass_moves_a_misplaced_body_further_in_the_same_itera
 def test_cli_register_end_to_end(tmp_path, body):
     from typer.testing import CliRunner
 
-    from scape_core.markers_io import write_markers
-    from scape_core.mesh_io import load_mesh, save_ply
+    from scape_core.io.markers import write_markers
+    from scape_core.io.mesh import load_mesh, save_ply
     from scape_sim.cli import app
 
     V, F, X, ids = body
@@ -470,8 +474,8 @@ def test_cli_register_config_file_is_validated_and_recorded(tmp_path, body):
 
     from typer.testing import CliRunner
 
-    from scape_core.markers_io import write_markers
-    from scape_core.mesh_io import save_ply
+    from scape_core.io.markers import write_markers
+    from scape_core.io.mesh import save_ply
     from scape_sim.cli import app
 
     V, F, X, ids = body
@@ -532,7 +536,7 @@ def test_a_pass_with_the_shared_template_term_matches_one_that_builds_its_own(bo
     """refine builds the template's ARAP term once and rescales it per pass (the cotangent weights,
     Laplacian and random walk do not change with scale): the pass ends where one that builds the
     term at the scaled rest shape ends, to rounding."""
-    from scape_core.registration import _ARAP
+    from scape_core.registration.nonrigid import ArapSolver
 
     V, F, X, ids = body
     B = _bent(V)
@@ -541,7 +545,7 @@ def test_a_pass_with_the_shared_template_term_matches_one_that_builds_its_own(bo
     cfg = RegistrationConfig(stiffness=(10.0,), marker_weight=(30.0,), max_distance=(0.04,), iterations=6)
     own = register(V, F, P, N, m, cfg, initial_vertices=1.05 * B)
     shared = register(V, F, P, N, m, cfg, initial_vertices=1.05 * B, template_checked=True,
-                      arap_template=_ARAP(V, F, m.matrix(F, len(V)), cfg.rotation_smoothing))
+                      arap_template=ArapSolver(V, F, m.matrix(F, len(V)), cfg.rotation_smoothing))
     assert np.abs(own.vertices - shared.vertices).max() < 1e-9
     assert own.distortion == pytest.approx(shared.distortion, rel=1e-9)
 
@@ -560,8 +564,8 @@ def test_the_template_proxy_carries_fits_both_ways(body):
     """The decimated proxy of the stiff passes (scape_core.proxy): a rigid motion of the template
     restricted to the proxy and prolonged back is the same motion (to rounding), a smooth non-rigid deformation comes back
     within a few millimetres, and markers move to the proxy's closest surface points."""
-    from scape_core.proxy import template_proxy
-    from scape_core.rotations import rotation_from_twist
+    from scape_core.registration.proxy import template_proxy
+    from scape_core.geometry.rotations import rotation_from_twist
 
     V, F, X, ids = body
     proxy = template_proxy(V, F, 800)

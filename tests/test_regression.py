@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 from scape_sim.regression import check, load_thresholds, suggest
 
 REPO = Path(__file__).resolve().parents[1]

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from scape_core.io import InputError
-from scape_core.scan import Scan
+from scape_core.errors import InputError
+from scape_core.io.scan import Scan
 from scape_sim.scanner import (Occluder, RigError, ScanTruth, available_backends, build_scene, load_rig,
                                make_backend, place_mesh, rig_from_dict, scan_mesh, truth_path)
 from scape_sim.scanner import noise as noise_mod

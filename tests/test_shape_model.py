@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from scape_core.io import InputError
-from scape_core.model import ScapeModel, learn_pose_model, load_registered_meshes
-from scape_core.shape_model import estimate_shape_deformations, learn_shape_model, project_shape
-from scape_core.skeleton import part_motions
+from scape_core.errors import InputError
+from scape_core.model.scape_model import ScapeModel, learn_pose_model, load_registered_meshes
+from scape_core.model.shape_model import estimate_shape_deformations, learn_shape_model, project_shape
+from scape_core.model.skeleton import part_motions
 
 N_POSES, N_BODIES = 8, 5
 

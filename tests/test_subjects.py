@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from scape_core.io import InputError
-from scape_core.mesh_io import load_mesh
+from scape_core.errors import InputError
+from scape_core.io.mesh import load_mesh
 from scape_sim import poses as P
 from scape_sim.subjects import (PARTS, DatasetTruth, Phenotype, POSE_SUBJECT, body_model, generate_datasets,
                                 validate_phenotype)

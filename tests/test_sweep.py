@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 from scape_sim.cases import tissue_case
 from scape_sim.sweep import grid, run_cases
 

@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from scape_core.io import InputError
-from scape_core.markers_io import read_markers, validate_markers, write_markers
-from scape_core.template import build_template, mesh_checks, template_from_mesh
+from scape_core.errors import InputError
+from scape_core.io.markers import read_markers, validate_markers, write_markers
+from scape_core.registration.template import build_template, mesh_checks, template_from_mesh
 from tests.test_registration import samples, small_body
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from scape_sim.cli import command
+from scape_sim.commands.base import command
 
 
 def render_gif(V: np.ndarray, G: np.ndarray | None, F: np.ndarray, path: Path, fps: float, step: int = 2,
@@ -64,10 +64,11 @@ def animate_cmd(
     no_gif: bool = typer.Option(False, "--no-gif", help="Skip the GIF (with --truth)."),
 ) -> None:
     """Animate a SCAPE model from a motion-capture marker sequence (one shape, per-frame completion)."""
-    from scape_core.animation import AnimationSettings, animate
-    from scape_core.completion import marker_map_from_model, validate_marker_map
-    from scape_core.io import InputError, read_json, write_json
-    from scape_core.model import ScapeModel
+    from scape_core.animation.animate import AnimationSettings, animate
+    from scape_core.completion.marker_map import marker_map_from_model, validate_marker_map
+    from scape_core.errors import InputError
+    from scape_core.io.files import read_json, write_json
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim.mocap import CaptureTruth, load_mocap
 
     if not Path(model).exists():

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from scape_sim.cli import command
+from scape_sim.commands.base import command
 
 DEFAULT = Path(__file__).resolve().parents[2] / "tests" / "regression" / "quickstart.toml"
 
@@ -18,7 +18,7 @@ def check(
     suggest: bool = typer.Option(False, "--suggest", help="Print a thresholds file re-centred on these metrics."),
 ) -> None:
     """Check accuracy figures against thresholds; exit 1 naming every figure that moved."""
-    from scape_core.io import read_json
+    from scape_core.io.files import read_json
     from scape_sim import regression
 
     m = read_json(metrics / "metrics.json" if metrics.is_dir() else metrics)

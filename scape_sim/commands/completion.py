@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from scape_sim.cli import command
+from scape_sim.commands.base import command
 
 
 @command("learn-shape")
@@ -34,12 +34,14 @@ def learn_shape(
                                                           "the pose prior from them if the pose model has none)."),
 ) -> None:
     """Learn the SCAPE body-shape model (S per triangle, PCA) and add it to the model file."""
-    from scape_core.completion import select_pose_candidates, with_marker_map
-    from scape_core.io import InputError, read_json
-    from scape_core.model import ScapeModel, load_registered_meshes
-    from scape_core.pose_prior import learn_pose_prior
-    from scape_core.shape_model import ShapeLearningSettings, learn_shape_model
-    from scape_core.skeleton import part_motions
+    from scape_core.completion.init import select_pose_candidates
+    from scape_core.completion.marker_map import with_marker_map
+    from scape_core.errors import InputError
+    from scape_core.io.files import read_json
+    from scape_core.model.scape_model import ScapeModel, load_registered_meshes
+    from scape_core.model.pose_prior import learn_pose_prior
+    from scape_core.model.shape_model import ShapeLearningSettings, learn_shape_model
+    from scape_core.model.skeleton import part_motions
 
     t0 = time.time()
     m = ScapeModel.load(model)
@@ -99,12 +101,13 @@ def complete_cmd(
                                       "Default: the settings' (CompletionSettings.restarts)."),
 ) -> None:
     """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
-    from scape_core.completion import complete
-    from scape_core.io import InputError, read_json, write_json
-    from scape_core.markers_io import read_markers
-    from scape_core.mesh_io import save_ply
-    from scape_core.model import ScapeModel
-    from scape_core.registration import load_scan_file
+    from scape_core.completion.complete import complete
+    from scape_core.errors import InputError
+    from scape_core.io.files import read_json, write_json
+    from scape_core.io.markers import read_markers
+    from scape_core.io.mesh import save_ply
+    from scape_core.model.scape_model import ScapeModel
+    from scape_core.registration.scan_input import load_scan_file
 
     if scan is None and markers is None:
         raise InputError("give a SCAN and/or --markers")
@@ -130,7 +133,7 @@ def complete_cmd(
         if scan is None:
             raise InputError("--sensor needs a SCAN")
     elif scan is not None and Path(scan).suffix.lower() == ".ply" and Path(scan).with_suffix(".json").exists():
-        from scape_core.scan import Scan
+        from scape_core.io.scan import Scan
 
         try:                                  # a scape-scan from one depth camera records where it was
             sensor_xyz = Scan.load(scan).camera_position()
@@ -140,7 +143,7 @@ def complete_cmd(
             typer.echo(f"{scan}: one depth camera at {', '.join(f'{v:.3f}' for v in sensor_xyz)} m (from the "
                        "scan's rig): the completed body is checked against the space it saw empty", err=True)
     fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
-    from scape_core.completion import CompletionSettings
+    from scape_core.completion.settings import CompletionSettings
 
     st = CompletionSettings() if restarts is None else CompletionSettings(restarts=restarts)
     res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, settings=st)
@@ -166,7 +169,7 @@ def complete_cmd(
 @command("marker-map")
 def marker_map_cmd(out: Path = typer.Argument(..., help="JSON file to write (name -> template vertex id).")) -> None:
     """Write the simulated mocap layout (52 markers) as a marker map on the anny template topology."""
-    from scape_core.io import write_json
+    from scape_core.io.files import write_json
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
 
     ids = marker_vertices()

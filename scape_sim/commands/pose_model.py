@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from scape_sim.cli import command
+from scape_sim.commands.base import command
 
 
 @command("learn-pose")
@@ -31,7 +31,7 @@ def learn_pose(
     ridge: float = typer.Option(1e-4, "--ridge", help="Ridge of the twist regression (rad^2 per pose)."),
 ) -> None:
     """Learn the articulated skeleton and the SCAPE pose deformation model from registered meshes."""
-    from scape_core.model import PoseLearningSettings, learn_pose_model, load_registered_meshes
+    from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model, load_registered_meshes
 
     t0 = time.time()
     X, F, Ys, names = load_registered_meshes(mesh_dir, template)
@@ -56,9 +56,9 @@ def fit(
     rigid: bool = typer.Option(False, "--rigid", help="Rigid parts only (Q = I), the baseline."),
 ) -> None:
     """Fit the model's pose to a mesh and write its reconstruction and per-vertex error."""
-    from scape_core.io import InputError
-    from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.model import ScapeModel, fit_pose
+    from scape_core.errors import InputError
+    from scape_core.io.mesh import load_mesh, save_ply
+    from scape_core.model.scape_model import ScapeModel, fit_pose
 
     m = ScapeModel.load(model)
     Y, F = load_mesh(mesh)
@@ -86,8 +86,8 @@ def evaluate_pose(
     model_out: Path = typer.Option(None, "--model-out", help="Also save the learned model."),
 ) -> None:
     """Held-out evaluation against ground truth: skeleton agreement; SCAPE vs rigid vs LBS errors."""
-    from scape_core.io import write_json
-    from scape_core.model import PoseLearningSettings
+    from scape_core.io.files import write_json
+    from scape_core.model.scape_model import PoseLearningSettings
     from scape_sim.evaluate.pose_model import evaluate_pose_model, format_report
 
     rep = evaluate_pose_model(data_dir, heldout, seed, PoseLearningSettings(n_parts=parts))

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import typer
 
-from scape_core.io import InputError
-from scape_sim.cli import command
+from scape_core.errors import InputError
+from scape_sim.commands.base import command
 
 
 def _digest(path: Path) -> str:
@@ -58,8 +58,8 @@ def load_register_settings(path: Path | None):
     ``[cc]`` tables (defaults without a file). Raises ConfigError naming the file and the key."""
     from dataclasses import field, make_dataclass
 
-    from scape_core.correspondence import CCConfig
-    from scape_core.registration import RegistrationConfig
+    from scape_core.registration.correspondence import CCConfig
+    from scape_core.registration.config import RegistrationConfig
     from scape_sim.config import load_toml
 
     if path is None:
@@ -83,10 +83,12 @@ def register_cmd(
     force: bool = typer.Option(False, "--force", help="Register every scan again, even one already done with the same inputs."),
 ) -> None:
     """Register the template to every scan (hand markers -> CC markers -> coarse-to-fine non-rigid ICP)."""
-    from scape_core.io import write_json
-    from scape_core.markers_io import read_markers, write_markers
-    from scape_core.mesh_io import MESH_SUFFIXES, load_mesh, save_ply
-    from scape_core.registration import check_template, load_scan_file, register_scan
+    from scape_core.io.files import write_json
+    from scape_core.io.markers import read_markers, write_markers
+    from scape_core.io.mesh import MESH_SUFFIXES, load_mesh, save_ply
+    from scape_core.geometry.mesh import check_template
+    from scape_core.registration.scan_input import load_scan_file
+    from scape_core.registration.pipeline import register_scan
 
     from scape_sim.config import to_dict
 

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import typer
 
-from scape_core.io import InputError
-from scape_core.mesh_io import MESH_SUFFIXES
-from scape_sim.cli import command
+from scape_core.errors import InputError
+from scape_core.io.mesh import MESH_SUFFIXES
+from scape_sim.commands.base import command
 
 
 def collect_inputs(inputs: list[Path]) -> list[Path]:
@@ -54,7 +54,7 @@ def scan(
     coverage: bool = typer.Option(True, "--coverage/--no-coverage", help="Compute the GT surface coverage (truth)."),
 ) -> None:
     """Scan meshes with a virtual range scanner (Cyberware WBX, Kinect v1, ...)."""
-    from scape_core.mesh_io import load_mesh
+    from scape_core.io.mesh import load_mesh
     from scape_sim.progress import progress_bar
     from scape_sim.scanner import load_rig, place_mesh, scan_mesh, truth_path
 

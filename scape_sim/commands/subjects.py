@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from scape_sim.cli import command
+from scape_sim.commands.base import command
 from scape_sim.progress import progress_bar
 
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 
-from scape_core.io import InputError
-from scape_sim.cli import command
+from scape_core.errors import InputError
+from scape_sim.commands.base import command
 
 
 @command("template")
@@ -22,10 +22,10 @@ def template(
     """Build the template mesh (screened Poisson hole filling + decimation) and write T.ply + T.json."""
     import numpy as np
 
-    from scape_core.io import write_json
-    from scape_core.mesh_io import load_mesh, save_ply
-    from scape_core.registration import load_scan_file
-    from scape_core.template import build_template, template_from_mesh
+    from scape_core.io.files import write_json
+    from scape_core.io.mesh import load_mesh, save_ply
+    from scape_core.registration.scan_input import load_scan_file
+    from scape_core.registration.template import build_template, template_from_mesh
 
     if out.suffix.lower() != ".ply":
         raise InputError(f"{out}: the template is written as .ply")
@@ -42,7 +42,7 @@ def template(
         gV, gF = load_mesh(gt)
         if oracle is None and scan.with_suffix(".json").exists():
             # a `scape scan` scan lives in the scanner frame: bring the GT there first
-            from scape_core.scan import Scan
+            from scape_core.io.scan import Scan
             from scape_sim.markers import apply_transform
 
             try:

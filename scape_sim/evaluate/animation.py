@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from scape_core.io import InputError
-from scape_core.rotations import procrustes
+from scape_core.errors import InputError
+from scape_core.geometry.rigid import procrustes
 
 
 def _truth_vertices(truth: Any) -> np.ndarray:

@@ -63,7 +63,8 @@ def make_capacity_cases(n: int, seed: int = 1234, tissue: float = 1.0) -> list[d
 def oracle_fit(model: Any, V_gt: np.ndarray, every: int = 2, marker_weight: float = 30.0) -> Any:
     """The model's pose and shape for the GT mesh ``V_gt`` (n, 3) m: completion from every
     ``every``-th GT vertex as a noise-free marker. Returns the :class:`Completion`."""
-    from scape_core.completion import CompletionSettings, complete
+    from scape_core.completion.settings import CompletionSettings
+    from scape_core.completion.complete import complete
 
     ids = np.arange(0, len(V_gt), every)
     return complete(model, {str(i): V_gt[i] for i in ids}, marker_map={str(i): int(i) for i in ids},
@@ -75,8 +76,9 @@ def capacity_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np
     """Figures (mm) of one GT mesh: ``synthesis`` (oracle fit synthesized: mean, p95, per part),
     ``part_rigid_residual_mean_mm`` (after per-part rigid alignment), ``perfect_scan_mean_mm``
     (completion from the oracle state to every GT vertex as scan points; None when skipped)."""
-    from scape_core.completion import CompletionState, complete
-    from scape_core.rotations import procrustes
+    from scape_core.completion.state import CompletionState
+    from scape_core.completion.complete import complete
+    from scape_core.geometry.rigid import procrustes
 
     V_gt = np.asarray(V_gt, np.float64)
     vp = vertex_parts(F, gt_face_parts, len(V_gt))

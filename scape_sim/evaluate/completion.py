@@ -118,7 +118,7 @@ def rigid_template(model: Any, points: np.ndarray, normals: np.ndarray) -> np.nd
     """The template rigidly aligned to a scan (heading 0, trimmed ICP): (n, 3)."""
     from scipy.spatial import cKDTree
 
-    from scape_core.completion import init_from_scan
+    from scape_core.completion.init import init_from_scan
 
     _, Y, _ = init_from_scan(model, points, normals, cKDTree(points), headings=1)
     return Y
@@ -127,7 +127,7 @@ def rigid_template(model: Any, points: np.ndarray, normals: np.ndarray) -> np.nd
 def template_deform_markers(model: Any, ids: np.ndarray, Z: np.ndarray, weight: float = 3.0) -> np.ndarray:
     """Baseline for markers: template rigidly aligned (Procrustes on the markers), then deformed to
     them with the template's own edges (ARAP-free edge solve; no pose or shape model)."""
-    from scape_core.rotations import procrustes
+    from scape_core.geometry.rigid import procrustes
 
     X = model.template_vertices
     R, t = procrustes(X[ids], Z)
@@ -175,7 +175,7 @@ def oracle_state(model: Any, V_gt: np.ndarray, every: int = 4) -> Any:
     """The model fitted to the GT mesh (n, 3) m in the model's topology: a markers-only completion
     from every ``every``-th GT vertex as an exact marker. Its ``state`` (pose, shape) is the
     ablation's perfect start (reads truth: evaluation only)."""
-    from scape_core.completion import complete
+    from scape_core.completion.complete import complete
 
     V_gt = np.asarray(V_gt, np.float64)
     if V_gt.shape != (model.n_vertices, 3):
@@ -198,7 +198,9 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     from dataclasses import replace
     from pathlib import Path
 
-    from scape_core.completion import CompletionSettings, complete, completion_objective
+    from scape_core.completion.settings import CompletionSettings
+    from scape_core.completion.complete import complete
+    from scape_core.completion.objective import completion_objective
 
     settings = settings or CompletionSettings()
     P = N = None
@@ -217,7 +219,7 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     out["scape"] = {"metrics": met, "seconds": dt, "errors": err, "vertices": comp.vertices}
     out["_completion"] = comp
     if P is not None and N is None and (oracle_start or baselines):
-        from scape_core.normals import estimate_oriented_normals
+        from scape_core.geometry.normals import estimate_oriented_normals
 
         N = estimate_oriented_normals(P)   # SCAPE estimated its own above; the rest share one estimate
     if oracle_start:
@@ -334,8 +336,8 @@ def complete_and_evaluate(model_path: str, scan: Any, truth: Any, V_gt: np.ndarr
 
     The markers are what a person or a mocap system gives: the GT marker vertices plus
     ``marker_sigma`` m Gaussian noise. The model is loaded once per process."""
-    from scape_core.completion import marker_map_from_model
-    from scape_core.model import ScapeModel
+    from scape_core.completion.marker_map import marker_map_from_model
+    from scape_core.model.scape_model import ScapeModel
     from scape_sim.subjects import PARTS, body_model
 
     model = _MODEL_CACHE.get(model_path)

@@ -22,9 +22,16 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from scape_core.io import InputError
-from scape_core.model import PoseLearningSettings, ScapeModel, fit_pose, learn_pose_model, load_registered_meshes
-from scape_core.skeleton import part_motions, vertex_labels
+from scape_core.errors import InputError
+from scape_core.model.scape_model import (
+    PoseLearningSettings,
+    ScapeModel,
+    fit_pose,
+    learn_pose_model,
+    load_registered_meshes,
+)
+from scape_core.model.skeleton import part_motions
+from scape_core.geometry.mesh import vertex_labels
 
 log = logging.getLogger(__name__)
 
@@ -213,7 +220,7 @@ def evaluate_pose_model(data_dir: str | Path, n_heldout: int = 10, seed: int = 0
             errs[key].append(np.linalg.norm(V - Y, axis=1))
     train_err = np.stack([fit_pose(model, Ys[i]).errors for i in train])
     # part rotations (Procrustes, from the template) vs GT: R_gt^i (R_gt^0)^T, matched parts
-    from scape_core.rotations import rotation_angle
+    from scape_core.geometry.rotations import rotation_angle
 
     Rall, _ = part_motions(X, Ys, F, model.face_parts, model.n_parts)
     Rgt = truth.part_rotations

@@ -14,7 +14,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from scape_core.registration import closest_surface_points, vertex_normals
+from scape_core.geometry.proximity import closest_surface_points
+from scape_core.geometry.mesh import vertex_normals
 
 
 def dense_correspondence(template_V: np.ndarray, gt_template_V: np.ndarray, gt_F: np.ndarray):
@@ -94,7 +95,7 @@ def part_placement_error(reg_V: np.ndarray, target: np.ndarray, vertex_parts: np
     part's registered centroid); part_twist_deg: name -> |twist| in degrees."""
     from scipy.spatial.transform import Rotation
 
-    from scape_core.registration import similarity_transform
+    from scape_core.geometry.rigid import similarity_transform
 
     X = np.asarray(reg_V, float)
     G = np.asarray(target, float)

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 log = logging.getLogger(__name__)
 

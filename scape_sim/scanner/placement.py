@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 _ROT = {
     "z": np.eye(3),

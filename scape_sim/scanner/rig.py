@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from scape_core.io import InputError
+from scape_core.errors import InputError
 
 RIGS_DIR = Path(__file__).resolve().parents[2] / "scanner_rigs"
 

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scape_core.io import InputError
-from scape_core.scan import Scan, grid_normals_at
+from scape_core.errors import InputError
+from scape_core.io.scan import Scan, grid_normals_at
 from scape_sim.scanner import noise as noise_mod
 from scape_sim.scanner import physics as phys
 from scape_sim.scanner.backends import Backend, make_backend

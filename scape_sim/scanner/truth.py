@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scape_core.io import InputError, load_npz, save_npz
+from scape_core.errors import InputError
+from scape_core.io.files import load_npz, save_npz
 
 FLAG_OUTLIER = 1
 FLAG_MIXED = 2

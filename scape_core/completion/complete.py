@@ -1,0 +1,201 @@
+"""SCAPE shape completion from markers and/or a partial scan (the seed's "Shape Completion").
+
+Given sparse information about a person -- named markers Z (3D points on known template
+vertices) and/or a scan (points with normals, possibly a single occluded view) -- find the full
+mesh Y, its part rotations R and shape coefficients beta minimising
+
+    E_H[Y] + w_Z sum_l ||y_l - z_l||^2 + w_C sum_c ||n_c . (y_c - p_c)||^2 + lambda ||beta||^2,
+
+    E_H[Y] = sum_k sum_{j=2,3} ||R_l[k] S_k(beta) Q_k(R) v_hat_kj - (y_kj - y_k1)||^2,
+
+(S_k(beta) = mu_k + sum_c beta_c U_ck, beta ~ N(0, I) in the model's units; lambda = the
+``shape_prior`` in m^2) by alternating:
+
+(a) **R given Y**: for each part the rotation that best maps the model's unrotated edges
+    S_k Q_k v_hat_kj onto Y's edges (orthogonal Procrustes on edge vectors, the exact minimiser
+    of E_H over R_l for fixed S and Q; Q is then re-predicted from the new twists);
+(b) **Y and beta given R**: one *joint* linear least-squares solve. Edges are affine in beta,
+    ``e(beta) = e_0 + sum_c beta_c e_c``, so ``Y(beta) = Y_0 + sum_c beta_c Y_c`` where
+    ``Y_c = A^{-1}(G^T e_c)`` with the prefactored normal matrix A of the
+    :class:`~scape_core.deformation.DeformationSolver` (d + 1 back-substitutions, three
+    right-hand sides each); the remaining energy is a d x d dense quadratic in beta (Schur
+    complement), solved exactly. No alternation between Y and beta is needed;
+(c) **correspondences** (scans): every model vertex takes its closest scan point if it lies
+    within ``max_distance`` (shrunk to ``outlier_factor`` x the median accepted distance each
+    round, never below ``min_distance``) and the normals agree (cos > ``normal_cos``: by default
+    0.7 for a single view, 0.3 for an all-around scan, :func:`normal_cos_for`); every
+    scan point (subsampled) also pulls its closest model vertex (normal test likewise). The
+    targets are point-to-plane: ``z = y - ((y - p) . n_p) n_p`` re-projected every inner
+    iteration, so the solver's factorization (which depends only on which vertices are
+    constrained and their weights) is built once per correspondence set and reused.
+    Markers stay in the point set with their own weight.
+
+Initialisation: with markers, a rigid Procrustes of the template's marker vertices onto Z, then
+per part Procrustes where a part carries >= 3 well-spread markers (others inherit the parent's
+rotation); with markers *and* a scan, the whole markers-only completion (stiff pose phase, then
+pose + shape) runs before the scan rounds, so the correspondences start from the markers' pose.
+Without markers (a single depth image usually has none): the hierarchical articulated
+search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's convention; trunk
+placement over headings and tilts, then every part about its joint, seeded by the model's stored
+pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
+there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none), or
+on an all-around scan puts part of the body where the scan has no data (``void_area``), is
+repeated from other starts (the search's runner-up hypotheses, then the search run again from the
+fit, in rounds while each explains the scan better), and the first that explains the scan without
+such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retry_search_rounds``;
+the independent tries run in batches on the CPUs, taken in order, with the result of trying them
+in turn);
+every self-initialised scan fit is then continued: Levenberg-Marquardt on the model's part
+rotations, shape and translation at once (:mod:`scape_core.pose_gn`, ``gauss_newton_iterations``),
+which takes home the limbs the alternation lets slide only a little per round, then
+``refine_rounds`` (default 1) alternation rounds with a tighter convergence test. That whole
+marker-free fit hangs on near-ties (a handful of changed normals can pick another basin), so a
+single view runs it twice by default, with other subsamples, in parallel, and keeps the one
+:func:`completion_objective` scores lowest (``restarts``); on a single view a part hop then turns
+the part with the most vertices (the head) out of its basin, refits every turned candidate and
+keeps the refit that the completion objective prefers, if it beats the fit (``hop_parts``). With the sensor's position given, a
+single view's free space (:mod:`scape_core.free_space`) is measured on the result: a body placed
+where the camera saw empty space is warned of. Occluded limbs and bodies far from the template's
+size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
+
+All lengths in metres. The caller's ``init`` (a :class:`CompletionState`) skips the
+initialisation (animation: the previous frame); ``fixed_shape`` (d,) holds beta fixed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import replace
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from scape_core.completion.fit import hop_settings, fit_once
+from scape_core.completion.free_space import FreeSpaceMap
+from scape_core.completion.hops import part_hop
+from scape_core.completion.objective import completion_objective, standing_warnings
+from scape_core.completion.scan_terms import check_scan
+from scape_core.completion.settings import (
+    CompletionSettings,
+    hop_parts_for,
+    restarts_for,
+)
+from scape_core.completion.state import Completion, CompletionState
+from scape_core.errors import InputError
+from scape_core.geometry.pointcloud import is_single_view
+from scape_core.parallel import fork_map
+
+log = logging.getLogger(__name__)
+
+
+def complete(
+    model: Any,
+    markers: Mapping[str, Any] | None = None,
+    scan_points: np.ndarray | None = None,
+    scan_normals: np.ndarray | None = None,
+    *,
+    marker_map: Mapping[str, int] | None = None,
+    init: CompletionState | None = None,
+    fixed_shape: np.ndarray | None = None,
+    pose_candidates: np.ndarray | None = None,
+    sensor_position: np.ndarray | None = None,
+    settings: CompletionSettings = CompletionSettings(),
+) -> Completion:
+    """Complete a full mesh from ``markers`` (name -> (3,) m) and/or a scan (``scan_points``
+    (k, 3) m, ``scan_normals`` (k, 3) unit, pointing out of the body, towards the sensor).
+
+    Without ``scan_normals`` they are estimated from the points and oriented outward
+    (:func:`scape_core.normals.estimate_oriented_normals`); ``sensor_position`` (3,) m, where
+    known (a depth image in camera coordinates: the origin), turns every normal, given or
+    estimated, to face it. ``diagnostics["scan_normals"]`` says which.
+
+    ``model``: a ScapeModel (with or without a shape model: without one, or with
+    ``fixed_shape``, the shape is not fitted). ``marker_map`` name -> template vertex id
+    (default: the model's stored map). ``init``: start from this state (skips the
+    initialisation). ``fixed_shape`` (d,): hold beta fixed (e.g. zeros = the mean shape; an
+    animation's subject). Raises InputError on unknown marker names, NaNs, too few markers or a
+    scan too small to use; weak data gives a completed mesh with ``low_confidence`` set and
+    ``warnings`` saying why (see the module docstring for the method); the final result's
+    warnings are logged once (not those of the retried or continued fits inside it).
+    """
+    source = None
+    if scan_points is not None:
+        source = "given" if scan_normals is not None else "estimated"
+        if sensor_position is not None:
+            source += ", facing the sensor"
+    scan = check_scan(scan_points, scan_normals, sensor_position)   # estimated once, for every fit below
+    free_space = None
+    if scan is not None and sensor_position is not None and settings.free_space:
+
+        if is_single_view(scan[1]):
+
+            try:
+                free_space = FreeSpaceMap(scan[0], np.asarray(sensor_position, np.float64))
+            except ValueError as exc:
+                raise InputError(f"sensor position {np.asarray(sensor_position).tolist()}: {exc}") from None
+    if scan is not None and init is None and not markers and restarts_for(settings, scan[1]) > 1:
+        result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space)
+    else:
+        result = fit_once(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
+                      init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
+                      free_space=free_space)
+    if source is not None:
+        result.diagnostics["scan_normals"] = source
+    for w_ in result.warnings:
+        log.warning("completion: %s", w_)
+    return result
+
+
+def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
+                      s: CompletionSettings, free_space: Any) -> Completion:
+    """``s.restarts`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
+    the lowest :func:`completion_objective` wins. The fits run in forked worker processes
+    (``restart_workers``) where the platform forks, else one after the other; a fit that finishes
+    first leaves its CPU to the others (``fork_map(share=True)``). The part hop
+    (:func:`part_hop`) runs once, on the winner, its refits on the CPUs the fits used. The
+    winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
+    distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
+    t0 = time.perf_counter()
+    seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
+    P, N = scan
+    s_fit = replace(s, hop_parts=0)                        # the hop comes after the choice
+
+    def fit(seed: int) -> Completion:
+        return fit_once(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
+                    pose_candidates=pose_candidates, settings=replace(s_fit, seed=seed), free_space=free_space)
+
+    # share: a fit that finishes first leaves its CPU to the others (their retries, their searches)
+    fits = fork_map(fit, [(k,) for k in seeds], s.restart_workers, share=True)
+    objs = [completion_objective(model, c, P, N, settings=s)["total"] for c in fits]
+    k = int(np.argmin(objs))
+    best = fits[k]
+    diag = dict(best.diagnostics)
+    log = best.log
+    n_hop = hop_parts_for(s, N)
+    if n_hop > 0 and s.gauss_newton_iterations > 0 and s.refine_rounds > 0 and not diag.get("stopped_at_a_tail"):
+        tree = cKDTree(P)
+        s_hop = hop_settings(s, best)
+        hopped, hop = part_hop(best, model, P, N, n_hop, s, lambda st: fit_once(
+            model, None, P, N, marker_map=marker_map, init=st, fixed_shape=fixed_shape, pose_candidates=pose_candidates,
+            settings=s_hop, scan_tree=tree, free_space=free_space))
+        if hop["accepted"]:
+            hd = hopped.diagnostics
+            kept = standing_warnings(diag)
+            diag.update({key: hd[key] for key in hd if key not in (
+                "init", "init_info", "seconds_init", "retries", "retried_from", "rounds_continued", "extrapolations",
+                "stopped_at_a_tail", "before_continuing", "scan_normals")})
+            diag["warnings"] = list(hd["warnings"]) + kept
+            diag["low_confidence"] = bool(hd["low_confidence"] or kept)
+            n0 = len(best.log)
+            log = best.log + tuple({**r, "iteration": r["iteration"] + n0, "stage": "part hop: " + r["stage"]}
+                                   for r in hopped.log)
+            diag["iterations"] = len(log)
+            best = hopped
+        diag["part_hop"] = hop
+    diag["restarts"] = [{"seed": sd, "objective": o, "scan_to_model_truncated_mm": c.diagnostics["scan_to_model_truncated_mm"],
+                         "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k}
+                        for i, (sd, o, c) in enumerate(zip(seeds, objs, fits))]
+    diag["seconds"] = time.perf_counter() - t0
+    return replace(best, diagnostics=diag, log=log)

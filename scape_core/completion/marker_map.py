@@ -1,0 +1,68 @@
+"""The learned data a model carries for completion (marker map: marker name -> template vertex; pose prior) and the marker checks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any, Mapping
+
+import numpy as np
+
+from scape_core.errors import InputError
+from scape_core.model.pose_prior import PosePrior
+
+
+def pose_prior_from_model(model: Any) -> PosePrior | None:
+    """The learned relative-rotation prior stored in ``model.settings["pose_prior"]`` (None if absent)."""
+    d = model.settings.get("pose_prior")
+    return None if d is None else PosePrior.from_dict(d, model.n_parts)
+
+
+def marker_map_from_model(model: Any) -> dict[str, int]:
+    """The model's stored marker map (name -> template vertex id), ``{}`` if none."""
+    mm = model.settings.get("marker_map") if isinstance(model.settings, dict) else None
+    return {str(k): int(v) for k, v in (mm or {}).items()}
+
+
+def with_marker_map(model: Any, marker_map: Mapping[str, int]) -> Any:
+    """A copy of ``model`` storing ``marker_map`` (name -> template vertex id) in its settings."""
+    mm = validate_marker_map(marker_map, model.n_vertices)
+    return replace(model, settings={**model.settings, "marker_map": mm})
+
+
+def validate_marker_map(marker_map: Any, n_vertices: int, where: str = "marker map") -> dict[str, int]:
+    """Check name -> vertex id (ints in [0, n)); InputError naming ``where``."""
+    if not isinstance(marker_map, Mapping) or not marker_map:
+        raise InputError(f"{where}: expected a non-empty JSON object mapping marker names to template vertex ids")
+    out = {}
+    for k, v in marker_map.items():
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not (0 <= int(v) < n_vertices):
+            raise InputError(f"{where}: marker {k!r} -> {v!r} is not a vertex id in [0, {n_vertices})")
+        out[str(k)] = int(v)
+    return out
+
+
+def check_marker_names(names, marker_map: Mapping[str, int] | None) -> None:
+    """InputError unless there is a marker map and every name in ``names`` is in it."""
+    if not marker_map:
+        raise InputError("markers given but no marker map (name -> template vertex): store one in the model "
+                         "(scape learn-shape --marker-map) or pass --marker-map")
+    unknown = [k for k in names if k not in marker_map]
+    if unknown:
+        raise InputError(f"unknown marker name(s) {', '.join(sorted(unknown)[:8])}: not in the marker map "
+                         f"({len(marker_map)} names, e.g. {', '.join(sorted(marker_map)[:5])})")
+
+
+def marker_arrays(markers: Mapping[str, Any] | None, marker_map: Mapping[str, int], n: int
+                   ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    if not markers:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), []
+    check_marker_names(markers, marker_map)
+    names = list(markers)
+    Z = np.asarray([np.asarray(markers[k], np.float64).reshape(3) for k in names])
+    bad = [names[i] for i in np.flatnonzero(~np.isfinite(Z).all(axis=1))]
+    if bad:
+        raise InputError(f"marker(s) {', '.join(bad[:8])} have NaN or infinite coordinates")
+    ids = np.array([marker_map[k] for k in names], np.int64)
+    if ids.max() >= n:
+        raise InputError(f"marker map refers to vertex {ids.max()}, the template has {n}")
+    return ids, Z, names

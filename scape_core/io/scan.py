@@ -1,0 +1,262 @@
+"""The ``Scan``: what a range scanner returns, and nothing else.
+
+A scan is fused points in world coordinates (metres), a normal per point estimated
+from the range grid as the scanner's own software would (never ground-truth normals),
+the id of the head that saw each point, a confidence in [0, 1], and the per-head
+range grids (range along the head's ray, NaN where the sample is a void). The method
+(scape_core) consumes it; it works the same on a real scan converted to this type.
+
+On disk a scan is ``NAME.ply`` (binary point cloud; per-vertex ``nx ny nz head_id
+confidence row col range``) plus ``NAME.json`` (rig name, head names, grid shapes,
+settings and the 4x4 transform that placed the input in the scanner frame). The range
+grids are rebuilt from the per-point ``row``/``col``/``range`` on load, so the pair is
+complete. This module must not import scape_sim.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scape_core.errors import InputError
+from scape_core.io.files import read_json, write_json
+from scape_core.io.mesh import read_ply_vertex_attributes, save_ply
+
+SCAN_FORMAT = "scape-scan/1"
+
+
+@dataclass(frozen=True, eq=False)
+class Scan:
+    """A fused multi-head range scan.
+
+    points      (n, 3) float64, world metres (z up, floor z = 0, subject at x = y = 0 facing -y)
+    normals     (n, 3) float64, unit, estimated from the range grid, facing the head
+    head_id     (n,) uint8, index into ``head_names``
+    confidence  (n,) float32 in [0, 1] (incidence from the estimated normal, camera agreement)
+    grid_index  (n, 2) int32, (row, col) of each point in its head's range grid
+    range_grids tuple of (rows, cols) float32 per head: range (m) along the ray, NaN = void
+    head_names  tuple of str
+    rig_name    str
+    settings    dict: rig, seed, backend that ran, timings, ... (JSON-able)
+    transform   (4, 4) float64: input frame -> scanner frame, applied to the input mesh
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    head_id: np.ndarray
+    confidence: np.ndarray
+    grid_index: np.ndarray
+    range_grids: tuple[np.ndarray, ...]
+    head_names: tuple[str, ...]
+    rig_name: str
+    settings: dict[str, Any] = field(default_factory=dict)
+    transform: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self):
+        n = self.points.shape[0]
+        if self.points.shape != (n, 3) or self.normals.shape != (n, 3):
+            raise ValueError("points and normals must be (n, 3)")
+        for name, arr, shape in (("head_id", self.head_id, (n,)), ("confidence", self.confidence, (n,)),
+                                 ("grid_index", self.grid_index, (n, 2))):
+            if arr.shape != shape:
+                raise ValueError(f"{name}: shape {arr.shape}, expected {shape}")
+        if len(self.range_grids) != len(self.head_names):
+            raise ValueError("one range grid per head")
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
+
+    def ranges(self) -> np.ndarray:
+        """(n,) float32 range of every point, read from its head's grid."""
+        out = np.empty(self.n_points, np.float32)
+        for h, g in enumerate(self.range_grids):
+            m = self.head_id == h
+            out[m] = g[self.grid_index[m, 0], self.grid_index[m, 1]]
+        return out
+
+    def camera_position(self) -> np.ndarray | None:
+        """(3,) m: the centre of the depth camera that took this scan, in the scan's frame, when
+        one camera head saw every point (a single depth image), read from the rig recorded in
+        ``settings["rig"]`` (the instrument's calibration, never the subject); None otherwise
+        (several heads, laser-stripe heads, or no rig recorded). ``complete`` uses it to tell
+        the free space the camera saw (:mod:`scape_core.free_space`)."""
+        heads = (self.settings.get("rig") or {}).get("heads") or []
+        seen = set(np.unique(self.head_id).tolist())
+        used = [h for h in heads if isinstance(h, dict) and h.get("name") in self.head_names
+                and self.head_names.index(h["name"]) in seen]
+        if len(used) != 1 or used[0].get("kind") != "camera":
+            return None
+        pos = np.asarray(used[0].get("position", ()), np.float64)
+        if pos.shape != (3,) or not np.isfinite(pos).all():
+            return None
+        return pos                      # heads and points are both in the scanner frame
+
+    def head_points(self, head: int | str) -> np.ndarray:
+        """Boolean (n,) mask of the points seen by one head (index or name)."""
+        h = self.head_names.index(head) if isinstance(head, str) else int(head)
+        return self.head_id == h
+
+    # ------------------------------------------------------------------ I/O
+    def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
+        """Write ``path`` (.ply) and the JSON sidecar beside it; returns both paths."""
+        path = Path(path)
+        if path.suffix.lower() != ".ply":
+            raise InputError(f"{path}: a scan is saved as .ply")
+        save_ply(path, self.points, None, vertex_attributes={
+            "nx": self.normals[:, 0], "ny": self.normals[:, 1], "nz": self.normals[:, 2],
+            "head_id": self.head_id.astype(np.uint8),
+            "confidence": self.confidence.astype(np.float32),
+            "row": self.grid_index[:, 0].astype(np.int32),
+            "col": self.grid_index[:, 1].astype(np.int32),
+            "range": self.ranges(),
+        })
+        side = sidecar_path(path)
+        write_json(side, {
+            "format": SCAN_FORMAT,
+            "rig_name": self.rig_name,
+            "head_names": list(self.head_names),
+            "grid_shapes": [list(g.shape) for g in self.range_grids],
+            "n_points": self.n_points,
+            "settings": self.settings,
+            "transform": np.asarray(self.transform, dtype=np.float64),
+        })
+        return path, side
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Scan":
+        """Read a scan written by :meth:`save` (InputError naming the file on failure)."""
+        path = Path(path)
+        if not path.exists():
+            raise InputError(f"{path}: file not found")
+        meta = read_json(sidecar_path(path))
+        if meta.get("format") != SCAN_FORMAT:
+            raise InputError(f"{sidecar_path(path)}: not a scan sidecar (format {meta.get('format')!r})")
+        a = read_ply_vertex_attributes(path)
+        need = ("x", "y", "z", "nx", "ny", "nz", "head_id", "confidence", "row", "col", "range")
+        missing = [k for k in need if k not in a]
+        if missing:
+            raise InputError(f"{path}: missing vertex properties {', '.join(missing)}")
+        pts = np.column_stack([a["x"], a["y"], a["z"]]).astype(np.float64)
+        nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(np.float64)
+        hid = a["head_id"].astype(np.uint8)
+        gi = np.column_stack([a["row"], a["col"]]).astype(np.int32)
+        grids = []
+        for h, shape in enumerate(meta["grid_shapes"]):
+            g = np.full(tuple(shape), np.nan, np.float32)
+            m = hid == h
+            g[gi[m, 0], gi[m, 1]] = a["range"][m]
+            grids.append(g)
+        return cls(points=pts, normals=nrm, head_id=hid, confidence=a["confidence"].astype(np.float32),
+                   grid_index=gi, range_grids=tuple(grids), head_names=tuple(meta["head_names"]),
+                   rig_name=meta["rig_name"], settings=meta.get("settings", {}),
+                   transform=np.asarray(meta.get("transform", np.eye(4)), dtype=np.float64))
+
+    # ------------------------------------------------------------ conversions
+    def to_open3d(self):
+        """An ``open3d.geometry.PointCloud`` with points and normals."""
+        import open3d as o3d
+
+        pc = o3d.geometry.PointCloud()
+        pc.points = o3d.utility.Vector3dVector(self.points)
+        pc.normals = o3d.utility.Vector3dVector(self.normals)
+        return pc
+
+    def to_trimesh(self):
+        """A ``trimesh.PointCloud``; head id, confidence and normals in ``metadata``/vertex attrs."""
+        import trimesh
+
+        pc = trimesh.PointCloud(self.points.copy())
+        pc.metadata["normals"] = self.normals.copy()
+        pc.metadata["head_id"] = self.head_id.copy()
+        pc.metadata["confidence"] = self.confidence.copy()
+        return pc
+
+
+def sidecar_path(path: str | os.PathLike) -> Path:
+    """``NAME.ply`` -> ``NAME.json``."""
+    return Path(path).with_suffix(".json")
+
+
+def grid_normals_at(P: np.ndarray, shape: tuple[int, int], idx: np.ndarray, view_dirs: np.ndarray,
+                    max_jump: float = 0.01, step: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Normals of a range grid at some of its samples, as scanner software computes them.
+
+    P (R*C, 3) float grid points, row-major, NaN = void; ``shape`` (R, C); idx (k,)
+    flat indices of valid samples; view_dirs (k, 3) ray directions (sensor -> point).
+    Along rows and along columns the tangent is the central difference of the
+    neighbours ``step`` samples away (falling back to ``step - 1`` ... 1 samples, then
+    to a one-sided difference), skipping voids and neighbours further than
+    ``max_jump`` (m) per sample of separation (a depth discontinuity). The normal is the
+    cross product of the two tangents, oriented toward the sensor. No ground truth is used.
+    Returns normals (k, 3) float64 unit and ok (k,) bool; where no tangent pair exists ok
+    is False and the normal is ``-view_dir``.
+    """
+    R, C = shape
+    idx = np.asarray(idx, dtype=np.int64)
+    r, c = np.divmod(idx, C)
+    # pad the grid with a void border ``step`` wide: neighbours need no bounds checks.
+    # float32 relative to one grid point: the differences are mm-scale, 1e-7 m is plenty
+    Cp = C + 2 * step
+    P = np.asarray(P).reshape(R, C, 3)
+    ref = np.asarray(P.reshape(-1, 3)[idx[0]], np.float64) if len(idx) else np.zeros(3)
+    Pp = np.full(((R + 2 * step) * Cp, 3), np.nan, np.float32)
+    Pp.reshape(R + 2 * step, Cp, 3)[step:step + R, step:step + C] = P - ref
+    ip = (r + step) * Cp + (c + step)
+    p0 = np.take(Pp, ip, axis=0)
+    j2 = np.float32(max_jump * max_jump)
+
+    def side(off: int) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbour ``step`` .. 1 samples away along flat offset ``off`` (else the centre); found mask."""
+        q = np.take(Pp, ip + step * off, axis=0)
+        d = q - p0
+        found = np.einsum("ij,ij->i", d, d) < j2 * step * step  # NaN (void) -> False
+        for s in range(step - 1, 0, -1):
+            miss = np.flatnonzero(~found)
+            if miss.size == 0:
+                break
+            nb = np.take(Pp, ip[miss] + s * off, axis=0)
+            d = nb - p0[miss]
+            ok = np.einsum("ij,ij->i", d, d) < j2 * s * s
+            q[miss[ok]] = nb[ok]
+            found[miss[ok]] = True
+        q[~found] = p0[~found]
+        return q, found
+
+    tangents = []
+    oks = []
+    for off in (Cp, 1):  # down the grid's rows, along its columns
+        fw, okf = side(off)
+        bw, okb = side(-off)
+        tangents.append(fw - bw)
+        oks.append(okf | okb)
+    n = np.cross(tangents[1], tangents[0]).astype(np.float64)
+    norm = np.sqrt(np.einsum("ij,ij->i", n, n))
+    ok = oks[0] & oks[1] & (norm > 0)
+    vd = np.asarray(view_dirs, dtype=np.float64)
+    vd = vd / np.sqrt(np.einsum("ij,ij->i", vd, vd))[:, None]
+    n = n / np.where(norm > 0, norm, 1.0)[:, None]
+    n *= np.where(np.einsum("ij,ij->i", n, vd) > 0, -1.0, 1.0)[:, None]
+    n[~ok] = -vd[~ok]
+    return n, ok
+
+
+def estimate_grid_normals(P: np.ndarray, view_dirs: np.ndarray, max_jump: float = 0.01,
+                          step: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`grid_normals_at` over a whole grid: P (R, C, 3) NaN = void, view_dirs
+    (R, C, 3) or (3,). Returns normals (R, C, 3) (NaN at voids) and ok (R, C) bool."""
+    P = np.asarray(P, dtype=np.float64)
+    R, C = P.shape[:2]
+    flat = P.reshape(-1, 3)
+    idx = np.flatnonzero(np.isfinite(flat[:, 0]))
+    vd = np.broadcast_to(np.asarray(view_dirs, dtype=np.float64), P.shape).reshape(-1, 3)[idx]
+    n, ok = grid_normals_at(flat, (R, C), idx, vd, max_jump, step)
+    out = np.full_like(flat, np.nan)
+    out[idx] = n
+    okg = np.zeros(R * C, bool)
+    okg[idx] = ok
+    return out.reshape(R, C, 3), okg.reshape(R, C)

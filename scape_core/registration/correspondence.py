@@ -1,0 +1,345 @@
+"""Correlated Correspondence (Anguelov, Srinivasan, Pang, Koller, Thrun, Davis; NIPS 2004), small version.
+
+From a few (4-10) hand-placed marker pairs, find ~150 correspondence markers between the
+template and a scan by *joint* inference over the correspondences of many template points:
+
+* nodes: ``n_nodes`` template vertices spread by farthest-point sampling (geodesic-ish spacing);
+* labels: for each node, ``n_candidates`` scan points (from a voxel-downsampled copy of the scan),
+  the best ones under the unary cost;
+* unary cost: (a) geodesic signature - the template node's geodesic distances to the hand
+  markers should equal the candidate's geodesic distances (on a k-NN graph of the scan) to the
+  scan's hand markers (geodesics are nearly pose invariant; nearby markers count more);
+  (b) local surface descriptor - FPFH (Rusu et al. 2009) of the node vs the candidate;
+* pairwise cost, on a graph joining each node to its nearest template nodes: the scan geodesic
+  distance between the two candidates should equal the template geodesic distance between the
+  nodes (isometry), and the Euclidean distance likewise (local rigidity);
+* inference: loopy min-sum belief propagation with damping; the MAP label per node is its
+  marker, with a confidence from the node's normalised belief (the marker's weight). Markers
+  whose neighbours disagree with them (median pairwise residual above ``max_pair_residual``
+  sigmas) are dropped. A confidence threshold is available but off by default: on the
+  12-scan benchmark the confident markers were the *worse* ones (21 % beyond 30 mm against
+  15 % over all nodes; the flat torso gives many equally good labels, so its correct markers
+  are unconfident), while the residual test lowers the outlier rate (15 -> 9 %).
+
+Shapes: template V (n, 3), F (m, 3); scan points (p, 3), normals (p, 3) or None; hand markers as
+:class:`scape_core.registration.MarkerPairs`. Never imports scape_sim, never sees truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
+
+from scape_core.errors import InputError
+from scape_core.geometry.mesh import mesh_key, vertex_normals
+from scape_core.geometry.pointcloud import (
+    estimate_normals,
+    farthest_point_sampling,
+    fpfh,
+    knn_graph,
+    remove_outliers,
+    voxel_downsample,
+)
+from scape_core.geometry.rigid import similarity_transform
+from scape_core.registration.geodesics import mls_rigid_deform, template_geodesics
+from scape_core.registration.markers import MarkerPairs
+from scape_core.registration.scan_input import validate_scan
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CCConfig:
+    """Knobs of :func:`correlated_correspondence` (lengths in metres).
+
+    n_nodes          template points whose correspondences are inferred jointly (140-200 in SCAPE)
+    n_candidates     scan candidates (labels) per node
+    voxel            voxel size of the scan copy that provides candidates and geodesics
+    knn              scan graph: neighbours per point (edges longer than 3 voxels dropped)
+    neighbours       pairwise graph: nearest template nodes per node
+    sigma_signature  scale of the geodesic-signature residual
+    signature_range  hand markers further (template geodesic) than this weigh less (exp falloff)
+    descriptor_weight weight of the FPFH term; descriptor_radius its support radius
+    sigma_pair_rel / sigma_pair_abs: pairwise residual scale = rel * template distance + abs
+    euclid_weight    weight of the Euclidean-distance pairwise term relative to the geodesic one
+    iterations, damping: loopy BP
+    min_confidence   drop markers whose belief of the chosen label is below this (0 = off)
+    max_pair_residual drop markers whose median pairwise residual (in sigmas) exceeds this
+    seed             farthest-point sampling start
+    remove_outliers  drop isolated scan points first (off when the caller already did)
+    prior_weight, prior_sigma: weak unary pull toward the node's position under the hand-marker
+                     MLS deformation (0 = off); half the candidates are drawn near that position
+    """
+
+    n_nodes: int = 200
+    n_candidates: int = 12
+    voxel: float = 0.015
+    knn: int = 10
+    neighbours: int = 8
+    sigma_signature: float = 0.03
+    signature_range: float = 0.5
+    descriptor_weight: float = 0.5
+    descriptor_radius: float = 0.06
+    sigma_pair_rel: float = 0.15
+    sigma_pair_abs: float = 0.01
+    euclid_weight: float = 0.5
+    iterations: int = 40
+    damping: float = 0.5
+    min_confidence: float = 0.0
+    max_pair_residual: float = 1.0
+    seed: int = 0
+    remove_outliers: bool = True
+    prior_weight: float = 0.0
+    prior_sigma: float = 0.05
+
+
+@dataclass(frozen=True)
+class CCResult:
+    """markers: the accepted correspondence markers (template vertex -> scan position);
+    node_vertices (k,) all nodes; labels_xyz (k, 3) MAP scan point per node; confidence (k,);
+    accepted (k,) bool; diagnostics dict (iterations, energies, times)."""
+
+    markers: MarkerPairs
+    node_vertices: np.ndarray
+    labels_xyz: np.ndarray
+    confidence: np.ndarray
+    accepted: np.ndarray
+    diagnostics: dict = field(default_factory=dict)
+    candidates_xyz: np.ndarray | None = None     # (k, C, 3) the labels each node could take
+    unary_xyz: np.ndarray | None = None          # (k, 3) the best candidate by the unary alone
+
+
+def _loopy_bp(U: np.ndarray, edges: np.ndarray, Pw: np.ndarray, iterations: int, damping: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Min-sum loopy BP. U (k, C) unary; edges (E, 2) undirected; Pw (E, C, C) pairwise cost
+    P[e, label of edges[e,0], label of edges[e,1]]. Returns beliefs (k, C), MAP labels (k,), iterations."""
+    k, C = U.shape
+    src = np.r_[edges[:, 0], edges[:, 1]]
+    dst = np.r_[edges[:, 1], edges[:, 0]]
+    PP = np.concatenate([Pw, np.transpose(Pw, (0, 2, 1))])       # (2E, C_src, C_dst)
+    E2 = len(src)
+    rev = np.r_[np.arange(E2 // 2, E2), np.arange(E2 // 2)]
+    M = np.zeros((E2, C))
+    it = 0
+    for it in range(1, iterations + 1):
+        inc = np.zeros((k, C))
+        np.add.at(inc, dst, M)
+        h = U[src] + inc[src] - M[rev]                           # (2E, C) belief of src minus msg from dst
+        Mn = (h[:, :, None] + PP).min(axis=1)                    # (2E, C_dst)
+        Mn -= Mn.min(axis=1, keepdims=True)
+        delta = float(np.abs(Mn - M).max())
+        M = damping * M + (1 - damping) * Mn
+        if delta < 1e-4:
+            break
+    inc = np.zeros((k, C))
+    np.add.at(inc, dst, M)
+    B = U + inc
+    return B, B.argmin(axis=1), it
+
+
+def _greedy_vertex_cover(edges: np.ndarray, k: int) -> np.ndarray:
+    """(k,) bool: a vertex cover of the undirected graph ``edges`` (E, 2) on k nodes, greedy by
+    uncovered degree (every edge gets at least one end in the cover)."""
+    cover = np.zeros(k, bool)
+    live = np.ones(len(edges), bool)
+    while live.any():
+        deg = np.bincount(edges[live].ravel(), minlength=k)
+        v = int(np.argmax(deg))
+        cover[v] = True
+        live &= (edges[:, 0] != v) & (edges[:, 1] != v)
+    return cover
+
+
+_TEMPLATE_CACHE: dict = {}
+
+
+def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per-template work, the same for every scan: nodes (k,) by farthest-point sampling, their
+    edge-path geodesics (k, n) and the nodes' FPFH (k, 33) or None.
+    Nodes and FPFH are memoised on the template's bytes and the knobs that matter (the last two
+    templates); the geodesic rows come from :func:`template_geodesics`, whose cache the
+    registration's MLS start shares (the CC markers sit on these nodes)."""
+    key = (*mesh_key(V, F), cfg.n_nodes, cfg.seed, cfg.descriptor_radius if cfg.descriptor_weight > 0 else None)
+    hit = _TEMPLATE_CACHE.get(key)
+    if hit is None:
+        nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)
+        Dt = fpfh(V, vertex_normals(V, F), cfg.descriptor_radius)[nodes] if cfg.descriptor_weight > 0 else None
+        for arr in (nodes, Dt):
+            if arr is not None:
+                arr.setflags(write=False)
+        if len(_TEMPLATE_CACHE) >= 2:
+            _TEMPLATE_CACHE.pop(next(iter(_TEMPLATE_CACHE)))
+        hit = _TEMPLATE_CACHE[key] = (nodes, Dt)
+    nodes, Dt = hit
+    return nodes, template_geodesics(V, F, nodes), Dt
+
+
+def correlated_correspondence(
+    template_V: np.ndarray,
+    template_F: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    hand_markers: MarkerPairs,
+    config: CCConfig = CCConfig(),
+    prior_vertices: np.ndarray | None = None,
+) -> CCResult:
+    """Correspondence markers between the template and a scan, by joint inference (see module doc).
+
+    ``prior_vertices`` (n, 3): where each template vertex is expected on the scan (e.g. a first
+    registration); with ``config.prior_weight`` > 0 it adds a unary pull and candidates near it
+    (without it the prior is the hand-marker MLS deformation).
+    Needs >= 3 hand markers. Returns a :class:`CCResult`; ``result.markers`` go to
+    :func:`scape_core.registration.register` together with the hand markers.
+    """
+    t0 = time.perf_counter()
+    cfg = config
+    V = np.asarray(template_V, float)
+    F = np.asarray(template_F, np.int64)
+    P, N = validate_scan(points, normals, where="scan")
+    if hand_markers is None or len(hand_markers) < 3:
+        raise InputError(f"correlated correspondence: needs at least 3 hand markers, got "
+                         f"{0 if hand_markers is None else len(hand_markers)}")
+    if cfg.remove_outliers:
+        keep = remove_outliers(P)
+        P = P[keep]
+        N = N[keep] if N is not None else None
+    if N is None:
+
+        N = estimate_normals(P)
+    Q, QN = voxel_downsample(P, N, cfg.voxel)
+    times = {"prep": time.perf_counter() - t0}
+
+    # ---- template side: nodes, geodesics (the same for every scan of one template: cached)
+    t1 = time.perf_counter()
+    nodes, GT_nodes, Dt = _template_side(V, F, cfg)
+    k = len(nodes)
+    hm_vert = F[hand_markers.faces, np.argmax(hand_markers.bary, axis=1)]
+    g_t_hm = GT_nodes[:, hm_vert]                                # (k, K) node -> hand marker
+    g_t_nn = GT_nodes[:, nodes]                                  # (k, k)
+    g_t_hm = np.where(np.isfinite(g_t_hm), g_t_hm, 10.0)
+    times["template_geodesics"] = time.perf_counter() - t1
+
+    # ---- scan side: graph, geodesics to the hand markers
+    t1 = time.perf_counter()
+    G = knn_graph(Q, cfg.knn, 3.0 * cfg.voxel)
+    tq = cKDTree(Q)
+    _, hm_scan = tq.query(hand_markers.targets, workers=-1)
+    g_s_hm = dijkstra(G, directed=False, indices=hm_scan).T     # (S, K)
+    g_s_hm = np.where(np.isfinite(g_s_hm), g_s_hm, 10.0)
+    # calibrate the two discrete geodesics (mesh edge paths vs k-NN paths zigzag differently):
+    # the scale that maps template marker-to-marker geodesics onto the scan's
+    gt_mm = template_geodesics(V, F, hm_vert)[:, hm_vert]
+    gs_mm = g_s_hm[hm_scan]
+    iu = np.triu_indices(len(hm_vert), 1)
+    ok = np.isfinite(gt_mm[iu]) & (gs_mm[iu] < 9.0) & (gt_mm[iu] > 0.05)
+    geo_scale = float(np.median(gs_mm[iu][ok] / gt_mm[iu][ok])) if ok.sum() >= 2 else 1.0
+    geo_scale = float(np.clip(geo_scale, 0.7, 1.4))
+    g_t_hm = g_t_hm * geo_scale
+    g_t_nn = g_t_nn * geo_scale
+    times["scan_geodesics"] = time.perf_counter() - t1
+
+    # ---- unary: geodesic signature + FPFH
+    t1 = time.perf_counter()
+    wk = np.exp(-g_t_hm / cfg.signature_range) * hand_markers.weights[None, :]   # (k, K)
+    wk = wk / wk.sum(1, keepdims=True)
+    # cost[i, s] = sum_K a[i,K] (g_t_hm[i,K] - g_s_hm[s,K])^2 with a = wk / sigma[i,K]^2 (the
+    # scale grows with the template geodesic), expanded into three matrix products
+    a_ik = wk / (cfg.sigma_signature + cfg.sigma_pair_rel * g_t_hm) ** 2
+    Cs = ((a_ik * g_t_hm ** 2).sum(1)[:, None] - 2.0 * (a_ik * g_t_hm) @ g_s_hm.T + a_ik @ (g_s_hm ** 2).T)
+    np.maximum(Cs, 0.0, out=Cs)                                  # rounding of the expansion
+    if cfg.descriptor_weight > 0:
+        Ds = fpfh(Q, QN, cfg.descriptor_radius)
+        # L1 distance of the normalised FPFH histograms, in [0, 2]
+        Cd = cdist(Dt, Ds, "cityblock")
+        Cs = Cs + cfg.descriptor_weight * Cd / max(float(np.median(Cd)), 1e-9)
+    C = min(cfg.n_candidates, len(Q))
+    if cfg.prior_weight > 0 and (prior_vertices is not None or len(hand_markers) >= 4):
+        # spatial prior: where a geodesic moving-least-squares rigid deformation by the hand
+        # markers puts each node (a weak unary term, and half of the candidates come from near it)
+
+        if prior_vertices is not None:
+            pred = np.asarray(prior_vertices, float)[nodes]
+        else:
+            s_, _, _ = similarity_transform(hand_markers.positions(V, F), hand_markers.targets, hand_markers.weights)
+            pred = mls_rigid_deform(V, F, hand_markers, scale=s_, h=0.05)[nodes]
+        dpred = np.linalg.norm(Q[None, :, :] - pred[:, None, :], axis=2)            # (k, S)
+        Cs = Cs + cfg.prior_weight * (dpred / cfg.prior_sigma) ** 2
+        Cn = C // 2
+        near = np.argpartition(dpred, Cn - 1, axis=1)[:, :Cn]
+        best = np.argsort(Cs, axis=1)[:, :C]
+        cand = np.empty((k, C), np.int64)
+        for i in range(k):
+            merged = list(dict.fromkeys(list(near[i]) + list(best[i])))[:C]
+            cand[i] = merged
+    else:
+        cand = np.argpartition(Cs, C - 1, axis=1)[:, :C]             # (k, C) scan indices
+    U = np.take_along_axis(Cs, cand, axis=1)
+    times["unary"] = time.perf_counter() - t1
+
+    # ---- pairwise graph and costs
+    t1 = time.perf_counter()
+    order = np.argsort(g_t_nn, axis=1)[:, 1:cfg.neighbours + 1]
+    e = np.sort(np.column_stack([np.repeat(np.arange(k), order.shape[1]), order.ravel()]), axis=1)
+    e = np.unique(e, axis=0)
+    # scan geodesics are needed from one end of each edge only: orient every edge out of a
+    # (greedy) vertex cover of the node graph, so the Dijkstra runs from fewer candidates
+    cover = _greedy_vertex_cover(e, k)
+    flip = ~cover[e[:, 0]]
+    e[flip] = e[flip][:, ::-1]
+    uniq, inv = np.unique(cand[cover].ravel(), return_inverse=True)
+    cand_u = np.zeros((k, C), np.int64)
+    cand_u[cover] = inv.reshape(-1, C)
+    ge = g_t_nn[e[:, 0], e[:, 1]]
+    # search radius of the scan geodesics: enough for 95 % of the node pairs (the rest, long
+    # pairs, saturate at the truncation and constrain nothing)
+    dmax = float(np.percentile(ge[np.isfinite(ge)], 95)) * 1.5 + 0.03
+    Gs = dijkstra(G, directed=False, indices=uniq, limit=dmax)   # (u, S); beyond the limit: inf
+    gt_ab = g_t_nn[e[:, 0], e[:, 1]]                              # (E,)
+    et_ab = np.linalg.norm(V[nodes[e[:, 0]]] - V[nodes[e[:, 1]]], axis=1)
+    ga = cand_u[e[:, 0]]                                          # (E, C) rows into Gs
+    gb = cand[e[:, 1]]                                            # (E, C) columns (scan ids)
+    gs_ab = Gs[ga[:, :, None], gb[:, None, :]]                   # (E, C, C)
+    gs_ab[~np.isfinite(gs_ab)] = 10.0                            # unreached pairs (only these are read)
+    es_ab = np.linalg.norm(Q[cand[e[:, 0]]][:, :, None, :] - Q[cand[e[:, 1]]][:, None, :, :], axis=-1)
+    sig = cfg.sigma_pair_rel * gt_ab + cfg.sigma_pair_abs
+    sig_e = cfg.sigma_pair_rel * et_ab + cfg.sigma_pair_abs
+    Pw = ((gs_ab - gt_ab[:, None, None]) / sig[:, None, None]) ** 2 + \
+        cfg.euclid_weight * ((es_ab - et_ab[:, None, None]) / sig_e[:, None, None]) ** 2
+    Pw = np.minimum(Pw, 25.0)                                     # truncated: robust to the odd bad pair
+    times["pairwise"] = time.perf_counter() - t1
+
+    # ---- loopy BP
+    t1 = time.perf_counter()
+    B, lab, iters = _loopy_bp(U, e, Pw, cfg.iterations, cfg.damping)
+    times["bp"] = time.perf_counter() - t1
+    Bn = B - B.min(1, keepdims=True)
+    prob = np.exp(-Bn)
+    prob /= prob.sum(1, keepdims=True)
+    conf = prob[np.arange(k), lab]
+    # pairwise residual of the MAP labelling, per node (in sigmas)
+    r = np.sqrt(Pw[np.arange(len(e)), lab[e[:, 0]], lab[e[:, 1]]])
+    node_res = np.full(k, np.inf)
+    for a in range(k):
+        m = (e[:, 0] == a) | (e[:, 1] == a)
+        if m.any():
+            node_res[a] = float(np.median(r[m]))
+    accepted = (conf >= cfg.min_confidence) & (node_res <= cfg.max_pair_residual)
+    sel = cand[np.arange(k), lab]
+    xyz = Q[sel]
+    # snap to the nearest raw scan point (the voxel centroid can sit off the surface)
+    _, ii = cKDTree(P).query(xyz, workers=-1)
+    xyz = P[ii]
+    energy = float(U[np.arange(k), lab].sum() + Pw[np.arange(len(e)), lab[e[:, 0]], lab[e[:, 1]]].sum())
+    markers = MarkerPairs.from_vertices(F, nodes[accepted], xyz[accepted], weights=conf[accepted],
+                                        names=tuple(f"cc_{int(v)}" for v in nodes[accepted]))
+    times["total"] = time.perf_counter() - t0
+    diag = {"n_nodes": int(k), "n_candidates": int(C), "n_accepted": int(accepted.sum()),
+            "n_pair_edges": int(len(e)), "scan_voxels": int(len(Q)), "bp_iterations": int(iters),
+            "map_energy": energy, "geodesic_scale": geo_scale, "median_confidence": float(np.median(conf)), "times_s": times}
+    log.info("correlated correspondence: %d/%d markers accepted in %.1f s", accepted.sum(), k, times["total"])
+    return CCResult(markers, nodes, xyz, conf, accepted, diag, Q[cand], Q[cand[np.arange(k), U.argmin(1)]])

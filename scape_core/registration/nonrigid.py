@@ -1,0 +1,471 @@
+"""Non-rigid registration of the template mesh to a scan (Hähnel et al. 2003 / non-rigid ICP family).
+
+The template ``(X0, F)`` is deformed into close alignment with a scan (points, optional
+normals) while a set of markers (hand-placed and/or Correlated Correspondence markers,
+each a point on the template surface paired with a position on the scan) is aligned.
+The output has the template's topology.
+
+Energy (solved for the deformed vertices ``X`` (n, 3) by alternating a local step, the
+best rotation ``R_i`` per vertex, and a global sparse linear solve)::
+
+    E(X) = ws * sum_{(i,j) in edges} w_ij ||(x_i - x_j) - (R_i + R_j)/2 (x0_i - x0_j)||^2   (as-rigid-as-possible)
+         + sum_i  wd_i ||x_i - t_i||^2                                                  (data: closest scan point,
+                                                                                          projected on its tangent plane)
+         + wm * sum_k c_k ||sum_a b_ka x_{f_k,a} - z_k||^2                                (markers)
+
+Coarse to fine: ``ws`` starts stiff (the template moves almost rigidly per region, driven by
+the markers) and is relaxed level by level, so detail is fitted last. Robustness: a data
+pair is kept only where the scan is *under* the vertex (small tangential offset, so no vertex
+is pulled across a hole's rim into a void), the normals agree, the distance is within the
+level's threshold, and isolated points (outliers) are removed up front; weights are
+Geman-McClure in the normal distance. Vertices with no data (holes) are carried by the
+ARAP term, i.e. they follow their neighbours smoothly and keep the template's local shape.
+
+The system matrix keeps one sparsity pattern for the whole run, so CHOLMOD (scikit-sparse,
+when installed) analyses it once and refactors numerically per ICP iteration; the inner
+ARAP iterations of one ICP step reuse one factor (back-substitution only). Without
+scikit-sparse, ``scipy.sparse.linalg.splu`` is used.
+
+Shapes: template ``V`` (n, 3) float64 metres, ``F`` (m, 3) int; scan points (p, 3).
+Never imports scape_sim; knows nothing about ground truth.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+
+from scape_core.errors import InputError
+from scape_core.geometry.mesh import (
+    check_template,
+    cotangent_edges,
+    triangle_areas,
+    triangle_stretch,
+    vertex_normals,
+)
+from scape_core.geometry.rigid import similarity_transform
+from scape_core.geometry.rotations import nearest_rotation
+from scape_core.geometry.sparse import SparseSPD
+from scape_core.registration.config import RegistrationConfig, RegistrationResult
+from scape_core.registration.geodesics import mls_rigid_deform
+from scape_core.registration.markers import MarkerPairs
+from scape_core.registration.scan_input import PreparedScan, prepare_scan
+
+log = logging.getLogger(__name__)
+
+
+class Anderson:
+    """Anderson acceleration of a fixed-point iteration x <- G(x) (Walker & Ni 2011, type II; as
+    Peng et al. 2018 use it for local-global geometry solvers), with a restart safeguard.
+
+    ``step(x, g)`` takes the current iterate x and its plain update g = G(x) (arrays of one shape)
+    and returns the next iterate: g minus the combination of the last ``depth`` update differences
+    that best cancels the residual f = g - x (a small least-squares problem). When a residual
+    grows more than ``restart`` times (squared norm) over the previous one the history is dropped
+    and the plain update g is taken, so a step that the extrapolation spoilt costs one iteration.
+    """
+
+    def __init__(self, depth: int, restart: float = 4.0):
+        if depth < 1:
+            raise ValueError(f"Anderson depth {depth}, expected >= 1")
+        self.depth = int(depth)
+        self.restart = float(restart)
+        self.hist: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self.restarts = 0
+
+    def step(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        gv = np.array(g, dtype=np.float64).ravel()
+        f = gv - np.asarray(x, dtype=np.float64).ravel()
+        fn = float(f @ f)
+        if not np.isfinite(fn):                     # nothing to extrapolate from
+            self.hist.clear()
+            return np.asarray(g)
+        if self.hist and fn > self.restart * self.hist[-1][2]:
+            self.hist.clear()
+            self.restarts += 1
+        self.hist.append((gv, f, fn))
+        if len(self.hist) > self.depth + 1:
+            self.hist.pop(0)
+        if len(self.hist) < 2:
+            return np.asarray(g)
+        dF = np.stack([b[1] - a[1] for a, b in zip(self.hist[:-1], self.hist[1:])], 1)    # (d, m)
+        dG = np.stack([b[0] - a[0] for a, b in zip(self.hist[:-1], self.hist[1:])], 1)
+        gamma = np.linalg.lstsq(dF, f, rcond=None)[0]
+        return (gv - dG @ gamma).reshape(np.shape(g))
+
+
+class ArapSolver:
+    """Sparse ARAP + soft constraints; one pattern for every matrix it builds.
+
+    ``smoothing`` random-walk steps average the per-vertex edge covariances before the
+    rotations are fitted (see ``RegistrationConfig.rotation_smoothing``)."""
+
+    def __init__(self, X0: np.ndarray, F: np.ndarray, B: sp.csr_matrix | None, smoothing: int = 0):
+        self.X0 = X0
+        self.n = n = X0.shape[0]
+        self.edges, w = cotangent_edges(X0, F)
+        self.w2 = 2.0 * w
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        E = len(i)
+        self.D = sp.csr_matrix((np.r_[np.ones(E), -np.ones(E)], (np.r_[np.arange(E), np.arange(E)], np.r_[i, j])),
+                               shape=(E, n))
+        self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
+        self.e0 = X0[i] - X0[j]                      # (E, 3) rest edge vectors
+        self.B = B
+        self.BtB = (B.T @ B).tocsc() if B is not None and B.shape[0] else sp.csc_matrix((n, n))
+        self.eye = sp.identity(n, format="csc")
+        self.solver: SparseSPD | None = None
+        # incidence (n, E): sums the edge covariances onto both ends in one product
+        self.inc = sp.csr_matrix((np.ones(2 * E), (np.r_[i, j], np.r_[np.arange(E), np.arange(E)])), shape=(n, E))
+        self.smoothing = int(smoothing)
+        if self.smoothing:
+            # random walk on the one-ring (self loop included): row-stochastic (n, n)
+            A = (self.inc @ self.inc.T).tocsr()
+            A.data[:] = 1.0
+            self.walk = sp.diags(1.0 / np.asarray(A.sum(1)).ravel()) @ A
+        self._K = self._J = None                      # built on first use (_linear_ops)
+
+    def _linear_ops(self) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """The local step's covariances and the global step's right-hand side are linear in X and
+        in R: fold the rest edges and weights into one-ring sparse matrices once.
+
+        K (3n, n): block a is inc diag(w2/2 e0[:, a]) D, so (K X) block a row v, column b is
+        sum over v's edges of w2/2 e0[e, a] (X_i - X_j)[b] (vertex v's covariance entry (a, b)).
+        J (n, 3n): block b is D^T diag(w2/2 e0[:, b]) |D|, so J applied to R stacked by column b
+        gives D^T (w2 * (R_i + R_j) e0 / 2)."""
+        n = self.n
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        g = (0.5 * self.w2)[:, None] * self.e0                        # (E, 3)
+        off = (np.arange(3) * n)[:, None]                             # (3, 1) block offsets
+        # per edge and block: K (i, i) +g, (i, j) -g, (j, i) +g, (j, j) -g; J (i, i) +g, (i, j) +g,
+        # (j, i) -g, (j, j) -g, J's columns offset by the block
+        r4 = np.stack([i, i, j, j])                                   # (4, E)
+        c4 = np.stack([i, j, i, j])
+        sK = np.array([1.0, -1.0, 1.0, -1.0])[:, None, None]
+        sJ = np.array([1.0, 1.0, -1.0, -1.0])[:, None, None]
+        vals = g.T[None, :, :]                                        # (1, 3, E)
+        self._K = sp.csr_matrix(((sK * vals).ravel(), ((r4[:, None, :] + off[None]).ravel(),
+                                                       np.broadcast_to(c4[:, None, :], (4, 3, len(i))).ravel())),
+                                shape=(3 * n, n))
+        self._J = sp.csr_matrix(((sJ * vals).ravel(), (np.broadcast_to(r4[:, None, :], (4, 3, len(i))).ravel(),
+                                                       (c4[:, None, :] + off[None]).ravel())),
+                                shape=(n, 3 * n))
+        return self._K, self._J
+
+    def rescaled(self, scale: float) -> "ArapSolver":
+        """The same ARAP term with its rest shape scaled by ``scale``: the cotangent weights, the
+        Laplacian, the incidence and the random walk do not change with scale and are shared; the
+        rest edges scale (the passes of :func:`refine` build the template's term once)."""
+        new = copy.copy(self)
+        new.X0 = self.X0 * scale
+        new.e0 = self.e0 * scale
+        new.solver = None
+        new._K = new._J = None
+        return new
+
+    def scale_edges(self, factor: np.ndarray) -> None:
+        """Multiply every edge's ARAP weight by ``factor`` (E,) (in the energy and in the local step)."""
+        self.w2 = self.w2 * factor
+        self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
+        self._K = self._J = None
+
+    def joint_factors(self, X: np.ndarray, theta0: float, floor: float) -> np.ndarray:
+        """(E,) edge-weight factors 1 / (1 + (theta / theta0)^2), at least ``floor``: theta (rad) is
+        the angle between the local rotations (rest -> X, :meth:`rotations`) at an edge's two ends,
+        large where X bends (a joint) and near 0 along a limb that moved rigidly."""
+        R = self.rotations(X)
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        cos = (np.einsum("eab,eab->e", R[i], R[j]) - 1.0) / 2.0       # (trace(R_i^T R_j) - 1) / 2
+        theta = np.arccos(np.clip(cos, -1.0, 1.0))
+        return np.maximum(1.0 / (1.0 + (theta / theta0) ** 2), floor)
+
+    def matrix(self, ws: float, wd: np.ndarray, wm: np.ndarray | float, Bw: sp.spmatrix | None) -> sp.csc_matrix:
+        # identity * 0 keeps the diagonal in the pattern whatever wd is
+        A = ws * self.L + sp.diags(wd + 1e-6) + (Bw if Bw is not None else 0 * self.BtB) + 0.0 * self.eye
+        return sp.csc_matrix(A)
+
+    def rotations(self, X: np.ndarray) -> np.ndarray:
+        """Local step: per-vertex best rotations (n, 3, 3) mapping rest edges onto current edges."""
+        n = self.n
+        # (n, 9) covariances, entry 3a + b = sum over the edges of w2/2 e0[a] (X_i - X_j)[b]
+        K = self._K if self._K is not None else self._linear_ops()[0]
+        Sf = (K @ X).reshape(3, n, 3).transpose(1, 0, 2).reshape(n, 9)
+        for _ in range(self.smoothing):
+            Sf = self.walk @ Sf
+        # S = U s V^T -> R = V U^T (det +1), the polar factor of S^T
+        return nearest_rotation(Sf.reshape(-1, 3, 3).transpose(0, 2, 1))
+
+    def rhs_arap(self, R: np.ndarray) -> np.ndarray:
+        """(n, 3) D^T (w2 * (R_i + R_j) e0 / 2) for rotations R (n, 3, 3)."""
+        J = self._J if self._J is not None else self._linear_ops()[1]
+        return J @ np.ascontiguousarray(R.transpose(2, 0, 1)).reshape(3 * self.n, 3)
+
+
+def register(
+    template_V: np.ndarray,
+    template_F: np.ndarray,
+    points: "np.ndarray | PreparedScan",
+    normals: np.ndarray | None = None,
+    markers: MarkerPairs | None = None,
+    config: RegistrationConfig = RegistrationConfig(),
+    coarse_markers: MarkerPairs | None = None,
+    initial_vertices: np.ndarray | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+    initial_distortion: float | None = None,
+    template_checked: bool = False,
+    arap_template: "ArapSolver | None" = None,
+) -> RegistrationResult:
+    """Deform the template onto a scan.
+
+    template_V (n, 3), template_F (m, 3): the template (checked manifold).
+    points (p, 3), normals (p, 3) or None (estimated and oriented against the template); or
+    points a :class:`PreparedScan` (from :func:`prepare_scan`, then ``normals`` is ignored and
+    ``config.remove_outliers`` / ``voxel`` were applied when it was prepared): passes over one
+    scan share its outlier test, averaging and search tree.
+    initial_distortion: :func:`registration_distortion` of ``initial_vertices`` when the caller
+    has it (a previous pass's result), else it is computed for the joint-softening gate.
+    template_checked: the caller has run :func:`check_template` on this template already;
+    arap_template: the ARAP term of the unscaled template with these ``markers`` (built once by
+    :func:`refine` for all its passes; used when ``config.rest_shape`` is "template").
+    markers: template surface points paired with scan positions (>= 3 for the initial
+    similarity alignment; without markers the template must already be roughly aligned).
+    initial_vertices (n, 3): start from this instead of the marker-aligned template.
+    coarse_markers: approximate markers (e.g. Correlated Correspondence) that guide the coarse
+    levels and fade out (``config.coarse_marker_fade`` per level) so the data decides the fine fit.
+    Returns a :class:`RegistrationResult`; ``converged`` is False (with the residual
+    recorded) when the final fit is poor.
+    """
+    t_start = time.perf_counter()
+    times: dict[str, float] = {}
+    X0 = np.asarray(template_V, dtype=np.float64)
+    F = np.asarray(template_F, dtype=np.int64)
+    if not template_checked:
+        check_template(X0, F)
+    n = X0.shape[0]
+    cfg = config
+    n_fine = len(markers) if markers is not None else 0
+    if coarse_markers is not None and len(coarse_markers):
+        markers = MarkerPairs.concat(markers, coarse_markers)
+    if markers is not None and len(markers) and not np.isfinite(markers.targets).all():
+        raise InputError("markers: NaN or infinite target positions")
+
+    t0 = time.perf_counter()
+    scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, cfg)
+    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
+    normals_given, n_removed = scan.normals_given, scan.n_removed
+    times["scan_prep"] = time.perf_counter() - t0
+
+    # ---- initial alignment from markers (similarity)
+    B = markers.matrix(F, n) if markers is not None and len(markers) else None
+    scale = 1.0
+    if initial_vertices is not None:
+        X = np.asarray(initial_vertices, dtype=np.float64).copy()
+        if X.shape != X0.shape:
+            raise InputError(f"initial_vertices: shape {X.shape}, expected {X0.shape}")
+        if cfg.allow_scale:
+            # the start's size scales the template rest shape: sqrt of the surface-area ratio
+            # (a marker similarity would read bent knees as a smaller body)
+            scale = float(np.sqrt(triangle_areas(X, F).sum() / triangle_areas(X0, F).sum()))
+    elif B is not None and len(markers) >= 3:
+        scale, Rg, tg = similarity_transform(B @ X0, markers.targets, markers.weights, cfg.allow_scale)
+        X = scale * X0 @ Rg.T + tg
+        if cfg.mls_init and len(markers) >= 4:
+            mls_m = markers
+            if not cfg.mls_coarse and n_fine >= 4:
+                mls_m = MarkerPairs(markers.faces[:n_fine], markers.bary[:n_fine], markers.targets[:n_fine],
+                                    markers.weights[:n_fine], markers.names[:n_fine])
+            if len(mls_m) > n_fine:
+                w_mls = mls_m.weights.copy()
+                w_mls[:n_fine] *= cfg.mls_hand_weight
+                mls_m = MarkerPairs(mls_m.faces, mls_m.bary, mls_m.targets, w_mls, mls_m.names)
+            X = mls_rigid_deform(X0, F, mls_m, scale=scale, h=cfg.mls_smoothing)
+    else:
+        X = X0.copy()
+    # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
+    if cfg.rest_shape == "template" and arap_template is not None and arap_template.n == n \
+            and arap_template.smoothing == cfg.rotation_smoothing:
+        solver_A = arap_template.rescaled(scale)
+    else:
+        solver_A = ArapSolver(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
+    edge_factor = None
+    if initial_vertices is not None and cfg.joint_softening_deg > 0 and \
+            (initial_distortion if initial_distortion is not None and np.isfinite(initial_distortion)
+             else registration_distortion(X, X0, F)[0]) <= cfg.fail_distortion:
+        # the start is a fit: soften the regulariser where it bends (rotations against the
+        # template). Not from a start already too distorted to pass: its bends are not joints
+        # rotations against the template: the solver's own when its rest shape is the (scaled)
+        # template (a uniform scale leaves the rotations as they are), else the template's
+        ref = solver_A if cfg.rest_shape == "template" else ArapSolver(X0, F, None, cfg.rotation_smoothing)
+        edge_factor = ref.joint_factors(X, np.radians(cfg.joint_softening_deg), cfg.joint_softening_floor)
+        solver_A.scale_edges(edge_factor)
+    k_m = len(markers) if markers is not None else 0
+
+    def solve_level(ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
+                     factor: SparseSPD | None) -> tuple[np.ndarray, SparseSPD]:
+        if B is not None:
+            cw = wm * markers.weights * fade_vec
+            Bw = (B.T @ sp.diags(cw) @ B)
+            rhs_m = B.T @ (cw[:, None] * markers.targets)
+        else:
+            Bw, rhs_m = None, 0.0
+        A = solver_A.matrix(ws, wd, wm, Bw)
+        if factor is None:
+            factor = SparseSPD(A)
+        else:
+            factor.refactor(A)
+        base = wd[:, None] * T + rhs_m + 1e-6 * X     # tiny pull to the start: SPD even with no data
+        for _ in range(inner):
+            R = solver_A.rotations(X)
+            X = factor.solve(ws * solver_A.rhs_arap(R) + base)
+        return X, factor
+
+    factor: SparseSPD | None = None
+    fade_vec = np.ones(k_m)
+    levels: list[dict] = []
+    t0 = time.perf_counter()
+    # ---- marker-only ARAP (pose), stiff
+    if B is not None and k_m >= 3 and cfg.marker_only_iterations > 0 and initial_vertices is None:
+        wd = np.zeros(n)
+        X, factor = solve_level(cfg.stiffness[0], wd, np.zeros_like(X), cfg.marker_weight[0] * 10, X,
+                                 cfg.marker_only_iterations, factor)
+    times["marker_arap"] = time.perf_counter() - t0
+
+    # ---- coarse-to-fine ICP
+    t0 = time.perf_counter()
+    cos_max = np.cos(np.radians(cfg.normal_angle_deg))
+    tang_max = max(cfg.tangential_factor * spacing, 0.003)
+    total_it = 0
+    acc = np.zeros(n, bool)
+    res = np.zeros(0)
+    n_levels = len(cfg.stiffness)
+    for lev, (ws, wm, dmax) in enumerate(zip(cfg.stiffness, cfg.marker_weight, cfg.max_distance)):
+        fade_vec = np.ones(k_m)
+        fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)]
+        tau = cfg.coarse_marker_tau[min(lev, len(cfg.coarse_marker_tau) - 1)]
+        if cfg.rest_shape == "level" and lev > 0:
+            # the ARAP rest shape becomes the previous level's fit: each level regularises the
+            # *change* it makes, so stiffness never pulls back toward the template's pose
+            solver_A = ArapSolver(X, F, B, cfg.rotation_smoothing)
+            if edge_factor is not None:
+                solver_A.scale_edges(edge_factor)
+            factor = None
+        moved = np.inf
+        it = 0
+        accel = Anderson(cfg.anderson) if cfg.anderson > 0 else None   # history restarts every level
+        for it in range(cfg.iterations):
+            Nx = vertex_normals(X, F)
+            d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=dmax)
+            ok = np.isfinite(d)
+            idx_c = np.where(ok, idx, 0)
+            p = P[idx_c]
+            nq = N[idx_c]
+            if not normals_given:
+                nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
+            diff = X - p
+            dn = np.einsum("ij,ij->i", diff, nq)
+            tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
+            cosang = np.einsum("ij,ij->i", nq, Nx)
+            ok &= (cosang >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
+            T = X - dn[:, None] * nq                              # foot on the scan's tangent plane
+            T = (1 - cfg.point_to_point) * T + cfg.point_to_point * p
+            rs = cfg.robust_scale
+            wd = np.where(ok, rs ** 2 / (rs ** 2 + dn ** 2) ** 1, 0.0)
+            if k_m > n_fine and tau > 0:
+                # IRLS: approximate (CC) markers far from where the fit puts them lose weight
+                rm = np.linalg.norm(B[n_fine:] @ X - markers.targets[n_fine:], axis=1)
+                fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)] * \
+                    tau ** 2 / (tau ** 2 + rm ** 2)
+            Xn, factor = solve_level(ws, wd, T, wm, X, cfg.inner, factor)
+            if accel is not None:
+                Xn = accel.step(X, Xn)
+            moved = float(np.sqrt(((Xn - X) ** 2).sum(1)).max())
+            X = Xn
+            total_it += 1
+            acc = ok
+            res = np.abs(dn[ok])
+            if progress:
+                progress("register", lev * cfg.iterations + it + 1, n_levels * cfg.iterations)
+            if moved < cfg.tol:
+                break
+        levels.append({"level": lev, "stiffness": ws, "marker_weight": wm, "max_distance_m": dmax,
+                       "iterations": it + 1, "last_move_m": moved, "coverage": float(acc.mean()),
+                       "anderson_restarts": accel.restarts if accel is not None else 0,
+                       "residual_median_m": float(np.median(res)) if len(res) else float("nan")})
+    times["icp"] = time.perf_counter() - t0
+
+    # ---- final diagnostics: exact point-to-plane residual of the final mesh
+    fit = assess_fit(X, X0, F, scan, markers, cfg)
+    converged = not fit["problems"]
+    msg = ("converged" if converged else "did not converge: " + "; ".join(fit["problems"])) + \
+        f" (median residual {fit['residual_median'] * 1000:.2f} mm, coverage {fit['coverage']:.0%}, {total_it} ICP iterations)"
+    times["total"] = time.perf_counter() - t_start
+    return RegistrationResult(
+        vertices=X, converged=converged, message=msg, iterations=total_it, residual_median=fit["residual_median"],
+        residual_p95=fit["residual_p95"], coverage=fit["coverage"], marker_rms=fit["marker_rms"],
+        levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
+                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0,
+                                 "softened_edge_share": float((edge_factor < 0.5).mean()) if edge_factor is not None
+                                 else 0.0},),
+        times=times, solver=factor.backend if factor else "", distortion=fit["distortion"],
+        stretched_area=fit["stretched_area"])
+
+
+def assess_fit(X: np.ndarray, X0: np.ndarray, F: np.ndarray, scan: PreparedScan, markers: MarkerPairs | None,
+               cfg: RegistrationConfig) -> dict:
+    """The end-of-fit diagnostics of :func:`register` for vertices ``X`` (n, 3) of the template
+    ``(X0, F)`` on ``scan``: the exact point-to-plane residual of the accepted data pairs (median,
+    p95, m; the finest level's pair tests), the coverage, the markers' RMS (m), the distortion
+    against the template and the list of ``problems`` that make the fit unconverged."""
+    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
+    cos_max = np.cos(np.radians(cfg.normal_angle_deg))
+    tang_max = max(cfg.tangential_factor * spacing, 0.003)
+    Nx = vertex_normals(X, F)
+    d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=cfg.max_distance[-1])
+    ok = np.isfinite(d)
+    idx_c = np.where(ok, idx, 0)
+    nq = N[idx_c]
+    if not scan.normals_given:
+        nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
+    diff = X - P[idx_c]
+    dn = np.einsum("ij,ij->i", diff, nq)
+    tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
+    ok &= (np.einsum("ij,ij->i", nq, Nx) >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
+    res = np.abs(dn[ok])
+    coverage = float(ok.mean())
+    r_med = float(np.median(res)) if len(res) else float("inf")
+    r_p95 = float(np.percentile(res, 95)) if len(res) else float("inf")
+    k_m = len(markers) if markers is not None else 0
+    m_rms = float(np.sqrt(((markers.positions(X, F) - markers.targets) ** 2).sum(1).mean())) if k_m else float("nan")
+    problems = []
+    if not np.isfinite(X).all():
+        problems.append("non-finite vertices")
+    if r_med > cfg.fail_residual:
+        problems.append(f"median residual {r_med * 1000:.1f} mm > {cfg.fail_residual * 1000:.1f} mm")
+    if coverage < cfg.fail_coverage:
+        problems.append(f"only {coverage:.0%} of vertices near the scan (< {cfg.fail_coverage:.0%})")
+    distortion, stretched = (registration_distortion(X, X0, F) if np.isfinite(X).all() else (float("inf"), 1.0))
+    if distortion > cfg.fail_distortion:
+        problems.append(f"distortion {distortion:.3f} > {cfg.fail_distortion:.3f}: the fit stretches the template far "
+                        f"more than good fits do ({stretched:.1%} of its area beyond 1.5x), likely misregistered")
+    return {"residual_median": r_med, "residual_p95": r_p95, "coverage": coverage, "marker_rms": m_rms,
+            "distortion": distortion, "stretched_area": stretched, "problems": problems}
+
+
+def registration_distortion(X: np.ndarray, X0: np.ndarray, F: np.ndarray, stretch_limit: float = 1.5
+                            ) -> tuple[float, float]:
+    """How far a registered mesh X (n, 3) is stretched from the template X0 (n, 3), F (m, 3).
+
+    The template is first scaled to X's surface area (a bigger person is not a distortion); then
+    per triangle the principal stretches s1 >= s2 (:func:`scape_core.deformation.triangle_stretch`).
+    Returns (distortion, stretched): the area-weighted mean of (s1 - 1)^2 + (s2 - 1)^2 (0 for an
+    isometry; unitless) and the share of the template's area with s1 > ``stretch_limit``."""
+    a0 = triangle_areas(X0, F)
+    scale = float(np.sqrt(triangle_areas(X, F).sum() / a0.sum()))
+    s = triangle_stretch(X, X0 * scale, F)
+    w = a0 / a0.sum()
+    return float((w * ((s[:, 0] - 1) ** 2 + (s[:, 1] - 1) ** 2)).sum()), float(w[s[:, 0] > stretch_limit].sum())

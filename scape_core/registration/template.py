@@ -1,0 +1,201 @@
+"""The template mesh: a closed, manifold, hole-filled mesh built from the scan of the template pose.
+
+The SCAPE paper hole-fills the template scan with volumetric diffusion (Davis et al. 2002).
+Here the volumetric step is screened Poisson reconstruction (open3d; Kazhdan & Hoppe 2013):
+it fits an indicator function to the oriented points and extracts its zero level set, which
+closes the scanner's holes (under the arms, crotch, soles, top of the head) with a smooth
+membrane, like volumetric diffusion does. The surface is then reduced to the chosen number of
+vertices (about 12,500 by default, the SCAPE template's size) by quadric-error decimation
+(Garland & Heckbert) and checked: one connected component, edge-manifold, watertight, no
+degenerate triangles.
+
+Shapes: points (p, 3) float64 metres, normals (p, 3) unit (oriented outward, e.g. toward the
+scanner head), result V (n, 3), F (m, 3) int64. Never imports scape_sim.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scape_core.errors import InputError
+from scape_core.geometry.mesh import check_template
+from scape_core.geometry.pointcloud import remove_outliers
+from scape_core.registration.scan_input import scan_arrays, validate_scan
+
+log = logging.getLogger(__name__)
+
+
+DEFAULT_VERTICES = 12500
+
+
+@dataclass(frozen=True)
+class TemplateResult:
+    """vertices (n, 3), faces (m, 3) int64 and a JSON-able diagnostics dict."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    diagnostics: dict = field(default_factory=dict)
+
+
+def mesh_checks(V: np.ndarray, F: np.ndarray) -> dict:
+    """Topology report: components, manifold/watertight flags, Euler characteristic, genus."""
+    import trimesh
+
+    m = trimesh.Trimesh(V, F, process=False)
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    n_comp = int(trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(F)), min_len=1).__len__())
+    chi = int(len(V) - len(counts) + len(F))
+    return {
+        "n_vertices": int(len(V)), "n_faces": int(len(F)), "components": n_comp,
+        "edge_manifold": bool((counts <= 2).all()), "watertight": bool((counts == 2).all()),
+        "boundary_edges": int((counts == 1).sum()), "euler_characteristic": chi,
+        "genus": int((2 - chi) // 2) if (counts == 2).all() and n_comp == 1 else None,
+        "winding_consistent": bool(m.is_winding_consistent),
+    }
+
+
+def _largest_component(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    m = trimesh.Trimesh(V, F, process=False)
+    comps = trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(F)), min_len=1)
+    if len(comps) <= 1:
+        return V, F
+    big = max(comps, key=len)
+    F2 = F[np.sort(big)]
+    used, inv = np.unique(F2.ravel(), return_inverse=True)
+    return V[used], inv.reshape(-1, 3).astype(np.int64)
+
+
+def _clean(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop degenerate / duplicate triangles and unused vertices (order kept otherwise)."""
+    area2 = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    good = (area2 > 1e-14) & (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
+    F = F[good]
+    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    F = F[np.sort(first)]
+    used, inv = np.unique(F.ravel(), return_inverse=True)
+    return V[used], inv.reshape(-1, 3).astype(np.int64)
+
+
+def decimate(V: np.ndarray, F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric-error decimation (open3d) of a closed mesh to about ``n_vertices`` vertices.
+
+    Retries with slightly different targets until the result is a clean closed manifold.
+    """
+    import open3d as o3d
+
+    src = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F.astype(np.int32)))
+    last = None
+    for k, jitter in enumerate((1.0, 0.99, 1.01, 0.98, 1.02)):
+        target = int(round((2 * n_vertices - 4) * jitter))     # closed genus-0: m = 2n - 4
+        mesh = src.simplify_quadric_decimation(target_number_of_triangles=target)
+        mesh.remove_degenerate_triangles()
+        mesh.remove_duplicated_triangles()
+        mesh.remove_duplicated_vertices()
+        mesh.remove_unreferenced_vertices()
+        V2 = np.asarray(mesh.vertices, dtype=np.float64).copy()
+        F2 = np.asarray(mesh.triangles, dtype=np.int64).copy()
+        V2, F2 = _largest_component(*_clean(V2, F2))
+        chk = mesh_checks(V2, F2)
+        if not chk["watertight"] and chk["edge_manifold"]:
+            import trimesh
+
+            tm = trimesh.Trimesh(V2, F2, process=False)
+            trimesh.repair.fill_holes(tm)
+            trimesh.repair.fix_winding(tm)
+            V2, F2 = _clean(np.asarray(tm.vertices, float), np.asarray(tm.faces, np.int64))
+            chk = mesh_checks(V2, F2)
+        last = (V2, F2, chk)
+        if chk["watertight"] and chk["edge_manifold"] and chk["winding_consistent"]:
+            return V2, F2
+    V2, F2, chk = last
+    raise InputError(f"template: decimation to {n_vertices} vertices did not give a closed manifold mesh ({chk})")
+
+
+def build_template(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    n_vertices: int = DEFAULT_VERTICES,
+    depth: int = 9,
+    point_weight: float = 4.0,
+    remove_outlier_points: bool = True,
+) -> TemplateResult:
+    """Closed, manifold, hole-filled template from a scan of the template pose.
+
+    points (p, 3), normals (p, 3) oriented outward (or None: estimated and oriented by
+    consistent tangent planes, slower and less reliable); n_vertices: target size;
+    depth: Poisson octree depth (9 -> ~4 mm cells over a 2 m body); point_weight: the
+    screening weight (interpolation of the samples). Raises InputError on bad input or
+    when no closed manifold mesh results.
+    """
+    import open3d as o3d
+
+    t0 = time.perf_counter()
+    P, N = validate_scan(points, normals, where="template scan", min_points=1000)
+    if n_vertices < 100:
+        raise InputError(f"template: --vertices must be >= 100, got {n_vertices}")
+    if remove_outlier_points:
+        keep = remove_outliers(P)
+        P = P[keep]
+        N = N[keep] if N is not None else None
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    if N is None:
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
+        pc.orient_normals_consistent_tangent_plane(20)
+        # outward on average: normals point away from the centroid
+        Nn = np.asarray(pc.normals)
+        if np.einsum("ij,ij->i", Nn, P - P.mean(0)).mean() < 0:
+            pc.normals = o3d.utility.Vector3dVector(-Nn)
+    else:
+        pc.normals = o3d.utility.Vector3dVector(N)
+    # one thread: open3d's multi-threaded Poisson is not deterministic (the template, and so every
+    # registration figure, changed from run to run); on 2 cores one thread is also faster (5.0 vs 6.2 s)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        pc, depth=depth, scale=1.1, linear_fit=False, n_threads=1, point_weight=point_weight)
+    t_poisson = time.perf_counter() - t0
+    V = np.asarray(mesh.vertices, dtype=np.float64).copy()
+    F = np.asarray(mesh.triangles, dtype=np.int64).copy()
+    V, F = _largest_component(*_clean(V, F))
+    chk0 = mesh_checks(V, F)   # marching cubes may leave a few stray boundary edges; decimate() repairs
+    Vd, Fd = decimate(V, F, n_vertices)
+    check_template(Vd, Fd)
+    # distance of the template to the scan points it was built from (how faithful the fill is where data exist)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(Vd).query(P[:: max(1, len(P) // 50000)], workers=-1)
+    diag = {
+        "method": "screened_poisson+quadric_decimation", "poisson_depth": depth, "point_weight": point_weight,
+        "poisson_vertices": int(len(V)), "poisson_boundary_edges": chk0["boundary_edges"], "target_vertices": int(n_vertices),
+        "scan_points_used": int(len(P)), "scan_to_template_vertex_median_m": float(np.median(d)),
+        "times_s": {"poisson": t_poisson, "total": time.perf_counter() - t0},
+        **mesh_checks(Vd, Fd),
+    }
+    log.info("template: %d vertices, %d faces, watertight=%s in %.1f s", len(Vd), len(Fd), diag["watertight"],
+             diag["times_s"]["total"])
+    return TemplateResult(Vd, Fd, diag)
+
+
+def template_from_mesh(V: np.ndarray, F: np.ndarray, n_vertices: int | None = None) -> TemplateResult:
+    """Use an existing closed mesh as the template (the ``oracle`` ablation uses the GT mesh).
+
+    With ``n_vertices`` it is decimated to that size; otherwise kept as is. Checked manifold.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    check_template(V, F)
+    if n_vertices is not None and n_vertices < len(V):
+        V, F = decimate(V, F, n_vertices)
+    return TemplateResult(V, F, {"method": "mesh", **mesh_checks(V, F)})
+
+
+def template_from_scan(scan, n_vertices: int = DEFAULT_VERTICES, depth: int = 9) -> TemplateResult:
+    """Scenario-runner stage: the template from a ``Scan`` (or a (points, normals) pair)."""
+
+    P, N = scan_arrays(scan)
+    return build_template(P, N, n_vertices=n_vertices, depth=depth)
