@@ -535,7 +535,7 @@ def test_scan_save_load_roundtrip_and_conversions(tmp_path, wbx_scan):
 
 
 def test_scape_core_scan_does_not_import_scape_sim():
-    src = (REPO / "scape_core" / "scan.py").read_text()
+    src = (REPO / "scape_core" / "io" / "scan.py").read_text()
     assert "scape_sim" not in src.replace("must not import scape_sim", "")
 
 

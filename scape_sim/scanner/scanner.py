@@ -2,7 +2,8 @@
 
 All rays of all enabled heads go to the backend in one ``cast`` call and all shadow
 (witness) rays in one ``occluded`` call; everything else is vectorised numpy over the
-hit samples and the per-head range grids. The order of the effects:
+hit samples and the per-head range grids, one function per step in
+:mod:`scape_sim.scanner.hits`. The order of the effects:
 
 1. laser/camera rays -> first hit within the head's [near, far] range;
 2. triangulation shadowing: valid where >= 1 witness (camera of a stripe head, the
@@ -30,13 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from scape_core.errors import InputError
-from scape_core.io.scan import Scan, grid_normals_at
+from scape_core.io.scan import Scan
 from scape_sim.scanner import noise as noise_mod
-from scape_sim.scanner import physics as phys
 from scape_sim.scanner.backends import Backend, make_backend
+from scape_sim.scanner.hits import (HeadTable, Hits, confidence, dropout, exact_hits, grid_normals, measured_points,
+                                    mixed_pixels, outliers, quantize, range_noise, shadowing)
 from scape_sim.scanner.rig import CameraHead, Occluder, Rig, StripeHead
-from scape_sim.scanner.truth import (FLAG_MIXED, FLAG_OCCLUDER, FLAG_ONE_WITNESS, FLAG_OUTLIER, ScanTruth,
-                                     surface_coverage)
+from scape_sim.scanner.truth import FLAG_OCCLUDER, FLAG_OUTLIER, ScanTruth, surface_coverage
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +224,104 @@ def _check_mesh(V, F) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
+
+def head_table(rays: list[HeadRays]) -> HeadTable:
+    """The per-head constants of the heads' rays (one :class:`HeadRays` per enabled head)."""
+    n_wit = np.array([len(r.witness_offsets) for r in rays])
+    kmax = int(n_wit.max())
+    offsets = np.array([[r.witness_offsets[min(k, len(r.witness_offsets) - 1)] for r in rays]
+                        for k in range(kmax)])
+    return HeadTable(near=np.array([r.near for r in rays]), far=np.array([r.far for r in rays]),
+                     shapes=tuple(r.shape for r in rays), n_wit=n_wit, witness_offsets=offsets,
+                     is_cam=np.array([r.axis is not None for r in rays]),
+                     axis=np.array([r.axis if r.axis is not None else np.zeros(3) for r in rays]),
+                     right=np.array([r.right if r.right is not None else np.zeros(3) for r in rays]),
+                     down=np.array([r.down if r.down is not None else np.zeros(3) for r in rays]),
+                     fx=np.array([r.fx if r.axis is not None else 1.0 for r in rays]))
+
+
+@dataclass(frozen=True, eq=False)
+class PrimaryCast:
+    """The primary rays that hit: ``head``, ``cell`` (k,) int64 head index and flat grid
+    index, ``face`` (k,) the scene face the backend found, ``origin``, ``direction`` (k, 3)
+    float64 ray origin (m) and unit direction; ``n_primary`` rays in all grids,
+    ``n_cast`` rays cast (after culling) and ``seconds`` spent in the cast."""
+
+    head: np.ndarray
+    cell: np.ndarray
+    face: np.ndarray
+    origin: np.ndarray
+    direction: np.ndarray
+    n_primary: int
+    n_cast: int
+    seconds: float
+
+
+def cast_primary(backend: Backend, rays: list[HeadRays], lo: np.ndarray, hi: np.ndarray) -> PrimaryCast:
+    """Cast the rays of every head that can meet the scene's bounding box [lo, hi] (3,)
+    (m) in one ``first_faces`` call; returns the rays that hit and the face each hit."""
+    cands = [candidate_rays(r, lo, hi) for r in rays]
+    sizes = np.array([len(c[0]) for c in cands])
+    packed = np.concatenate([c[1] for c in cands]) if len(cands) > 1 else cands[0][1]
+    t0 = time.perf_counter()
+    face_all = backend.first_faces(packed)
+    seconds = time.perf_counter() - t0
+    n_primary = int(sum(r.shape[0] * r.shape[1] for r in rays))
+    n_cast = len(packed)
+    del packed
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    hit_pos = np.flatnonzero(face_all >= 0)
+    hh = (np.searchsorted(starts, hit_pos, side="right") - 1).astype(np.int64)
+    local = np.concatenate([c[0] for c in cands])[hit_pos]
+    O_h = np.empty((len(hit_pos), 3))
+    dh = np.empty((len(hit_pos), 3))
+    for h, r in enumerate(rays):
+        m = hh == h
+        O_h[m], dh[m] = rays_at(r, local[m])
+    return PrimaryCast(head=hh, cell=local, face=face_all[hit_pos], origin=O_h, direction=dh,
+                       n_primary=n_primary, n_cast=n_cast, seconds=seconds)
+
+
+def build_scan(hits: Hits, heads: HeadTable, kept: np.ndarray, normals: np.ndarray, conf: np.ndarray,
+               grids: tuple[np.ndarray, ...], rig: Rig, settings: dict, transform: np.ndarray | None) -> Scan:
+    """The :class:`Scan` of the kept samples ``kept`` (p,): measured points, estimated
+    normals (p, 3), head ids, confidence (p,), (row, col) grid indices and the range grids."""
+    hh = hits.head[kept]
+    rr, cc = np.divmod(hits.cell[kept], np.array([s[1] for s in heads.shapes])[hh])
+    return Scan(points=hits.measured[kept], normals=normals, head_id=hh.astype(np.uint8),
+                confidence=conf.astype(np.float32), grid_index=np.column_stack([rr, cc]).astype(np.int32),
+                range_grids=grids, head_names=tuple(h.name for h in rig.enabled_heads), rig_name=rig.name,
+                settings=settings, transform=np.eye(4) if transform is None else np.asarray(transform, float))
+
+
+def build_truth(hits: Hits, kept: np.ndarray, V: np.ndarray, F: np.ndarray, compute_coverage: bool,
+                coverage_radius: float, coverage_samples: int) -> ScanTruth:
+    """The :class:`ScanTruth` of the kept samples ``kept`` (p,): subject face (-1 and
+    ``FLAG_OCCLUDER`` on an occluder, whose faces follow the ``len(F)`` subject faces),
+    barycentric coordinates (p, 3), true points (m), incidence (deg) and flags. With
+    ``compute_coverage`` the GT surface coverage of (V, F) within ``coverage_radius`` (m)
+    of the true points that are neither outliers nor on an occluder (``coverage_samples``
+    surface samples); else coverage and radius are NaN."""
+    f_kept = hits.face[kept]
+    on_occ = f_kept >= len(F)
+    flags = hits.flags[kept]
+    flags[on_occ] |= FLAG_OCCLUDER
+    tab = hits.face_rows
+    P = hits.point[kept]
+    rel = P - tab[kept, 0:3]
+    bu = np.einsum("ij,ij->i", rel, tab[kept, 3:6])
+    bv = np.einsum("ij,ij->i", rel, tab[kept, 6:9])
+    bary = np.column_stack([1.0 - bu - bv, bu, bv])
+    cov, cov_r, face_cov = float("nan"), float("nan"), np.zeros(0, np.float32)
+    if compute_coverage:
+        cov_r = coverage_radius
+        good = ~on_occ & ((flags & FLAG_OUTLIER) == 0)
+        cov, face_cov = surface_coverage(V, F, P[good], cov_r, n_samples=coverage_samples)
+    return ScanTruth(face_id=np.where(on_occ, -1, f_kept).astype(np.int64), bary=bary, gt_points=P,
+                     incidence_deg=hits.theta_deg[kept].astype(np.float32), flags=flags,
+                     coverage=cov, coverage_radius=float(cov_r), face_coverage=face_cov)
+
+
 def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: str | Backend | None = None,
               occluders: tuple[Occluder, ...] | list[Occluder] = (), transform: np.ndarray | None = None,
               compute_coverage: bool = True, coverage_radius: float | None = None,
@@ -243,7 +342,6 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     if not heads:
         raise InputError(f"rig {rig.name}: every head is switched off")
     occ_all = tuple(rig.occluders) + tuple(occluders)
-    m_subject = len(F)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     SV, SF = build_scene(V, F, occ_all)
@@ -252,212 +350,42 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     key = noise_mod.sample_key(seed)
     ph, nz = rig.physics, rig.noise
 
-    # ---- rays of every head (culled to the scene's bounding box), one cast -----------
     rays = [head_rays(h, rig) for h in heads]
-    lo, hi = SV.min(axis=0), SV.max(axis=0)
-    cands = [candidate_rays(r, lo, hi) for r in rays]
-    sizes = np.array([len(c[0]) for c in cands])
-    packed = np.concatenate([c[1] for c in cands]) if len(cands) > 1 else cands[0][1]
+    table = head_table(rays)
+    cast = cast_primary(be, rays, SV.min(axis=0), SV.max(axis=0))
+    timings["cast_primary"] = cast.seconds
+    face_rows = np.take(face_table(SV, SF), cast.face, axis=0)
+    hits = exact_hits(face_rows, cast.head, cast.cell, cast.face, cast.origin, cast.direction, table)
     t0 = time.perf_counter()
-    face_all = be.first_faces(packed)
-    timings["cast_primary"] = time.perf_counter() - t0
-    n_primary = int(sum(r.shape[0] * r.shape[1] for r in rays))
-    n_cast = len(packed)
-    del packed
-
-    # hits: exact float64 rays and distances (refined on the face the accelerator found)
-    starts = np.concatenate([[0], np.cumsum(sizes)])
-    hit_pos = np.flatnonzero(face_all >= 0)
-    hh = (np.searchsorted(starts, hit_pos, side="right") - 1).astype(np.int64)
-    local = np.concatenate([c[0] for c in cands])[hit_pos]
-    O_h = np.empty((len(hit_pos), 3))
-    dh = np.empty((len(hit_pos), 3))
-    for h, r in enumerate(rays):
-        m = hh == h
-        O_h[m], dh[m] = rays_at(r, local[m])
-    fh = face_all[hit_pos]
-    tab = np.take(face_table(SV, SF), fh, axis=0)  # (k, 13): v0, dual u, dual v, unit normal, plane offset
-    fn = tab[:, 9:12]
-    cos_in = -np.einsum("ij,ij->i", fn, dh)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        th = (np.einsum("ij,ij->i", fn, O_h) - tab[:, 12]) / cos_in  # exact float64 ray/plane distance
-    near_h = np.array([r.near for r in rays])
-    far_h = np.array([r.far for r in rays])
-    ok = (th > 0) & (th >= near_h[hh]) & (th <= far_h[hh])
-    if not ok.all():
-        sel_ok = np.flatnonzero(ok)
-        hh, local, fh, th, cos_in = hh[sel_ok], local[sel_ok], fh[sel_ok], th[sel_ok], cos_in[sel_ok]
-        O_h, dh, tab = (np.take(a, sel_ok, axis=0) for a in (O_h, dh, tab))
-    fn = tab[:, 9:12]
-    P = O_h + th[:, None] * dh
-    fn = np.where((cos_in < 0)[:, None], -fn, fn)  # hit from behind (open/occluder): face the ray
-    cos_in = np.abs(cos_in)
-    theta_deg = np.degrees(np.arccos(np.clip(cos_in, 0.0, 1.0)))
-
-    # ---- triangulation shadowing (all witness rays in one occluded call) -----------
-    n_wit = np.array([len(r.witness_offsets) for r in rays])
-    kmax = int(n_wit.max())
-    n_hit = len(th)
-    seen = np.zeros((kmax, n_hit), bool)
-    t0 = time.perf_counter()
-    n_shadow = 0
-    if ph.triangulation_shadowing and n_hit:
-        offs = [np.array([r.witness_offsets[min(k, len(r.witness_offsets) - 1)] for r in rays])[hh]
-                for k in range(kmax)]
-        seen, n_shadow = phys.witness_visible(be, P, fn, O_h, offs)
-        if ph.floor:  # the subject stands on an opaque floor: a witness below it sees nothing above it
-            above = P[:, 2] >= ph.floor_z - 1e-9
-            for k in range(kmax):
-                seen[k] &= ~(above & (O_h[:, 2] + offs[k][:, 2] < ph.floor_z))
-        for k in range(kmax):  # heads with fewer witnesses than the most: slot k does not exist
-            if not (n_wit > k).all():
-                seen[k] &= n_wit[hh] > k
-    else:
-        for k in range(kmax):
-            seen[k] = n_wit[hh] > k
+    hits, n_shadow = shadowing(be, hits, table, ph)
     timings["cast_shadow"] = time.perf_counter() - t0
-    n_seen = seen.sum(axis=0)
-    keep = n_seen >= 1
-
-    # ---- dropout -----------------------------------------------------------------
-    if ph.dropout:
-        keep &= noise_mod.cell_uniforms(key, hh, local, 0) >= phys.dropout_probability(theta_deg, ph)
-
-    # ---- range noise ----------------------------------------------------------------
-    cam_heads = [i for i, r in enumerate(rays) if r.axis is not None]
-    n_streams = (3 if (nz.lateral_noise and cam_heads) else 1) if (nz.range_noise or nz.lateral_noise) else 0
-    g = np.zeros((3, n_hit))
-    for k in range(n_streams):
-        g[k] = noise_mod.cell_normals(key, hh, local, k + 1)
-    r_meas = th.copy()
-    lateral = np.zeros((n_hit, 3))
-    is_cam = np.isin(hh, cam_heads)
-    if nz.model == "laser" or not is_cam.any():
-        if nz.range_noise:
-            r_meas = r_meas + g[0] * noise_mod.laser_sigma(th, cos_in, nz)
-    if nz.model == "nguyen2012" and is_cam.any():
-        axis = np.array([r.axis if r.axis is not None else np.zeros(3) for r in rays])[hh]
-        cos_ax = np.einsum("ij,ij->i", dh, axis)
-        cos_ax = np.where(is_cam, cos_ax, 1.0)
-        z = th * cos_ax
-        theta = np.radians(theta_deg)
-        if nz.range_noise:
-            z = np.where(is_cam, z + g[0] * noise_mod.nguyen_sigma_z(z, theta), z)
-        r_meas = np.where(is_cam, z / cos_ax, r_meas)
-        if nz.lateral_noise:
-            right = np.array([r.right if r.right is not None else np.zeros(3) for r in rays])[hh]
-            down = np.array([r.down if r.down is not None else np.zeros(3) for r in rays])[hh]
-            fxs = np.array([r.fx if r.axis is not None else 1.0 for r in rays])[hh]
-            sl = noise_mod.nguyen_sigma_lateral_px(theta) * z / fxs
-            lateral = np.where(is_cam[:, None], (g[1] * sl)[:, None] * right + (g[2] * sl)[:, None] * down, 0.0)
-
-    # ---- per-head grids: mixed pixels ------------------------------------------------
-    flags = np.zeros(n_hit, np.uint8)
-    if ph.mixed_pixels:
-        for h, r in enumerate(rays):
-            sel = np.flatnonzero((hh == h) & keep)
-            grid = np.full(r.shape[0] * r.shape[1], np.nan)
-            grid[local[sel]] = r_meas[sel]
-            rows = np.flatnonzero(np.isfinite(grid.reshape(r.shape)).any(axis=1))
-            if rows.size == 0:
-                continue
-            r0, r1 = rows[0], rows[-1] + 1
-            sub = grid.reshape(r.shape)[r0:r1]
-            new, mixed = phys.mixed_pixels(sub, ph.mixed_pixel_jump, ph.mixed_pixel_prob, key, h, r0 * r.shape[1])
-            flat_new = new.reshape(-1)
-            loc = local[sel] - r0 * r.shape[1]
-            r_meas[sel] = flat_new[loc]
-            flags[sel[mixed.reshape(-1)[loc]]] |= FLAG_MIXED
-
-    # ---- outliers -------------------------------------------------------------------
-    if ph.outliers:
-        out = np.flatnonzero(keep & (noise_mod.cell_uniforms(key, hh, local, 4) < ph.outlier_rate))
-        u1 = noise_mod.cell_uniforms(key, hh[out], local[out], 5)
-        r_meas[out] = near_h[hh[out]] + u1 * (far_h[hh[out]] - near_h[hh[out]])
-        lateral[out] = 0.0
-        flags[out] |= FLAG_OUTLIER
-
-    # ---- quantization ------------------------------------------------------------------
-    if nz.quantization:
-        if nz.model == "laser":
-            r_meas = noise_mod.quantize_range(r_meas, nz.quantization_step)
-        elif is_cam.any():
-            fxs = np.array([r.fx if r.axis is not None else 1.0 for r in rays])[hh]
-            z = r_meas * cos_ax
-            zq = noise_mod.quantize_disparity(np.maximum(z, 1e-6), fxs, nz.baseline, nz.subpixel)
-            r_meas = np.where(is_cam, zq / cos_ax, r_meas)
-
-    # ---- measured points, volume --------------------------------------------------------
-    Q = O_h + r_meas[:, None] * dh + lateral
-    keep &= r_meas > 0
-    if ph.out_of_volume_void:
-        keep &= phys.inside_volume(Q, rig.volume)
-
-    # ---- normals from the range grids, confidence ------------------------------------
+    hits = dropout(hits, key, ph)
+    hits = range_noise(hits, table, key, nz)
+    hits = mixed_pixels(hits, table, key, ph)
+    hits = outliers(hits, table, key, ph)
+    hits = quantize(hits, table, nz)
+    hits = measured_points(hits, rig.volume, ph)
     t0 = time.perf_counter()
-    kept = np.flatnonzero(keep)
-    normals = np.empty((len(kept), 3))
-    ok_n = np.ones(len(kept), bool)
-    grids = []
-    jump = max(ph.mixed_pixel_jump, 5 * rig.nominal_spacing)
-    for h, r in enumerate(rays):
-        R_, C_ = r.shape
-        sel = np.flatnonzero(hh[kept] == h)
-        ks = kept[sel]
-        grid = np.full(R_ * C_, np.nan, np.float32)
-        grid[local[ks]] = r_meas[ks]
-        grids.append(grid.reshape(R_, C_))
-        if ks.size == 0:
-            continue
-        # only the band of rows/cols with samples (the padded grid is rebuilt inside)
-        rr, cc = np.divmod(local[ks], C_)
-        r0, c0 = rr.min(), cc.min()
-        Rb, Cb = rr.max() - r0 + 1, cc.max() - c0 + 1
-        sub = (rr - r0) * Cb + (cc - c0)
-        Pg = np.full((Rb * Cb, 3), np.nan)
-        Pg[sub] = Q[ks]
-        normals[sel], ok_n[sel] = grid_normals_at(Pg, (Rb, Cb), sub, dh[ks], max_jump=jump)
+    kept, normals, ok_n, grids = grid_normals(hits, table, max(ph.mixed_pixel_jump, 5 * rig.nominal_spacing))
     timings["normals"] = time.perf_counter() - t0
-    cos_est = np.clip(-np.einsum("ij,ij->i", normals, dh[kept]), 0.0, 1.0)
-    all_seen = n_seen[kept] >= n_wit[hh[kept]]
-    conf = cos_est * np.where(all_seen, 1.0, 0.7) * np.where(ok_n, 1.0, 0.5)
-    flags[kept[~all_seen]] |= FLAG_ONE_WITNESS
+    conf, hits = confidence(hits, table, kept, normals, ok_n)
 
-    # ---- outputs -------------------------------------------------------------------------
-    rr, cc = np.divmod(local[kept], np.array([r.shape[1] for r in rays])[hh[kept]])
-    f_kept = fh[kept]
-    on_occ = f_kept >= m_subject
-    flags[kept[on_occ]] |= FLAG_OCCLUDER
-    rel = P[kept] - tab[kept, 0:3]
-    bu = np.einsum("ij,ij->i", rel, tab[kept, 3:6])
-    bv = np.einsum("ij,ij->i", rel, tab[kept, 6:9])
-    bary = np.column_stack([1.0 - bu - bv, bu, bv])
     timings["total_scan"] = time.perf_counter() - t_start
     settings = {
         "rig": rig.to_dict(),
         "seed": int(seed),
         "backend": be.name,
         "backend_variant": getattr(be, "variant", None),
-        "n_primary_rays": int(n_primary),
-        "n_cast_rays": int(n_cast),
+        "n_primary_rays": int(cast.n_primary),
+        "n_cast_rays": int(cast.n_cast),
         "n_shadow_rays": n_shadow,
         "n_points": int(len(kept)),
         "occluders": [o.__dict__ for o in occ_all],
         "timings_s": timings,
     }
-    scan = Scan(points=Q[kept], normals=normals, head_id=hh[kept].astype(np.uint8),
-                confidence=conf.astype(np.float32), grid_index=np.column_stack([rr, cc]).astype(np.int32),
-                range_grids=tuple(grids), head_names=tuple(h.name for h in heads), rig_name=rig.name,
-                settings=settings, transform=np.eye(4) if transform is None else np.asarray(transform, float))
-    cov, cov_r, face_cov = float("nan"), float("nan"), np.zeros(0, np.float32)
-    if compute_coverage:
-        cov_r = coverage_radius if coverage_radius is not None else 2.0 * rig.nominal_spacing
-        good = ~on_occ & ((flags[kept] & FLAG_OUTLIER) == 0)
-        cov, face_cov = surface_coverage(V, F, P[kept][good], cov_r, n_samples=coverage_samples)
-    truth = ScanTruth(face_id=np.where(on_occ, -1, f_kept).astype(np.int64), bary=bary, gt_points=P[kept],
-                      incidence_deg=theta_deg[kept].astype(np.float32), flags=flags[kept],
-                      coverage=cov, coverage_radius=float(cov_r), face_coverage=face_cov)
+    scan = build_scan(hits, table, kept, normals, conf, grids, rig, settings, transform)
+    cov_r = coverage_radius if coverage_radius is not None else 2.0 * rig.nominal_spacing
+    truth = build_truth(hits, kept, V, F, compute_coverage, cov_r, coverage_samples)
     log.info("scanned %s with %s: %d points, %.3f s%s", rig.name, be.name, len(kept), timings["total_scan"],
-             f", coverage {cov:.3f}" if compute_coverage else "")
+             f", coverage {truth.coverage:.3f}" if compute_coverage else "")
     return scan, truth
-
