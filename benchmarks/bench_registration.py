@@ -4,29 +4,31 @@ in the same run. Prints one table per scanner condition and the targets of ISSUE
 
     python -m benchmarks.bench_registration [--data /tmp/scape_data_default]
         [--scans 1,2,5,8,10,12,15,18,23,30,40,50] [--conditions noise_free,default] [--no-amberg]
-        [--template-cache /tmp/bench_T.ply] [--config '{"rest_shape": "level"}'] [--oracle-start]
+        [--template-cache /tmp/bench_T.ply] [--config '{"arap": {"rest_shape": "level"}}'] [--oracle-start]
 
 The default scans are 12 of the 70 poses: the scripted extremes (arms raised, arms up, akimbo,
 flexing, knees bent, lunge, leg lifted, bend back, head turn) and three random poses.
 
 The template is built from the WBX scan of pose_000 (screened Poisson + decimation to 12.5k
-vertices) unless cached. Errors are per-vertex correspondence errors against the dense GT
-correspondence (scape_sim.evaluate.registration).
+vertices) unless cached, and prepared once (scape_core.registration.PreparedTemplate) for every
+registration of the run. Errors are per-vertex correspondence errors against the dense GT
+correspondence (scape_sim.evaluate.registration). ``--config`` / ``--cc-config`` take JSON nested
+like the configs' groups (and like ``scape register``'s TOML tables), validated the same way.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
-from dataclasses import replace
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="/tmp/scape_data_default")
     ap.add_argument("--scans", default="1,2,5,8,10,12,15,18,23,30,40,50")
@@ -36,33 +38,210 @@ def main(argv=None) -> None:
     ap.add_argument("--template-cache", default="/tmp/bench_registration_T.ply")
     ap.add_argument("--vertices", type=int, default=12500)
     ap.add_argument("--json", default=None)
-    ap.add_argument("--config", default="{}", help="JSON overrides of RegistrationConfig (lists for tuples)")
-    ap.add_argument("--cc-config", default="{}", help="JSON overrides of CCConfig")
+    ap.add_argument("--config", default="{}", help="JSON overrides of RegistrationConfig by group, e.g. "
+                                                   "'{\"passes\": {\"refine_passes\": 4}}' (lists for tuples)")
+    ap.add_argument("--cc-config", default="{}", help="JSON overrides of CCConfig by group, e.g. "
+                                                      "'{\"sampling\": {\"n_nodes\": 150}}'")
     ap.add_argument("--no-baseline-no-cc", action="store_true", help="skip the 'ours without CC' row")
     ap.add_argument("--oracle-start", action="store_true",
                     help="add 'ours_from_truth': the same passes (clicks only) started from the truth carried to "
                          "the template, a diagnosis of how far the objective's own minimum lies from the truth")
     ap.add_argument("--landmarks", default=None,
                     help="comma-separated landmarks a person clicks (4-10; default scape_sim.markers.DEFAULT_MARKERS)")
-    a = ap.parse_args(argv)
+    return ap, ap.parse_args(argv)
 
+
+@dataclass(frozen=True)
+class Bench:
+    """What every row of the run shares: the options, the settings, the data set's truth, the
+    template (prepared once) and its dense GT correspondence (face (n,), bary (n, 3))."""
+
+    a: argparse.Namespace
+    cfg: Any
+    cccfg: Any
+    data: Path
+    truth: Any
+    gtV0: np.ndarray
+    gtF: np.ndarray
+    TV: np.ndarray
+    TF: np.ndarray
+    prepared: Any
+    face: np.ndarray
+    bary: np.ndarray
+    names: tuple[str, ...]
+
+
+def load_template(a: argparse.Namespace, rig, gtV0: np.ndarray, gtF: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The template from ``--template-cache``, else built from the WBX scan of pose_000 and cached."""
+    from scape_core.io.mesh import load_mesh, save_ply
+    from scape_core.registration.template import build_template
+    from scape_sim.scanner import scan_mesh
+
+    cache = Path(a.template_cache)
+    if cache.exists():
+        TV, TF = load_mesh(cache)
+        return TV, TF, {"cached": str(cache)}
+    s0, _ = scan_mesh(gtV0, gtF, rig, seed=0, compute_coverage=False)
+    t0 = time.perf_counter()
+    tr = build_template(s0.points, s0.normals, a.vertices)
+    save_ply(cache, tr.vertices, tr.faces)
+    return tr.vertices, tr.faces, {**tr.diagnostics, "build_s": time.perf_counter() - t0}
+
+
+def scan_row(b: Bench, k: int, rig, click: float, tmk: dict) -> dict:
+    """Every method of the run on pose k scanned by ``rig``, clicks with noise ``click`` (m)."""
     import trimesh
 
-    from scape_core.io.mesh import load_mesh, save_ply
-    from scape_core.registration.markers import bind_markers
-    from scape_core.registration.pipeline import refine, register_scan
+    from scape_core.io.mesh import load_mesh
     from scape_core.registration.nonrigid import register, registration_distortion
-    from scape_core.registration.template import build_template
+    from scape_core.registration.pipeline import refine, register_scan
+    from scape_core.registration.prepared import bind_markers
     from scape_sim import markers as SM
     from scape_sim.evaluate import registration as EV
-    from scape_sim.scanner import load_rig, scan_mesh
-    from scape_sim.subjects import PARTS, DatasetTruth
+    from scape_sim.scanner import scan_mesh
+    from scape_sim.subjects import PARTS
 
-    from scape_core.registration.correspondence import CCConfig
-    from scape_core.registration.config import RegistrationConfig
+    a, cfg, TV, TF, face, bary, gtF = b.a, b.cfg, b.TV, b.TF, b.face, b.bary, b.gtF
+    gtV, _ = load_mesh(b.data / "pose" / f"pose_{k:03d}.ply")
+    scan, _ = scan_mesh(gtV, gtF, rig, seed=k, compute_coverage=False)
+    smk = SM.markers_for_scan(scan.points, b.truth, gtV, names=b.names, click_noise=click, seed=k)
+    # the truth's own stretch against the template pose (its topology): how far from an
+    # isometry the skin really moved (docs/registration.md, "Flagging a misregistration")
+    row = {"scan": f"pose_{k:03d}", "pose": b.truth.pose_names[k],
+           "gt_distortion": registration_distortion(gtV, b.gtV0, gtF)[0]}
+    # ours, full
+    t0 = time.perf_counter()
+    res, cc = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=True, config=cfg, cc_config=b.cccfg,
+                            template=b.prepared)
+    t_ours = time.perf_counter() - t0
+    m = EV.evaluate_registration(res.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals, b.truth.face_parts, PARTS)
+    mc = EV.evaluate_cc(cc, face, bary, gtV, gtF)
+    row["ours"] = {**m, **mc, "time_s": t_ours, "converged": res.converged, "distortion": res.distortion}
+    # ours, hand markers only
+    if not a.no_baseline_no_cc:
+        t0 = time.perf_counter()
+        res2, _ = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=False, config=cfg,
+                                template=b.prepared)
+        t2 = time.perf_counter() - t0
+        m2 = EV.evaluate_registration(res2.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals)
+        row["ours_no_cc"] = {**m2, "time_s": t2, "converged": res2.converged}
+    hand = bind_markers(TV, TF, tmk, smk, template=b.prepared)   # the clicks, for the oracle row and nricp_amberg
+    if a.oracle_start:
+        # truth only (a diagnosis): start at the GT carried to the template, run the first pass
+        # and the refining passes with the clicks, and see where the objective takes it
+        X = np.einsum("nk,nkd->nd", bary, gtV[gtF[face]])
+        one = cfg.updated("passes", refine_passes=0, stiff_passes=0)
+        t0 = time.perf_counter()
+        first = register(TV, TF, scan.points, scan.normals, hand, one, initial_vertices=X, template=b.prepared)
+        X = refine(TV, TF, scan.points, scan.normals, hand, cfg, first, template=b.prepared).vertices
+        to = time.perf_counter() - t0
+        mo = EV.evaluate_registration(X, TF, face, bary, gtV, gtF, scan.points, scan.normals)
+        row["ours_from_truth"] = {**mo, "time_s": to}
+    if not a.no_amberg:
+        rng = np.random.default_rng(k)
+        sub = rng.choice(len(scan.points), size=min(a.amberg_points, len(scan.points)), replace=False)
+        t0 = time.perf_counter()
+        Vb = trimesh.registration.nricp_amberg(
+            trimesh.Trimesh(TV, TF, process=False), trimesh.PointCloud(scan.points[sub]),
+            source_landmarks=(hand.faces, hand.bary), target_positions=hand.targets,
+            distance_threshold=0.05, use_faces=False)
+        tb = time.perf_counter() - t0
+        mb = EV.evaluate_registration(np.asarray(Vb), TF, face, bary, gtV, gtF, scan.points, scan.normals)
+        row["amberg"] = {**mb, "time_s": tb}
+    return row
 
-    cfg = RegistrationConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(a.config).items()})
-    cccfg = CCConfig(**json.loads(a.cc_config))
+
+def row_line(row: dict) -> str:
+    """One printed line per scan: each method's correspondence error, mesh-to-scan, time; the
+    distortion and the CC markers."""
+    line = f"  {row['scan']} {row['pose']:<16}"
+    for meth in ("ours", "ours_no_cc", "ours_from_truth", "amberg"):
+        if meth in row:
+            r = row[meth]
+            line += (f" | {meth}: corr {r['corr_mean_mm']:.1f}/{r['corr_median_mm']:.1f}/{r['corr_p95_mm']:.1f} mm"
+                     f" m2s {r['mesh_to_scan_mean_mm']:.2f} t {r['time_s']:.1f}s")
+    line += f" | distortion {row['ours']['distortion']:.3f} (truth {row['gt_distortion']:.3f})"
+    line += (f" | CC {row['ours']['cc_markers']} med {row['ours']['cc_median_mm']:.1f} p95 "
+             f"{row['ours']['cc_p95_mm']:.1f} out {row['ours']['cc_outlier_rate']:.2f}")
+    return line
+
+
+def method_table(rows: list[dict]) -> dict:
+    """Prints the per-method means over the scans; returns them (method -> key -> mean)."""
+    hdr = f"{'method':<16}{'corr mean':>10}{'median':>8}{'p95':>8}{'<5mm':>7}{'<10mm':>7}{'m2scan':>8}{'scan2m':>8}{'m2gt':>8}{'time s':>8}"
+    print(hdr)
+    summ = {}
+    for meth in ("ours", "ours_no_cc", "ours_from_truth", "amberg"):
+        rr = [r[meth] for r in rows if meth in r]
+        if not rr:
+            continue
+        mean = lambda key: float(np.mean([r[key] for r in rr]))  # noqa: E731
+        summ[meth] = {k: mean(k) for k in ("corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_5mm",
+                                            "corr_within_10mm", "mesh_to_scan_mean_mm", "scan_to_mesh_mean_mm",
+                                            "mesh_to_gt_mean_mm", "time_s")}
+        s = summ[meth]
+        print(f"{meth:<16}{s['corr_mean_mm']:>10.2f}{s['corr_median_mm']:>8.2f}{s['corr_p95_mm']:>8.2f}"
+              f"{s['corr_within_5mm']:>7.2f}{s['corr_within_10mm']:>7.2f}{s['mesh_to_scan_mean_mm']:>8.2f}"
+              f"{s['scan_to_mesh_mean_mm']:>8.2f}{s['mesh_to_gt_mean_mm']:>8.2f}{s['time_s']:>8.1f}")
+    return summ
+
+
+def summarise(cond: str, click: float, rows: list[dict], n_template: int) -> dict:
+    """Prints a condition's tables, CC figures, flagged fits, per-part errors, the oracle
+    diagnosis and the targets; returns the summary for the JSON."""
+    print(f"\n== {cond} (click noise {click * 1000:.0f} mm), {len(rows)} scans, template {n_template} vertices ==")
+    summ = method_table(rows)
+    cc_rows = [r["ours"] for r in rows]
+    print(f"CC markers: {np.mean([r['cc_markers'] for r in cc_rows]):.0f} per scan, median "
+          f"{np.mean([r['cc_median_mm'] for r in cc_rows]):.1f} mm, p95 {np.mean([r['cc_p95_mm'] for r in cc_rows]):.1f} mm, "
+          f"outlier rate (>30 mm) {np.mean([r['cc_outlier_rate'] for r in cc_rows]):.2f}")
+    flagged = [r for r in rows if not r["ours"]["converged"]]
+    print(f"ours, flagged unconverged: {len(flagged)} of {len(rows)}"
+          + "".join(f"; {r['scan']} {r['pose']} distortion {r['ours']['distortion']:.3f}, corr "
+                    f"{r['ours']['corr_mean_mm']:.1f} mm" for r in flagged)
+          + f" (largest distortion kept: {max([r['ours']['distortion'] for r in rows if r['ours']['converged']], default=float('nan')):.3f})")
+    per_part = {p: float(np.mean([r["ours"]["corr_mean_mm_per_part"][p] for r in rows]))
+                for p in rows[0]["ours"]["corr_mean_mm_per_part"]}
+    print("ours, per part (mean over the scans, mm): "
+          + ", ".join(f"{p} {v:.1f}" for p, v in sorted(per_part.items(), key=lambda kv: -kv[1])))
+    # diagnosis (truth only): how much of the error is whole parts placed rigidly wrong / twisted
+    rig = np.mean([r["corr_mean_mm_part_rigid"] for r in cc_rows])
+    unt = np.mean([r["corr_mean_mm_part_untwisted"] for r in cc_rows])
+    tw = {p: float(np.mean([r["part_twist_deg"].get(p, 0.0) for r in cc_rows])) for p in cc_rows[0]["part_twist_deg"]}
+    worst = sorted(tw.items(), key=lambda kv: -kv[1])[:5]
+    print(f"ours, oracle diagnosis: every GT part moved rigidly onto its truth {rig:.1f} mm; only each "
+          f"part's twist about its long axis undone {unt:.1f} mm; mean |twist| "
+          + ", ".join(f"{p} {v:.0f}" for p, v in worst) + " deg")
+    summ["ours"].update({"corr_mean_mm_per_part": per_part, "corr_mean_mm_part_rigid": float(rig), "corr_mean_mm_part_untwisted": float(unt),
+                         "part_twist_deg": tw})
+    tgt = 5.0 if cond == "noise_free" else 8.0
+    o = summ["ours"]
+    print(f"targets: corr mean < {tgt:.0f} mm: {'PASS' if o['corr_mean_mm'] < tgt else 'FAIL'} ({o['corr_mean_mm']:.1f})"
+          + (f"; mesh-to-scan < 1 mm: {'PASS' if o['mesh_to_scan_mean_mm'] < 1 else 'FAIL'} "
+             f"({o['mesh_to_scan_mean_mm']:.2f})" if cond == "noise_free" else "")
+          + f"; < 20 s/scan: {'PASS' if o['time_s'] < 20 else 'FAIL'} ({o['time_s']:.1f})")
+    if "amberg" in summ:
+        bb = summ["amberg"]
+        print(f"vs nricp_amberg: corr {o['corr_mean_mm']:.1f} vs {bb['corr_mean_mm']:.1f} mm "
+              f"({'better' if o['corr_mean_mm'] < bb['corr_mean_mm'] else 'WORSE'}); speed-up "
+              f"{bb['time_s'] / o['time_s']:.1f}x ({'PASS' if bb['time_s'] / o['time_s'] >= 3 else 'FAIL'} >= 3x)")
+    return summ
+
+
+def main(argv=None) -> None:
+    ap, a = parse_args(argv)
+
+    from scape_core.io.mesh import load_mesh
+    from scape_core.registration.config import CCConfig, RegistrationConfig
+    from scape_core.registration.prepared import PreparedTemplate
+    from scape_sim import markers as SM
+    from scape_sim.config import from_mapping
+    from scape_sim.evaluate import registration as EV
+    from scape_sim.scanner import load_rig
+    from scape_sim.subjects import DatasetTruth
+
+    cfg = from_mapping(RegistrationConfig, json.loads(a.config), "--config")
+    cccfg = from_mapping(CCConfig, json.loads(a.cc_config), "--cc-config")
     data = Path(a.data)
     ids = [int(x) for x in a.scans.split(",")]
     if not (data / "truth" / "pose.npz").exists():
@@ -73,27 +252,18 @@ def main(argv=None) -> None:
     truth = DatasetTruth.load(data / "truth" / "pose.npz")
     gtV0, gtF = load_mesh(data / "pose" / "pose_000.ply")
     rig_default = load_rig("cyberware_wbx")
-    cache = Path(a.template_cache)
-    if cache.exists():
-        TV, TF = load_mesh(cache)
-        tdiag = {"cached": str(cache)}
-    else:
-        s0, _ = scan_mesh(gtV0, gtF, rig_default, seed=0, compute_coverage=False)
-        t0 = time.perf_counter()
-        tr = build_template(s0.points, s0.normals, a.vertices)
-        TV, TF = tr.vertices, tr.faces
-        tdiag = {**tr.diagnostics, "build_s": time.perf_counter() - t0}
-        save_ply(cache, TV, TF)
+    TV, TF, tdiag = load_template(a, rig_default, gtV0, gtF)
     terr = EV.evaluate_template(TV, TF, gtV0, gtF)
     print(f"template: {len(TV)} vertices, {len(TF)} faces; surface error template->GT mean "
           f"{terr['template_to_gt_mean_mm']:.2f} mm (p95 {terr['template_to_gt_p95_mm']:.2f}), GT->template mean "
           f"{terr['gt_to_template_mean_mm']:.2f} mm (p95 {terr['gt_to_template_p95_mm']:.2f})")
     face, bary, _ = EV.dense_correspondence(TV, gtV0, gtF)
-    tm_true = SM.true_landmarks(truth, gtV0)
     names = tuple(a.landmarks.split(",")) if a.landmarks else SM.DEFAULT_MARKERS
     if not 4 <= len(names) <= 10:
         ap.error(f"--landmarks: {len(names)} names, expected 4 to 10")
     print(f"hand markers ({len(names)}): {', '.join(names)}")
+    # the per-template work, prepared once and shared by every registration of the run
+    b = Bench(a, cfg, cccfg, data, truth, gtV0, gtF, TV, TF, PreparedTemplate(TV, TF), face, bary, names)
     results = {"landmarks": list(names), "template": {**terr, **{k: v for k, v in tdiag.items() if not isinstance(v, dict)}}, "conditions": {}}
     for cond in a.conditions.split(","):
         rig = rig_default.noise_free() if cond == "noise_free" else rig_default
@@ -101,113 +271,11 @@ def main(argv=None) -> None:
         tmk = SM.markers_for_template(TV, TF, truth, gtV0, names=names, click_noise=click, seed=1000)
         rows = []
         for k in ids:
-            gtV, _ = load_mesh(data / "pose" / f"pose_{k:03d}.ply")
-            scan, _ = scan_mesh(gtV, gtF, rig, seed=k, compute_coverage=False)
-            smk = SM.markers_for_scan(scan.points, truth, gtV, names=names, click_noise=click, seed=k)
-            # the truth's own stretch against the template pose (its topology): how far from an
-            # isometry the skin really moved (docs/registration.md, "Flagging a misregistration")
-            row = {"scan": f"pose_{k:03d}", "pose": truth.pose_names[k],
-                   "gt_distortion": registration_distortion(gtV, gtV0, gtF)[0]}
-            # ours, full
-            t0 = time.perf_counter()
-            res, cc = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=True, config=cfg, cc_config=cccfg)
-            t_ours = time.perf_counter() - t0
-            m = EV.evaluate_registration(res.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals, truth.face_parts, PARTS)
-            mc = EV.evaluate_cc(cc, face, bary, gtV, gtF)
-            row["ours"] = {**m, **mc, "time_s": t_ours, "converged": res.converged, "distortion": res.distortion}
-            # ours, hand markers only
-            if not a.no_baseline_no_cc:
-                t0 = time.perf_counter()
-                res2, _ = register_scan(TV, TF, scan.points, scan.normals, tmk, smk, use_cc=False, config=cfg)
-                t2 = time.perf_counter() - t0
-                m2 = EV.evaluate_registration(res2.vertices, TF, face, bary, gtV, gtF, scan.points, scan.normals)
-                row["ours_no_cc"] = {**m2, "time_s": t2, "converged": res2.converged}
-            hand = bind_markers(TV, TF, tmk, smk)       # the clicks, for the oracle row and nricp_amberg
-            if a.oracle_start:
-                # truth only (a diagnosis): start at the GT carried to the template, run the first pass
-                # and the refining passes with the clicks, and see where the objective takes it
-                X = np.einsum("nk,nkd->nd", bary, gtV[gtF[face]])
-                one = replace(cfg, refine_passes=0, stiff_passes=0)
-                t0 = time.perf_counter()
-                first = register(TV, TF, scan.points, scan.normals, hand, one, initial_vertices=X)
-                X = refine(TV, TF, scan.points, scan.normals, hand, cfg, first).vertices
-                to = time.perf_counter() - t0
-                mo = EV.evaluate_registration(X, TF, face, bary, gtV, gtF, scan.points, scan.normals)
-                row["ours_from_truth"] = {**mo, "time_s": to}
-            if not a.no_amberg:
-                rng = np.random.default_rng(k)
-                sub = rng.choice(len(scan.points), size=min(a.amberg_points, len(scan.points)), replace=False)
-                t0 = time.perf_counter()
-                Vb = trimesh.registration.nricp_amberg(
-                    trimesh.Trimesh(TV, TF, process=False), trimesh.PointCloud(scan.points[sub]),
-                    source_landmarks=(hand.faces, hand.bary), target_positions=hand.targets,
-                    distance_threshold=0.05, use_faces=False)
-                tb = time.perf_counter() - t0
-                mb = EV.evaluate_registration(np.asarray(Vb), TF, face, bary, gtV, gtF, scan.points, scan.normals)
-                row["amberg"] = {**mb, "time_s": tb}
+            row = scan_row(b, k, rig, click, tmk)
             rows.append(row)
-            line = f"  {row['scan']} {row['pose']:<16}"
-            for meth in ("ours", "ours_no_cc", "ours_from_truth", "amberg"):
-                if meth in row:
-                    r = row[meth]
-                    line += (f" | {meth}: corr {r['corr_mean_mm']:.1f}/{r['corr_median_mm']:.1f}/{r['corr_p95_mm']:.1f} mm"
-                             f" m2s {r['mesh_to_scan_mean_mm']:.2f} t {r['time_s']:.1f}s")
-            line += f" | distortion {row['ours']['distortion']:.3f} (truth {row['gt_distortion']:.3f})"
-            line += (f" | CC {row['ours']['cc_markers']} med {row['ours']['cc_median_mm']:.1f} p95 "
-                     f"{row['ours']['cc_p95_mm']:.1f} out {row['ours']['cc_outlier_rate']:.2f}")
-            print(line, flush=True)
+            print(row_line(row), flush=True)
         results["conditions"][cond] = rows
-        print(f"\n== {cond} (click noise {click * 1000:.0f} mm), {len(rows)} scans, template {len(TV)} vertices ==")
-        hdr = f"{'method':<16}{'corr mean':>10}{'median':>8}{'p95':>8}{'<5mm':>7}{'<10mm':>7}{'m2scan':>8}{'scan2m':>8}{'m2gt':>8}{'time s':>8}"
-        print(hdr)
-        summ = {}
-        for meth in ("ours", "ours_no_cc", "ours_from_truth", "amberg"):
-            rr = [r[meth] for r in rows if meth in r]
-            if not rr:
-                continue
-            mean = lambda key: float(np.mean([r[key] for r in rr]))  # noqa: E731
-            summ[meth] = {k: mean(k) for k in ("corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_5mm",
-                                                "corr_within_10mm", "mesh_to_scan_mean_mm", "scan_to_mesh_mean_mm",
-                                                "mesh_to_gt_mean_mm", "time_s")}
-            s = summ[meth]
-            print(f"{meth:<16}{s['corr_mean_mm']:>10.2f}{s['corr_median_mm']:>8.2f}{s['corr_p95_mm']:>8.2f}"
-                  f"{s['corr_within_5mm']:>7.2f}{s['corr_within_10mm']:>7.2f}{s['mesh_to_scan_mean_mm']:>8.2f}"
-                  f"{s['scan_to_mesh_mean_mm']:>8.2f}{s['mesh_to_gt_mean_mm']:>8.2f}{s['time_s']:>8.1f}")
-        cc_rows = [r["ours"] for r in rows]
-        print(f"CC markers: {np.mean([r['cc_markers'] for r in cc_rows]):.0f} per scan, median "
-              f"{np.mean([r['cc_median_mm'] for r in cc_rows]):.1f} mm, p95 {np.mean([r['cc_p95_mm'] for r in cc_rows]):.1f} mm, "
-              f"outlier rate (>30 mm) {np.mean([r['cc_outlier_rate'] for r in cc_rows]):.2f}")
-        flagged = [r for r in rows if not r["ours"]["converged"]]
-        print(f"ours, flagged unconverged: {len(flagged)} of {len(rows)}"
-              + "".join(f"; {r['scan']} {r['pose']} distortion {r['ours']['distortion']:.3f}, corr "
-                        f"{r['ours']['corr_mean_mm']:.1f} mm" for r in flagged)
-              + f" (largest distortion kept: {max([r['ours']['distortion'] for r in rows if r['ours']['converged']], default=float('nan')):.3f})")
-        per_part = {p: float(np.mean([r["ours"]["corr_mean_mm_per_part"][p] for r in rows]))
-                    for p in rows[0]["ours"]["corr_mean_mm_per_part"]}
-        print("ours, per part (mean over the scans, mm): "
-              + ", ".join(f"{p} {v:.1f}" for p, v in sorted(per_part.items(), key=lambda kv: -kv[1])))
-        # diagnosis (truth only): how much of the error is whole parts placed rigidly wrong / twisted
-        rig = np.mean([r["corr_mean_mm_part_rigid"] for r in cc_rows])
-        unt = np.mean([r["corr_mean_mm_part_untwisted"] for r in cc_rows])
-        tw = {p: float(np.mean([r["part_twist_deg"].get(p, 0.0) for r in cc_rows])) for p in cc_rows[0]["part_twist_deg"]}
-        worst = sorted(tw.items(), key=lambda kv: -kv[1])[:5]
-        print(f"ours, oracle diagnosis: every GT part moved rigidly onto its truth {rig:.1f} mm; only each "
-              f"part's twist about its long axis undone {unt:.1f} mm; mean |twist| "
-              + ", ".join(f"{p} {v:.0f}" for p, v in worst) + " deg")
-        summ["ours"].update({"corr_mean_mm_per_part": per_part, "corr_mean_mm_part_rigid": float(rig), "corr_mean_mm_part_untwisted": float(unt),
-                             "part_twist_deg": tw})
-        tgt = 5.0 if cond == "noise_free" else 8.0
-        o = summ["ours"]
-        print(f"targets: corr mean < {tgt:.0f} mm: {'PASS' if o['corr_mean_mm'] < tgt else 'FAIL'} ({o['corr_mean_mm']:.1f})"
-              + (f"; mesh-to-scan < 1 mm: {'PASS' if o['mesh_to_scan_mean_mm'] < 1 else 'FAIL'} "
-                 f"({o['mesh_to_scan_mean_mm']:.2f})" if cond == "noise_free" else "")
-              + f"; < 20 s/scan: {'PASS' if o['time_s'] < 20 else 'FAIL'} ({o['time_s']:.1f})")
-        if "amberg" in summ:
-            b = summ["amberg"]
-            print(f"vs nricp_amberg: corr {o['corr_mean_mm']:.1f} vs {b['corr_mean_mm']:.1f} mm "
-                  f"({'better' if o['corr_mean_mm'] < b['corr_mean_mm'] else 'WORSE'}); speed-up "
-                  f"{b['time_s'] / o['time_s']:.1f}x ({'PASS' if b['time_s'] / o['time_s'] >= 3 else 'FAIL'} >= 3x)")
-        results["conditions"][cond + "_summary"] = summ
+        results["conditions"][cond + "_summary"] = summarise(cond, click, rows, len(TV))
         print()
     if a.json:
         from scape_core.io.files import write_json

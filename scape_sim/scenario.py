@@ -42,7 +42,13 @@ class ScanConfig:
 
 @dataclass(frozen=True)
 class RegisterConfig:
-    """Template, hand markers, Correlated Correspondence, non-rigid registration (issue 4)."""
+    """Template, hand markers, Correlated Correspondence, non-rigid registration (issue 4).
+
+    ``stiff_passes``, ``fine_stiff_passes``, ``coarse_vertices`` and ``refine_passes`` set the
+    fields of the same names in the registration's ``passes`` group
+    (:class:`scape_core.registration.PassSchedule`), ``fail_distortion`` the one in its ``checks``
+    group (:class:`scape_core.registration.FitChecks`); their defaults are the registration's.
+    """
 
     template: str = field(default="scan", metadata=spec(
         choices=("scan", "oracle"), doc="scan: from the template-pose scan; oracle: the GT mesh (ablation)"))

@@ -90,8 +90,9 @@ def stage_register(ctx: StageContext) -> dict:
     (scape_core.template/correspondence/registration; scape_sim.markers, evaluate.registration)."""
     from scape_core.io.markers import write_markers
     from scape_core.io.mesh import load_mesh, save_ply
-    from scape_core.registration.config import RegistrationConfig
+    from scape_core.registration.config import FitChecks, PassSchedule, RegistrationConfig
     from scape_core.registration.pipeline import register_one_scan
+    from scape_core.registration.prepared import PreparedTemplate
     from scape_core.io.scan import Scan
     from scape_core.registration.template import template_from_mesh, template_from_scan
     from scape_sim.evaluate.registration import (dense_correspondence, evaluate_registration, evaluate_template,
@@ -115,6 +116,12 @@ def stage_register(ctx: StageContext) -> dict:
     tm = markers_for_template(TV, TF, truth, gt0, click_noise=cfg.click_noise, seed=ctx.seed % (2**32))
     write_markers(ctx.stage_dir / "template_markers.json", tm, comment="simulated clicks on the template")
     face, bary, _ = dense_correspondence(TV, gt0, gtF)
+    # the scenario's registration knobs onto their groups; one prepared template for every scan
+    reg_cfg = RegistrationConfig(passes=PassSchedule(stiff_passes=cfg.stiff_passes, refine_passes=cfg.refine_passes,
+                                                     fine_stiff_passes=cfg.fine_stiff_passes,
+                                                     coarse_vertices=cfg.coarse_vertices),
+                                 checks=FitChecks(fail_distortion=cfg.fail_distortion))
+    prepared = PreparedTemplate(TV, TF)
     rows, heat = [], None
     files = [f for kind in cfg.datasets for f in sorted((scans / kind).glob("*.ply"))]
     files = files[: cfg.max_scans] if cfg.max_scans else files
@@ -127,11 +134,7 @@ def stage_register(ctx: StageContext) -> dict:
                               transform=scan.transform)
         write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
         t1 = time.time()
-        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc,
-                                    config=RegistrationConfig(stiff_passes=cfg.stiff_passes, refine_passes=cfg.refine_passes,
-                                                               fine_stiff_passes=cfg.fine_stiff_passes,
-                                                               coarse_vertices=cfg.coarse_vertices,
-                                                               fail_distortion=cfg.fail_distortion))
+        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc, config=reg_cfg, template=prepared)
         secs = time.time() - t1
         save_ply(ctx.stage_dir / kind / f.name, V, TF)
         ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,

@@ -7,14 +7,13 @@ import itertools
 import numpy as np
 import pytest
 
-from scape_core.registration.geodesics import _GEODESIC_ROWS
+from scape_core.registration.config import CCConfig, CCSampling
 from scape_core.registration.correspondence import (
-    _TEMPLATE_CACHE,
-    CCConfig,
     _greedy_vertex_cover,
     _loopy_bp,
     correlated_correspondence,
 )
+from scape_core.registration.prepared import PreparedTemplate
 from scape_core.geometry.pointcloud import farthest_point_sampling
 from scape_core.errors import InputError
 from scape_core.registration.markers import MarkerPairs
@@ -65,7 +64,7 @@ def cc_case():
 
 def test_cc_markers_are_accurate(cc_case):
     V, F, X, P, N, hand = cc_case
-    r = correlated_correspondence(V, F, P, N, hand, CCConfig(n_nodes=150, seed=0))
+    r = correlated_correspondence(V, F, P, N, hand, CCConfig(sampling=CCSampling(n_nodes=150, seed=0)))
     assert len(r.node_vertices) == 150
     assert r.accepted.sum() >= 60
     err = np.linalg.norm(r.labels_xyz - X[r.node_vertices], axis=1)[r.accepted]
@@ -93,19 +92,26 @@ def test_greedy_vertex_cover_covers_every_edge():
     assert np.flatnonzero(_greedy_vertex_cover(star, 10)).tolist() == [0]
 
 
-def test_cc_template_side_is_memoised_per_template(cc_case):
+def test_cc_template_side_is_kept_on_the_prepared_template(cc_case):
     V, F, X, P, N, hand = cc_case
-    _TEMPLATE_CACHE.clear()
-    cfg = CCConfig(n_nodes=120, seed=0)
-    r1 = correlated_correspondence(V, F, P, N, hand, cfg)
-    assert len(_TEMPLATE_CACHE) == 1
-    r2 = correlated_correspondence(V, F, P, N, hand, cfg)      # cached template side: same answer
-    assert len(_TEMPLATE_CACHE) == 1
+    pt = PreparedTemplate(V, F)
+    cfg = CCConfig(sampling=CCSampling(n_nodes=120, seed=0))
+    r1 = correlated_correspondence(V, F, P, N, hand, cfg, template=pt)
+    assert len(pt.cc_sides) == 1
+    (nodes, Dt), = pt.cc_sides.values()
+    n_rows = len(pt.geodesic_rows)
+    r2 = correlated_correspondence(V, F, P, N, hand, cfg, template=pt)      # kept template side: same answer
+    assert len(pt.cc_sides) == 1 and len(pt.geodesic_rows) == n_rows
+    assert pt.cc_sides[(120, 0, cfg.unary.descriptor_radius)][0] is nodes and r2.node_vertices is nodes
     assert np.array_equal(r1.labels_xyz, r2.labels_xyz) and np.array_equal(r1.accepted, r2.accepted)
-    # another template (the same mesh, scaled) is a new entry, not a stale hit
-    r3 = correlated_correspondence(V * 1.02, F, P, N, hand, cfg)
-    assert len(_TEMPLATE_CACHE) == 2 and r3.diagnostics["n_nodes"] == 120
-    _TEMPLATE_CACHE.clear()
-    _GEODESIC_ROWS.clear()                                     # the geodesic rows are memoised apart
-    r4 = correlated_correspondence(V, F, P, N, hand, cfg)      # recomputed from scratch: same answer
+    # another knob set is a new entry on the same object, not a stale hit
+    r5 = correlated_correspondence(V, F, P, N, hand, cfg.updated("sampling", n_nodes=100), template=pt)
+    assert len(pt.cc_sides) == 2 and r5.diagnostics["n_nodes"] == 100
+    # another template (the same mesh, scaled) is another object; the first refuses it
+    pt3 = PreparedTemplate(V * 1.02, F)
+    r3 = correlated_correspondence(V * 1.02, F, P, N, hand, cfg, template=pt3)
+    assert len(pt3.cc_sides) == 1 and r3.diagnostics["n_nodes"] == 120
+    with pytest.raises(InputError, match="prepared template"):
+        correlated_correspondence(V * 1.02, F, P, N, hand, cfg, template=pt)
+    r4 = correlated_correspondence(V, F, P, N, hand, cfg)      # no template: recomputed from scratch, same answer
     assert np.array_equal(r1.labels_xyz, r4.labels_xyz)

@@ -7,10 +7,17 @@ import pytest
 
 from scape_core.errors import InputError
 from scape_core.registration.nonrigid import Anderson, register
-from scape_core.registration.markers import MarkerPairs, bind_markers
-from scape_core.registration.config import RegistrationConfig
+from scape_core.registration.markers import MarkerPairs
+from scape_core.registration.config import (
+    ArapPrior,
+    FitChecks,
+    LevelSchedule,
+    PassSchedule,
+    RegistrationConfig,
+)
 from scape_core.geometry.mesh import check_template
 from scape_core.registration.pipeline import refine_schedule, register_scan
+from scape_core.registration.prepared import PreparedTemplate, bind_markers
 import functools
 
 
@@ -85,7 +92,7 @@ def test_recovers_deformed_copy(body):
     assert r.vertices.shape == V.shape
     assert err.mean() < 0.004 and np.median(err) < 0.003
     assert r.residual_median < 0.001
-    assert r.iterations >= len(RegistrationConfig().stiffness)
+    assert r.iterations >= len(RegistrationConfig().levels.stiffness)
 
 
 def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
@@ -101,7 +108,7 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     start = X + d
     errs = {}
     for rest in ("template", "init"):
-        cfg = RegistrationConfig(rest_shape=rest, fail_distortion=0.045)
+        cfg = RegistrationConfig(arap=ArapPrior(rest_shape=rest), checks=FitChecks(fail_distortion=0.045))
         r = register(V, F, P, N, _markers(F, ids, X), initial_vertices=start, config=cfg)
         if rest == "template":
             assert r.converged, r.message
@@ -112,7 +119,7 @@ def test_template_rest_shape_undoes_a_start_that_slid_along_the_surface(body):
     assert errs["template"] < 0.4 * start_err
     assert errs["init"] > 0.7 * start_err
     with pytest.raises(InputError, match="rest_shape"):
-        RegistrationConfig(rest_shape="previous")
+        RegistrationConfig(arap=ArapPrior(rest_shape="previous"))
 
 
 def test_clicks_hold_through_the_fine_levels(body):
@@ -125,7 +132,7 @@ def test_clicks_hold_through_the_fine_levels(body):
     m = _markers(F, ids, X)
     out = {}
     for name, cfg in (("default", RegistrationConfig()),
-                      ("fading", RegistrationConfig(marker_weight=(10.0, 3.0, 1.0, 0.3, 0.1)))):
+                      ("fading", RegistrationConfig(levels=LevelSchedule(marker_weight=(10.0, 3.0, 1.0, 0.3, 0.1))))):
         r = register(V, F, P, N, m, initial_vertices=X + d, config=cfg)
         assert r.converged, r.message
         out[name] = (float(np.linalg.norm(m.positions(r.vertices, F) - m.targets, axis=1).max()),
@@ -134,7 +141,7 @@ def test_clicks_hold_through_the_fine_levels(body):
     assert out["default"][1] < out["fading"][1], out
     for bad in (-0.1, float("nan")):
         with pytest.raises(InputError, match="cc_weight"):
-            RegistrationConfig(cc_weight=bad)
+            RegistrationConfig(passes=PassSchedule(cc_weight=bad))
 
 
 def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(body):
@@ -158,7 +165,7 @@ def test_smoothed_rotations_keep_rigid_motions_and_smooth_the_rotation_field(bod
         spread[steps] = float(np.linalg.norm(R[i] - R[j], axis=(1, 2)).mean())
     assert spread[8] < 0.3 * spread[0]
     with pytest.raises(InputError, match="rotation_smoothing"):
-        RegistrationConfig(rotation_smoothing=-1)
+        RegistrationConfig(arap=ArapPrior(rotation_smoothing=-1))
 
 
 def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
@@ -189,22 +196,27 @@ def test_arap_local_and_global_steps_match_their_per_edge_definitions(body):
         assert np.abs(a.rhs_arap(R) - rhs).max() < 1e-12 * max(1.0, np.abs(rhs).max())
 
 
-def test_template_geodesics_match_dijkstra_and_are_memoised(body):
+def test_template_geodesics_match_dijkstra_and_are_kept_on_the_prepared_template(body):
     """The per-template geodesic rows (shared by CC and the MLS start) equal a fresh Dijkstra,
-    in the order asked, repeats included; a second call computes nothing new."""
+    in the order asked, repeats included; they are kept on the prepared template, and a second
+    call computes nothing new (the same row objects). Without a prepared template nothing is
+    kept between calls; a prepared template of another mesh is refused."""
     from scape_core.geometry.mesh import geodesic_from
-    from scape_core.registration import geodesics as RG
+    from scape_core.registration.geodesics import template_geodesics
 
     V, F, _, _ = body
-    RG._GEODESIC_ROWS.clear()
+    pt = PreparedTemplate(V, F)
     src = np.array([5, 17, 5, 400])
-    G = RG.template_geodesics(V, F, src)
+    G = template_geodesics(V, F, src, template=pt)
     assert np.array_equal(G, geodesic_from(V, F, src))
-    (rows,) = RG._GEODESIC_ROWS.values()
+    rows = pt.geodesic_rows
     assert sorted(rows) == [5, 17, 400] and not rows[5].flags.writeable
-    G2 = RG.template_geodesics(V, F, src[::-1])
-    assert np.array_equal(G2, G[::-1]) and len(RG._GEODESIC_ROWS) == 1 and len(rows) == 3
-    RG._GEODESIC_ROWS.clear()
+    kept = {v: rows[v] for v in rows}
+    G2 = template_geodesics(V, F, src[::-1], template=pt)
+    assert np.array_equal(G2, G[::-1]) and len(rows) == 3 and all(rows[v] is kept[v] for v in kept)
+    assert np.array_equal(template_geodesics(V, F, src), G)        # a fresh one for this call
+    with pytest.raises(InputError, match="prepared template"):
+        template_geodesics(V * 1.02, F, src, template=pt)
 
 
 def test_without_normals_same_quality(body):
@@ -255,7 +267,8 @@ def test_outliers_do_not_pull_vertices(body):
     # register_scan drops them once, before CC and every pass, and reports how many it dropped
     tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
     sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
-    r2, _ = register_scan(V, F, PP, NN, tm, sm, use_cc=False, config=RegistrationConfig(stiff_passes=1, refine_passes=0))
+    r2, _ = register_scan(V, F, PP, NN, tm, sm, use_cc=False,
+                          config=RegistrationConfig(passes=PassSchedule(stiff_passes=1, refine_passes=0)))
     assert r2.levels[-1]["outliers_removed"] == r.levels[-1]["outliers_removed"]
 
 
@@ -295,9 +308,10 @@ def test_joint_softening_lets_a_pass_from_a_bent_fit_keep_its_crease(body):
     B = _bent(V)
     P, N = samples(B, F, seed=3)
     drift = {}
-    soft = RegistrationConfig().joint_softening_deg
+    soft = RegistrationConfig().arap.joint_softening_deg
     for th in (0.0, soft):
-        r = register(V, F, P, N, _markers(F, ids, B), RegistrationConfig(joint_softening_deg=th), initial_vertices=B)
+        r = register(V, F, P, N, _markers(F, ids, B), RegistrationConfig(arap=ArapPrior(joint_softening_deg=th)),
+                     initial_vertices=B)
         assert r.converged, r.message
         drift[th] = float(np.linalg.norm(r.vertices - B, axis=1).mean())
         share = r.levels[-1]["softened_edge_share"]
@@ -305,7 +319,7 @@ def test_joint_softening_lets_a_pass_from_a_bent_fit_keep_its_crease(body):
     assert drift[soft] < 0.7 * drift[0.0]
     for bad in ({"joint_softening_deg": -1.0}, {"joint_softening_floor": 0.0}, {"joint_softening_floor": 1.5}):
         with pytest.raises(InputError, match="joint_softening"):
-            RegistrationConfig(**bad)
+            RegistrationConfig(arap=ArapPrior(**bad))
 
 
 def test_a_fit_that_stretches_the_template_far_from_its_shape_is_flagged(body):
@@ -316,7 +330,7 @@ def test_a_fit_that_stretches_the_template_far_from_its_shape_is_flagged(body):
     default; the near-isometric deformed copy passes both."""
     V, F, X, ids = body
     P, N = samples(X, F, seed=1)
-    strict = RegistrationConfig(fail_distortion=0.01)
+    strict = RegistrationConfig(checks=FitChecks(fail_distortion=0.01))
     ok = register(V, F, P, N, _markers(F, ids, X), strict)
     assert ok.converged and ok.distortion < 0.005
     assert ok.diagnostics()["distortion"] == ok.distortion
@@ -329,7 +343,7 @@ def test_a_fit_that_stretches_the_template_far_from_its_shape_is_flagged(body):
     default = register(V, F, Pt, Nt, _markers(F, ids, tall))
     assert default.converged and default.distortion == pytest.approx(bad.distortion)
     with pytest.raises(InputError, match="fail_distortion"):
-        RegistrationConfig(fail_distortion=0.0)
+        RegistrationConfig(checks=FitChecks(fail_distortion=0.0))
 
 
 def test_bad_inputs(body):
@@ -355,29 +369,31 @@ def test_register_scan_stage_with_named_markers(body):
     P, N = samples(X, F, seed=7)
     tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
     sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
-    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(stiff_passes=0, refine_passes=0))
+    r, cc = register_scan(V, F, P, N, tm, sm, use_cc=False,
+                          config=RegistrationConfig(passes=PassSchedule(stiff_passes=0, refine_passes=0)))
     assert cc is None and r.converged
     assert np.linalg.norm(r.vertices - X, axis=1).mean() < 0.005
     # a refining pass runs the whole schedule again from the fit and does not make it worse
-    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=RegistrationConfig(stiff_passes=0, refine_passes=1))
-    n_levels = len(RegistrationConfig().stiffness)
+    r2, _ = register_scan(V, F, P, N, tm, sm, use_cc=False,
+                          config=RegistrationConfig(passes=PassSchedule(stiff_passes=0, refine_passes=1)))
+    n_levels = len(RegistrationConfig().levels.stiffness)
     assert r2.converged and len([lv for lv in r2.levels if "level" in lv]) == 2 * n_levels
     assert r2.iterations > r.iterations and "refine_pass_1" in r2.times
     # (within 10 %: on this small body the pass is about neutral, 1.59 -> 1.68 mm on an AMD EPYC
     # machine, within 5 % on the machine the test was written on)
     assert np.linalg.norm(r2.vertices - X, axis=1).mean() <= np.linalg.norm(r.vertices - X, axis=1).mean() * 1.10
     # stiff passes: one level each at the stiff settings, before the refining passes
-    cfg = RegistrationConfig(stiff_passes=2, refine_passes=1)
+    cfg = RegistrationConfig(passes=PassSchedule(stiff_passes=2, refine_passes=1))
     r3, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=cfg)
     lv3 = [lv for lv in r3.levels if "level" in lv]
     assert r3.converged and len(lv3) == 2 * n_levels + 2
-    assert [lv["stiffness"] for lv in lv3[n_levels:n_levels + 2]] == [cfg.stiff_stiffness] * 2
-    assert lv3[n_levels]["max_distance_m"] == cfg.stiff_max_distance and "refine_pass_3" in r3.times
+    assert [lv["stiffness"] for lv in lv3[n_levels:n_levels + 2]] == [cfg.passes.stiff_stiffness] * 2
+    assert lv3[n_levels]["max_distance_m"] == cfg.passes.stiff_max_distance and "refine_pass_3" in r3.times
     assert np.linalg.norm(r3.vertices - X, axis=1).mean() <= np.linalg.norm(r.vertices - X, axis=1).mean() * 1.10
     for bad in ({"refine_passes": -1}, {"stiff_passes": -1}, {"stiff_stiffness": 0.0}, {"stiff_iterations": 0},
                 {"refine_anderson": -1}):
         with pytest.raises(InputError, match=next(iter(bad)).split("_")[0]):
-            RegistrationConfig(**bad)
+            RegistrationConfig(passes=PassSchedule(**bad))
 
 
 def test_anderson_acceleration_reaches_a_slowly_contracting_fixed_point_much_sooner():
@@ -415,9 +431,11 @@ def test_accelerated_stiff_pass_moves_a_misplaced_body_further_in_the_same_itera
     B = _bent(V)
     P, N = samples(B, F, seed=3)
     err = {}
-    for depth in (0, RegistrationConfig().refine_anderson):
-        cfg = refine_schedule(RegistrationConfig(refine_anderson=depth, stiff_passes=1, refine_passes=0))[0]
-        assert cfg.stiffness == (cfg.stiff_stiffness,) and cfg.iterations == cfg.stiff_iterations
+    for depth in (0, RegistrationConfig().passes.refine_anderson):
+        cfg = refine_schedule(RegistrationConfig(passes=PassSchedule(refine_anderson=depth, stiff_passes=1,
+                                                                     refine_passes=0)))[0]
+        assert cfg.levels.stiffness == (cfg.passes.stiff_stiffness,)
+        assert cfg.levels.iterations == cfg.passes.stiff_iterations and cfg.levels.anderson == depth
         r = register(V, F, P, N, _markers(F, ids, B), cfg, initial_vertices=V.copy())
         assert r.converged, r.message
         err[depth] = float(np.linalg.norm(r.vertices - B, axis=1).mean())
@@ -488,19 +506,25 @@ def test_cli_register_config_file_is_validated_and_recorded(tmp_path, body):
             str(tmp_path / "s1.ply"), "--no-cc"]
     runner = CliRunner()
     cfg = tmp_path / "reg.toml"
-    cfg.write_text('[registration]\nrest_shape = "level"\nstiffness = [10, 1, 0.1]\nmarker_weight = [3, 1, 0.1]\n'
-                   'max_distance = [0.05, 0.02, 0.01]\n[cc]\nn_candidates = 8\n')
+    cfg.write_text('[registration.arap]\nrest_shape = "level"\n'
+                   '[registration.levels]\nstiffness = [10, 1, 0.1]\nmarker_weight = [3, 1, 0.1]\n'
+                   'max_distance = [0.05, 0.02, 0.01]\n[cc.sampling]\nn_candidates = 8\n')
     res = runner.invoke(app, args + ["--out", str(tmp_path / "out"), "--config", str(cfg)])
     assert res.exit_code == 0, res.output
     diag = json.loads((tmp_path / "out" / "s1.json").read_text())
-    assert diag["settings"]["registration"]["rest_shape"] == "level"
-    assert diag["settings"]["registration"]["stiffness"] == [10.0, 1.0, 0.1]
+    assert diag["settings"]["registration"]["arap"]["rest_shape"] == "level"
+    assert diag["settings"]["registration"]["levels"]["stiffness"] == [10.0, 1.0, 0.1]
+    from scape_sim.commands.register import load_register_settings
+
+    assert load_register_settings(cfg)[1].sampling.n_candidates == 8       # (--no-cc: not recorded)
     d = RegistrationConfig()
-    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == 3 * (1 + d.refine_passes) + d.stiff_passes
-    for text, expected in (('[registration]\nrest_shap = "level"\n', "registration.rest_shap: unknown key"),
-                           ('[registration]\nrest_shape = "previous"\n', "rest_shape 'previous', expected one of"),
-                           ('[registration]\nstiffness = [10, 1]\n', "one entry per level"),
-                           ('[cc]\nn_nodes = "many"\n', "cc.n_nodes: expected an integer")):
+    assert len([lv for lv in diag["levels"] if "stiffness" in lv]) == \
+        3 * (1 + d.passes.refine_passes) + d.passes.stiff_passes
+    for text, expected in (('[registration.arap]\nrest_shap = "level"\n', "registration.arap.rest_shap: unknown key"),
+                           ('[registration]\nrest_shape = "level"\n', "registration.rest_shape: unknown key"),
+                           ('[registration.arap]\nrest_shape = "previous"\n', "rest_shape 'previous', expected one of"),
+                           ('[registration.levels]\nstiffness = [10, 1]\n', "one entry per level"),
+                           ('[cc.sampling]\nn_nodes = "many"\n', "cc.sampling.n_nodes: expected an integer")):
         cfg.write_text(text)
         res = runner.invoke(app, args + ["--out", str(tmp_path / "bad"), "--config", str(cfg)])
         assert res.exit_code == 2, res.output
@@ -542,10 +566,11 @@ def test_a_pass_with_the_shared_template_term_matches_one_that_builds_its_own(bo
     B = _bent(V)
     P, N = samples(B, F, seed=5)
     m = _markers(F, ids, B)
-    cfg = RegistrationConfig(stiffness=(10.0,), marker_weight=(30.0,), max_distance=(0.04,), iterations=6)
+    cfg = RegistrationConfig(levels=LevelSchedule(stiffness=(10.0,), marker_weight=(30.0,), max_distance=(0.04,),
+                                                  iterations=6))
     own = register(V, F, P, N, m, cfg, initial_vertices=1.05 * B)
     shared = register(V, F, P, N, m, cfg, initial_vertices=1.05 * B, template_checked=True,
-                      arap_template=ArapSolver(V, F, m.matrix(F, len(V)), cfg.rotation_smoothing))
+                      arap_template=ArapSolver(V, F, m.matrix(F, len(V)), cfg.arap.rotation_smoothing))
     assert np.abs(own.vertices - shared.vertices).max() < 1e-9
     assert own.distortion == pytest.approx(shared.distortion, rel=1e-9)
 
@@ -556,20 +581,23 @@ def test_the_scenario_register_defaults_are_the_registration_defaults():
     from scape_sim.scenario import RegisterConfig
 
     scen, reg = RegisterConfig(), RegistrationConfig()
-    for name in ("stiff_passes", "fine_stiff_passes", "coarse_vertices", "refine_passes", "fail_distortion"):
-        assert getattr(scen, name) == getattr(reg, name), name
+    for group, name in (("passes", "stiff_passes"), ("passes", "fine_stiff_passes"), ("passes", "coarse_vertices"),
+                        ("passes", "refine_passes"), ("checks", "fail_distortion")):
+        assert getattr(scen, name) == getattr(getattr(reg, group), name), name
 
 
 def test_the_template_proxy_carries_fits_both_ways(body):
     """The decimated proxy of the stiff passes (scape_core.proxy): a rigid motion of the template
     restricted to the proxy and prolonged back is the same motion (to rounding), a smooth non-rigid deformation comes back
     within a few millimetres, and markers move to the proxy's closest surface points."""
-    from scape_core.registration.proxy import template_proxy
+    from scape_core.registration.prepared import template_proxy
     from scape_core.geometry.rotations import rotation_from_twist
 
     V, F, X, ids = body
-    proxy = template_proxy(V, F, 800)
-    assert 700 <= proxy.n_vertices <= 900 and proxy is template_proxy(V, F, 800)     # memoised
+    pt = PreparedTemplate(V, F)
+    proxy = template_proxy(V, F, 800, template=pt)
+    assert 700 <= proxy.n_vertices <= 900 and proxy is template_proxy(V, F, 800, template=pt)   # kept on pt
+    assert dict(pt.proxies) == {800: proxy} and pt.proxy(800) is proxy
     check_template(proxy.V, proxy.F)
     Rm = rotation_from_twist(np.array([0.3, -0.5, 0.8]))
     moved = V @ Rm.T + np.array([0.2, -0.1, 0.4])
@@ -597,27 +625,96 @@ def test_stiff_passes_on_the_proxy_end_on_the_full_template(body):
     sm = {f"m{i}": X[j] for i, j in enumerate(ids)}
     err = {}
     for coarse in (0, 800):
-        cfg = RegistrationConfig(stiff_passes=4, fine_stiff_passes=1, coarse_vertices=coarse, refine_passes=1)
+        cfg = RegistrationConfig(passes=PassSchedule(stiff_passes=4, fine_stiff_passes=1, coarse_vertices=coarse,
+                                                     refine_passes=1))
         r, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=cfg)
         assert r.converged, r.message
         assert r.vertices.shape == V.shape
         lv = [x for x in r.levels if "level" in x]
         on_proxy = [x for x in lv if "proxy_vertices" in x]
-        n_levels = len(cfg.stiffness)
+        n_levels = len(cfg.levels.stiffness)
         assert len(lv) == 2 * n_levels + 4
         if coarse:
             assert len(on_proxy) == 3 and "proxy" in r.times
             share = on_proxy[0]["proxy_vertices"] / len(V)
-            assert on_proxy[0]["stiffness"] == pytest.approx(cfg.stiff_stiffness * share)
-            assert lv[n_levels + 3]["stiffness"] == cfg.stiff_stiffness and "proxy_vertices" not in lv[n_levels + 3]
+            assert on_proxy[0]["stiffness"] == pytest.approx(cfg.passes.stiff_stiffness * share)
+            assert lv[n_levels + 3]["stiffness"] == cfg.passes.stiff_stiffness and "proxy_vertices" not in lv[n_levels + 3]
         else:
             assert not on_proxy
         err[coarse] = float(np.linalg.norm(r.vertices - X, axis=1).mean())
     assert err[800] < 0.005 and err[800] < 1.5 * err[0], err
     # a proxy too large for the template is not used: the passes run on the full template
     r, _ = register_scan(V, F, P, N, tm, sm, use_cc=False,
-                         config=RegistrationConfig(stiff_passes=2, fine_stiff_passes=1, coarse_vertices=2000, refine_passes=0))
+                         config=RegistrationConfig(passes=PassSchedule(stiff_passes=2, fine_stiff_passes=1,
+                                                                       coarse_vertices=2000, refine_passes=0)))
     assert not any("proxy_vertices" in x for x in r.levels)
     for bad in ({"coarse_vertices": 50}, {"fine_stiff_passes": -1}):
         with pytest.raises(InputError, match=next(iter(bad))):
-            RegistrationConfig(**bad)
+            RegistrationConfig(passes=PassSchedule(**bad))
+
+
+def test_one_prepared_template_for_many_scans_gives_what_each_scan_gets_alone(body):
+    """The per-template work (surface index, CC nodes and geodesic rows, the proxy) is kept on the
+    PreparedTemplate passed in, and nowhere else: two scans registered in a row with one prepared
+    template end exactly where each ends registered alone (each call then builds its own), and the
+    object holds one CC side and one proxy after both."""
+    V, F, X, ids = body
+    scans = {"deformed": X, "bent": _bent(V)}
+    tm = {f"m{i}": V[j] for i, j in enumerate(ids)}
+    cfg = RegistrationConfig(passes=PassSchedule(stiff_passes=3, fine_stiff_passes=1, coarse_vertices=800,
+                                                 refine_passes=0))
+    args = {name: (*samples(S, F, n=40000, seed=12), {f"m{i}": S[j] for i, j in enumerate(ids)})
+            for name, S in scans.items()}
+    pt = PreparedTemplate(V, F)
+    in_row = {name: register_scan(V, F, P, N, tm, sm, config=cfg, template=pt) for name, (P, N, sm) in args.items()}
+    assert len(pt.cc_sides) == 1 and list(pt.proxies) == [800] and len(pt.geodesic_rows) > 0
+    for name, (P, N, sm) in args.items():
+        alone, cc_alone = register_scan(V, F, P, N, tm, sm, config=cfg)
+        res, cc = in_row[name]
+        assert res.converged, res.message
+        assert any("proxy_vertices" in lv for lv in res.levels)
+        assert np.array_equal(res.vertices, alone.vertices), name
+        assert np.array_equal(cc.labels_xyz, cc_alone.labels_xyz) and np.array_equal(cc.accepted, cc_alone.accepted)
+        assert res.message == alone.message and res.levels == alone.levels
+    with pytest.raises(InputError, match="prepared template"):
+        register_scan(V * 1.02, F, *args["bent"][:2], tm, args["bent"][2], config=cfg, template=pt)
+
+
+def test_config_groups_validate_each_field_by_its_dotted_name():
+    """Every group refuses a meaningless value with an InputError naming group.field; the
+    top-level configs refuse a group of the wrong type; ``updated`` replaces fields of one group."""
+    from scape_core.registration.config import (
+        CCConfig,
+        CCInference,
+        CCPairwise,
+        CCSampling,
+        CCUnary,
+        DataTerm,
+        InitialAlignment,
+        ScanPreparation,
+    )
+
+    cases = [(LevelSchedule, {"tol": -1.0}, "levels.tol"), (LevelSchedule, {"inner": 0}, "levels.inner"),
+             (LevelSchedule, {"coarse_marker_fade": ()}, "levels.coarse_marker_fade"),
+             (DataTerm, {"robust_scale": 0.0}, "data.robust_scale"),
+             (DataTerm, {"point_to_point": 1.5}, "data.point_to_point"),
+             (ScanPreparation, {"voxel": -0.001}, "scan.voxel"),
+             (InitialAlignment, {"mls_smoothing": 0.0}, "start.mls_smoothing"),
+             (ArapPrior, {"rest_shape": "previous"}, "arap.rest_shape"),
+             (FitChecks, {"fail_coverage": 2.0}, "checks.fail_coverage"),
+             (PassSchedule, {"stiff_max_distance": 0.0}, "passes.stiff_max_distance"),
+             (CCSampling, {"n_nodes": 1}, "sampling.n_nodes"), (CCUnary, {"prior_sigma": 0.0}, "unary.prior_sigma"),
+             (CCPairwise, {"sigma_pair_abs": 0.0}, "pairwise.sigma_pair_abs"),
+             (CCInference, {"damping": 1.0}, "inference.damping")]
+    for cls, bad, name in cases:
+        with pytest.raises(InputError, match=name.replace(".", r"\.")):
+            cls(**bad)
+    with pytest.raises(InputError, match="levels is a dict"):
+        RegistrationConfig(levels={"stiffness": (1.0,)})
+    with pytest.raises(InputError, match="sampling is a dict"):
+        CCConfig(sampling={"n_nodes": 10})
+    cfg = RegistrationConfig().updated("passes", refine_passes=3)
+    assert cfg.passes.refine_passes == 3 and cfg.passes.stiff_passes == PassSchedule().stiff_passes
+    assert cfg.levels == LevelSchedule()
+    with pytest.raises(InputError, match="passes.refine_passes"):
+        cfg.updated("passes", refine_passes=-1)

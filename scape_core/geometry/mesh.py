@@ -158,16 +158,6 @@ def cotangent_edges(V: np.ndarray, F: np.ndarray, floor: float = 1e-3) -> tuple[
     return edges, w
 
 
-def mesh_key(V: np.ndarray, F: np.ndarray) -> tuple:
-    """A hashable key of a mesh's contents (BLAKE2b of its float64 vertices and int64 faces, and
-    their shapes): the per-template memos (geodesics, CC nodes, the proxy, the r-tree) use it."""
-    import hashlib
-
-    V = np.ascontiguousarray(V, dtype=np.float64)
-    F = np.ascontiguousarray(F, dtype=np.int64)
-    return hashlib.blake2b(V.tobytes() + F.tobytes(), digest_size=16).hexdigest(), V.shape, F.shape
-
-
 def mesh_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
     """(n, n) symmetric sparse matrix of edge lengths (for Dijkstra geodesics)."""
     e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)

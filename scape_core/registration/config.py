@@ -1,8 +1,17 @@
-"""Settings of the non-rigid registration (:class:`RegistrationConfig`) and its result (:class:`RegistrationResult`)."""
+"""Settings of the registration and their validation: :class:`RegistrationConfig` (the non-rigid
+registration and the passes of :func:`scape_core.registration.register_scan`), :class:`CCConfig`
+(Correlated Correspondence), each a frozen dataclass of frozen groups of related knobs; and the
+registration's result (:class:`RegistrationResult`).
+
+A TOML file mirrors the nesting: ``[registration.levels]``, ``[registration.arap]``, ...,
+``[cc.sampling]``, ... Every invalid value raises :class:`InputError` naming the group and field.
+Lengths are metres, angles degrees.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import numpy as np
 
@@ -11,171 +20,423 @@ from scape_core.errors import InputError
 REST_SHAPES = ("template", "init", "level")
 
 
-@dataclass(frozen=True)
-class RegistrationConfig:
-    """Knobs of :func:`register`. Lengths in metres; one entry per level in the tuples.
+def require(ok: bool, where: str, value: Any, expected: str) -> None:
+    """Raise :class:`InputError` "``where`` ``value``, expected ``expected``" unless ``ok``."""
+    if not ok:
+        shown = repr(value) if isinstance(value, str) else value
+        raise InputError(f"{where} {shown}, expected {expected}")
 
-    stiffness        ARAP weight per level (coarse -> fine), relative to a data weight of 1
-    marker_weight    marker weight per level (multiplies each marker's confidence: 1 for a hand
-                     click, ``cc_weight`` x the CC confidence for a Correlated Correspondence
-                     marker). Constant 30 by default: the clicks hold through the fine levels (with
-                     a schedule fading to 0.1 the fit ended 15 mm from exact elbow clicks on
-                     average, up to 39; docs/registration.md, "Twenty-first session")
-    cc_weight        :func:`register_scan` only: the CC markers' confidences are scaled by this
-    max_distance     data pairs further than this are rejected, per level
-    iterations       ICP iterations per level (early exit when the largest vertex move < tol)
-    marker_only_iterations  ARAP iterations driven by markers alone before any data is used
-    inner            ARAP local/global iterations per ICP iteration (one factorisation)
-    normal_angle_deg reject pairs whose normals differ by more than this
-    tangential_factor  reject pairs whose tangential offset exceeds this x the scan spacing
-                     (the nearest scan point is beside, not under, the vertex: a hole)
-    robust_scale     Geman-McClure scale (m) on the normal distance
-    point_to_point   blend of point-to-point into the point-to-plane target (0 = pure plane)
-    tol              convergence: largest vertex move (m) within a level
-    fail_residual    the run fails (converged=False) when the median data residual exceeds this (m)
-    fail_coverage    ... or when fewer than this fraction of vertices have data at the end
-    fail_distortion  ... or when the fit's distortion (:func:`registration_distortion`: area-weighted
-                     mean of (s1 - 1)^2 + (s2 - 1)^2 over the triangles' principal stretches against
-                     the template at the fit's size) exceeds this. The surface can fit while a limb
-                     is misplaced (a squat registered 85 mm from the truth with a 0.4 mm residual);
-                     such fits stretch the template far more than good fits do. 0.07 separates them
-                     on the benchmark's 24 noise-free scans since the joints are softened further
-                     (twenty-sixth session): registrations within 10 mm of the truth come to
-                     0.005-0.064 (twenty-seventh session's passes), the squat (40 mm) and
-                     random_013 (19 mm) to 0.103 and 0.105; random_006 (13.3 mm, 0.057) passes.
-                     A symptom test tied to this regulariser: real skin stretches too (the anny
-                     ground truth beyond 0.07 in some extreme poses, 0.185 with the arms raised
-                     straight), and a fit that reproduced such stretch would be flagged
-                     (docs/registration.md, "Flagging a misregistration", "Softer joints")
-    allow_scale      the initial marker alignment may scale the template
-    mls_init         start from a geodesic moving-least-squares rigid deformation by the markers
-    rest_shape       the ARAP rest shape: "template" (the scaled template), "init" (the marker-driven
-                     start, held through all levels) or "level" (the start of each level: each level
-                     regularises only the change it makes)
-    coarse_marker_fade  per-level factor on the coarse (CC) markers' weights
-    coarse_marker_tau   per-level Geman-McClure scale (m) on the coarse markers' residuals (0 = off)
-    mls_smoothing    MLS weights are 1 / (geodesic + this)^3 (m)
-    mls_coarse       the MLS start uses the coarse (CC) markers too (else the hand markers only)
-    mls_hand_weight  weight of the (fine) hand markers relative to the coarse ones in the MLS start
-    voxel            the scan is averaged on this voxel grid first (0 = off): less noise, faster search
-    remove_outliers  drop isolated scan points first
-    stiff_passes     :func:`register_scan` only: after the first pass, this many stiff passes from
-                     the fit, hand markers only (CC markers off): one level at ``stiff_stiffness``
-                     (clicks at the first level's ``marker_weight``) with data pairs within
-                     ``stiff_max_distance``, ``stiff_iterations`` ICP
-                     iterations, Anderson-accelerated (``refine_anderson``). Each starts from the
-                     last fit, so its joints are softened afresh (``joint_softening_deg``); what
-                     they fix is whole limbs placed or twisted wrong, which the plain stiff ICP
-                     moves only slowly (docs/registration.md, "Accelerated stiff passes"). All
-                     but the last ``fine_stiff_passes`` run on the template's decimated proxy
-                     (``coarse_vertices``): 16 passes, 14 of them on the proxy, for about the
-                     cost of 7 on the full template
-    coarse_vertices  the stiff passes run on the template decimated to about this many vertices
-                     (:mod:`scape_core.proxy`), their stiffness ``stiff_stiffness`` times the
-                     proxy's share of the template's vertices (the data term sums over vertices,
-                     the ARAP term does not grow with resolution); the fit is carried back to the
-                     full template after them. 0, or a template with fewer than twice as many
-                     vertices: on the full template (docs/registration.md, "Stiff passes on a
-                     proxy")
-    fine_stiff_passes  with a proxy, the last this many of the stiff passes run on the full
-                     template (the proxy's fit is coarse where the surface curves most)
-    refine_passes    :func:`register_scan` only: then run the whole schedule this many more
-                     times from the fit, hand markers only, Anderson-accelerated; 1 by default
-                     (about 1 s each)
-    anderson         Anderson acceleration depth of the ICP iterations of a :func:`register` call
-                     (0 = plain iterations; the history restarts at every level)
-    refine_anderson  the depth :func:`register_scan` uses in its stiff and refining passes
-    joint_softening_deg  in a pass started from a fit (``initial_vertices``: the refining passes),
-                     each ARAP edge's weight is divided by 1 + (theta / this)^2, theta the angle
-                     between the fit's local rotations (against the template) at the edge's two
-                     ends: where the fit bends (the joints) the skin may stretch and shear as the
-                     truth's does, the limbs between stay stiff; not when the start's own
-                     distortion exceeds ``fail_distortion`` (0 = off; docs/registration.md,
-                     "Joint-softened refining passes"). 1.5 deg with the floor 0.02 since the
-                     twenty-sixth session (3 deg and 0.1 before): the truth stretches its skin
-                     up to 3.7x at the shoulders (95th percentile, arms raised), and a fit that
-                     may do the same holds 4.1 mm from the truth against 5.2 ("Softer joints")
-    joint_softening_floor  ... but never below this fraction of the edge's weight
-    rotation_smoothing  the ARAP local step fits each vertex's rotation to its edge covariance
-                     averaged over this many random-walk steps on the mesh (about sqrt(steps)
-                     rings): limb-sized rigidity, and rotations that travel further per
-                     iteration (0 = the classic one-ring ARAP)
+
+def _all(values: tuple, test) -> bool:
+    return all(test(v) for v in values)
+
+
+@dataclass(frozen=True)
+class LevelSchedule:
+    """The coarse-to-fine levels of one :func:`register` call and the ICP iterations of each.
+
+    One entry per level, coarse -> fine, in ``stiffness``, ``marker_weight`` and ``max_distance``;
+    ``coarse_marker_fade`` and ``coarse_marker_tau`` are read at min(level, their length - 1).
+
+    stiffness              (unitless, > 0) ARAP weight per level, relative to a data weight of 1
+    marker_weight          (unitless, >= 0) marker weight per level; it multiplies each marker's
+                           confidence (1 for a hand click, ``passes.cc_weight`` x the CC confidence
+                           for a Correlated Correspondence marker). Constant by default: the clicks
+                           hold through the fine levels (docs/registration.md)
+    max_distance           (m, > 0) data pairs further than this are rejected, per level
+    coarse_marker_fade     (unitless, >= 0) per-level factor on the coarse (CC) markers' weights
+    coarse_marker_tau      (m, >= 0) per-level Geman-McClure scale on the coarse markers'
+                           residuals: coarse markers far from the fit lose weight (0 = off)
+    iterations             (count, >= 1) ICP iterations per level (early exit when the largest
+                           vertex move < ``tol``)
+    inner                  (count, >= 1) ARAP local/global iterations per ICP iteration (one
+                           factorisation)
+    tol                    (m, >= 0) convergence: the largest vertex move within a level
+    anderson               (depth, >= 0) Anderson acceleration of the ICP iterations (0 = plain
+                           iterations; the history restarts at every level)
+    marker_only_iterations (count, >= 0) ARAP iterations driven by the markers alone, before any
+                           data is used (not in a pass started from a fit)
     """
 
     stiffness: tuple[float, ...] = (10.0, 3.0, 1.0, 0.3, 0.1)
     marker_weight: tuple[float, ...] = (30.0, 30.0, 30.0, 30.0, 30.0)
-    cc_weight: float = 0.3
     max_distance: tuple[float, ...] = (0.08, 0.04, 0.02, 0.015, 0.01)
+    coarse_marker_fade: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.0)
+    coarse_marker_tau: tuple[float, ...] = (0.0, 0.03, 0.02, 0.015, 0.01)
     iterations: int = 4
-    marker_only_iterations: int = 8
     inner: int = 1
+    tol: float = 2e-4
+    anderson: int = 0
+    marker_only_iterations: int = 8
+
+    def __post_init__(self):
+        w = "registration config: levels."
+        n = len(self.stiffness)
+        if n == 0 or len(self.marker_weight) != n or len(self.max_distance) != n:
+            raise InputError(f"registration config: levels.stiffness, levels.marker_weight and levels.max_distance "
+                             f"need one entry per level (got {n}, {len(self.marker_weight)}, {len(self.max_distance)})")
+        require(_all(self.stiffness, lambda v: v > 0), w + "stiffness", self.stiffness, "every entry > 0")
+        require(_all(self.max_distance, lambda v: v > 0), w + "max_distance", self.max_distance, "every entry > 0")
+        require(_all(self.marker_weight, lambda v: v >= 0), w + "marker_weight", self.marker_weight,
+                "every entry >= 0")
+        for name in ("coarse_marker_fade", "coarse_marker_tau"):
+            v = getattr(self, name)
+            require(len(v) > 0 and _all(v, lambda x: x >= 0), w + name, v, "at least one entry, every entry >= 0")
+        require(self.iterations >= 1, w + "iterations", self.iterations, ">= 1")
+        require(self.inner >= 1, w + "inner", self.inner, ">= 1")
+        require(self.tol >= 0, w + "tol", self.tol, ">= 0")
+        require(self.anderson >= 0, w + "anderson", self.anderson, ">= 0 (0 = off)")
+        require(self.marker_only_iterations >= 0, w + "marker_only_iterations", self.marker_only_iterations, ">= 0")
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.stiffness)
+
+
+@dataclass(frozen=True)
+class DataTerm:
+    """Which closest-point pairs the data term keeps, and how it weighs them.
+
+    normal_angle_deg  (deg, in (0, 180]) reject pairs whose normals differ by more than this
+    tangential_factor (unitless, >= 0) reject pairs whose tangential offset exceeds this x the scan
+                      spacing (at least 3 mm): the nearest scan point is beside, not under, the
+                      vertex (a hole)
+    robust_scale      (m, > 0) Geman-McClure scale on the normal distance
+    point_to_point    (unitless, in [0, 1]) blend of point-to-point into the point-to-plane target
+                      (0 = pure plane)
+    """
+
     normal_angle_deg: float = 60.0
     tangential_factor: float = 3.0
     robust_scale: float = 0.01
     point_to_point: float = 0.1
-    tol: float = 2e-4
-    fail_residual: float = 0.005
-    fail_coverage: float = 0.3
-    fail_distortion: float = 0.07
-    allow_scale: bool = True
+
+    def __post_init__(self):
+        w = "registration config: data."
+        require(0 < self.normal_angle_deg <= 180, w + "normal_angle_deg", self.normal_angle_deg, "in (0, 180]")
+        require(self.tangential_factor >= 0, w + "tangential_factor", self.tangential_factor, ">= 0")
+        require(self.robust_scale > 0, w + "robust_scale", self.robust_scale, "> 0")
+        require(0 <= self.point_to_point <= 1, w + "point_to_point", self.point_to_point, "in [0, 1]")
+
+
+@dataclass(frozen=True)
+class ScanPreparation:
+    """What is done to the scan once, before any pass (:func:`prepare_scan`).
+
+    voxel           (m, >= 0) the scan is averaged on this voxel grid first (0 = off): less noise,
+                    faster search
+    remove_outliers (bool) drop isolated scan points first
+    """
+
+    voxel: float = 0.003
     remove_outliers: bool = True
+
+    def __post_init__(self):
+        require(self.voxel >= 0, "registration config: scan.voxel", self.voxel, ">= 0 (0 = off)")
+
+
+@dataclass(frozen=True)
+class InitialAlignment:
+    """The start of a pass that is not started from a fit: a similarity by the markers, then a
+    geodesic moving-least-squares rigid deformation by them.
+
+    allow_scale     (bool) the marker alignment may scale the template (a pass started from a fit
+                    scales the rest shape by the fit's surface-area ratio instead)
+    mls_init        (bool) start from the geodesic MLS rigid deformation (with >= 4 markers)
+    mls_smoothing   (m, > 0) MLS weights are 1 / (geodesic + this)^3
+    mls_coarse      (bool) the MLS start uses the coarse (CC) markers too (else the hand markers only)
+    mls_hand_weight (unitless, >= 0) weight of the (fine) hand markers relative to the coarse ones
+                    in the MLS start
+    """
+
+    allow_scale: bool = True
     mls_init: bool = True
-    rest_shape: str = "template"
-    coarse_marker_fade: tuple[float, ...] = (1.0, 0.5, 0.2, 0.05, 0.0)
-    coarse_marker_tau: tuple[float, ...] = (0.0, 0.03, 0.02, 0.015, 0.01)
     mls_smoothing: float = 0.02
     mls_coarse: bool = True
     mls_hand_weight: float = 1.0
-    voxel: float = 0.003
-    refine_passes: int = 1
+
+    def __post_init__(self):
+        w = "registration config: start."
+        require(self.mls_smoothing > 0, w + "mls_smoothing", self.mls_smoothing, "> 0")
+        require(self.mls_hand_weight >= 0, w + "mls_hand_weight", self.mls_hand_weight, ">= 0")
+
+
+@dataclass(frozen=True)
+class ArapPrior:
+    """The as-rigid-as-possible regulariser.
+
+    rest_shape            "template" (the scaled template), "init" (the marker-driven start, held
+                          through all levels) or "level" (the start of each level: each level
+                          regularises only the change it makes)
+    rotation_smoothing    (steps, >= 0) the local step fits each vertex's rotation to its edge
+                          covariance averaged over this many random-walk steps on the mesh (about
+                          sqrt(steps) rings): limb-sized rigidity (0 = the classic one-ring ARAP)
+    joint_softening_deg   (deg, >= 0) in a pass started from a fit (``initial_vertices``), each edge's
+                          weight is divided by 1 + (theta / this)^2, theta the angle between the
+                          fit's local rotations (against the template) at the edge's two ends: where
+                          the fit bends (the joints) the skin may stretch and shear, the limbs between
+                          stay stiff; not when the start's own distortion exceeds
+                          ``checks.fail_distortion`` (0 = off; docs/registration.md, "Joint-softened
+                          refining passes")
+    joint_softening_floor (fraction, in (0, 1]) ... but never below this fraction of the edge's weight
+    """
+
+    rest_shape: str = "template"
     rotation_smoothing: int = 8
     joint_softening_deg: float = 1.5
     joint_softening_floor: float = 0.02
-    anderson: int = 0
+
+    def __post_init__(self):
+        w = "registration config: arap."
+        require(self.rest_shape in REST_SHAPES, w + "rest_shape", self.rest_shape, "one of " + ", ".join(REST_SHAPES))
+        require(self.rotation_smoothing >= 0, w + "rotation_smoothing", self.rotation_smoothing, ">= 0")
+        require(self.joint_softening_deg >= 0, w + "joint_softening_deg", self.joint_softening_deg, ">= 0 (0 = off)")
+        require(0 < self.joint_softening_floor <= 1, w + "joint_softening_floor", self.joint_softening_floor,
+                "in (0, 1]")
+
+
+@dataclass(frozen=True)
+class FitChecks:
+    """When a fit is reported unconverged (``converged`` False, the reasons in ``message``).
+
+    fail_residual   (m, > 0) the median data residual exceeds this
+    fail_coverage   (fraction, in [0, 1]) ... or fewer than this fraction of vertices have data
+    fail_distortion (unitless, > 0) ... or the fit's distortion (:func:`registration_distortion`:
+                    area-weighted mean of (s1 - 1)^2 + (s2 - 1)^2 over the triangles' principal
+                    stretches against the template at the fit's size) exceeds this: the surface can
+                    fit while a limb is misplaced, and such fits stretch the template far more than
+                    good fits do. A large value switches the test off (docs/registration.md,
+                    "Flagging a misregistration")
+    """
+
+    fail_residual: float = 0.005
+    fail_coverage: float = 0.3
+    fail_distortion: float = 0.07
+
+    def __post_init__(self):
+        w = "registration config: checks."
+        require(self.fail_residual > 0, w + "fail_residual", self.fail_residual, "> 0")
+        require(0 <= self.fail_coverage <= 1, w + "fail_coverage", self.fail_coverage, "in [0, 1]")
+        require(self.fail_distortion > 0, w + "fail_distortion", self.fail_distortion,
+                "> 0 (a large value switches the test off)")
+
+
+@dataclass(frozen=True)
+class PassSchedule:
+    """What :func:`register_scan` runs around the first :func:`register` pass.
+
+    cc_weight          (unitless, >= 0) the CC markers' confidences are scaled by this in the first pass
+    stiff_passes       (count, >= 0) after the first pass, this many stiff passes from the fit, hand
+                       markers only (CC markers off): one level at ``stiff_stiffness`` (clicks at the
+                       first level's ``levels.marker_weight``) with data pairs within
+                       ``stiff_max_distance``, ``stiff_iterations`` ICP iterations, Anderson-accelerated
+                       (``refine_anderson``). Each starts from the last fit, its joints softened afresh
+                       (``arap.joint_softening_deg``); they place and turn whole limbs
+                       (docs/registration.md, "Accelerated stiff passes")
+    fine_stiff_passes  (count, >= 0) with a proxy, the last this many stiff passes run on the full
+                       template (the proxy's fit is coarse where the surface curves most)
+    coarse_vertices    (vertices, 0 or >= 100) the other stiff passes run on the template decimated to
+                       about this many vertices (:mod:`scape_core.registration.proxy`), their stiffness
+                       ``stiff_stiffness`` times the proxy's share of the template's vertices; the fit
+                       is carried back to the full template after them. 0, or a template with fewer
+                       than twice as many vertices: every pass on the full template
+    stiff_stiffness    (unitless, > 0) the stiff passes' ARAP weight
+    stiff_max_distance (m, > 0) the stiff passes' data-pair distance limit
+    stiff_iterations   (count, >= 1) the stiff passes' ICP iterations
+    refine_passes      (count, >= 0) then the whole level schedule this many more times from the fit,
+                       hand markers only, Anderson-accelerated
+    refine_anderson    (depth, >= 0) the Anderson depth of the stiff and refining passes (0 = off)
+    """
+
+    cc_weight: float = 0.3
     stiff_passes: int = 16
-    coarse_vertices: int = 3000
     fine_stiff_passes: int = 2
+    coarse_vertices: int = 3000
     stiff_stiffness: float = 10.0
     stiff_max_distance: float = 0.04
     stiff_iterations: int = 12
+    refine_passes: int = 1
     refine_anderson: int = 5
 
     def __post_init__(self):
-        L = len(self.stiffness)
-        if L == 0 or len(self.marker_weight) != L or len(self.max_distance) != L:
-            raise InputError("registration config: stiffness, marker_weight and max_distance need one entry per level")
-        if min(self.stiffness) <= 0 or min(self.max_distance) <= 0 or min(self.marker_weight) < 0:
-            raise InputError("registration config: stiffness and max_distance must be > 0, marker_weight >= 0")
-        if not self.cc_weight >= 0:
-            raise InputError(f"registration config: cc_weight {self.cc_weight}, expected >= 0")
-        if not self.fail_distortion > 0:
-            raise InputError(f"registration config: fail_distortion {self.fail_distortion}, expected > 0 "
-                             "(a large value switches the test off)")
-        if self.refine_passes < 0:
-            raise InputError(f"registration config: refine_passes {self.refine_passes}, expected >= 0")
-        if self.stiff_passes < 0 or self.fine_stiff_passes < 0:
-            raise InputError(f"registration config: stiff_passes {self.stiff_passes} / fine_stiff_passes "
-                             f"{self.fine_stiff_passes}, expected >= 0")
-        if self.coarse_vertices != 0 and self.coarse_vertices < 100:
-            raise InputError(f"registration config: coarse_vertices {self.coarse_vertices}, expected 0 (off) or >= 100")
-        if not (self.stiff_stiffness > 0 and self.stiff_max_distance > 0):
-            raise InputError(f"registration config: stiff_stiffness {self.stiff_stiffness} and stiff_max_distance "
-                             f"{self.stiff_max_distance}, expected > 0")
-        if self.stiff_iterations < 1:
-            raise InputError(f"registration config: stiff_iterations {self.stiff_iterations}, expected >= 1")
-        if self.anderson < 0 or self.refine_anderson < 0:
-            raise InputError(f"registration config: anderson {self.anderson} / refine_anderson {self.refine_anderson}, "
-                             "expected >= 0 (0 = off)")
-        if not self.joint_softening_deg >= 0:
-            raise InputError(f"registration config: joint_softening_deg {self.joint_softening_deg}, expected >= 0 (0 = off)")
-        if not 0 < self.joint_softening_floor <= 1:
-            raise InputError(f"registration config: joint_softening_floor {self.joint_softening_floor}, expected in (0, 1]")
-        if self.rotation_smoothing < 0:
-            raise InputError(f"registration config: rotation_smoothing {self.rotation_smoothing}, expected >= 0")
-        if self.iterations < 1 or self.inner < 1:
-            raise InputError("registration config: iterations and inner must be >= 1")
-        if self.rest_shape not in REST_SHAPES:
-            raise InputError(f"registration config: rest_shape {self.rest_shape!r}, expected one of {', '.join(REST_SHAPES)}")
+        w = "registration config: passes."
+        require(self.cc_weight >= 0, w + "cc_weight", self.cc_weight, ">= 0")
+        require(self.stiff_passes >= 0, w + "stiff_passes", self.stiff_passes, ">= 0")
+        require(self.fine_stiff_passes >= 0, w + "fine_stiff_passes", self.fine_stiff_passes, ">= 0")
+        require(self.coarse_vertices == 0 or self.coarse_vertices >= 100, w + "coarse_vertices",
+                self.coarse_vertices, "0 (off) or >= 100")
+        require(self.stiff_stiffness > 0, w + "stiff_stiffness", self.stiff_stiffness, "> 0")
+        require(self.stiff_max_distance > 0, w + "stiff_max_distance", self.stiff_max_distance, "> 0")
+        require(self.stiff_iterations >= 1, w + "stiff_iterations", self.stiff_iterations, ">= 1")
+        require(self.refine_passes >= 0, w + "refine_passes", self.refine_passes, ">= 0")
+        require(self.refine_anderson >= 0, w + "refine_anderson", self.refine_anderson, ">= 0 (0 = off)")
+
+
+def _check_groups(obj: Any, where: str) -> None:
+    """Every field of ``obj`` holds an instance of its declared group class."""
+    for f in fields(obj):
+        cls = f.default_factory
+        value = getattr(obj, f.name)
+        if not isinstance(value, cls):
+            raise InputError(f"{where}: {f.name} is a {type(value).__name__}, expected a {cls.__name__}")
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Knobs of :func:`register` and :func:`register_scan`, in groups (see each group's doc).
+
+    levels  the coarse-to-fine levels and their ICP iterations (:class:`LevelSchedule`)
+    data    which closest-point pairs count and how (:class:`DataTerm`)
+    scan    the scan's outlier test and voxel averaging (:class:`ScanPreparation`)
+    start   the marker-driven start (:class:`InitialAlignment`)
+    arap    the ARAP regulariser (:class:`ArapPrior`)
+    checks  when a fit is reported unconverged (:class:`FitChecks`)
+    passes  the CC weight, stiff and refining passes of :func:`register_scan` (:class:`PassSchedule`)
+    """
+
+    levels: LevelSchedule = field(default_factory=LevelSchedule)
+    data: DataTerm = field(default_factory=DataTerm)
+    scan: ScanPreparation = field(default_factory=ScanPreparation)
+    start: InitialAlignment = field(default_factory=InitialAlignment)
+    arap: ArapPrior = field(default_factory=ArapPrior)
+    checks: FitChecks = field(default_factory=FitChecks)
+    passes: PassSchedule = field(default_factory=PassSchedule)
+
+    def __post_init__(self):
+        _check_groups(self, "registration config")
+
+    def updated(self, group: str, **changes: Any) -> "RegistrationConfig":
+        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again)."""
+        return replace(self, **{group: replace(getattr(self, group), **changes)})
+
+
+@dataclass(frozen=True)
+class CCSampling:
+    """Which template nodes and scan candidates Correlated Correspondence works on.
+
+    n_nodes         (count, >= 2) template vertices whose correspondences are inferred jointly,
+                    spread by farthest-point sampling (140-200 in SCAPE)
+    n_candidates    (count, >= 1) scan candidates (labels) per node
+    voxel           (m, > 0) voxel size of the scan copy that provides candidates and geodesics
+    knn             (count, >= 1) scan graph: neighbours per point (edges longer than 3 voxels dropped)
+    neighbours      (count, >= 1) pairwise graph: nearest template nodes per node
+    seed            (int) farthest-point sampling start
+    remove_outliers (bool) drop isolated scan points first (off when the caller already did)
+    """
+
+    n_nodes: int = 200
+    n_candidates: int = 12
+    voxel: float = 0.015
+    knn: int = 10
+    neighbours: int = 8
+    seed: int = 0
+    remove_outliers: bool = True
+
+    def __post_init__(self):
+        w = "cc config: sampling."
+        require(self.n_nodes >= 2, w + "n_nodes", self.n_nodes, ">= 2")
+        require(self.n_candidates >= 1, w + "n_candidates", self.n_candidates, ">= 1")
+        require(self.voxel > 0, w + "voxel", self.voxel, "> 0")
+        require(self.knn >= 1, w + "knn", self.knn, ">= 1")
+        require(self.neighbours >= 1, w + "neighbours", self.neighbours, ">= 1")
+
+
+@dataclass(frozen=True)
+class CCUnary:
+    """The unary cost of a node taking a scan candidate.
+
+    sigma_signature   (m, > 0) scale of the geodesic-signature residual (the node's geodesic distances
+                      to the hand markers against the candidate's)
+    signature_range   (m, > 0) hand markers further (template geodesic) than this weigh less
+                      (exponential falloff)
+    descriptor_weight (unitless, >= 0) weight of the FPFH descriptor term (0 = off)
+    descriptor_radius (m, > 0) the FPFH support radius
+    prior_weight      (unitless, >= 0) weak pull toward the node's position under the hand-marker MLS
+                      deformation (or the caller's prior); half the candidates are drawn near that
+                      position (0 = off)
+    prior_sigma       (m, > 0) scale of that pull
+    """
+
+    sigma_signature: float = 0.03
+    signature_range: float = 0.5
+    descriptor_weight: float = 0.5
+    descriptor_radius: float = 0.06
+    prior_weight: float = 0.0
+    prior_sigma: float = 0.05
+
+    def __post_init__(self):
+        w = "cc config: unary."
+        for name in ("sigma_signature", "signature_range", "descriptor_radius", "prior_sigma"):
+            require(getattr(self, name) > 0, w + name, getattr(self, name), "> 0")
+        for name in ("descriptor_weight", "prior_weight"):
+            require(getattr(self, name) >= 0, w + name, getattr(self, name), ">= 0 (0 = off)")
+
+
+@dataclass(frozen=True)
+class CCPairwise:
+    """The pairwise cost of two neighbouring nodes' labels (isometry and local rigidity).
+
+    sigma_pair_rel (unitless, >= 0) residual scale = this x the template distance + ``sigma_pair_abs``
+    sigma_pair_abs (m, > 0) the scale's constant part
+    euclid_weight  (unitless, >= 0) weight of the Euclidean-distance term relative to the geodesic one
+    """
+
+    sigma_pair_rel: float = 0.15
+    sigma_pair_abs: float = 0.01
+    euclid_weight: float = 0.5
+
+    def __post_init__(self):
+        w = "cc config: pairwise."
+        require(self.sigma_pair_rel >= 0, w + "sigma_pair_rel", self.sigma_pair_rel, ">= 0")
+        require(self.sigma_pair_abs > 0, w + "sigma_pair_abs", self.sigma_pair_abs, "> 0")
+        require(self.euclid_weight >= 0, w + "euclid_weight", self.euclid_weight, ">= 0")
+
+
+@dataclass(frozen=True)
+class CCInference:
+    """Loopy belief propagation and which of its markers are kept.
+
+    iterations        (count, >= 1) loopy BP iterations at most (early exit when messages settle)
+    damping           (fraction, in [0, 1)) share of the old message kept at each update
+    min_confidence    (probability, in [0, 1]) drop markers whose belief of the chosen label is below
+                      this (0 = off)
+    max_pair_residual (sigmas, > 0) drop markers whose median pairwise residual exceeds this
+    """
+
+    iterations: int = 40
+    damping: float = 0.5
+    min_confidence: float = 0.0
+    max_pair_residual: float = 1.0
+
+    def __post_init__(self):
+        w = "cc config: inference."
+        require(self.iterations >= 1, w + "iterations", self.iterations, ">= 1")
+        require(0 <= self.damping < 1, w + "damping", self.damping, "in [0, 1)")
+        require(0 <= self.min_confidence <= 1, w + "min_confidence", self.min_confidence, "in [0, 1]")
+        require(self.max_pair_residual > 0, w + "max_pair_residual", self.max_pair_residual, "> 0")
+
+
+@dataclass(frozen=True)
+class CCConfig:
+    """Knobs of :func:`correlated_correspondence`, in groups (see each group's doc).
+
+    sampling   template nodes and scan candidates (:class:`CCSampling`)
+    unary      the node-candidate cost (:class:`CCUnary`)
+    pairwise   the neighbour-pair cost (:class:`CCPairwise`)
+    inference  loopy BP and marker acceptance (:class:`CCInference`)
+    """
+
+    sampling: CCSampling = field(default_factory=CCSampling)
+    unary: CCUnary = field(default_factory=CCUnary)
+    pairwise: CCPairwise = field(default_factory=CCPairwise)
+    inference: CCInference = field(default_factory=CCInference)
+
+    def __post_init__(self):
+        _check_groups(self, "cc config")
+
+    def updated(self, group: str, **changes: Any) -> "CCConfig":
+        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again)."""
+        return replace(self, **{group: replace(getattr(self, group), **changes)})
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,8 @@
 From a few (4-10) hand-placed marker pairs, find ~150 correspondence markers between the
 template and a scan by *joint* inference over the correspondences of many template points:
 
-* nodes: ``n_nodes`` template vertices spread by farthest-point sampling (geodesic-ish spacing);
-* labels: for each node, ``n_candidates`` scan points (from a voxel-downsampled copy of the scan),
+* nodes: ``sampling.n_nodes`` template vertices spread by farthest-point sampling (geodesic-ish spacing);
+* labels: for each node, ``sampling.n_candidates`` scan points (from a voxel-downsampled copy of the scan),
   the best ones under the unary cost;
 * unary cost: (a) geodesic signature - the template node's geodesic distances to the hand
   markers should equal the candidate's geodesic distances (on a k-NN graph of the scan) to the
@@ -15,11 +15,14 @@ template and a scan by *joint* inference over the correspondences of many templa
   nodes (isometry), and the Euclidean distance likewise (local rigidity);
 * inference: loopy min-sum belief propagation with damping; the MAP label per node is its
   marker, with a confidence from the node's normalised belief (the marker's weight). Markers
-  whose neighbours disagree with them (median pairwise residual above ``max_pair_residual``
-  sigmas) are dropped. A confidence threshold is available but off by default: on the
-  12-scan benchmark the confident markers were the *worse* ones (21 % beyond 30 mm against
-  15 % over all nodes; the flat torso gives many equally good labels, so its correct markers
-  are unconfident), while the residual test lowers the outlier rate (15 -> 9 %).
+  whose neighbours disagree with them (median pairwise residual above
+  ``inference.max_pair_residual`` sigmas) are dropped. A confidence threshold is available but off by default: on the
+  benchmark the confident markers were the *worse* ones (the flat torso gives many equally
+  good labels, so its correct markers are unconfident), while the residual test lowers the
+  outlier rate (docs/registration.md).
+
+The template side (nodes, their descriptors and geodesics) is the same for every scan of one
+template: it is kept on the :class:`scape_core.registration.PreparedTemplate` passed in.
 
 Shapes: template V (n, 3), F (m, 3); scan points (p, 3), normals (p, 3) or None; hand markers as
 :class:`scape_core.registration.MarkerPairs`. Never imports scape_sim, never sees truth.
@@ -32,71 +35,27 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from scape_core.errors import InputError
-from scape_core.geometry.mesh import mesh_key, vertex_normals
 from scape_core.geometry.pointcloud import (
     estimate_normals,
-    farthest_point_sampling,
     fpfh,
     knn_graph,
     remove_outliers,
     voxel_downsample,
 )
 from scape_core.geometry.rigid import similarity_transform
-from scape_core.registration.geodesics import mls_rigid_deform, template_geodesics
+from scape_core.registration.config import CCConfig
+from scape_core.registration.geodesics import mls_rigid_deform
 from scape_core.registration.markers import MarkerPairs
+from scape_core.registration.prepared import PreparedTemplate, prepared_template
 from scape_core.registration.scan_input import validate_scan
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class CCConfig:
-    """Knobs of :func:`correlated_correspondence` (lengths in metres).
-
-    n_nodes          template points whose correspondences are inferred jointly (140-200 in SCAPE)
-    n_candidates     scan candidates (labels) per node
-    voxel            voxel size of the scan copy that provides candidates and geodesics
-    knn              scan graph: neighbours per point (edges longer than 3 voxels dropped)
-    neighbours       pairwise graph: nearest template nodes per node
-    sigma_signature  scale of the geodesic-signature residual
-    signature_range  hand markers further (template geodesic) than this weigh less (exp falloff)
-    descriptor_weight weight of the FPFH term; descriptor_radius its support radius
-    sigma_pair_rel / sigma_pair_abs: pairwise residual scale = rel * template distance + abs
-    euclid_weight    weight of the Euclidean-distance pairwise term relative to the geodesic one
-    iterations, damping: loopy BP
-    min_confidence   drop markers whose belief of the chosen label is below this (0 = off)
-    max_pair_residual drop markers whose median pairwise residual (in sigmas) exceeds this
-    seed             farthest-point sampling start
-    remove_outliers  drop isolated scan points first (off when the caller already did)
-    prior_weight, prior_sigma: weak unary pull toward the node's position under the hand-marker
-                     MLS deformation (0 = off); half the candidates are drawn near that position
-    """
-
-    n_nodes: int = 200
-    n_candidates: int = 12
-    voxel: float = 0.015
-    knn: int = 10
-    neighbours: int = 8
-    sigma_signature: float = 0.03
-    signature_range: float = 0.5
-    descriptor_weight: float = 0.5
-    descriptor_radius: float = 0.06
-    sigma_pair_rel: float = 0.15
-    sigma_pair_abs: float = 0.01
-    euclid_weight: float = 0.5
-    iterations: int = 40
-    damping: float = 0.5
-    min_confidence: float = 0.0
-    max_pair_residual: float = 1.0
-    seed: int = 0
-    remove_outliers: bool = True
-    prior_weight: float = 0.0
-    prior_sigma: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -155,120 +114,105 @@ def _greedy_vertex_cover(edges: np.ndarray, k: int) -> np.ndarray:
     return cover
 
 
-_TEMPLATE_CACHE: dict = {}
+@dataclass(frozen=True)
+class _Geodesics:
+    """The geodesic inputs of the costs: nodes (k,) template vertex ids and their FPFH (k, 33) or
+    None; node -> hand marker g_t_hm (k, K) and node -> node g_t_nn (k, k) template geodesics (m,
+    scaled onto the scan's); the scan's k-NN graph G (S, S) over the voxel copy and its geodesics
+    to the hand markers g_s_hm (S, K); the calibration scale."""
+
+    nodes: np.ndarray
+    Dt: np.ndarray | None
+    g_t_hm: np.ndarray
+    g_t_nn: np.ndarray
+    G: sp.csr_matrix
+    g_s_hm: np.ndarray
+    geo_scale: float
 
 
-def _template_side(V: np.ndarray, F: np.ndarray, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Per-template work, the same for every scan: nodes (k,) by farthest-point sampling, their
-    edge-path geodesics (k, n) and the nodes' FPFH (k, 33) or None.
-    Nodes and FPFH are memoised on the template's bytes and the knobs that matter (the last two
-    templates); the geodesic rows come from :func:`template_geodesics`, whose cache the
-    registration's MLS start shares (the CC markers sit on these nodes)."""
-    key = (*mesh_key(V, F), cfg.n_nodes, cfg.seed, cfg.descriptor_radius if cfg.descriptor_weight > 0 else None)
-    hit = _TEMPLATE_CACHE.get(key)
-    if hit is None:
-        nodes = farthest_point_sampling(V, cfg.n_nodes, cfg.seed)
-        Dt = fpfh(V, vertex_normals(V, F), cfg.descriptor_radius)[nodes] if cfg.descriptor_weight > 0 else None
-        for arr in (nodes, Dt):
-            if arr is not None:
-                arr.setflags(write=False)
-        if len(_TEMPLATE_CACHE) >= 2:
-            _TEMPLATE_CACHE.pop(next(iter(_TEMPLATE_CACHE)))
-        hit = _TEMPLATE_CACHE[key] = (nodes, Dt)
-    nodes, Dt = hit
-    return nodes, template_geodesics(V, F, nodes), Dt
-
-
-def correlated_correspondence(
-    template_V: np.ndarray,
-    template_F: np.ndarray,
-    points: np.ndarray,
-    normals: np.ndarray | None,
-    hand_markers: MarkerPairs,
-    config: CCConfig = CCConfig(),
-    prior_vertices: np.ndarray | None = None,
-) -> CCResult:
-    """Correspondence markers between the template and a scan, by joint inference (see module doc).
-
-    ``prior_vertices`` (n, 3): where each template vertex is expected on the scan (e.g. a first
-    registration); with ``config.prior_weight`` > 0 it adds a unary pull and candidates near it
-    (without it the prior is the hand-marker MLS deformation).
-    Needs >= 3 hand markers. Returns a :class:`CCResult`; ``result.markers`` go to
-    :func:`scape_core.registration.register` together with the hand markers.
-    """
-    t0 = time.perf_counter()
-    cfg = config
-    V = np.asarray(template_V, float)
-    F = np.asarray(template_F, np.int64)
+def _scan_copy(points, normals, hand_markers: MarkerPairs, cfg: CCConfig):
+    """The scan validated, outliers dropped (``sampling.remove_outliers``), normals estimated when
+    not given: P (p, 3), N (p, 3); and its voxel copy Q (S, 3), QN (S, 3) at ``sampling.voxel``."""
     P, N = validate_scan(points, normals, where="scan")
     if hand_markers is None or len(hand_markers) < 3:
         raise InputError(f"correlated correspondence: needs at least 3 hand markers, got "
                          f"{0 if hand_markers is None else len(hand_markers)}")
-    if cfg.remove_outliers:
+    if cfg.sampling.remove_outliers:
         keep = remove_outliers(P)
         P = P[keep]
         N = N[keep] if N is not None else None
     if N is None:
 
         N = estimate_normals(P)
-    Q, QN = voxel_downsample(P, N, cfg.voxel)
-    times = {"prep": time.perf_counter() - t0}
+    Q, QN = voxel_downsample(P, N, cfg.sampling.voxel)
+    return P, N, Q, QN
 
-    # ---- template side: nodes, geodesics (the same for every scan of one template: cached)
-    t1 = time.perf_counter()
-    nodes, GT_nodes, Dt = _template_side(V, F, cfg)
-    k = len(nodes)
-    hm_vert = F[hand_markers.faces, np.argmax(hand_markers.bary, axis=1)]
+
+def _template_geodesics(pt: PreparedTemplate, hand_markers: MarkerPairs, cfg: CCConfig):
+    """Nodes, their FPFH, the hand markers' vertices hm_vert (K,) and the node geodesics to the
+    markers (unreached: 10 m) and to the other nodes, from the prepared template."""
+    s = cfg.sampling
+    nodes, Dt = pt.cc_nodes(s.n_nodes, s.seed, cfg.unary.descriptor_radius if cfg.unary.descriptor_weight > 0 else None)
+    GT_nodes = pt.geodesics(nodes)
+    hm_vert = pt.F[hand_markers.faces, np.argmax(hand_markers.bary, axis=1)]
     g_t_hm = GT_nodes[:, hm_vert]                                # (k, K) node -> hand marker
     g_t_nn = GT_nodes[:, nodes]                                  # (k, k)
     g_t_hm = np.where(np.isfinite(g_t_hm), g_t_hm, 10.0)
-    times["template_geodesics"] = time.perf_counter() - t1
+    return nodes, Dt, hm_vert, g_t_hm, g_t_nn
 
-    # ---- scan side: graph, geodesics to the hand markers
-    t1 = time.perf_counter()
-    G = knn_graph(Q, cfg.knn, 3.0 * cfg.voxel)
+
+def _scan_geodesics(pt: PreparedTemplate, Q: np.ndarray, hand_markers: MarkerPairs, hm_vert: np.ndarray,
+                    cfg: CCConfig):
+    """The scan's k-NN graph G over Q, its geodesics to the hand markers g_s_hm (S, K; unreached:
+    10 m), and the scale that maps the template's marker-to-marker geodesics onto the scan's (the
+    two discrete geodesics, mesh edge paths and k-NN paths, zigzag differently), in [0.7, 1.4]."""
+    G = knn_graph(Q, cfg.sampling.knn, 3.0 * cfg.sampling.voxel)
     tq = cKDTree(Q)
     _, hm_scan = tq.query(hand_markers.targets, workers=-1)
     g_s_hm = dijkstra(G, directed=False, indices=hm_scan).T     # (S, K)
     g_s_hm = np.where(np.isfinite(g_s_hm), g_s_hm, 10.0)
-    # calibrate the two discrete geodesics (mesh edge paths vs k-NN paths zigzag differently):
-    # the scale that maps template marker-to-marker geodesics onto the scan's
-    gt_mm = template_geodesics(V, F, hm_vert)[:, hm_vert]
+    gt_mm = pt.geodesics(hm_vert)[:, hm_vert]
     gs_mm = g_s_hm[hm_scan]
     iu = np.triu_indices(len(hm_vert), 1)
     ok = np.isfinite(gt_mm[iu]) & (gs_mm[iu] < 9.0) & (gt_mm[iu] > 0.05)
     geo_scale = float(np.median(gs_mm[iu][ok] / gt_mm[iu][ok])) if ok.sum() >= 2 else 1.0
     geo_scale = float(np.clip(geo_scale, 0.7, 1.4))
-    g_t_hm = g_t_hm * geo_scale
-    g_t_nn = g_t_nn * geo_scale
-    times["scan_geodesics"] = time.perf_counter() - t1
+    return G, g_s_hm, geo_scale
 
-    # ---- unary: geodesic signature + FPFH
-    t1 = time.perf_counter()
-    wk = np.exp(-g_t_hm / cfg.signature_range) * hand_markers.weights[None, :]   # (k, K)
+
+def _unary(geo: _Geodesics, Q: np.ndarray, QN: np.ndarray, hand_markers: MarkerPairs, pt: PreparedTemplate,
+           prior_vertices: np.ndarray | None, cfg: CCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Candidates cand (k, C) scan ids per node and their unary costs U (k, C): the geodesic
+    signature, the FPFH distance and (``unary.prior_weight`` > 0) the spatial prior, whose
+    candidates are half near the predicted position."""
+    u = cfg.unary
+    g_t_hm, g_s_hm, nodes = geo.g_t_hm, geo.g_s_hm, geo.nodes
+    k = len(nodes)
+    wk = np.exp(-g_t_hm / u.signature_range) * hand_markers.weights[None, :]   # (k, K)
     wk = wk / wk.sum(1, keepdims=True)
     # cost[i, s] = sum_K a[i,K] (g_t_hm[i,K] - g_s_hm[s,K])^2 with a = wk / sigma[i,K]^2 (the
     # scale grows with the template geodesic), expanded into three matrix products
-    a_ik = wk / (cfg.sigma_signature + cfg.sigma_pair_rel * g_t_hm) ** 2
+    a_ik = wk / (u.sigma_signature + cfg.pairwise.sigma_pair_rel * g_t_hm) ** 2
     Cs = ((a_ik * g_t_hm ** 2).sum(1)[:, None] - 2.0 * (a_ik * g_t_hm) @ g_s_hm.T + a_ik @ (g_s_hm ** 2).T)
     np.maximum(Cs, 0.0, out=Cs)                                  # rounding of the expansion
-    if cfg.descriptor_weight > 0:
-        Ds = fpfh(Q, QN, cfg.descriptor_radius)
+    if u.descriptor_weight > 0:
+        Ds = fpfh(Q, QN, u.descriptor_radius)
         # L1 distance of the normalised FPFH histograms, in [0, 2]
-        Cd = cdist(Dt, Ds, "cityblock")
-        Cs = Cs + cfg.descriptor_weight * Cd / max(float(np.median(Cd)), 1e-9)
-    C = min(cfg.n_candidates, len(Q))
-    if cfg.prior_weight > 0 and (prior_vertices is not None or len(hand_markers) >= 4):
+        Cd = cdist(geo.Dt, Ds, "cityblock")
+        Cs = Cs + u.descriptor_weight * Cd / max(float(np.median(Cd)), 1e-9)
+    C = min(cfg.sampling.n_candidates, len(Q))
+    if u.prior_weight > 0 and (prior_vertices is not None or len(hand_markers) >= 4):
         # spatial prior: where a geodesic moving-least-squares rigid deformation by the hand
         # markers puts each node (a weak unary term, and half of the candidates come from near it)
 
         if prior_vertices is not None:
             pred = np.asarray(prior_vertices, float)[nodes]
         else:
+            V, F = pt.V, pt.F
             s_, _, _ = similarity_transform(hand_markers.positions(V, F), hand_markers.targets, hand_markers.weights)
-            pred = mls_rigid_deform(V, F, hand_markers, scale=s_, h=0.05)[nodes]
+            pred = mls_rigid_deform(V, F, hand_markers, scale=s_, h=0.05, template=pt)[nodes]
         dpred = np.linalg.norm(Q[None, :, :] - pred[:, None, :], axis=2)            # (k, S)
-        Cs = Cs + cfg.prior_weight * (dpred / cfg.prior_sigma) ** 2
+        Cs = Cs + u.prior_weight * (dpred / u.prior_sigma) ** 2
         Cn = C // 2
         near = np.argpartition(dpred, Cn - 1, axis=1)[:, :Cn]
         best = np.argsort(Cs, axis=1)[:, :C]
@@ -278,12 +222,17 @@ def correlated_correspondence(
             cand[i] = merged
     else:
         cand = np.argpartition(Cs, C - 1, axis=1)[:, :C]             # (k, C) scan indices
-    U = np.take_along_axis(Cs, cand, axis=1)
-    times["unary"] = time.perf_counter() - t1
+    return cand, np.take_along_axis(Cs, cand, axis=1)
 
-    # ---- pairwise graph and costs
-    t1 = time.perf_counter()
-    order = np.argsort(g_t_nn, axis=1)[:, 1:cfg.neighbours + 1]
+
+def _pairwise(geo: _Geodesics, V: np.ndarray, Q: np.ndarray, cand: np.ndarray, cfg: CCConfig
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The node graph e (E, 2) (each node to its ``sampling.neighbours`` geodesically nearest
+    nodes) and the truncated pairwise costs Pw (E, C, C): scan geodesic and Euclidean distances
+    between the two candidates against the template's, in sigmas squared."""
+    g_t_nn, nodes = geo.g_t_nn, geo.nodes
+    k, C = cand.shape
+    order = np.argsort(g_t_nn, axis=1)[:, 1:cfg.sampling.neighbours + 1]
     e = np.sort(np.column_stack([np.repeat(np.arange(k), order.shape[1]), order.ravel()]), axis=1)
     e = np.unique(e, axis=0)
     # scan geodesics are needed from one end of each edge only: orient every edge out of a
@@ -298,7 +247,7 @@ def correlated_correspondence(
     # search radius of the scan geodesics: enough for 95 % of the node pairs (the rest, long
     # pairs, saturate at the truncation and constrain nothing)
     dmax = float(np.percentile(ge[np.isfinite(ge)], 95)) * 1.5 + 0.03
-    Gs = dijkstra(G, directed=False, indices=uniq, limit=dmax)   # (u, S); beyond the limit: inf
+    Gs = dijkstra(geo.G, directed=False, indices=uniq, limit=dmax)   # (u, S); beyond the limit: inf
     gt_ab = g_t_nn[e[:, 0], e[:, 1]]                              # (E,)
     et_ab = np.linalg.norm(V[nodes[e[:, 0]]] - V[nodes[e[:, 1]]], axis=1)
     ga = cand_u[e[:, 0]]                                          # (E, C) rows into Gs
@@ -306,17 +255,20 @@ def correlated_correspondence(
     gs_ab = Gs[ga[:, :, None], gb[:, None, :]]                   # (E, C, C)
     gs_ab[~np.isfinite(gs_ab)] = 10.0                            # unreached pairs (only these are read)
     es_ab = np.linalg.norm(Q[cand[e[:, 0]]][:, :, None, :] - Q[cand[e[:, 1]]][:, None, :, :], axis=-1)
-    sig = cfg.sigma_pair_rel * gt_ab + cfg.sigma_pair_abs
-    sig_e = cfg.sigma_pair_rel * et_ab + cfg.sigma_pair_abs
+    pw = cfg.pairwise
+    sig = pw.sigma_pair_rel * gt_ab + pw.sigma_pair_abs
+    sig_e = pw.sigma_pair_rel * et_ab + pw.sigma_pair_abs
     Pw = ((gs_ab - gt_ab[:, None, None]) / sig[:, None, None]) ** 2 + \
-        cfg.euclid_weight * ((es_ab - et_ab[:, None, None]) / sig_e[:, None, None]) ** 2
-    Pw = np.minimum(Pw, 25.0)                                     # truncated: robust to the odd bad pair
-    times["pairwise"] = time.perf_counter() - t1
+        pw.euclid_weight * ((es_ab - et_ab[:, None, None]) / sig_e[:, None, None]) ** 2
+    return e, np.minimum(Pw, 25.0)                                # truncated: robust to the odd bad pair
 
-    # ---- loopy BP
-    t1 = time.perf_counter()
-    B, lab, iters = _loopy_bp(U, e, Pw, cfg.iterations, cfg.damping)
-    times["bp"] = time.perf_counter() - t1
+
+def _accept(B: np.ndarray, lab: np.ndarray, e: np.ndarray, Pw: np.ndarray, cfg: CCConfig
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Per node the confidence (k,) of its MAP label (its normalised belief) and whether its
+    marker is accepted (k,) bool: confident enough and its neighbours agree (median pairwise
+    residual in sigmas within ``inference.max_pair_residual``)."""
+    k = len(lab)
     Bn = B - B.min(1, keepdims=True)
     prob = np.exp(-Bn)
     prob /= prob.sum(1, keepdims=True)
@@ -328,7 +280,62 @@ def correlated_correspondence(
         m = (e[:, 0] == a) | (e[:, 1] == a)
         if m.any():
             node_res[a] = float(np.median(r[m]))
-    accepted = (conf >= cfg.min_confidence) & (node_res <= cfg.max_pair_residual)
+    return conf, (conf >= cfg.inference.min_confidence) & (node_res <= cfg.inference.max_pair_residual)
+
+
+def correlated_correspondence(
+    template_V: np.ndarray,
+    template_F: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    hand_markers: MarkerPairs,
+    config: CCConfig = CCConfig(),
+    prior_vertices: np.ndarray | None = None,
+    template: PreparedTemplate | None = None,
+) -> CCResult:
+    """Correspondence markers between the template and a scan, by joint inference (see module doc).
+
+    ``prior_vertices`` (n, 3): where each template vertex is expected on the scan (e.g. a first
+    registration); with ``config.unary.prior_weight`` > 0 it adds a unary pull and candidates near
+    it (without it the prior is the hand-marker MLS deformation).
+    ``template``: a :class:`PreparedTemplate` of ``(template_V, template_F)`` that keeps the
+    template side for the next scan (else one is built for this call).
+    Needs >= 3 hand markers. Returns a :class:`CCResult`; ``result.markers`` go to
+    :func:`scape_core.registration.register` together with the hand markers.
+    """
+    t0 = time.perf_counter()
+    cfg = config
+    V = np.asarray(template_V, float)
+    F = np.asarray(template_F, np.int64)
+    P, N, Q, QN = _scan_copy(points, normals, hand_markers, cfg)
+    pt = prepared_template(V, F, template)
+    times = {"prep": time.perf_counter() - t0}
+
+    # ---- template side: nodes, geodesics (the same for every scan of one template: kept on pt)
+    t1 = time.perf_counter()
+    nodes, Dt, hm_vert, g_t_hm, g_t_nn = _template_geodesics(pt, hand_markers, cfg)
+    k = len(nodes)
+    times["template_geodesics"] = time.perf_counter() - t1
+
+    # ---- scan side: graph, geodesics to the hand markers, calibration
+    t1 = time.perf_counter()
+    G, g_s_hm, geo_scale = _scan_geodesics(pt, Q, hand_markers, hm_vert, cfg)
+    geo = _Geodesics(nodes, Dt, g_t_hm * geo_scale, g_t_nn * geo_scale, G, g_s_hm, geo_scale)
+    times["scan_geodesics"] = time.perf_counter() - t1
+
+    t1 = time.perf_counter()
+    cand, U = _unary(geo, Q, QN, hand_markers, pt, prior_vertices, cfg)
+    C = cand.shape[1]
+    times["unary"] = time.perf_counter() - t1
+
+    t1 = time.perf_counter()
+    e, Pw = _pairwise(geo, V, Q, cand, cfg)
+    times["pairwise"] = time.perf_counter() - t1
+
+    t1 = time.perf_counter()
+    B, lab, iters = _loopy_bp(U, e, Pw, cfg.inference.iterations, cfg.inference.damping)
+    times["bp"] = time.perf_counter() - t1
+    conf, accepted = _accept(B, lab, e, Pw, cfg)
     sel = cand[np.arange(k), lab]
     xyz = Q[sel]
     # snap to the nearest raw scan point (the voxel centroid can sit off the surface)

@@ -4,44 +4,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from scape_core.geometry.mesh import geodesic_from, mesh_key
 from scape_core.registration.markers import MarkerPairs
+from scape_core.registration.prepared import PreparedTemplate, prepared_template
 
-_GEODESIC_ROWS: dict = {}
 
-
-def template_geodesics(V: np.ndarray, F: np.ndarray, sources: np.ndarray) -> np.ndarray:
-    """(k, n) :func:`geodesic_from` rows for vertex ``sources`` (k,), memoised per template (the
-    last two, keyed on their bytes): the CC nodes and the markers of one template are the same
-    for every scan, so each row is computed once (identical values, read-only cache)."""
-    V = np.ascontiguousarray(V, dtype=np.float64)
-    F = np.ascontiguousarray(F, dtype=np.int64)
-    key = mesh_key(V, F)
-    rows = _GEODESIC_ROWS.get(key)
-    if rows is None:
-        if len(_GEODESIC_ROWS) >= 2:
-            _GEODESIC_ROWS.pop(next(iter(_GEODESIC_ROWS)))
-        rows = _GEODESIC_ROWS[key] = {}
-    sources = np.asarray(sources, dtype=np.int64).reshape(-1)
-    missing = [int(v) for v in dict.fromkeys(sources.tolist()) if int(v) not in rows]
-    if missing:
-        G = geodesic_from(V, F, np.array(missing))
-        G.setflags(write=False)
-        for v, row in zip(missing, G):
-            rows[v] = row
-    return np.stack([rows[int(v)] for v in sources]) if len(sources) else np.zeros((0, len(V)))
+def template_geodesics(V: np.ndarray, F: np.ndarray, sources: np.ndarray,
+                       template: PreparedTemplate | None = None) -> np.ndarray:
+    """(k, n) :func:`geodesic_from` rows of the template ``(V, F)`` for vertex ``sources`` (k,):
+    from ``template`` (a :class:`PreparedTemplate` of ``(V, F)``, which computes each row once
+    and keeps it) when given, else computed for this call."""
+    return prepared_template(V, F, template).geodesics(sources)
 
 
 def mls_rigid_deform(X0: np.ndarray, F: np.ndarray, markers: MarkerPairs, power: float = 3.0,
-                     scale: float = 1.0, h: float = 0.02) -> np.ndarray:
-    """Moving-least-squares rigid deformation (Schaefer et al. 2006) of the template by the markers,
-    with *geodesic* weights: each vertex gets the rotation + translation that best maps the
-    template markers near it (along the surface) onto their scan positions. Articulation is
-    captured when there are markers on every limb segment. Returns (n, 3)."""
-    n = X0.shape[0]
+                     scale: float = 1.0, h: float = 0.02, template: PreparedTemplate | None = None) -> np.ndarray:
+    """Moving-least-squares rigid deformation (Schaefer et al. 2006) of the template ``(X0, F)``
+    by the markers, with *geodesic* weights: each vertex gets the rotation + translation that
+    best maps the template markers near it (along the surface) onto their scan positions.
+    Articulation is captured when there are markers on every limb segment. ``template``: a
+    :class:`PreparedTemplate` of ``(X0, F)`` whose geodesic rows are used (and kept). Returns (n, 3)."""
     src_pts = markers.positions(X0, F)                          # (k, 3)
     corner = F[markers.faces, np.argmax(markers.bary, axis=1)]   # nearest vertex of each marker
-    G = template_geodesics(X0, F, corner)                       # (k, n), memoised per template
+    G = template_geodesics(X0, F, corner, template)             # (k, n)
     G = np.where(np.isfinite(G), G, G[np.isfinite(G)].max() * 10 if np.isfinite(G).any() else 1.0)
     W = markers.weights[:, None] / (G + h) ** power             # (k, n)
     W = W / W.sum(0, keepdims=True)

@@ -1,15 +1,12 @@
-"""Markers for registration: template surface points (triangle, barycentric) paired with scan positions."""
+"""Markers for registration: template surface points (triangle, barycentric) paired with scan positions
+(named markers are bound to a template by :func:`scape_core.registration.bind_markers`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-
-from scape_core.errors import InputError
-from scape_core.geometry.proximity import closest_surface_points
 
 
 @dataclass(frozen=True)
@@ -66,25 +63,3 @@ class MarkerPairs:
         w = np.ones(len(vertex_ids)) if weights is None else np.asarray(weights, float)
         nm = names if names is not None else tuple(f"cc_{int(v)}" for v in vertex_ids)
         return MarkerPairs(faces, bary, np.asarray(targets, float).reshape(-1, 3), w, tuple(nm))
-
-
-def bind_markers(V: np.ndarray, F: np.ndarray, template_markers: dict[str, Any], scan_markers: dict[str, Any],
-                 where: str = "scan markers") -> MarkerPairs:
-    """Pair named template markers (positions on/near the template) with the scan's markers of the same name.
-
-    Every scan marker must name a template marker (InputError otherwise); template markers
-    the scan lacks are ignored. Template positions are snapped to the closest surface point.
-    """
-    unknown = sorted(set(scan_markers) - set(template_markers))
-    if unknown:
-        raise InputError(f"{where}: marker(s) {', '.join(unknown)} not among the template markers "
-                         f"({', '.join(sorted(template_markers))})")
-    names = tuple(n for n in template_markers if n in scan_markers)
-    if not names:
-        return MarkerPairs.concat()
-    tp = np.array([np.asarray(template_markers[n], float) for n in names])
-    sp_ = np.array([np.asarray(scan_markers[n], float) for n in names])
-    if not (np.isfinite(tp).all() and np.isfinite(sp_).all()):
-        raise InputError(f"{where}: NaN or infinite marker coordinates")
-    face, bary, _ = closest_surface_points(V, F, tp)
-    return MarkerPairs(face, bary, sp_, np.ones(len(names)), names)

@@ -54,6 +54,7 @@ from scape_core.geometry.sparse import SparseSPD
 from scape_core.registration.config import RegistrationConfig, RegistrationResult
 from scape_core.registration.geodesics import mls_rigid_deform
 from scape_core.registration.markers import MarkerPairs
+from scape_core.registration.prepared import PreparedTemplate, prepared_template
 from scape_core.registration.scan_input import PreparedScan, prepare_scan
 
 log = logging.getLogger(__name__)
@@ -103,7 +104,7 @@ class ArapSolver:
     """Sparse ARAP + soft constraints; one pattern for every matrix it builds.
 
     ``smoothing`` random-walk steps average the per-vertex edge covariances before the
-    rotations are fitted (see ``RegistrationConfig.rotation_smoothing``)."""
+    rotations are fitted (see ``ArapPrior.rotation_smoothing``)."""
 
     def __init__(self, X0: np.ndarray, F: np.ndarray, B: sp.csr_matrix | None, smoothing: int = 0):
         self.X0 = X0
@@ -206,6 +207,228 @@ class ArapSolver:
         return J @ np.ascontiguousarray(R.transpose(2, 0, 1)).reshape(3 * self.n, 3)
 
 
+def data_pairs(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_distance: float, cfg: RegistrationConfig
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The data pairs of the mesh ``(X, F)`` on ``scan``: each vertex's closest scan point within
+    ``max_distance`` (m), kept when the normals agree (``data.normal_angle_deg``) and the scan is
+    under the vertex (tangential offset within ``data.tangential_factor`` x the spacing, at least
+    3 mm, or 0.7 x the normal distance). Returns ok (n,) bool, dn (n,) signed normal distance (m),
+    nq (n, 3) the scan normals (oriented against the mesh when the scan had none), p (n, 3) the
+    scan points."""
+    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
+    cos_max = np.cos(np.radians(cfg.data.normal_angle_deg))
+    tang_max = max(cfg.data.tangential_factor * spacing, 0.003)
+    Nx = vertex_normals(X, F)
+    d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=max_distance)
+    ok = np.isfinite(d)
+    idx_c = np.where(ok, idx, 0)
+    p = P[idx_c]
+    nq = N[idx_c]
+    if not scan.normals_given:
+        nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
+    diff = X - p
+    dn = np.einsum("ij,ij->i", diff, nq)
+    tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
+    cosang = np.einsum("ij,ij->i", nq, Nx)
+    ok &= (cosang >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
+    return ok, dn, nq, p
+
+
+class LevelSolver:
+    """The coarse-to-fine solve of one :func:`register` call on a mesh of the template's faces F.
+
+    Holds the ARAP term (``arap``, rebuilt at each level's start for ``arap.rest_shape`` "level",
+    its edges scaled by ``edge_factor`` (E,) when the joints are softened), the marker matrix
+    ``B`` (k, n) of ``markers`` (the first ``n_fine`` hand markers, the rest coarse), the coarse
+    markers' current weight factors ``fade`` (k,) and one sparse factor, refactored per ICP
+    iteration (its pattern never changes). :meth:`marker_only` runs the markers-only start,
+    :meth:`run_levels` the levels; ``levels`` collects their diagnostics.
+    """
+
+    def __init__(self, F: np.ndarray, arap: ArapSolver, B: sp.csr_matrix | None, markers: MarkerPairs | None,
+                 n_fine: int, cfg: RegistrationConfig, edge_factor: np.ndarray | None):
+        self.F, self.arap, self.B, self.markers = F, arap, B, markers
+        self.n_fine, self.cfg, self.edge_factor = n_fine, cfg, edge_factor
+        self.k_m = len(markers) if markers is not None else 0
+        self.fade = np.ones(self.k_m)
+        self.factor: SparseSPD | None = None
+        self.total_iterations = 0
+        self.levels: list[dict] = []
+
+    def solve(self, ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int) -> np.ndarray:
+        """``inner`` local/global ARAP iterations from X (n, 3) at stiffness ``ws``, data weights
+        wd (n,) toward targets T (n, 3) and marker weight ``wm`` (times each marker's confidence
+        and fade); one factorisation. Returns the new X (n, 3)."""
+        B, markers = self.B, self.markers
+        if B is not None:
+            cw = wm * markers.weights * self.fade
+            Bw = (B.T @ sp.diags(cw) @ B)
+            rhs_m = B.T @ (cw[:, None] * markers.targets)
+        else:
+            Bw, rhs_m = None, 0.0
+        A = self.arap.matrix(ws, wd, wm, Bw)
+        if self.factor is None:
+            self.factor = SparseSPD(A)
+        else:
+            self.factor.refactor(A)
+        base = wd[:, None] * T + rhs_m + 1e-6 * X     # tiny pull to the start: SPD even with no data
+        for _ in range(inner):
+            R = self.arap.rotations(X)
+            X = self.factor.solve(ws * self.arap.rhs_arap(R) + base)
+        return X
+
+    def marker_only(self, X: np.ndarray) -> np.ndarray:
+        """The markers-only ARAP start (pose), stiff: the first level's stiffness, 10 x its marker
+        weight, ``levels.marker_only_iterations`` inner iterations, no data."""
+        L = self.cfg.levels
+        n = len(X)
+        return self.solve(L.stiffness[0], np.zeros(n), np.zeros_like(X), L.marker_weight[0] * 10, X,
+                          L.marker_only_iterations)
+
+    def _start_level(self, lev: int, X: np.ndarray) -> float:
+        """Set the coarse markers' fade for level ``lev`` (and, for rest shape "level", the ARAP
+        term's rest shape to X); returns the level's coarse-marker scale tau (m, 0 = off)."""
+        L = self.cfg.levels
+        self.fade = np.ones(self.k_m)
+        self.fade[self.n_fine:] = L.coarse_marker_fade[min(lev, len(L.coarse_marker_fade) - 1)]
+        if self.cfg.arap.rest_shape == "level" and lev > 0:
+            # the ARAP rest shape becomes the previous level's fit: each level regularises the
+            # *change* it makes, so stiffness never pulls back toward the template's pose
+            self.arap = ArapSolver(X, self.F, self.B, self.cfg.arap.rotation_smoothing)
+            if self.edge_factor is not None:
+                self.arap.scale_edges(self.edge_factor)
+            self.factor = None
+        return L.coarse_marker_tau[min(lev, len(L.coarse_marker_tau) - 1)]
+
+    def run_level(self, lev: int, X: np.ndarray, scan: PreparedScan,
+                  progress: Callable[[str, int, int], None] | None) -> np.ndarray:
+        """The ICP iterations of level ``lev`` from X (n, 3): data pairs, robust weights,
+        (IRLS) coarse-marker weights, one solve each, Anderson-accelerated when ``levels.anderson``;
+        until the largest vertex move is below ``levels.tol``. Appends the level's diagnostics."""
+        cfg, L = self.cfg, self.cfg.levels
+        ws, wm, dmax = L.stiffness[lev], L.marker_weight[lev], L.max_distance[lev]
+        tau = self._start_level(lev, X)
+        n_fine = self.n_fine
+        moved = np.inf
+        it = 0
+        acc = np.zeros(len(X), bool)
+        res = np.zeros(0)
+        accel = Anderson(L.anderson) if L.anderson > 0 else None   # history restarts every level
+        for it in range(L.iterations):
+            ok, dn, nq, p = data_pairs(X, self.F, scan, dmax, cfg)
+            T = X - dn[:, None] * nq                              # foot on the scan's tangent plane
+            T = (1 - cfg.data.point_to_point) * T + cfg.data.point_to_point * p
+            rs = cfg.data.robust_scale
+            wd = np.where(ok, rs ** 2 / (rs ** 2 + dn ** 2) ** 1, 0.0)
+            if self.k_m > n_fine and tau > 0:
+                # IRLS: approximate (CC) markers far from where the fit puts them lose weight
+                rm = np.linalg.norm(self.B[n_fine:] @ X - self.markers.targets[n_fine:], axis=1)
+                self.fade[n_fine:] = L.coarse_marker_fade[min(lev, len(L.coarse_marker_fade) - 1)] * \
+                    tau ** 2 / (tau ** 2 + rm ** 2)
+            Xn = self.solve(ws, wd, T, wm, X, L.inner)
+            if accel is not None:
+                Xn = accel.step(X, Xn)
+            moved = float(np.sqrt(((Xn - X) ** 2).sum(1)).max())
+            X = Xn
+            self.total_iterations += 1
+            acc = ok
+            res = np.abs(dn[ok])
+            if progress:
+                progress("register", lev * L.iterations + it + 1, L.n_levels * L.iterations)
+            if moved < L.tol:
+                break
+        self.levels.append({"level": lev, "stiffness": ws, "marker_weight": wm, "max_distance_m": dmax,
+                            "iterations": it + 1, "last_move_m": moved, "coverage": float(acc.mean()),
+                            "anderson_restarts": accel.restarts if accel is not None else 0,
+                            "residual_median_m": float(np.median(res)) if len(res) else float("nan")})
+        return X
+
+    def run_levels(self, X: np.ndarray, scan: PreparedScan,
+                   progress: Callable[[str, int, int], None] | None = None) -> np.ndarray:
+        """Every level of ``levels``, coarse to fine, from X (n, 3); returns the fit (n, 3)."""
+        for lev in range(self.cfg.levels.n_levels):
+            X = self.run_level(lev, X, scan, progress)
+        return X
+
+
+def merged_markers(markers: MarkerPairs | None, coarse_markers: MarkerPairs | None
+                   ) -> tuple[MarkerPairs | None, int]:
+    """The hand markers followed by the coarse ones, and how many hand (fine) markers lead.
+    Raises :class:`InputError` on non-finite targets."""
+    n_fine = len(markers) if markers is not None else 0
+    if coarse_markers is not None and len(coarse_markers):
+        markers = MarkerPairs.concat(markers, coarse_markers)
+    if markers is not None and len(markers) and not np.isfinite(markers.targets).all():
+        raise InputError("markers: NaN or infinite target positions")
+    return markers, n_fine
+
+
+def initial_shape(X0: np.ndarray, F: np.ndarray, markers: MarkerPairs | None, B: sp.csr_matrix | None, n_fine: int,
+                  initial_vertices: np.ndarray | None, cfg: RegistrationConfig, template: PreparedTemplate
+                  ) -> tuple[np.ndarray, float]:
+    """The start (n, 3) of a :func:`register` call and the rest shape's scale: ``initial_vertices``
+    (scale: the surface-area ratio when ``start.allow_scale``), else a marker similarity (>= 3
+    markers), then the geodesic MLS deformation (``start.mls_init``, >= 4 markers), else the
+    template."""
+    st = cfg.start
+    scale = 1.0
+    if initial_vertices is not None:
+        X = np.asarray(initial_vertices, dtype=np.float64).copy()
+        if X.shape != X0.shape:
+            raise InputError(f"initial_vertices: shape {X.shape}, expected {X0.shape}")
+        if st.allow_scale:
+            # the start's size scales the template rest shape: sqrt of the surface-area ratio
+            # (a marker similarity would read bent knees as a smaller body)
+            scale = float(np.sqrt(triangle_areas(X, F).sum() / triangle_areas(X0, F).sum()))
+    elif B is not None and len(markers) >= 3:
+        scale, Rg, tg = similarity_transform(B @ X0, markers.targets, markers.weights, st.allow_scale)
+        X = scale * X0 @ Rg.T + tg
+        if st.mls_init and len(markers) >= 4:
+            mls_m = markers
+            if not st.mls_coarse and n_fine >= 4:
+                mls_m = MarkerPairs(markers.faces[:n_fine], markers.bary[:n_fine], markers.targets[:n_fine],
+                                    markers.weights[:n_fine], markers.names[:n_fine])
+            if len(mls_m) > n_fine:
+                w_mls = mls_m.weights.copy()
+                w_mls[:n_fine] *= st.mls_hand_weight
+                mls_m = MarkerPairs(mls_m.faces, mls_m.bary, mls_m.targets, w_mls, mls_m.names)
+            X = mls_rigid_deform(X0, F, mls_m, scale=scale, h=st.mls_smoothing, template=template)
+    else:
+        X = X0.copy()
+    return X, scale
+
+
+def arap_term(X0: np.ndarray, F: np.ndarray, X: np.ndarray, B: sp.csr_matrix | None, scale: float,
+              cfg: RegistrationConfig, from_fit: bool, initial_distortion: float | None,
+              arap_template: "ArapSolver | None") -> tuple[ArapSolver, np.ndarray | None]:
+    """The ARAP term of a :func:`register` call and its joint-softening edge factors (E,) or None.
+
+    Rest shape: the template scaled by ``scale`` (``arap_template`` rescaled when it fits), else
+    the start X. In a pass started from a fit (``from_fit``) whose distortion (``initial_distortion``
+    or measured) is within ``checks.fail_distortion``, the edges are softened where the fit bends
+    (``arap.joint_softening_deg``; rotations against the template)."""
+    ap = cfg.arap
+    n = X0.shape[0]
+    # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
+    if ap.rest_shape == "template" and arap_template is not None and arap_template.n == n \
+            and arap_template.smoothing == ap.rotation_smoothing:
+        solver_A = arap_template.rescaled(scale)
+    else:
+        solver_A = ArapSolver(X0 * scale if ap.rest_shape == "template" else X, F, B, ap.rotation_smoothing)
+    edge_factor = None
+    if from_fit and ap.joint_softening_deg > 0 and \
+            (initial_distortion if initial_distortion is not None and np.isfinite(initial_distortion)
+             else registration_distortion(X, X0, F)[0]) <= cfg.checks.fail_distortion:
+        # the start is a fit: soften the regulariser where it bends. Not from a start already too
+        # distorted to pass: its bends are not joints. Rotations against the template: the
+        # solver's own when its rest shape is the (scaled) template (a uniform scale leaves the
+        # rotations as they are), else the template's
+        ref = solver_A if ap.rest_shape == "template" else ArapSolver(X0, F, None, ap.rotation_smoothing)
+        edge_factor = ref.joint_factors(X, np.radians(ap.joint_softening_deg), ap.joint_softening_floor)
+        solver_A.scale_edges(edge_factor)
+    return solver_A, edge_factor
+
+
 def register(
     template_V: np.ndarray,
     template_F: np.ndarray,
@@ -219,198 +442,73 @@ def register(
     initial_distortion: float | None = None,
     template_checked: bool = False,
     arap_template: "ArapSolver | None" = None,
+    template: PreparedTemplate | None = None,
 ) -> RegistrationResult:
     """Deform the template onto a scan.
 
     template_V (n, 3), template_F (m, 3): the template (checked manifold).
     points (p, 3), normals (p, 3) or None (estimated and oriented against the template); or
     points a :class:`PreparedScan` (from :func:`prepare_scan`, then ``normals`` is ignored and
-    ``config.remove_outliers`` / ``voxel`` were applied when it was prepared): passes over one
-    scan share its outlier test, averaging and search tree.
+    ``config.scan`` was applied when it was prepared): passes over one scan share its outlier
+    test, averaging and search tree.
     initial_distortion: :func:`registration_distortion` of ``initial_vertices`` when the caller
     has it (a previous pass's result), else it is computed for the joint-softening gate.
     template_checked: the caller has run :func:`check_template` on this template already;
     arap_template: the ARAP term of the unscaled template with these ``markers`` (built once by
-    :func:`refine` for all its passes; used when ``config.rest_shape`` is "template").
+    :func:`refine` for all its passes; used when ``config.arap.rest_shape`` is "template").
+    template: a :class:`PreparedTemplate` of ``(template_V, template_F)`` (its geodesic rows serve
+    the MLS start and are kept; else one is built for this call).
     markers: template surface points paired with scan positions (>= 3 for the initial
     similarity alignment; without markers the template must already be roughly aligned).
     initial_vertices (n, 3): start from this instead of the marker-aligned template.
     coarse_markers: approximate markers (e.g. Correlated Correspondence) that guide the coarse
-    levels and fade out (``config.coarse_marker_fade`` per level) so the data decides the fine fit.
-    Returns a :class:`RegistrationResult`; ``converged`` is False (with the residual
+    levels and fade out (``config.levels.coarse_marker_fade`` per level) so the data decides the
+    fine fit. Returns a :class:`RegistrationResult`; ``converged`` is False (with the residual
     recorded) when the final fit is poor.
     """
     t_start = time.perf_counter()
     times: dict[str, float] = {}
     X0 = np.asarray(template_V, dtype=np.float64)
     F = np.asarray(template_F, dtype=np.int64)
+    pt = prepared_template(X0, F, template)
     if not template_checked:
-        check_template(X0, F)
+        pt.check()
     n = X0.shape[0]
     cfg = config
-    n_fine = len(markers) if markers is not None else 0
-    if coarse_markers is not None and len(coarse_markers):
-        markers = MarkerPairs.concat(markers, coarse_markers)
-    if markers is not None and len(markers) and not np.isfinite(markers.targets).all():
-        raise InputError("markers: NaN or infinite target positions")
+    markers, n_fine = merged_markers(markers, coarse_markers)
 
     t0 = time.perf_counter()
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, cfg)
-    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
-    normals_given, n_removed = scan.normals_given, scan.n_removed
     times["scan_prep"] = time.perf_counter() - t0
 
-    # ---- initial alignment from markers (similarity)
     B = markers.matrix(F, n) if markers is not None and len(markers) else None
-    scale = 1.0
-    if initial_vertices is not None:
-        X = np.asarray(initial_vertices, dtype=np.float64).copy()
-        if X.shape != X0.shape:
-            raise InputError(f"initial_vertices: shape {X.shape}, expected {X0.shape}")
-        if cfg.allow_scale:
-            # the start's size scales the template rest shape: sqrt of the surface-area ratio
-            # (a marker similarity would read bent knees as a smaller body)
-            scale = float(np.sqrt(triangle_areas(X, F).sum() / triangle_areas(X0, F).sum()))
-    elif B is not None and len(markers) >= 3:
-        scale, Rg, tg = similarity_transform(B @ X0, markers.targets, markers.weights, cfg.allow_scale)
-        X = scale * X0 @ Rg.T + tg
-        if cfg.mls_init and len(markers) >= 4:
-            mls_m = markers
-            if not cfg.mls_coarse and n_fine >= 4:
-                mls_m = MarkerPairs(markers.faces[:n_fine], markers.bary[:n_fine], markers.targets[:n_fine],
-                                    markers.weights[:n_fine], markers.names[:n_fine])
-            if len(mls_m) > n_fine:
-                w_mls = mls_m.weights.copy()
-                w_mls[:n_fine] *= cfg.mls_hand_weight
-                mls_m = MarkerPairs(mls_m.faces, mls_m.bary, mls_m.targets, w_mls, mls_m.names)
-            X = mls_rigid_deform(X0, F, mls_m, scale=scale, h=cfg.mls_smoothing)
-    else:
-        X = X0.copy()
-    # ARAP rest shape: the (scaled) template, so a global scale from the markers is not fought
-    if cfg.rest_shape == "template" and arap_template is not None and arap_template.n == n \
-            and arap_template.smoothing == cfg.rotation_smoothing:
-        solver_A = arap_template.rescaled(scale)
-    else:
-        solver_A = ArapSolver(X0 * scale if cfg.rest_shape == "template" else X, F, B, cfg.rotation_smoothing)
-    edge_factor = None
-    if initial_vertices is not None and cfg.joint_softening_deg > 0 and \
-            (initial_distortion if initial_distortion is not None and np.isfinite(initial_distortion)
-             else registration_distortion(X, X0, F)[0]) <= cfg.fail_distortion:
-        # the start is a fit: soften the regulariser where it bends (rotations against the
-        # template). Not from a start already too distorted to pass: its bends are not joints
-        # rotations against the template: the solver's own when its rest shape is the (scaled)
-        # template (a uniform scale leaves the rotations as they are), else the template's
-        ref = solver_A if cfg.rest_shape == "template" else ArapSolver(X0, F, None, cfg.rotation_smoothing)
-        edge_factor = ref.joint_factors(X, np.radians(cfg.joint_softening_deg), cfg.joint_softening_floor)
-        solver_A.scale_edges(edge_factor)
-    k_m = len(markers) if markers is not None else 0
-
-    def solve_level(ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
-                     factor: SparseSPD | None) -> tuple[np.ndarray, SparseSPD]:
-        if B is not None:
-            cw = wm * markers.weights * fade_vec
-            Bw = (B.T @ sp.diags(cw) @ B)
-            rhs_m = B.T @ (cw[:, None] * markers.targets)
-        else:
-            Bw, rhs_m = None, 0.0
-        A = solver_A.matrix(ws, wd, wm, Bw)
-        if factor is None:
-            factor = SparseSPD(A)
-        else:
-            factor.refactor(A)
-        base = wd[:, None] * T + rhs_m + 1e-6 * X     # tiny pull to the start: SPD even with no data
-        for _ in range(inner):
-            R = solver_A.rotations(X)
-            X = factor.solve(ws * solver_A.rhs_arap(R) + base)
-        return X, factor
-
-    factor: SparseSPD | None = None
-    fade_vec = np.ones(k_m)
-    levels: list[dict] = []
+    X, scale = initial_shape(X0, F, markers, B, n_fine, initial_vertices, cfg, pt)
+    solver_A, edge_factor = arap_term(X0, F, X, B, scale, cfg, initial_vertices is not None, initial_distortion,
+                                      arap_template)
+    run = LevelSolver(F, solver_A, B, markers, n_fine, cfg, edge_factor)
     t0 = time.perf_counter()
-    # ---- marker-only ARAP (pose), stiff
-    if B is not None and k_m >= 3 and cfg.marker_only_iterations > 0 and initial_vertices is None:
-        wd = np.zeros(n)
-        X, factor = solve_level(cfg.stiffness[0], wd, np.zeros_like(X), cfg.marker_weight[0] * 10, X,
-                                 cfg.marker_only_iterations, factor)
+    if B is not None and run.k_m >= 3 and cfg.levels.marker_only_iterations > 0 and initial_vertices is None:
+        X = run.marker_only(X)
     times["marker_arap"] = time.perf_counter() - t0
 
-    # ---- coarse-to-fine ICP
     t0 = time.perf_counter()
-    cos_max = np.cos(np.radians(cfg.normal_angle_deg))
-    tang_max = max(cfg.tangential_factor * spacing, 0.003)
-    total_it = 0
-    acc = np.zeros(n, bool)
-    res = np.zeros(0)
-    n_levels = len(cfg.stiffness)
-    for lev, (ws, wm, dmax) in enumerate(zip(cfg.stiffness, cfg.marker_weight, cfg.max_distance)):
-        fade_vec = np.ones(k_m)
-        fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)]
-        tau = cfg.coarse_marker_tau[min(lev, len(cfg.coarse_marker_tau) - 1)]
-        if cfg.rest_shape == "level" and lev > 0:
-            # the ARAP rest shape becomes the previous level's fit: each level regularises the
-            # *change* it makes, so stiffness never pulls back toward the template's pose
-            solver_A = ArapSolver(X, F, B, cfg.rotation_smoothing)
-            if edge_factor is not None:
-                solver_A.scale_edges(edge_factor)
-            factor = None
-        moved = np.inf
-        it = 0
-        accel = Anderson(cfg.anderson) if cfg.anderson > 0 else None   # history restarts every level
-        for it in range(cfg.iterations):
-            Nx = vertex_normals(X, F)
-            d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=dmax)
-            ok = np.isfinite(d)
-            idx_c = np.where(ok, idx, 0)
-            p = P[idx_c]
-            nq = N[idx_c]
-            if not normals_given:
-                nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
-            diff = X - p
-            dn = np.einsum("ij,ij->i", diff, nq)
-            tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
-            cosang = np.einsum("ij,ij->i", nq, Nx)
-            ok &= (cosang >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
-            T = X - dn[:, None] * nq                              # foot on the scan's tangent plane
-            T = (1 - cfg.point_to_point) * T + cfg.point_to_point * p
-            rs = cfg.robust_scale
-            wd = np.where(ok, rs ** 2 / (rs ** 2 + dn ** 2) ** 1, 0.0)
-            if k_m > n_fine and tau > 0:
-                # IRLS: approximate (CC) markers far from where the fit puts them lose weight
-                rm = np.linalg.norm(B[n_fine:] @ X - markers.targets[n_fine:], axis=1)
-                fade_vec[n_fine:] = cfg.coarse_marker_fade[min(lev, len(cfg.coarse_marker_fade) - 1)] * \
-                    tau ** 2 / (tau ** 2 + rm ** 2)
-            Xn, factor = solve_level(ws, wd, T, wm, X, cfg.inner, factor)
-            if accel is not None:
-                Xn = accel.step(X, Xn)
-            moved = float(np.sqrt(((Xn - X) ** 2).sum(1)).max())
-            X = Xn
-            total_it += 1
-            acc = ok
-            res = np.abs(dn[ok])
-            if progress:
-                progress("register", lev * cfg.iterations + it + 1, n_levels * cfg.iterations)
-            if moved < cfg.tol:
-                break
-        levels.append({"level": lev, "stiffness": ws, "marker_weight": wm, "max_distance_m": dmax,
-                       "iterations": it + 1, "last_move_m": moved, "coverage": float(acc.mean()),
-                       "anderson_restarts": accel.restarts if accel is not None else 0,
-                       "residual_median_m": float(np.median(res)) if len(res) else float("nan")})
+    X = run.run_levels(X, scan, progress)
     times["icp"] = time.perf_counter() - t0
 
     # ---- final diagnostics: exact point-to-plane residual of the final mesh
     fit = assess_fit(X, X0, F, scan, markers, cfg)
     converged = not fit["problems"]
+    total_it, factor = run.total_iterations, run.factor
     msg = ("converged" if converged else "did not converge: " + "; ".join(fit["problems"])) + \
         f" (median residual {fit['residual_median'] * 1000:.2f} mm, coverage {fit['coverage']:.0%}, {total_it} ICP iterations)"
     times["total"] = time.perf_counter() - t_start
     return RegistrationResult(
         vertices=X, converged=converged, message=msg, iterations=total_it, residual_median=fit["residual_median"],
         residual_p95=fit["residual_p95"], coverage=fit["coverage"], marker_rms=fit["marker_rms"],
-        levels=tuple(levels) + ({"outliers_removed": n_removed, "scan_spacing_m": spacing,
-                                 "n_markers": k_m, "factorisations": factor.n_factor if factor else 0,
-                                 "softened_edge_share": float((edge_factor < 0.5).mean()) if edge_factor is not None
-                                 else 0.0},),
+        levels=tuple(run.levels) + ({"outliers_removed": scan.n_removed, "scan_spacing_m": scan.spacing,
+                                     "n_markers": run.k_m, "factorisations": factor.n_factor if factor else 0,
+                                     "softened_edge_share": float((edge_factor < 0.5).mean())
+                                     if edge_factor is not None else 0.0},),
         times=times, solver=factor.backend if factor else "", distortion=fit["distortion"],
         stretched_area=fit["stretched_area"])
 
@@ -420,37 +518,26 @@ def assess_fit(X: np.ndarray, X0: np.ndarray, F: np.ndarray, scan: PreparedScan,
     """The end-of-fit diagnostics of :func:`register` for vertices ``X`` (n, 3) of the template
     ``(X0, F)`` on ``scan``: the exact point-to-plane residual of the accepted data pairs (median,
     p95, m; the finest level's pair tests), the coverage, the markers' RMS (m), the distortion
-    against the template and the list of ``problems`` that make the fit unconverged."""
-    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
-    cos_max = np.cos(np.radians(cfg.normal_angle_deg))
-    tang_max = max(cfg.tangential_factor * spacing, 0.003)
-    Nx = vertex_normals(X, F)
-    d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=cfg.max_distance[-1])
-    ok = np.isfinite(d)
-    idx_c = np.where(ok, idx, 0)
-    nq = N[idx_c]
-    if not scan.normals_given:
-        nq = np.where((np.einsum("ij,ij->i", nq, Nx) < 0)[:, None], -nq, nq)
-    diff = X - P[idx_c]
-    dn = np.einsum("ij,ij->i", diff, nq)
-    tang = np.linalg.norm(diff - dn[:, None] * nq, axis=1)
-    ok &= (np.einsum("ij,ij->i", nq, Nx) >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
+    against the template and the list of ``problems`` that make the fit unconverged
+    (``config.checks``)."""
+    ok, dn, _, _ = data_pairs(X, F, scan, cfg.levels.max_distance[-1], cfg)
     res = np.abs(dn[ok])
     coverage = float(ok.mean())
     r_med = float(np.median(res)) if len(res) else float("inf")
     r_p95 = float(np.percentile(res, 95)) if len(res) else float("inf")
     k_m = len(markers) if markers is not None else 0
     m_rms = float(np.sqrt(((markers.positions(X, F) - markers.targets) ** 2).sum(1).mean())) if k_m else float("nan")
+    chk = cfg.checks
     problems = []
     if not np.isfinite(X).all():
         problems.append("non-finite vertices")
-    if r_med > cfg.fail_residual:
-        problems.append(f"median residual {r_med * 1000:.1f} mm > {cfg.fail_residual * 1000:.1f} mm")
-    if coverage < cfg.fail_coverage:
-        problems.append(f"only {coverage:.0%} of vertices near the scan (< {cfg.fail_coverage:.0%})")
+    if r_med > chk.fail_residual:
+        problems.append(f"median residual {r_med * 1000:.1f} mm > {chk.fail_residual * 1000:.1f} mm")
+    if coverage < chk.fail_coverage:
+        problems.append(f"only {coverage:.0%} of vertices near the scan (< {chk.fail_coverage:.0%})")
     distortion, stretched = (registration_distortion(X, X0, F) if np.isfinite(X).all() else (float("inf"), 1.0))
-    if distortion > cfg.fail_distortion:
-        problems.append(f"distortion {distortion:.3f} > {cfg.fail_distortion:.3f}: the fit stretches the template far "
+    if distortion > chk.fail_distortion:
+        problems.append(f"distortion {distortion:.3f} > {chk.fail_distortion:.3f}: the fit stretches the template far "
                         f"more than good fits do ({stretched:.1%} of its area beyond 1.5x), likely misregistered")
     return {"residual_median": r_med, "residual_p95": r_p95, "coverage": coverage, "marker_rms": m_rms,
             "distortion": distortion, "stretched_area": stretched, "problems": problems}

@@ -15,9 +15,8 @@ open3d, :func:`scape_core.template.decimate`) and two maps:
   surface.
 
 Markers on the fine template are moved onto the proxy through the same closest-point map.
-The proxy and the maps depend only on the template: they are memoised on its bytes (the last
-two templates), so registering many scans to one template builds them once (about 2.5 s at
-12,500 -> 3,000 vertices on the 2-core machine).
+The proxy and the maps depend only on the template: :class:`scape_core.registration.PreparedTemplate`
+keeps the proxy it builds, so registering many scans to one template builds it once.
 
 Shapes: fine template ``V`` (n, 3) metres, ``F`` (m, 3); proxy (c, 3), (mc, 3).
 Never imports scape_sim.
@@ -30,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scape_core.geometry.mesh import check_template, mesh_key, triangle_frames
-from scape_core.geometry.proximity import closest_surface_points
+from scape_core.geometry.mesh import check_template, triangle_frames
+from scape_core.geometry.proximity import SurfaceIndex
 from scape_core.registration.markers import MarkerPairs
 from scape_core.registration.template import decimate
 
@@ -47,7 +46,8 @@ class TemplateProxy:
     frame in the template pose;
     proxy_face (n,), proxy_bary (n, 3), offsets (n, 3): each fine vertex as a point on the
     proxy's surface plus an offset (m) in the template pose; frames0 (mc, 3, 3) the proxy
-    triangles' frames in the template pose (:func:`triangle_frames`)."""
+    triangles' frames in the template pose (:func:`triangle_frames`); fine_F (m, 3) the fine
+    template's faces; surface: the closest-point index of the proxy's surface."""
 
     V: np.ndarray
     F: np.ndarray
@@ -60,6 +60,7 @@ class TemplateProxy:
     offsets: np.ndarray
     frames0: np.ndarray
     fine_F: np.ndarray
+    surface: SurfaceIndex
 
     @property
     def n_vertices(self) -> int:
@@ -86,39 +87,31 @@ class TemplateProxy:
         proxy's surface, with the same targets, weights and names."""
         if markers is None or not len(markers):
             return markers
-        face, bary, _ = closest_surface_points(self.V, self.F, markers.positions(V, self.fine_F))
+        face, bary, _ = self.surface.closest(markers.positions(V, self.fine_F))
         return MarkerPairs(face, bary, markers.targets, markers.weights, markers.names)
 
 
-_CACHE: dict = {}
-
-
-def template_proxy(V: np.ndarray, F: np.ndarray, n_vertices: int) -> TemplateProxy:
-    """The template ``(V, F)`` decimated to about ``n_vertices`` vertices with its maps,
-    memoised on the template's bytes and ``n_vertices`` (the last two). Raises
-    :class:`scape_core.io.InputError` when decimation does not give a closed manifold (checked
-    once, when the proxy is built, with :func:`scape_core.registration.check_template`)."""
+def build_proxy(V: np.ndarray, F: np.ndarray, n_vertices: int, surface: SurfaceIndex | None = None) -> TemplateProxy:
+    """The template ``(V, F)`` decimated to about ``n_vertices`` vertices with its maps (built
+    afresh; :meth:`scape_core.registration.PreparedTemplate.proxy` keeps it per template).
+    ``surface``: the template's closest-point index when the caller has one. Raises
+    :class:`scape_core.errors.InputError` when decimation does not give a closed manifold (checked
+    with :func:`check_template`)."""
 
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    key = (*mesh_key(V, F), int(n_vertices))
-    hit = _CACHE.get(key)
-    if hit is not None:
-        return hit
     Vc, Fc = decimate(V, F, int(n_vertices))
     check_template(Vc, Fc, where="template proxy")
-    fine_face, fine_bary, _ = closest_surface_points(V, F, Vc)
+    fine_face, fine_bary, _ = (surface if surface is not None else SurfaceIndex(V, F)).closest(Vc)
     fine_offsets = Vc - np.einsum("ka,kad->kd", fine_bary, V[F[fine_face]])
-    proxy_face, proxy_bary, _ = closest_surface_points(Vc, Fc, V)
+    surface_c = SurfaceIndex(Vc, Fc)
+    proxy_face, proxy_bary, _ = surface_c.closest(V)
     offsets = V - np.einsum("ka,kad->kd", proxy_bary, Vc[Fc[proxy_face]])
     proxy = TemplateProxy(Vc, Fc, fine_face, fine_bary, fine_offsets, triangle_frames(V, F[fine_face]),
-                          proxy_face, proxy_bary, offsets, triangle_frames(Vc, Fc), F.copy())
+                          proxy_face, proxy_bary, offsets, triangle_frames(Vc, Fc), F.copy(), surface_c)
     for arr in (proxy.V, proxy.F, proxy.fine_face, proxy.fine_bary, proxy.fine_offsets, proxy.fine_frames0,
                 proxy.proxy_face, proxy.proxy_bary, proxy.offsets, proxy.frames0, proxy.fine_F):
         arr.setflags(write=False)
     log.info("template proxy: %d -> %d vertices, offsets up to %.1f mm", len(V), len(Vc),
              1e3 * float(np.linalg.norm(offsets, axis=1).max()))
-    if len(_CACHE) >= 2:
-        _CACHE.pop(next(iter(_CACHE)))
-    _CACHE[key] = proxy
     return proxy

@@ -39,19 +39,19 @@ class PreparedScan:
 
 def prepare_scan(points: np.ndarray, normals: np.ndarray | None,
                  config: "RegistrationConfig | None" = None) -> PreparedScan:
-    """Validate a scan and apply ``config.remove_outliers`` and ``config.voxel`` once, build its
+    """Validate a scan and apply ``config.scan`` (``remove_outliers``, ``voxel``) once, build its
     search tree: what every :func:`register` pass over the scan needs."""
     cfg = config if config is not None else RegistrationConfig()
     P, N = validate_scan(points, normals)
     n_in = len(P)
-    if cfg.remove_outliers:
+    if cfg.scan.remove_outliers:
         keep = remove_outliers(P)
         P = P[keep]
         N = N[keep] if N is not None else None
     n_removed = int(n_in - len(P))
-    if cfg.voxel > 0:
+    if cfg.scan.voxel > 0:
 
-        P, N = voxel_downsample(P, N, cfg.voxel)
+        P, N = voxel_downsample(P, N, cfg.scan.voxel)
     normals_given = N is not None
     if N is None:
         N = estimate_normals(P)

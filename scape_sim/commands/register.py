@@ -6,10 +6,22 @@ Correlated Correspondence summary) and ``NAME.cc.json`` (the CC markers, name ->
 A registration that does not converge writes ``NAME.unconverged.ply`` instead of ``NAME.ply``,
 records its residual in ``NAME.json`` and makes the command exit with code 1.
 Scan markers: ``--scan-markers DIR`` holds ``NAME.json`` marker files (name -> [x, y, z]).
-Settings: ``--config FILE.toml`` with a ``[registration]`` table (fields of
-:class:`scape_core.registration.RegistrationConfig`) and a ``[cc]`` table (fields of
-:class:`scape_core.correspondence.CCConfig`); unknown keys, wrong types and invalid values are a
-one-line error naming the file and key. The settings used go into every ``NAME.json``.
+Settings: ``--config FILE.toml`` with ``[registration.GROUP]`` tables, one per group of
+:class:`scape_core.registration.RegistrationConfig` (``levels``, ``data``, ``scan``, ``start``,
+``arap``, ``checks``, ``passes``), and ``[cc.GROUP]`` tables, one per group of
+:class:`scape_core.registration.CCConfig` (``sampling``, ``unary``, ``pairwise``, ``inference``),
+each holding that group's fields, e.g.::
+
+    [registration.arap]
+    rest_shape = "level"
+    [registration.passes]
+    refine_passes = 2
+    [cc.sampling]
+    n_candidates = 8
+
+Unknown keys, wrong types and invalid values are a one-line error naming the file and the
+dotted key. The settings used (nested the same way) go into every ``NAME.json``. The template is
+prepared once (:class:`scape_core.registration.PreparedTemplate`) for all the scans.
 Resumable: ``NAME.json`` is written last, and records digests of the template, its markers, the
 scan and its markers; a scan whose ``NAME.json`` and mesh are there with the same inputs and
 settings is skipped (``--force`` registers it again), so an interrupted run over many scans goes
@@ -55,11 +67,12 @@ def _finished(out: Path, stem: str, inputs: dict, settings: dict) -> Path | None
 
 def load_register_settings(path: Path | None):
     """``(RegistrationConfig, CCConfig)`` from a TOML file with optional ``[registration]`` and
-    ``[cc]`` tables (defaults without a file). Raises ConfigError naming the file and the key."""
+    ``[cc]`` tables, whose sub-tables mirror the configs' groups (``[registration.levels]``,
+    ``[cc.sampling]``, ...); defaults without a file. Raises ConfigError naming the file and the
+    dotted key."""
     from dataclasses import field, make_dataclass
 
-    from scape_core.registration.correspondence import CCConfig
-    from scape_core.registration.config import RegistrationConfig
+    from scape_core.registration.config import CCConfig, RegistrationConfig
     from scape_sim.config import load_toml
 
     if path is None:
@@ -79,7 +92,7 @@ def register_cmd(
     scan_markers: Path = typer.Option(None, "--scan-markers", help="Folder of NAME.json marker files (default: beside each scan, NAME.markers.json)."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
     cc: bool = typer.Option(True, "--cc/--no-cc", help="Add Correlated Correspondence markers."),
-    config: Path = typer.Option(None, "--config", help="TOML settings: [registration] and [cc] tables (see docs/registration.md)."),
+    config: Path = typer.Option(None, "--config", help="TOML settings: [registration.GROUP] and [cc.GROUP] tables (see docs/registration.md)."),
     force: bool = typer.Option(False, "--force", help="Register every scan again, even one already done with the same inputs."),
 ) -> None:
     """Register the template to every scan (hand markers -> CC markers -> coarse-to-fine non-rigid ICP)."""
@@ -89,12 +102,14 @@ def register_cmd(
     from scape_core.geometry.mesh import check_template
     from scape_core.registration.scan_input import load_scan_file
     from scape_core.registration.pipeline import register_scan
+    from scape_core.registration.prepared import PreparedTemplate
 
     from scape_sim.config import to_dict
 
     reg_cfg, cc_cfg = load_register_settings(config)
     TV, TF = load_mesh(template)
     check_template(TV, TF, where=str(template))
+    prepared = PreparedTemplate(TV, TF)             # the per-template work, shared by every scan
     tmk = read_markers(template_markers)
     files: list[Path] = []
     for p in scans:
@@ -120,7 +135,8 @@ def register_cmd(
                 failed.append(f.name)
             continue
         P, N = load_scan_file(f)
-        res, ccr = register_scan(TV, TF, P, N, tmk, smk, use_cc=cc, config=reg_cfg, cc_config=cc_cfg)
+        res, ccr = register_scan(TV, TF, P, N, tmk, smk, use_cc=cc, config=reg_cfg, cc_config=cc_cfg,
+                                 template=prepared)
         diag = res.diagnostics()
         diag["scan"] = str(f)
         diag["inputs"] = inputs
