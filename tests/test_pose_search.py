@@ -8,8 +8,8 @@ import pytest
 from scape_core.completion.complete import complete
 from scape_core.errors import InputError
 from scape_core.completion.articulated import ArticulatedTemplate
-from scape_core.completion.search_settings import PoseSearchSettings
-from scape_core.completion.pose_search import articulated_search
+from scape_core.completion.search_settings import PoseSearchSettings, TrunkSettings
+from scape_core.completion.pose_search import PoseSearch, articulated_search
 from scape_core.geometry.rotations import rotation_grid
 from scape_core.geometry.rotations import rotation_angle, rotation_from_twist
 from scape_core.model.skeleton import part_motions
@@ -35,6 +35,26 @@ def test_rotation_grid_holds_the_identity_and_the_requested_angles():
     assert ang[0] == pytest.approx(0.0, abs=1e-9)
     assert np.allclose(np.sort(ang[1:]), [30.0] * 10 + [90.0] * 10)
     assert np.allclose(np.einsum("kab,kcb->kac", G, G), np.eye(3), atol=1e-12)
+
+
+def test_search_settings_take_knobs_by_name_and_name_the_bad_field():
+    """The settings' groups take their knobs by field name (``for_view`` on top of the single-view
+    defaults); a bad value or an unknown name raises an InputError naming it."""
+    s = PoseSearchSettings.for_view(True, headings=3, workers=1)
+    assert (s.trunk.headings, s.parallel.workers, s.selection.full_searches, s.selection.flip_twins) == (3, 1, 1, 0)
+    assert s.trunk.tilt_deg == (30.0,) and not s.trunk.root_polish and not s.selection.root_before_full
+    assert PoseSearchSettings.for_view(False) == PoseSearchSettings()
+    assert PoseSearchSettings.for_view(True, full_searches=2).selection.full_searches == 2
+    whole = PoseSearchSettings(trunk=TrunkSettings(headings=2)).with_knobs(seed=5)
+    assert whole.trunk.headings == 2 and whole.sampling.seed == 5
+    for knobs, name in ((dict(headings=0), "trunk.headings"), (dict(trim=1.5), "parts.trim"),
+                        (dict(rigid="pelvis"), "trunk.rigid"), (dict(scales=()), "selection.scales"),
+                        (dict(truncation=-1.0), "scoring.truncation"), (dict(workers=-1), "parallel.workers"),
+                        (dict(root_polish=1), "trunk.root_polish")):
+        with pytest.raises(InputError, match=name.replace(".", r"\.")):
+            PoseSearchSettings.from_knobs(**knobs)
+    with pytest.raises(InputError, match="no knob named 'headingz'"):
+        PoseSearchSettings.from_knobs(headingz=4)
 
 
 def test_articulated_template_is_the_template_at_rest_and_keeps_joints_connected(setup):
@@ -63,13 +83,13 @@ def test_search_recovers_a_pose_from_an_all_around_scan(setup):
     art = ArticulatedTemplate(model)
     t_true = np.array([0.2, -0.1, 0.0])
     X, N = art.pose(setup["R"], t_true)
-    res = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(headings=4, workers=2))
+    res = articulated_search(model, X, N, setup["cands"], PoseSearchSettings.from_knobs(headings=4, workers=2))
     err = np.linalg.norm(res.vertices - X, axis=1)
     assert err.mean() < 0.025 and np.median(err) < 0.01, (err.mean(), np.median(err))
     assert res.part_rotations.shape == (model.n_parts, 3, 3)
     assert not res.info["single_view"]
     # the trunk starts, quick sweeps and full searches in two forked workers find what one process does
-    one = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(headings=4, workers=1))
+    one = articulated_search(model, X, N, setup["cands"], PoseSearchSettings.from_knobs(headings=4, workers=1))
     assert np.array_equal(one.part_rotations, res.part_rotations) and np.array_equal(one.translation, res.translation)
     for k in ("trunk_scores", "quick_scores", "full_scores", "part_searches", "scale"):
         assert one.info[k] == res.info[k], k
@@ -114,7 +134,7 @@ def test_batched_rotation_scores_equal_one_score_per_rotation(setup, view):
         P, N, _ = _front_scan(X, setup["F"])
     else:
         P = X
-    st = PoseSearchSettings(scan_points=300)
+    st = PoseSearchSettings.from_knobs(scan_points=300)
     sc = PartScorer(art, P, N, st, np.random.default_rng(0))
     assert sc.single_view == (view == "front")
     R = np.tile(np.eye(3), (art.L, 1, 1))
@@ -149,7 +169,7 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
     P, Np, _ = _front_scan(X, setup["F"])
     cam = np.array([X[:, 0].mean(), -2.5, X[:, 2].mean()])
     fs = FreeSpaceMap(P, cam)
-    st = PoseSearchSettings(scan_points=300, free_space_weight=1.0)
+    st = PoseSearchSettings.from_knobs(scan_points=300, free_space_weight=1.0)
     sc = PartScorer(art, P, Np, st, np.random.default_rng(0), fs)
     sc0 = PartScorer(art, P, Np, st, np.random.default_rng(0))
     assert sc0.free_space is None and sc.free_space is fs
@@ -169,7 +189,7 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
     assert np.allclose(one - zero, cost, rtol=0, atol=1e-15)
     assert (cost > 0).sum() >= 3 and cost.max() > 1e-4                # some rotations put the limb in free space
     assert np.allclose(sc.score_rotated(W, NW, aw, d_fixed, local, c, D), one, rtol=0, atol=1e-15)
-    off = PoseSearchSettings(scan_points=300, free_space_weight=0.0)
+    off = PoseSearchSettings.from_knobs(scan_points=300, free_space_weight=0.0)
     assert PartScorer(art, P, Np, off, np.random.default_rng(0), fs).free_space is None
     # the whole search takes the term (every batched path: grid, candidates, look-ahead) only when
     # weighted: weight 0 with the map is the search without it, weight 1 scores (and here places) otherwise
@@ -258,7 +278,7 @@ def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
     chest = {}
     for twins in (0, 1):
         res = articulated_search(model, X, N, setup["cands"],
-                                 PoseSearchSettings(headings=1, tilt_deg=(), flip_twins=twins), pose_prior=prior)
+                                 PoseSearchSettings.from_knobs(headings=1, tilt_deg=(), flip_twins=twins), pose_prior=prior)
         chest[twins] = float(np.degrees(rotation_angle(res.part_rotations[art.root].T @ R_true[art.root])))
         if twins:
             err = np.linalg.norm(res.vertices - X, axis=1)
@@ -279,17 +299,17 @@ def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(s
     X, N = art.pose(R_true, np.array([0.1, 0.2, 0.0]))
     prior = pose_prior_from_model(model)
     kw = dict(headings=1, tilt_deg=(), flip_twins=1, root_polish=False)
-    lazy = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(full_searches=1, **kw), pose_prior=prior)
-    eager = articulated_search(model, X, N, setup["cands"], PoseSearchSettings(full_searches=2, **kw), pose_prior=prior)
+    lazy = articulated_search(model, X, N, setup["cands"], PoseSearchSettings.from_knobs(full_searches=1, **kw), pose_prior=prior)
+    eager = articulated_search(model, X, N, setup["cands"], PoseSearchSettings.from_knobs(full_searches=2, **kw), pose_prior=prior)
     assert lazy.n_alternatives == eager.n_alternatives == 1
+    assert isinstance(lazy.alternative.__self__, PoseSearch)        # the runners-up come from the search
     a_lazy, a_eager = lazy.alternative(0), eager.alternative(0)
     assert np.allclose(lazy.part_rotations, eager.part_rotations, atol=1e-12)
     assert np.allclose(a_lazy["part_rotations"], a_eager["part_rotations"], atol=1e-12)
     assert a_lazy["score"] == pytest.approx(a_eager["score"], abs=1e-12) and a_lazy["score"] >= lazy.score
     turn = np.degrees(rotation_angle(a_lazy["part_rotations"][art.root].T @ lazy.part_rotations[art.root]))
     assert turn > 120.0, turn
-    art.scale = a_lazy["scale"]
-    Xa, _ = art.pose(a_lazy["part_rotations"], a_lazy["translation"])
+    Xa, _ = art.pose(a_lazy["part_rotations"], a_lazy["translation"], a_lazy["scale"])
     assert np.allclose(a_lazy["center"], Xa.mean(0))
 
 
@@ -333,7 +353,7 @@ def test_root_polish_places_the_root_of_a_bent_trunk(setup):
     out = {}
     for polish in (False, True):
         res = articulated_search(model, X, N, setup["cands"],
-                                 PoseSearchSettings(headings=1, tilt_deg=(30.0,), keep_headings=1, flip_twins=0,
+                                 PoseSearchSettings.from_knobs(headings=1, tilt_deg=(30.0,), keep_headings=1, flip_twins=0,
                                                     root_polish=polish))
         kept = [np.degrees(rotation_angle(np.asarray(Rr).T @ R_true[art.root])) for Rr in res.info["trunk_rotations"]]
         out[polish] = (len(kept), min(kept), float(np.linalg.norm(res.vertices - X, axis=1).mean()))

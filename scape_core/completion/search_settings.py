@@ -1,99 +1,286 @@
-"""Settings of the marker-free articulated pose search (sampling, trunk placement, per-part rotation grids, scoring)."""
+"""Settings of the marker-free articulated pose search, in groups: sampling, trunk placement, per-part search, scoring, selection, parallel stages.
+
+:class:`PoseSearchSettings` holds one frozen group of each; :meth:`PoseSearchSettings.from_knobs`
+and :meth:`PoseSearchSettings.for_view` take the knobs by their field names (each name belongs to
+one group). Every group checks its values on construction and raises :class:`InputError` naming
+the field. Lengths in m, angles in degrees.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field, fields, replace
+from types import MappingProxyType
 from typing import Any
+
+import numpy as np
+
+from scape_core.errors import InputError
+
+
+def _check_int(group: str, name: str, v: Any, low: int) -> None:
+    if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v < low:
+        raise InputError(f"pose search settings: {group}.{name} must be an integer >= {low}, got {v!r}")
+
+
+def _check_number(group: str, name: str, v: Any, low: float, low_open: bool, high: float = math.inf) -> None:
+    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
+        and math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
+    if not ok:
+        bound = f"> {low}" if low_open else f">= {low}"
+        rng = f" and <= {high}" if math.isfinite(high) else ""
+        raise InputError(f"pose search settings: {group}.{name} must be a number {bound}{rng}, got {v!r}")
+
+
+def _check_bool(group: str, name: str, v: Any) -> None:
+    if not isinstance(v, (bool, np.bool_)):
+        raise InputError(f"pose search settings: {group}.{name} must be true or false, got {v!r}")
+
+
+def _check_numbers(obj: Any, group: str, name: str, positive: bool, nonempty: bool = False) -> None:
+    """The field ``name`` of obj: a tuple (or list, stored as a tuple) of finite numbers (positive:
+    each > 0; nonempty: at least one)."""
+    v = getattr(obj, name)
+    ok = isinstance(v, (tuple, list)) and (len(v) > 0 or not nonempty) and all(
+        isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+        and math.isfinite(x) and (x > 0 or not positive) for x in v)
+    if not ok:
+        what = "positive numbers" if positive else "numbers"
+        raise InputError(f"pose search settings: {group}.{name} must be a {'non-empty ' if nonempty else ''}"
+                         f"list of {what}, got {v!r}")
+    object.__setattr__(obj, name, tuple(v))
 
 
 @dataclass(frozen=True)
-class PoseSearchSettings:
-    """Knobs of :func:`articulated_search` (lengths in m, angles in degrees).
+class SamplingSettings:
+    """What the score looks at: subsamples of the scan and of the template, the distance field.
 
-    headings x tilt_deg: trunk start orientations (yaw angles about z, each also tilted by
-    +-each of tilt_deg about x and y; () = upright only); trunk_iterations: rigid ICP steps per start
-    (three times as many for the kept ones); trunk_points: trunk vertices used by that ICP;
-    trunk: "chain" (the root and the parts down to the first branching part, aligned as one) or
-    "root" (the root part alone); keep_headings: distinct trunk placements (> 30 degrees apart)
-    that get a quick limb search (beam 2, no refinement), the best then being searched in full;
-    scales: body sizes relative to the template, tried before each refining sweep with the pose
-    found so far held (the best is kept; one value = fixed size);
-    truncation: tau of the score; grid_axes / grid_angles_deg: the coarse rotation grid per part;
-    refine_axes / refine_angles_deg: the fine grid around the three best coarse hypotheses;
-    icp_iterations: rotation-about-the-joint ICP steps per refined hypothesis; sweeps: passes
-    over the tree (the later ones refine every part with the rest held); max_part_vertices: scored
-    vertices per part (random subsample); scan_points: scan subsample (scan -> model term); voxel:
-    grid spacing of the scan's distance field (model -> scan term); trim: ICP keeps this fraction
-    of the closest pairs; beam / beam_separation_deg: look-ahead placements (at least this far
-    apart) of a part with one child, each completed by the child's best coarse configuration;
-    prior_weight / prior_angle_deg: the pose prior (see ``prior`` in :func:`articulated_search`: a
-    part's relative rotation costs up to prior_weight x tau x its area when it is prior_angle_deg or
-    more from every candidate's; with a learned prior, ``prior_sd`` / ``prior_cap`` instead: see the
-    module docstring); learned_prior: the model's learned prior (when given) replaces the
-    candidate one; prior_in_total: the prior also counts in the whole-body score that ranks
-    trunk hypotheses and drives the root refinement; flip_twins: the best this many trunk
-    placements each add their 180-degree twin; full_searches: hypotheses searched in full; root_before_full: re-place the
-    root with the quick limbs before the full search; root_polish: every kept trunk placement
-    also goes on with its root part re-aligned alone (rigid ICP of the root's vertices, the body
-    turning with it) as one more placement, since a chain aligned as one rigid body sits between
-    the tilts of its parts on a strong lean or bend (all-around scans); free_space_weight /
-    free_space_margin (m): with the scan's free space given (:func:`articulated_search`), every
-    scored vertex also costs free_space_weight x its area x how far (beyond the margin, capped)
-    it lies in the space the camera saw empty (the margin is wider than the map's own 3 cm: the
-    template's body is not the person's); workers: processes the independent stages run in at
-    once (the trunk starts, the quick sweeps, the full searches; forked, so where the platform forks
-    and not inside a worker process already, e.g. a completion restart; 0: as many as CPUs; 1: one
-    after the other; the result is the same either way); seed: subsampling.
+    scan_points: scan samples (count, a random subsample) in the scan -> model term of the score;
+    max_part_vertices: template vertices scored per part (count, a random subsample of a larger
+    part); voxel: spacing (m) of the scan's truncated distance field (the model -> scan term);
+    seed: seed of those random subsamples (and of the trunk's ICP vertices)."""
 
-    :meth:`for_view` gives the defaults per kind of scan."""
+    scan_points: int = 2000
+    max_part_vertices: int = 150
+    voxel: float = 0.01
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("scan_points", "max_part_vertices"):
+            _check_int("sampling", name, getattr(self, name), 1)
+        _check_int("sampling", "seed", self.seed, 0)
+        _check_number("sampling", "voxel", self.voxel, 0.0, True)
+
+
+@dataclass(frozen=True)
+class TrunkSettings:
+    """How the trunk is placed before any limb moves.
+
+    headings: start yaw angles about the world up axis z, evenly spaced over 360 degrees (count);
+    tilt_deg: each heading is also tried tilted forward, back and sideways (about x and y, both
+    signs) by each of these angles (degrees; () = upright only); rigid: the parts aligned as one
+    rigid body, "chain" (the root and the parts down to the first branching part) or "root" (the
+    root part alone); trunk_iterations: rigid ICP steps per start (three times as many for each kept
+    placement); trunk_points: trunk vertices (count, a random subsample) that ICP aligns;
+    root_polish: every kept placement also goes on with its root part re-aligned alone (rigid ICP
+    of the root's vertices, the body turning with it), since a chain aligned as one rigid body
+    sits between the tilts of its parts on a strong lean or bend."""
 
     headings: int = 8
-    keep_headings: int = 3
-    truncation: float = 0.08
+    tilt_deg: tuple[float, ...] = (30.0, 60.0)
+    rigid: str = "chain"
+    trunk_iterations: int = 8
+    trunk_points: int = 1000
+    root_polish: bool = True
+
+    def __post_init__(self) -> None:
+        _check_int("trunk", "headings", self.headings, 1)
+        _check_numbers(self, "trunk", "tilt_deg", positive=False)
+        if self.rigid not in ("chain", "root"):
+            raise InputError(f"pose search settings: trunk.rigid must be 'chain' or 'root', got {self.rigid!r}")
+        _check_int("trunk", "trunk_iterations", self.trunk_iterations, 0)
+        _check_int("trunk", "trunk_points", self.trunk_points, 1)
+        _check_bool("trunk", "root_polish", self.root_polish)
+
+
+@dataclass(frozen=True)
+class PartSettings:
+    """The search of each part about its joint, with its subtree.
+
+    grid_axes / grid_angles_deg: the coarse rotation grid about the joint: the identity and a
+    rotation by each angle (degrees) about each of grid_axes Fibonacci axes (count);
+    refine_axes / refine_angles_deg: the fine grid around each of the three best coarse
+    hypotheses (count, degrees); icp_iterations: rotation-about-the-joint ICP steps per refined
+    hypothesis; trim: the fraction (0, 1] of closest pairs every ICP keeps (these and the
+    trunk's); beam: look-ahead placements (count) of a part with one child, each completed by the
+    child's best coarse configuration (0: no look-ahead); beam_separation_deg: the least angle
+    (degrees) between two look-ahead placements."""
+
     grid_axes: int = 20
     grid_angles_deg: tuple[float, ...] = (35.0, 70.0, 110.0, 150.0)
     refine_axes: int = 12
     refine_angles_deg: tuple[float, ...] = (15.0,)
     icp_iterations: int = 5
-    sweeps: int = 2
-    max_part_vertices: int = 150
-    scan_points: int = 2000
-    voxel: float = 0.01
     trim: float = 0.8
-    tilt_deg: tuple[float, ...] = (30.0, 60.0)
-    scales: tuple[float, ...] = (0.88, 0.92, 0.96, 1.0, 1.04, 1.08, 1.12, 1.16)
-    trunk_iterations: int = 8
-    trunk_points: int = 1000
-    trunk: str = "chain"
     beam: int = 4
+    beam_separation_deg: float = 30.0
+
+    def __post_init__(self) -> None:
+        for name in ("grid_axes", "refine_axes"):
+            _check_int("parts", name, getattr(self, name), 1)
+        for name in ("icp_iterations", "beam"):
+            _check_int("parts", name, getattr(self, name), 0)
+        for name in ("grid_angles_deg", "refine_angles_deg"):
+            _check_numbers(self, "parts", name, positive=False)
+        _check_number("parts", "trim", self.trim, 0.0, True, 1.0)
+        _check_number("parts", "beam_separation_deg", self.beam_separation_deg, 0.0, False)
+
+
+@dataclass(frozen=True)
+class ScoreSettings:
+    """The placement score (module docstring of :mod:`scape_core.completion.pose_search`).
+
+    truncation: tau (m), the distance at which every scan / model distance of the score is cut;
+    prior_weight: weight of the pose prior (a part's relative rotation costs up to prior_weight x
+    tau x its area, m^3; 0: no prior); prior_angle_deg: without a learned prior, the angle
+    (degrees) from every candidate pose's relative rotation at which a part pays the full prior;
+    learned_prior: the model's learned prior (when given) replaces the candidate one; prior_sd /
+    prior_cap: with the learned prior, a part costs min(prior_cap, m^2 / prior_sd^2) (m: its
+    Mahalanobis distance from the learned mean, in SDs); prior_in_total: the prior also counts in
+    the whole-body score that ranks hypotheses and drives the root refinement;
+    free_space_weight: with the scan's free space given, every scored vertex also costs this x
+    its area (m^2) x how far (m, beyond the margin, capped) it lies in the space the camera saw
+    empty (0: off); free_space_margin: that margin (m; wider than the map's own 3 cm: the
+    template's body is not the person's)."""
+
+    truncation: float = 0.08
     prior_weight: float = 0.5
     prior_angle_deg: float = 40.0
-    beam_separation_deg: float = 30.0
-    prior_in_total: bool = True
-    flip_twins: int = 1
-    full_searches: int = 2
-    root_before_full: bool = True
     learned_prior: bool = True
     prior_sd: float = 3.0
     prior_cap: float = 100.0
-    root_polish: bool = True
+    prior_in_total: bool = True
     free_space_weight: float = 0.0
     free_space_margin: float = 0.06
+
+    def __post_init__(self) -> None:
+        for name in ("truncation", "prior_angle_deg", "prior_sd"):
+            _check_number("scoring", name, getattr(self, name), 0.0, True)
+        for name in ("prior_weight", "prior_cap", "free_space_weight", "free_space_margin"):
+            _check_number("scoring", name, getattr(self, name), 0.0, False)
+        for name in ("learned_prior", "prior_in_total"):
+            _check_bool("scoring", name, getattr(self, name))
+
+
+@dataclass(frozen=True)
+class SelectionSettings:
+    """Which hypotheses go on, and how far each is searched.
+
+    keep_headings: distinct trunk placements (more than 30 degrees apart; count) that get a quick
+    limb search (look-ahead beam 2, no refinement); flip_twins: the best this many trunk
+    placements each add their twin turned 180 degrees about the trunk's up axis (count);
+    full_searches: the best quick hypotheses searched in full up front (count; the rest on
+    request, ``PoseSearchResult.alternative``); root_before_full: re-place the root with the
+    quick limbs before the full search; sweeps: passes over the part tree (count; the later
+    ones refine every part with the rest held); scales: body sizes relative to the template
+    (ratios), tried before each refining sweep with the pose found so far held (the best is
+    kept; one value: the template's size)."""
+
+    keep_headings: int = 3
+    flip_twins: int = 1
+    full_searches: int = 2
+    root_before_full: bool = True
+    sweeps: int = 2
+    scales: tuple[float, ...] = (0.88, 0.92, 0.96, 1.0, 1.04, 1.08, 1.12, 1.16)
+
+    def __post_init__(self) -> None:
+        for name in ("keep_headings", "full_searches", "sweeps"):
+            _check_int("selection", name, getattr(self, name), 1)
+        _check_int("selection", "flip_twins", self.flip_twins, 0)
+        _check_bool("selection", "root_before_full", self.root_before_full)
+        _check_numbers(self, "selection", "scales", positive=True, nonempty=True)
+
+
+@dataclass(frozen=True)
+class ParallelSettings:
+    """workers: processes (count) the independent stages run in at once (the trunk starts, the
+    quick sweeps, the full searches); forked, so only where the platform forks and not inside a
+    worker process already (e.g. a completion restart); 0: as many as CPUs; 1: one after the
+    other; the result is the same either way."""
+
     workers: int = 0
-    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_int("parallel", "workers", self.workers, 0)
+
+
+#: the groups of :class:`PoseSearchSettings`: attribute name -> settings class
+GROUPS = MappingProxyType({"sampling": SamplingSettings, "trunk": TrunkSettings, "parts": PartSettings,
+                           "scoring": ScoreSettings, "selection": SelectionSettings, "parallel": ParallelSettings})
+
+
+#: what :meth:`PoseSearchSettings.for_view` changes for a single view. It takes no trunk twin, no
+#: second full search and no root re-placement: the view already tells front from back (on
+#: all-around scans they halved the error); it keeps the trunk starts at +-30 degrees of tilt (the
+#: 60-degree ones changed none of 24 held-out Kinect completions) and takes no ``root_polish``
+#: (the chest alone is too flat from the front to fix its tilt). On all-around scans the two
+#: found a deep bend and a strong lean the search had missed (docs/completion.md).
+SINGLE_VIEW_KNOBS = MappingProxyType({"flip_twins": 0, "full_searches": 1, "root_before_full": False,
+                                      "root_polish": False, "tilt_deg": (30.0,)})
+
+
+@dataclass(frozen=True)
+class PoseSearchSettings:
+    """Knobs of :func:`~scape_core.completion.pose_search.articulated_search`, one group each:
+    ``sampling`` (:class:`SamplingSettings`), ``trunk`` (:class:`TrunkSettings`), ``parts``
+    (:class:`PartSettings`), ``scoring`` (:class:`ScoreSettings`), ``selection``
+    (:class:`SelectionSettings`), ``parallel`` (:class:`ParallelSettings`). The defaults are those
+    of an all-around scan; :meth:`for_view` gives them per kind of scan, :meth:`from_knobs` the
+    defaults with some knobs changed by name."""
+
+    sampling: SamplingSettings = field(default_factory=SamplingSettings)
+    trunk: TrunkSettings = field(default_factory=TrunkSettings)
+    parts: PartSettings = field(default_factory=PartSettings)
+    scoring: ScoreSettings = field(default_factory=ScoreSettings)
+    selection: SelectionSettings = field(default_factory=SelectionSettings)
+    parallel: ParallelSettings = field(default_factory=ParallelSettings)
+
+    def __post_init__(self) -> None:
+        for name, cls in GROUPS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise InputError(f"pose search settings: {name} must be a {cls.__name__}, "
+                                 f"got {getattr(self, name)!r}")
+
+    def with_knobs(self, **knobs: Any) -> "PoseSearchSettings":
+        """These settings with the given knobs changed: each keyword is a field of one group
+        (``headings=4``, ``workers=1``) or a group's name with a whole group
+        (``parts=PartSettings(...)``); whole groups go in first, then the fields. An unknown
+        name raises :class:`InputError`."""
+        owner = {f.name: g for g, cls in GROUPS.items() for f in fields(cls)}
+        groups = {g: getattr(self, g) for g in GROUPS}
+        changed: dict[str, dict[str, Any]] = {}
+        for name, v in knobs.items():
+            if name in GROUPS:
+                groups[name] = v
+            elif name in owner:
+                changed.setdefault(owner[name], {})[name] = v
+            else:
+                raise InputError(f"pose search settings: no knob named {name!r} "
+                                 f"(groups: {', '.join(GROUPS)}; fields: {', '.join(owner)})")
+        out = PoseSearchSettings(**groups)             # checks the whole groups given
+        for g, kw in changed.items():
+            groups[g] = replace(getattr(out, g), **kw)
+        return PoseSearchSettings(**groups)
 
     @classmethod
-    def for_view(cls, single_view: bool, **kw: Any) -> "PoseSearchSettings":
-        """Defaults for an all-around scan, or for a single view. A single view turns the
-        trunk's twin, the second full search and the root re-placement off: the view already
-        tells front from back (on all-around scans they halved the error); it also keeps the
-        trunk starts at +-30 degrees of tilt (the 60-degree ones changed none of 24 held-out
-        Kinect completions) and takes no ``root_polish`` (the chest alone is too flat from the
-        front to fix its tilt). On all-around scans the two found a deep bend and a strong lean
-        the search had missed (docs/completion.md). Both align the trunk
-        *chain* (chest, abdomen, pelvis) and use the learned prior (measured in
-        docs/completion.md)."""
-        if single_view:
-            kw = {"flip_twins": 0, "full_searches": 1, "root_before_full": False, "root_polish": False,
-                  "tilt_deg": (30.0,), **kw}
-        return cls(**kw)
+    def from_knobs(cls, **knobs: Any) -> "PoseSearchSettings":
+        """The all-around defaults with the given knobs changed (:meth:`with_knobs`)."""
+        return cls().with_knobs(**knobs)
+
+    @classmethod
+    def for_view(cls, single_view: bool, **knobs: Any) -> "PoseSearchSettings":
+        """Defaults for an all-around scan, or for a single view (:data:`SINGLE_VIEW_KNOBS`),
+        with the given knobs (:meth:`with_knobs`) changed on top. Both align the trunk *chain*
+        (chest, abdomen, pelvis) and use the learned prior (measured in docs/completion.md)."""
+        base = cls().with_knobs(**SINGLE_VIEW_KNOBS) if single_view else cls()
+        return base.with_knobs(**knobs)
