@@ -120,7 +120,7 @@ def learn_models(data: Path, components: int):
     model = with_marker_map(model, mm)
     R, _ = part_motions(X, Ys, F, model.face_parts, model.n_parts)
     pc = select_pose_candidates(model, model.skeleton.joint_twists(R), 24)
-    model = replace(model, settings={**model.settings, "pose_candidates": pc.tolist()})
+    model = replace(model, pose_candidates=pc)
     return model, stats, mm, {"pose_model_s": t1 - t0, "shape_model_s": t2 - t1}
 
 

@@ -68,17 +68,17 @@ def per_basis_step(mdl, solver, R, ids, w, Z, u, lam):
 
 def dense_rotation_columns(mdl, R, beta, E):
     """The baseline: d edges / dw (m, 2, L, 3, 3) as a dense array (pose_gn before 2026-12-22)."""
-    from scape_core.completion.gauss_newton import _axes_cross, _regression_edges
+    from scape_core.completion.gauss_newton import axes_cross
     from scape_core.geometry.rotations import right_jacobian_inv
 
     m, L = len(mdl.parts), mdl.L
     rows = np.arange(m)
     cols = np.zeros((m, 2, L, 3, 3))
-    cols[rows, :, mdl.parts] = _axes_cross(E)
+    cols[rows, :, mdl.parts] = axes_cross(E)
     model = mdl.m
     sk = model.skeleton
     tj = np.asarray(model.triangle_joints)
-    AV = _regression_edges(mdl)
+    AV = mdl.m.regression_edges
     S = mdl.S(beta)
     RSt = np.swapaxes(R[mdl.parts] @ S, 1, 2)
     Dt = np.swapaxes(right_jacobian_inv(sk.joint_twists(R)) @ np.swapaxes(R[sk.joint_child], 1, 2), 1, 2)

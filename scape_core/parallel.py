@@ -11,20 +11,14 @@ Shapes: none; never imports scape_sim.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 from typing import Any, Callable
 
-#: what the forked workers run (set just before the fork; copy-on-write, nothing pickled in)
-_FORK_JOB: dict[str, Any] = {}
-
-
-#: in a worker of ``fork_map(share=True)``: the count of its siblings' jobs still running, itself
-#: included (a shared ``multiprocessing.Value``); None elsewhere
+#: the one piece of process context: in a worker of ``fork_map(share=True)``, the count of its
+#: siblings' jobs still running, itself included (a shared ``multiprocessing.Value``, set in the
+#: child right after the fork); None in every other process
 _SIBLINGS: Any = None
-
-
-def _fork_job(i: int) -> Any:
-    return _FORK_JOB["fn"](*_FORK_JOB["args"][i])
 
 
 def _cpus() -> int:
@@ -35,8 +29,6 @@ def fork_slots(workers: int, jobs: int) -> int:
     """How many of ``jobs`` jobs :func:`fork_map` would run at once with ``workers`` (0: as many
     as CPUs): 1 where it cannot fork (the platform does not, or this is a pool worker); in a
     worker of ``fork_map(share=True)``, at most the CPUs its siblings still running leave."""
-    import multiprocessing as mp
-
     n = min(jobs, workers if workers > 0 else _cpus())
     if n <= 1 or "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
         return 1
@@ -45,20 +37,40 @@ def fork_slots(workers: int, jobs: int) -> int:
     return max(1, n)
 
 
-def _shared_job(i: int, conn: Any, running: Any) -> None:
-    """Body of one ``fork_map(share=True)`` worker: job i, its result (or exception) sent back."""
+def _run_job(fn: Callable, args: list, i: int) -> tuple[bool, Any]:
+    try:
+        return True, fn(*args[i])
+    except BaseException as e:          # noqa: BLE001 - re-raised in the parent
+        return False, e
+
+
+def _send(conn: Any, i: int, out: tuple[bool, Any]) -> None:
+    try:
+        conn.send((i, *out))
+    except Exception as e:              # an unpicklable result or exception
+        conn.send((i, False, RuntimeError(f"fork_map worker {i}: its result could not be sent back: {e!r}")))
+
+
+def _pool_worker(fn: Callable, args: list, next_job: Any, conn: Any) -> None:
+    """A daemonic worker: takes the next job index from the shared counter until none is left."""
+    while True:
+        with next_job.get_lock():
+            i = next_job.value
+            next_job.value += 1
+        if i >= len(args):
+            break
+        _send(conn, i, _run_job(fn, args, i))
+    conn.close()
+
+
+def _shared_worker(fn: Callable, args: list, i: int, conn: Any, running: Any) -> None:
+    """A ``share=True`` worker: job i alone; its CPU goes back to the siblings when it is done."""
     global _SIBLINGS
     _SIBLINGS = running
-    try:
-        out = (True, _FORK_JOB["fn"](*_FORK_JOB["args"][i]))
-    except BaseException as e:          # noqa: BLE001 - re-raised in the parent
-        out = (False, e)
-    with running.get_lock():            # this CPU is free for the siblings from now on
+    out = _run_job(fn, args, i)
+    with running.get_lock():
         running.value -= 1
-    try:
-        conn.send(out)
-    except Exception as e:              # an unpicklable result or exception
-        conn.send((False, RuntimeError(f"fork_map worker {i}: its result could not be sent back: {e!r}")))
+    _send(conn, i, out)
     conn.close()
 
 
@@ -66,47 +78,51 @@ def fork_map(fn: Callable, args: list, workers: int, share: bool = False) -> lis
     """[fn(*a) for a in args], in up to ``workers`` forked processes (0: as many as CPUs) where
     that is possible: the platform forks, there are several jobs and CPUs, and this is not a pool
     worker itself (daemonic processes cannot have children). ``fn`` may be a closure: the children
-    inherit it by the fork; only the results are pickled back. share: when every job gets a
-    CPU, each runs in its own process that may fork again (:func:`fork_slots` there counts the
-    CPUs its finished siblings have freed); else as without it."""
-    import multiprocessing as mp
-
+    inherit it and ``args`` by the fork; only the results are pickled back. share: when every job
+    gets a CPU, each runs in its own process that may fork again (:func:`fork_slots` there counts
+    the CPUs its finished siblings have freed); else as without it. The first failed job's
+    exception (in job order) is raised."""
     n = fork_slots(workers, len(args))
     if n <= 1:
         return [fn(*a) for a in args]
-    _FORK_JOB.update(fn=fn, args=args)
-    try:
-        if share and n >= len(args):
-            return _shared_map(mp.get_context("fork"), len(args))
-        with mp.get_context("fork").Pool(n) as pool:
-            return pool.map(_fork_job, range(len(args)), chunksize=1)
-    finally:
-        _FORK_JOB.clear()
+    ctx = mp.get_context("fork")
+    if share and n >= len(args):
+        running = ctx.Value("i", len(args))
+        targets = [(_shared_worker, (fn, args, i), (running,), False) for i in range(len(args))]
+    else:
+        next_job = ctx.Value("i", 0)
+        targets = [(_pool_worker, (fn, args, next_job), (), True) for _ in range(n)]
+    return _gather(ctx, targets, len(args))
 
 
-def _shared_map(ctx: Any, n: int) -> list:
-    """The ``share=True`` path of :func:`fork_map`: n jobs (set in ``_FORK_JOB``), one process each."""
-    running = ctx.Value("i", n)
+def _gather(ctx: Any, targets: list, n_jobs: int) -> list:
+    """Start one process per target (function, leading args, trailing args, daemonic), each
+    sending (job index, ok, value) down its own pipe; the results in job order."""
     procs = []
+    results: dict[int, tuple[bool, Any]] = {}
     try:
-        for i in range(n):
+        for target, lead, trail, daemon in targets:
             r, w = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=_shared_job, args=(i, w, running), daemon=False)
+            p = ctx.Process(target=target, args=(*lead, w, *trail), daemon=daemon)
             p.start()
             w.close()
             procs.append((p, r))
-        out = []
-        for i, (p, r) in enumerate(procs):
-            try:
-                ok, val = r.recv()
-            except EOFError:
-                p.join()
-                raise RuntimeError(f"fork_map worker {i} ended without a result (exit code {p.exitcode})") from None
+        for k, (p, r) in enumerate(procs):
+            while True:
+                try:
+                    i, ok, val = r.recv()
+                except EOFError:
+                    break
+                results[i] = (ok, val)
             p.join()
-            if not ok:
-                raise val
-            out.append(val)
-        return out
+        missing = [i for i in range(n_jobs) if i not in results]
+        if missing:
+            raise RuntimeError(f"fork_map worker for job {missing[0]} ended without a result "
+                               f"(exit codes {[p.exitcode for p, _ in procs]})")
+        for i in range(n_jobs):
+            if not results[i][0]:
+                raise results[i][1]
+        return [results[i][1] for i in range(n_jobs)]
     finally:
         for p, r in procs:
             if p.is_alive():

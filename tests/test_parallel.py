@@ -66,4 +66,4 @@ def test_pool_workers_run_nested_jobs_in_turn_and_errors_reach_the_caller():
     for share in (False, True):
         with pytest.raises(ValueError, match="job 1 failed"):
             fork_map(boom, [(0,), (1,)], 0, share=share)
-    assert parallel._FORK_JOB == {} and parallel._SIBLINGS is None
+    assert parallel._SIBLINGS is None

@@ -92,6 +92,43 @@ def test_model_file_round_trip_keeps_the_shape_model(sm, tmp_path):
     assert back.settings["shape"]["n_components"] == 3
 
 
+def test_the_learned_extras_are_typed_fields_that_survive_the_file(sm, tmp_path):
+    """The pose prior, pose candidates and marker map are model fields saved in the NPZ; a
+    version-1 file, which kept them inside its settings JSON, is read into the same fields."""
+    import dataclasses
+    import json
+
+    from scape_core.io.files import load_npz, save_npz
+
+    m = sm["model"]
+    assert m.pose_prior is not None and m.pose_candidates is None and m.marker_map == {}
+    pc = np.zeros((2, m.n_joints, 3))
+    pc[1, 0] = [0.1, 0.2, 0.3]
+    m = dataclasses.replace(m, pose_candidates=pc, marker_map={"LTOE": 3, "Small of the Back": 7})
+    p = tmp_path / "m.npz"
+    m.save(p)
+    back = ScapeModel.load(p)
+    assert np.array_equal(back.pose_candidates, pc) and back.marker_map == m.marker_map
+    assert np.array_equal(back.pose_prior.mean, m.pose_prior.mean)          # the prior that was written
+    assert np.array_equal(back.pose_prior.precision, m.pose_prior.precision)
+    # the same content in the version-1 layout
+    d = load_npz(p)
+    settings = json.loads(str(d.pop("settings")))
+    settings.update(pose_prior=json.loads(str(d.pop("pose_prior"))), marker_map=json.loads(str(d.pop("marker_map"))),
+                    pose_candidates=d.pop("pose_candidates").tolist())
+    d.update(version=np.array(1), settings=np.array(json.dumps(settings)))
+    v1 = tmp_path / "v1.npz"
+    save_npz(v1, **d)
+    old = ScapeModel.load(v1)
+    assert old.marker_map == m.marker_map and np.array_equal(old.pose_candidates, pc)
+    assert np.array_equal(old.pose_prior.mean, m.pose_prior.mean)
+    assert not {"pose_prior", "marker_map", "pose_candidates"} & set(old.settings)
+    bad = tmp_path / "bad.npz"
+    save_npz(bad, **{**load_npz(p), "pose_candidates": np.zeros((2, 3))})
+    with pytest.raises(InputError, match="pose_candidates"):
+        ScapeModel.load(bad)
+
+
 def test_bad_body_sets_raise_input_error(sm):
     pm = sm["pose_model"]
     with pytest.raises(InputError, match="at least 2"):
@@ -116,20 +153,19 @@ def test_cli_learn_shape_adds_the_shape_model_to_the_model_file(sm, tmp_path):
     m = ScapeModel.load(out)
     assert m.has_shape_model and m.shape_basis.shape[0] == 3
     assert "variance" in res.output
-    assert m.settings["pose_prior"] == sm["pose_model"].settings["pose_prior"]      # kept from the pose model
+    assert m.pose_prior.to_dict() == sm["pose_model"].pose_prior.to_dict()          # kept from the pose model
     # a pose model saved before the prior existed: --pose-dir learns it, else a note says it is missing
     import dataclasses
-    old = dataclasses.replace(sm["pose_model"], settings={k: v for k, v in sm["pose_model"].settings.items()
-                                                          if k != "pose_prior"})
+    old = dataclasses.replace(sm["pose_model"], pose_prior=None)
     old.save(pm_path)
     res = CliRunner().invoke(app, ["learn-shape", str(sm["dir"] / "body"), "--model", str(pm_path), "--out", str(out),
                                    "--components", "3"])
-    assert res.exit_code == 0 and "no pose prior" in res.output and "pose_prior" not in ScapeModel.load(out).settings
+    assert res.exit_code == 0 and "no pose prior" in res.output and ScapeModel.load(out).pose_prior is None
     res = CliRunner().invoke(app, ["learn-shape", str(sm["dir"] / "body"), "--model", str(pm_path), "--out", str(out),
                                    "--components", "3", "--pose-dir", str(sm["dir"] / "pose")])
     assert res.exit_code == 0 and "learned the pose prior" in res.output, res.output
-    pp = ScapeModel.load(out).settings["pose_prior"]
-    assert np.allclose(pp["precision"], sm["pose_model"].settings["pose_prior"]["precision"])
+    pp = ScapeModel.load(out).pose_prior
+    assert np.allclose(pp.precision, sm["pose_model"].pose_prior.precision)
     # a folder with meshes of another topology: one-line error, exit 2
     res = CliRunner().invoke(app, ["learn-shape", str(tmp_path), "--model", str(pm_path), "--out", str(out)])
     assert res.exit_code == 2 and "error:" in res.output

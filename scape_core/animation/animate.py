@@ -24,11 +24,9 @@ is given:
    Optionally (``fill_missing``) a dropped marker is instead *in-filled* by rigid-body gap
    filling (the motion of its nearest markers since it was last seen, applied to its last
    observation; :func:`fill_missing_markers`) and given to the solver like a measured one. It is
-   off by default: measured on the benchmark's arm swings (a wrist marker lost for 8 frames
-   while the wrist moves 70 mm per frame), the in-filled marker drifted up to 160 mm and made
-   the mesh worse (mean 8.9 vs 7.8 mm, a 81 vs 41 mm snap when the marker returned) than
-   leaving it out; the completion solver has one marker weight, so an in-filled marker cannot
-   be trusted less than a measured one.
+   off by default: when the limb moves fast during a long gap the in-filled marker drifts, and
+   the completion solver has one marker weight, so an in-filled marker cannot be trusted less
+   than a measured one (``benchmarks/bench_animation.py`` compares both).
 
 Units: metres, seconds. Determinism: no random draws (the completion is deterministic).
 """

@@ -22,10 +22,9 @@ depth edge, so that a point just behind a depth jump is never flagged); ``d_sil`
 that project outside the scan's image box grown by ``border`` m see nothing either way (a body cut
 by the image border is missing there, not absent) and get 0.
 
-Measured on 18 held-out Kinect v1 scans (docs/completion.md): at most 0.02 % of a ground-truth
-mesh's area lies more than 1 cm beyond the margin (feet in the projector's shadow near the floor,
-the top of the head at grazing incidence); a completion with a leg misplaced (51.9 mm) put 1.3 %
-there, one that missed a crouch (184.9 mm) 8.2 %.
+A correct body leaves almost none of its area more than 1 cm beyond the margin (feet in the
+projector's shadow near the floor, the top of the head at grazing incidence can); a misplaced limb
+puts a percent or more there.
 
 Shapes: points (p, 3) m; sensor (3,) m. Never imports scape_sim.
 """

@@ -83,9 +83,8 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     the pose candidates); the model is synthesized in the pose found and placed on the searched
     articulated template. When that hypothesis's two-sided truncated distance (model facing
     vertices -> scan + scan -> model, 0.15 m cap) exceeds ``fallback_above_mm`` (0: always), the
-    whole-body candidate search below runs too and the lower distance wins (that search scored
-    100-145 mm on 24 held-out scans where the articulated one scored 29-82 mm and never won,
-    so by default it runs only when the articulated search failed badly; it costs about 12 s).
+    whole-body candidate search below runs too and the lower distance wins (it rarely wins and
+    costs about 12 s, so by default it runs only when the articulated search failed badly).
     ``method="candidates"``: whole-body hypotheses only, as follows. The up axis is the world z (the scanner convention); the heading is searched over
     ``headings`` angles about it with the template pose, then every pose of ``pose_candidates``
     (K, J, 3) joint twists (rad; e.g. the pose data set's, stored in the model) is tried at the
@@ -256,9 +255,9 @@ def _limb_search(model, best, pose_candidates, beta, view, tree, pts_sub, rng):
 
 
 def pose_candidates_from_model(model: Any) -> np.ndarray | None:
-    """(K, J, 3) joint twists stored in the model (``settings["pose_candidates"]``), or None."""
-    pc = model.settings.get("pose_candidates") if isinstance(model.settings, dict) else None
-    if not pc:
+    """(K, J, 3) joint twists stored in the model (its ``pose_candidates``), or None."""
+    pc = model.pose_candidates
+    if pc is None or not len(pc):
         return None
     arr = np.asarray(pc, np.float64)
     if arr.ndim != 3 or arr.shape[1:] != (model.n_joints, 3):

@@ -12,21 +12,18 @@ from scape_core.model.pose_prior import PosePrior
 
 
 def pose_prior_from_model(model: Any) -> PosePrior | None:
-    """The learned relative-rotation prior stored in ``model.settings["pose_prior"]`` (None if absent)."""
-    d = model.settings.get("pose_prior")
-    return None if d is None else PosePrior.from_dict(d, model.n_parts)
+    """The model's learned relative-rotation prior (None if it has none)."""
+    return model.pose_prior
 
 
 def marker_map_from_model(model: Any) -> dict[str, int]:
     """The model's stored marker map (name -> template vertex id), ``{}`` if none."""
-    mm = model.settings.get("marker_map") if isinstance(model.settings, dict) else None
-    return {str(k): int(v) for k, v in (mm or {}).items()}
+    return {str(k): int(v) for k, v in (model.marker_map or {}).items()}
 
 
 def with_marker_map(model: Any, marker_map: Mapping[str, int]) -> Any:
-    """A copy of ``model`` storing ``marker_map`` (name -> template vertex id) in its settings."""
-    mm = validate_marker_map(marker_map, model.n_vertices)
-    return replace(model, settings={**model.settings, "marker_map": mm})
+    """A copy of ``model`` storing ``marker_map`` (name -> template vertex id), validated."""
+    return replace(model, marker_map=validate_marker_map(marker_map, model.n_vertices))
 
 
 def validate_marker_map(marker_map: Any, n_vertices: int, where: str = "marker map") -> dict[str, int]:

@@ -115,6 +115,6 @@ def model_void(Y: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray, tree:
 def is_misfit(d: dict) -> bool:
     """A fit's diagnostics say a limb is likely misplaced: part of the scan is unexplained, or
     part of the body lies where an all-around scan has no data. (A body in a single view's free
-    space is warned of, not retried: as a retry test it turned down the runner-up that fixes
-    Kinect dev random_002, 35.2 -> 326.4 mm, and cut continuations short, docs/completion.md.)"""
+    space is warned of, not retried: as a retry test it turned down runner-ups that fixed the
+    fit, and cut continuations short.)"""
     return bool(d["scan_unexplained"] or d.get("model_in_void"))

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from scape_core.results import fit_status
+
 
 @dataclass(frozen=True, eq=False)
 class CompletionState:
@@ -26,7 +28,8 @@ class Completion:
     vertices (n, 3) m the completed mesh (the model template's topology); part_rotations
     (L, 3, 3); joint_twists (J, 3) rad; shape (d,) or None; translation (3,) m (vertex mean);
     diagnostics: dict (energies, residuals in mm, coverage, timings, warnings, low_confidence);
-    log: one dict per iteration (iteration, stage, energy, marker/scan residual mm, seconds)."""
+    log: one dict per iteration (iteration, stage, energy, marker/scan residual mm, seconds).
+    ``converged``, ``status`` and ``message`` follow :mod:`scape_core.results`."""
 
     vertices: np.ndarray
     part_rotations: np.ndarray
@@ -47,3 +50,18 @@ class Completion:
     @property
     def warnings(self) -> list[str]:
         return list(self.diagnostics.get("warnings", []))
+
+    @property
+    def converged(self) -> bool:
+        """The alternation reached its tolerance (before the iteration cap)."""
+        return bool(self.diagnostics.get("converged", False))
+
+    @property
+    def status(self) -> str:
+        return fit_status(self.converged, self.low_confidence)
+
+    @property
+    def message(self) -> str:
+        if self.low_confidence:
+            return "low confidence: " + "; ".join(self.warnings)
+        return "converged" if self.converged else "stopped at the iteration cap before reaching the tolerance"

@@ -23,13 +23,8 @@ their normals. Local PCA gives the tangent plane but not the side; this module c
    ``link`` are one piece) takes the side its own shape votes for, and all points take the
    sides of their nearest subsample point.
 
-Measured (``python -m benchmarks.bench_normals --cases 12``: 12 held-out people, the share of scan
-points whose normal is on the wrong side of the GT surface's, per case min-max; median angle to the
-GT normal; time on one core): kinect_v1_front 1.1-2.4 % (the scanner's own grid normals 2.1-3.7 %),
-20 degrees (scanner 37), 1.2 s; wbx_single_head 0.02-1.3 % (0.02-0.13 %); front_back 0.06-1.1 %
-(0.02-0.10 %); cyberware_wbx 0.08-0.63 % (0.04-0.09 %), 4.6 degrees (9.6), 4.8 s for 270-530k
-points. Every scan was read correctly as a single view or as seen from around. The effect on
-completion: ``python -m benchmarks.bench_completion --no-normals`` (docs/completion.md).
+How often a normal lands on the wrong side, per rig, and what that does to completion:
+``python -m benchmarks.bench_normals`` and ``python -m benchmarks.bench_completion --no-normals``.
 
 Shapes: points (p, 3) float64 metres; normals (p, 3) unit. Never imports scape_sim.
 """

@@ -18,6 +18,7 @@ energy, with the relative rotation's log linearised (J ~ I, exact at the mean).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,21 +35,27 @@ from scape_core.geometry.rotations import (
 
 @dataclass(frozen=True, eq=False)
 class PosePrior:
-    """mean (L, 3, 3) Karcher mean of each part's rotation relative to its parent (identity for
-    the root); precision (L, 3, 3) rad^-2 the inverse covariance of log(mean^T rel) (zero for the
-    root); n_poses: training poses; min_sd_deg: the floor on each direction's SD."""
+    """mean_twist (L, 3) rad: the log of each part's Karcher-mean rotation relative to its parent
+    (zero for the root); precision (L, 3, 3) rad^-2 the inverse covariance of log(mean^T rel)
+    (zero for the root); n_poses: training poses; min_sd_deg: the floor on each direction's SD.
+    ``mean`` (L, 3, 3) is the rotation of ``mean_twist``, so a prior read back from a file is
+    the one that was written."""
 
-    mean: np.ndarray
+    mean_twist: np.ndarray
     precision: np.ndarray
     n_poses: int
     min_sd_deg: float
 
+    @functools.cached_property
+    def mean(self) -> np.ndarray:
+        return rotation_from_twist(self.mean_twist)
+
     def to_dict(self) -> dict:
-        return {"mean_twist": twist(self.mean).tolist(), "precision": self.precision.tolist(),
+        return {"mean_twist": np.asarray(self.mean_twist).tolist(), "precision": self.precision.tolist(),
                 "n_poses": int(self.n_poses), "min_sd_deg": float(self.min_sd_deg)}
 
     @classmethod
-    def from_dict(cls, d: Any, n_parts: int, where: str = "model settings pose_prior") -> "PosePrior":
+    def from_dict(cls, d: Any, n_parts: int, where: str = "model field pose_prior") -> "PosePrior":
         try:
             mt = np.asarray(d["mean_twist"], np.float64)
             P = np.asarray(d["precision"], np.float64)
@@ -58,7 +65,7 @@ class PosePrior:
         if mt.shape != (n_parts, 3) or P.shape != (n_parts, 3, 3) or not (np.isfinite(mt).all() and np.isfinite(P).all()):
             raise InputError(f"{where}: mean_twist must be ({n_parts}, 3) and precision ({n_parts}, 3, 3), finite; "
                              f"got {mt.shape} and {P.shape}")
-        return cls(rotation_from_twist(mt), P, n, sd)
+        return cls(mt, P, n, sd)
 
     def energy(self, R: np.ndarray, part_parent: np.ndarray) -> float:
         """1/2 sum_l xi_l^T P_l xi_l for part rotations R (L, 3, 3)."""
@@ -114,7 +121,7 @@ def learn_pose_prior(R: np.ndarray, part_parent: np.ndarray, min_sd_deg: float =
     root = np.asarray(part_parent) < 0
     P[root] = 0.0
     M[root] = np.eye(3)
-    return PosePrior(M, P, int(N), float(min_sd_deg))
+    return PosePrior(twist(M), P, int(N), float(min_sd_deg))
 
 
 def prior_rotation_step(H: np.ndarray, R_parent: np.ndarray, mean: np.ndarray, precision: np.ndarray,

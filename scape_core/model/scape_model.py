@@ -35,6 +35,7 @@ from scape_core.geometry.mesh import check_triangles
 from scape_core.io.files import json_default, load_npz, save_npz
 from scape_core.io.mesh import MESH_SUFFIXES, load_mesh
 from scape_core.model.deformation import DeformationSolver
+from scape_core.model.jacobian import edge_jacobian_pattern, regression_edges
 from scape_core.model.pose_model import (
     MIN_POSES,
     estimate_deformations,
@@ -43,7 +44,7 @@ from scape_core.model.pose_model import (
     predict_deformations,
     triangle_joints,
 )
-from scape_core.model.pose_prior import learn_pose_prior
+from scape_core.model.pose_prior import PosePrior, learn_pose_prior
 from scape_core.model.skeleton import Skeleton, part_motions, recover_skeleton
 
 log = logging.getLogger(__name__)
@@ -52,7 +53,10 @@ log = logging.getLogger(__name__)
 MODEL_FORMAT = "scape-model"
 
 
-MODEL_VERSION = 1
+MODEL_VERSION = 2
+#: Version 1 kept the pose prior, pose candidates and marker map inside the ``settings`` JSON;
+#: it is read and converted.
+READ_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True, eq=False)  # array fields: compare explicitly
@@ -68,6 +72,11 @@ class ScapeModel:
     - settings: learning settings and diagnostics (JSON-able dict, informational; its "seconds"
       timings live only in memory, so saved files are byte-deterministic)
     - shape_mean (m, 9) or None, shape_basis (d, m, 9) or None: the optional body-shape PCA
+    - pose_prior: the learned prior over the joints' relative rotations
+      (:class:`scape_core.model.pose_prior.PosePrior`, learned with the pose model) or None
+    - pose_candidates (K, J, 3) rad or None: joint twists of stored poses that seed the
+      marker-free pose search (``scape learn-shape --pose-dir``)
+    - marker_map: marker name -> template vertex id (the markers completion and animation accept)
     """
 
     template_vertices: np.ndarray
@@ -85,6 +94,9 @@ class ScapeModel:
     settings: dict = field(default_factory=dict)
     shape_mean: np.ndarray | None = None
     shape_basis: np.ndarray | None = None
+    pose_prior: PosePrior | None = None
+    pose_candidates: np.ndarray | None = None
+    marker_map: dict = field(default_factory=dict)
 
     # -- structure ---------------------------------------------------------------------------
 
@@ -166,6 +178,18 @@ class ScapeModel:
         return T if M is None else T @ M
 
     @functools.cached_property
+    def regression_edges(self) -> np.ndarray:
+        """(m, 2, 6, 3): the pose regression's derivative on the template edges
+        (:func:`scape_core.model.jacobian.regression_edges`), computed on first use."""
+        return regression_edges(self)
+
+    @functools.cached_property
+    def edge_jacobian_pattern(self) -> dict:
+        """The sparsity of d edges / d part rotations
+        (:func:`scape_core.model.jacobian.edge_jacobian_pattern`), computed on first use."""
+        return edge_jacobian_pattern(self)
+
+    @functools.cached_property
     def _by_part(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Triangles sorted by part: (order (m,), bounds (L+1,), edge regression (m, 2, 3, 7) and
         triangle joints (m, 2) in that order). The edge regression is the regression applied to
@@ -219,7 +243,12 @@ class ScapeModel:
                                             sort_keys=True, default=json_default)),
             "anchor": np.array(self.anchor), "anchor_vertex": np.array(self.anchor_vertex, np.int64),
             "root": np.array(self.root, np.int64),
+            "marker_map": np.array(json.dumps(self.marker_map, sort_keys=True)),
         }
+        if self.pose_prior is not None:
+            arrays["pose_prior"] = np.array(json.dumps(self.pose_prior.to_dict(), sort_keys=True))
+        if self.pose_candidates is not None:
+            arrays["pose_candidates"] = np.asarray(self.pose_candidates, np.float64)
         for f in ("template_vertices", "faces", "face_parts", "part_parent", "joint_parent", "joint_child",
                   "joint_centres", "triangle_joints", "regression", "shape_mean", "shape_basis"):
             v = getattr(self, f)
@@ -241,12 +270,21 @@ class ScapeModel:
             raise InputError(f"{path}: unreadable format/version fields") from None
         if fmt != MODEL_FORMAT:
             raise InputError(f"{path}: not a SCAPE model (format {fmt!r}, expected {MODEL_FORMAT!r})")
-        if ver != MODEL_VERSION:
-            raise InputError(f"{path}: model version {ver} is not supported (this code reads version {MODEL_VERSION})")
+        if ver not in READ_VERSIONS:
+            raise InputError(f"{path}: model version {ver} is not supported (this code reads versions "
+                             f"{', '.join(map(str, READ_VERSIONS))})")
+        settings = _json_field(d, "settings", path, {})
+        # version 1 kept the learned extras in its settings
+        prior = _json_field(d, "pose_prior", path, settings.pop("pose_prior", None))
+        mm = _json_field(d, "marker_map", path, settings.pop("marker_map", None) or {})
+        pc = d["pose_candidates"] if "pose_candidates" in d else settings.pop("pose_candidates", None)
+        if not isinstance(mm, dict):
+            raise InputError(f"{path}: field marker_map must be a JSON object (name -> template vertex id)")
         try:
-            settings = json.loads(str(d["settings"])) if "settings" in d else {}
-        except json.JSONDecodeError:
-            raise InputError(f"{path}: field settings is not valid JSON") from None
+            pc = None if pc is None else np.asarray(pc, np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: field pose_candidates must be an array (K, J, 3) of joint twists") from None
+        n_parts = len(d["part_parent"])
         m = cls(
             template_vertices=d["template_vertices"].astype(np.float64), faces=d["faces"].astype(np.int64),
             face_parts=d["face_parts"].astype(np.int64), root=int(d["root"]),
@@ -257,6 +295,8 @@ class ScapeModel:
             anchor_vertex=int(d["anchor_vertex"]) if "anchor_vertex" in d else 0, settings=settings,
             shape_mean=d["shape_mean"].astype(np.float64) if "shape_mean" in d else None,
             shape_basis=d["shape_basis"].astype(np.float64) if "shape_basis" in d else None,
+            pose_prior=None if prior is None else PosePrior.from_dict(prior, n_parts, f"{path}: field pose_prior"),
+            pose_candidates=pc, marker_map=mm,
         )
         m.validate(str(path))
         return m
@@ -298,11 +338,27 @@ class ScapeModel:
         if self.shape_mean is not None:
             if self.shape_mean.shape != (m, 9) or self.shape_basis.ndim != 3 or self.shape_basis.shape[1:] != (m, 9):
                 raise bad(f"shape model shapes {self.shape_mean.shape}, {self.shape_basis.shape}")
+        if self.pose_candidates is not None and (self.pose_candidates.ndim != 3 or self.pose_candidates.shape[1:] != (J, 3)
+                                                 or not np.isfinite(self.pose_candidates).all()):
+            raise bad(f"pose_candidates shape {self.pose_candidates.shape}, expected (K, {J}, 3), finite")
+        for k, v in self.marker_map.items():
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not (0 <= int(v) < n):
+                raise bad(f"marker_map: marker {k!r} -> {v!r} is not a vertex id in [0, {n})")
         check_triangles(self.template_vertices, self.faces, where)
 
     def with_shape_model(self, shape_mean: np.ndarray, shape_basis: np.ndarray) -> "ScapeModel":
         """A copy with a body-shape PCA attached (mean (m, 9), basis (d, m, 9))."""
         return replace(self, shape_mean=np.asarray(shape_mean, np.float64), shape_basis=np.asarray(shape_basis, np.float64))
+
+
+def _json_field(d: dict, name: str, path: Path, default: Any) -> Any:
+    """The JSON text stored in NPZ field ``name``, parsed (``default`` when absent)."""
+    if name not in d:
+        return default
+    try:
+        return json.loads(str(d[name]))
+    except json.JSONDecodeError:
+        raise InputError(f"{path}: field {name} is not valid JSON") from None
 
 
 @dataclass(frozen=True)
@@ -312,7 +368,7 @@ class PoseLearningSettings:
     n_parts: rigid parts (16); n_patches, potts, em_iterations, joint_ridge (rad^2), seed: skeleton;
     smoothness (w_s / h^2), identity_weight (eps / h^2): Q estimation; ridge (rad^2): regression;
     prior_min_sd_deg: the floor on every direction's SD in the learned pose prior
-    (:mod:`scape_core.pose_prior`, stored in ``settings["pose_prior"]``).
+    (:mod:`scape_core.model.pose_prior`, the model's ``pose_prior``).
     """
 
     n_parts: int = 16
@@ -361,14 +417,13 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
         "skeleton": {"part_sizes": list(sdiag.part_sizes), "potts_lambda_m2": sdiag.potts_lambda,
                      "em_iterations": sdiag.em_iterations},
         "seconds": {"skeleton": t1 - t0, "deformations": t2 - t1, "regression": t3 - t2, "total": t3 - t0},
-        "pose_prior": prior.to_dict(),
     }
     log.info("pose model learned from %d meshes in %.1f s (skeleton %.1f, Q %.1f, regression %.1f)",
              len(Ys), t3 - t0, t1 - t0, t2 - t1, t3 - t2)
     return ScapeModel(
         template_vertices=X, faces=F, face_parts=skel.face_parts, root=skel.root, part_parent=skel.part_parent,
         joint_parent=skel.joint_parent, joint_child=skel.joint_child, joint_centres=skel.joint_centres,
-        triangle_joints=tj, regression=A, settings=info,
+        triangle_joints=tj, regression=A, settings=info, pose_prior=prior,
     )
 
 

@@ -65,12 +65,11 @@ def learn_shape(
             raise InputError(f"{pose_dir}: meshes are not in the model's topology")
         R, _ = part_motions(m.template_vertices, P, m.faces, m.face_parts, m.n_parts)
         pc = select_pose_candidates(m2, m2.skeleton.joint_twists(R), 24)
-        extra = {"pose_candidates": pc.tolist()}
-        if "pose_prior" not in m2.settings:   # a pose model saved before the prior existed
-            extra["pose_prior"] = learn_pose_prior(R, m.part_parent).to_dict()
+        m2 = dataclasses.replace(m2, pose_candidates=pc)
+        if m2.pose_prior is None:   # a pose model saved before the prior existed
+            m2 = dataclasses.replace(m2, pose_prior=learn_pose_prior(R, m.part_parent))
             typer.echo(f"learned the pose prior from the {len(P)} poses of {pose_dir}", err=True)
-        m2 = dataclasses.replace(m2, settings={**m2.settings, **extra})
-    if "pose_prior" not in m2.settings:
+    if m2.pose_prior is None:
         typer.echo("note: the pose model has no pose prior (learned before it existed): completion runs without "
                    "one; learn the pose model again, or give --pose-dir", err=True)
     m2.save(out)
