@@ -282,7 +282,7 @@ def test_unconverged_is_reported(body):
     assert not r.converged
     assert "did not converge" in r.message
     assert np.isfinite(r.residual_median) or r.coverage < 0.3
-    assert r.diagnostics()["converged"] is False
+    assert r.diagnostics["converged"] is False
 
 
 def _bent(V: np.ndarray, degrees: float = 40.0, width: float = 0.04) -> np.ndarray:
@@ -333,7 +333,7 @@ def test_a_fit_that_stretches_the_template_far_from_its_shape_is_flagged(body):
     strict = RegistrationConfig(checks=FitChecks(fail_distortion=0.01))
     ok = register(V, F, P, N, _markers(F, ids, X), strict)
     assert ok.converged and ok.distortion < 0.005
-    assert ok.diagnostics()["distortion"] == ok.distortion
+    assert ok.diagnostics["distortion"] == ok.distortion
     tall = V * np.array([1.0, 1.0, 1.3])
     Pt, Nt = samples(tall, F, seed=2)
     bad = register(V, F, Pt, Nt, _markers(F, ids, tall), strict)

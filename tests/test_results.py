@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from scape_core.completion.state import Completion
+from scape_core.registration.config import RegistrationResult
 from scape_core.results import STATUSES, fit_status
 
 
@@ -26,3 +27,12 @@ def test_a_completion_reports_status_and_message_from_its_diagnostics():
     assert not capped.converged and capped.status == "not_converged" and "iteration cap" in capped.message
     flagged = _completion(converged=True, low_confidence=True, warnings=["coverage 3 % below 5 %"])
     assert flagged.status == "low_confidence" and "coverage 3 %" in flagged.message
+
+
+def test_a_registration_reports_the_same_convention():
+    ok = RegistrationResult(np.zeros((4, 3)), True, "converged", 3, 1e-4, 2e-4, 0.9, 0.0)
+    bad = RegistrationResult(np.zeros((4, 3)), False, "did not converge: coverage 0.10", 3, 1e-4, 2e-4, 0.1, 0.0)
+    assert ok.status == "converged" and ok.diagnostics["status"] == "converged"
+    assert bad.status == "low_confidence" and not bad.diagnostics["converged"]
+    assert bad.diagnostics["message"] == bad.message == "did not converge: coverage 0.10"
+    assert {"converged", "status", "message"} <= set(bad.diagnostics)

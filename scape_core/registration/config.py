@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from scape_core.errors import InputError
+from scape_core.results import fit_status
 
 REST_SHAPES = ("template", "init", "level")
 
@@ -443,7 +444,8 @@ class CCConfig:
 class RegistrationResult:
     """Output of :func:`register`.
 
-    vertices (n, 3) the deformed template (the template's topology); converged; message;
+    vertices (n, 3) the deformed template (the template's topology); converged, status, message
+    and diagnostics as :mod:`scape_core.results` says;
     residual_median / residual_p95 (m): |normal distance| of the accepted data pairs at the end;
     coverage: fraction of vertices with an accepted data pair at the end; marker_rms (m);
     distortion: :func:`registration_distortion` of the result (unitless; nan when not measured);
@@ -465,10 +467,17 @@ class RegistrationResult:
     distortion: float = float("nan")
     stretched_area: float = float("nan")
 
+    @property
+    def status(self) -> str:
+        """:mod:`scape_core.results`: "converged", or "low_confidence" when a check flagged the fit
+        (the message says which)."""
+        return fit_status(self.converged, not self.converged)
+
+    @property
     def diagnostics(self) -> dict:
         """JSON-able summary (no arrays)."""
         return {
-            "converged": self.converged, "message": self.message, "iterations": self.iterations,
+            "converged": self.converged, "status": self.status, "message": self.message, "iterations": self.iterations,
             "residual_median_m": self.residual_median, "residual_p95_m": self.residual_p95,
             "coverage": self.coverage, "marker_rms_m": self.marker_rms, "distortion": self.distortion,
             "stretched_area": self.stretched_area, "levels": list(self.levels),

@@ -215,7 +215,7 @@ def register_one_scan(template_V: np.ndarray, template_F: np.ndarray, scan: Any,
     P, N = scan_arrays(scan)
     res, cc = register_scan(template_V, template_F, P, N, template_markers, scan_markers, use_cc=use_cc,
                             config=config, template=template)
-    diag = res.diagnostics()
+    diag = res.diagnostics
     if cc is not None:
         diag["correlated_correspondence"] = cc.diagnostics
     return res.vertices, diag

@@ -137,7 +137,7 @@ def register_cmd(
         P, N = load_scan_file(f)
         res, ccr = register_scan(TV, TF, P, N, tmk, smk, use_cc=cc, config=reg_cfg, cc_config=cc_cfg,
                                  template=prepared)
-        diag = res.diagnostics()
+        diag = res.diagnostics
         diag["scan"] = str(f)
         diag["inputs"] = inputs
         diag["settings"] = settings
