@@ -79,7 +79,7 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     """Global alignment and coarse pose of the model for a scan without markers.
 
     ``method="articulated"`` (default): the hierarchical articulated search of
-    :mod:`scape_core.pose_search` (trunk placement, then every part about its joint, seeded by
+    :mod:`scape_core.completion.pose_search` (trunk placement, then every part about its joint, seeded by
     the pose candidates); the model is synthesized in the pose found and placed on the searched
     articulated template. When that hypothesis's two-sided truncated distance (model facing
     vertices -> scan + scan -> model, 0.15 m cap) exceeds ``fallback_above_mm`` (0: always), the
@@ -93,79 +93,107 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     wins. ``size_shape`` (articulated search, model with a shape space): the body size the search
     found becomes the starting shape (:func:`shape_for_size`), in ``info["init_shape"]``.
     ``learned_prior``: give the search the model's learned pose prior (both kinds of scan;
-    :meth:`PoseSearchSettings.for_view <scape_core.pose_search.PoseSearchSettings.for_view>` sets
+    :meth:`PoseSearchSettings.for_view <scape_core.completion.search_settings.PoseSearchSettings.for_view>` sets
     the rest per view); ``complete`` passes ``CompletionSettings.pose_prior > 0``.
     Returns (part rotations (L, 3, 3), vertices (n, 3) of the aligned hypothesis, info);
     for the articulated search, ``info["_runner_up"](k)`` gives the k-th runner-up hypothesis as a
     :class:`CompletionState` (``info["runners_up"]`` of them; searched in full on request) and
     ``info["_search_from"](state)`` the search run again from a state's trunk placement;
     ``complete`` pops both before it stores ``info``. ``free_space`` / ``free_space_weight``: the
-    scan's :class:`~scape_core.free_space.FreeSpaceMap` for the articulated search (its
+    scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` for the articulated search (its
     ``free_space_weight``); None: none."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
     sub = rng.choice(len(points), min(3000, len(points)), replace=False)
     pts_sub = points[sub]
-    F = model.faces
-    L = model.n_parts
-    if method == "articulated":
-
-        Rc = None if pose_candidates is None or not len(pose_candidates) else \
-            np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
-        single = is_single_view(normals)
-        ps = PoseSearchSettings.for_view(single, headings=max(1, headings), seed=seed,
-                                         free_space_weight=free_space_weight if free_space is not None else 0.0)
-        r = articulated_search(model, points, normals, Rc, ps,
-                               pose_prior=pose_prior_from_model(model) if learned_prior else None,
-                               free_space=free_space)
-        b_size = shape_for_size(model, r.scale) if size_shape and model.has_shape_model else None
-        Y = model.synthesize(r.part_rotations, beta if b_size is None else b_size)
-        Y = Y + (r.vertices.mean(0) - Y.mean(0))
-
-        def two_sided(Y):
-            NY = vertex_normals(Y, F)
-            facing = NY @ view > 0.2 if single else np.ones(len(Y), bool)
-            d1, _ = tree.query(Y[facing], k=1)
-            d2, _ = cKDTree(Y).query(pts_sub, k=1)
-            return float(np.minimum(d1, 0.15).mean() + np.minimum(d2, 0.15).mean())
-
-        score = two_sided(Y)
-
-        def runner_up(k: int) -> CompletionState:
-            a = r.alternative(k)
-            b = shape_for_size(model, a["scale"]) if size_shape and model.has_shape_model else beta
-            return CompletionState(a["part_rotations"], b, a["center"])
-
-        def search_from(state: CompletionState) -> CompletionState:
-            """The articulated search again, started from a fitted state's trunk placement (every
-            part re-searched about its joint from there), keeping the state's shape."""
-
-            R0 = np.asarray(state.part_rotations, np.float64)
-            t0 = np.asarray(state.translation, np.float64) - ArticulatedTemplate(model).pose(R0, np.zeros(3))[0].mean(0)
-            r2 = articulated_search(model, points, normals, Rc, ps, start=(R0, t0),
-                                    pose_prior=pose_prior_from_model(model) if learned_prior else None,
-                                    free_space=free_space)
-            return CompletionState(r2.part_rotations, state.shape, r2.vertices.mean(0))
-
-        info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
-                "init_shape": None if b_size is None else b_size.tolist(),
-                "runners_up": r.n_alternatives, "_runner_up": runner_up, "_search_from": search_from}
-        info["candidates_score_mm"] = None
-        if score * 1e3 <= fallback_above_mm:
-            return r.part_rotations, Y, info
-        # the whole-body candidate search as a fallback: keep whichever explains the scan better
-        Rc_, Yc_, ic_ = init_from_scan(model, points, normals, tree, headings, seed, pose_candidates, beta,
-                                       limb_search, "candidates")
-        sc_c = two_sided(Yc_)
-        info["candidates_score_mm"] = sc_c * 1e3
-        if sc_c < score:
-            info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3,
-                         "init_shape": None, "runners_up": 0, "_runner_up": None, "_search_from": None})
-            return Rc_, Yc_, info
+    if method == "candidates":
+        return _candidates_start(model, view, tree, pts_sub, rng, headings, pose_candidates, beta, limb_search)
+    if method != "articulated":
+        raise InputError(f"completion settings: init.method must be 'articulated' or 'candidates', got {method!r}")
+    start = ArticulatedStart(model, points, normals, tree, view, pts_sub, headings=headings, seed=seed,
+                             pose_candidates=pose_candidates, beta=beta, size_shape=size_shape,
+                             learned_prior=learned_prior, free_space=free_space,
+                             free_space_weight=free_space_weight)
+    r, Y, score = start.result, start.Y, start.score
+    info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
+            "init_shape": None if start.b_size is None else start.b_size.tolist(),
+            "runners_up": r.n_alternatives, "_runner_up": start.runner_up, "_search_from": start.search_from}
+    info["candidates_score_mm"] = None
+    if score * 1e3 <= fallback_above_mm:
         return r.part_rotations, Y, info
-    if method != "candidates":
-        raise InputError(f"completion settings: init_method must be 'articulated' or 'candidates', got {method!r}")
+    # the whole-body candidate search as a fallback: keep whichever explains the scan better
+    Rc_, Yc_, ic_ = init_from_scan(model, points, normals, tree, headings, seed, pose_candidates, beta,
+                                   limb_search, "candidates")
+    sc_c = start.two_sided(Yc_)
+    info["candidates_score_mm"] = sc_c * 1e3
+    if sc_c < score:
+        info.update({"method": "candidates (beat the articulated search)", "rigid_score_mm": sc_c * 1e3,
+                     "init_shape": None, "runners_up": 0, "_runner_up": None, "_search_from": None})
+        return Rc_, Yc_, info
+    return r.part_rotations, Y, info
+
+
+class ArticulatedStart:
+    """The articulated search's start for a scan (:func:`init_from_scan`): the model synthesized in
+    the pose found, placed on the searched articulated template, its two-sided distance to the
+    scan, and, on request, the runner-up hypotheses and the search run again from a fitted state.
+
+    points, normals (p, 3) the scan; tree its k-d tree; view (3,) the unit mean scan normal;
+    pts_sub (q, 3) the scan subsample the scan -> model distance uses."""
+
+    def __init__(self, model: Any, points: np.ndarray, normals: np.ndarray, tree: cKDTree, view: np.ndarray,
+                 pts_sub: np.ndarray, *, headings: int, seed: int, pose_candidates: np.ndarray | None,
+                 beta: np.ndarray | None, size_shape: bool, learned_prior: bool, free_space: Any,
+                 free_space_weight: float):
+        self.model, self.points, self.normals = model, points, normals
+        self.tree, self.view, self.pts_sub = tree, view, pts_sub
+        self.beta, self.size_shape, self.free_space = beta, size_shape, free_space
+        self.Rc = None if pose_candidates is None or not len(pose_candidates) else \
+            np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
+        self.single = is_single_view(normals)
+        self.settings = PoseSearchSettings.for_view(
+            self.single, headings=max(1, headings), seed=seed,
+            free_space_weight=free_space_weight if free_space is not None else 0.0)
+        self.prior = pose_prior_from_model(model) if learned_prior else None
+        r = articulated_search(model, points, normals, self.Rc, self.settings, pose_prior=self.prior,
+                               free_space=free_space)
+        self.result = r
+        self.b_size = shape_for_size(model, r.scale) if size_shape and model.has_shape_model else None
+        Y = model.synthesize(r.part_rotations, beta if self.b_size is None else self.b_size)
+        self.Y = Y + (r.vertices.mean(0) - Y.mean(0))
+        self.score = self.two_sided(self.Y)
+
+    def two_sided(self, Y: np.ndarray) -> float:
+        """Truncated (0.15 m) mean distance model (sensor-facing vertices) -> scan plus scan
+        subsample -> model (m)."""
+        NY = vertex_normals(Y, self.model.faces)
+        facing = NY @ self.view > 0.2 if self.single else np.ones(len(Y), bool)
+        d1, _ = self.tree.query(Y[facing], k=1)
+        d2, _ = cKDTree(Y).query(self.pts_sub, k=1)
+        return float(np.minimum(d1, 0.15).mean() + np.minimum(d2, 0.15).mean())
+
+    def runner_up(self, k: int) -> CompletionState:
+        """The search's k-th runner-up hypothesis as a start (searched in full on request)."""
+        a = self.result.alternative(k)
+        b = shape_for_size(self.model, a["scale"]) if self.size_shape and self.model.has_shape_model else self.beta
+        return CompletionState(a["part_rotations"], b, a["center"])
+
+    def search_from(self, state: CompletionState) -> CompletionState:
+        """The articulated search again, started from a fitted state's trunk placement (every
+        part re-searched about its joint from there), keeping the state's shape."""
+        R0 = np.asarray(state.part_rotations, np.float64)
+        t0 = np.asarray(state.translation, np.float64) - ArticulatedTemplate(self.model).pose(R0, np.zeros(3))[0].mean(0)
+        r2 = articulated_search(self.model, self.points, self.normals, self.Rc, self.settings, start=(R0, t0),
+                                pose_prior=self.prior, free_space=self.free_space)
+        return CompletionState(r2.part_rotations, state.shape, r2.vertices.mean(0))
+
+
+def _candidates_start(model: Any, view: np.ndarray, tree: cKDTree, pts_sub: np.ndarray, rng: np.random.Generator,
+                      headings: int, pose_candidates: np.ndarray | None, beta: np.ndarray | None,
+                      limb_search: bool) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The whole-body candidate search of :func:`init_from_scan` (``method="candidates"``)."""
+    F, L = model.faces, model.n_parts
 
     def hypothesis(twists: np.ndarray | None, a: float):
         Rz = rotation_from_twist(np.array([0.0, 0.0, a]))
