@@ -386,7 +386,7 @@ def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad
     """The continuation runs in chunks; every second chunk starts from the state extrapolated from
     the two before (a jump is kept only if its chunk explains the scan no worse); the jump itself
     doubles each part's last relative rotation, shape and translation change."""
-    from scape_core.completion.fit import extrapolate_state
+    from scape_core.completion.continuation import extrapolate_state
     from scape_core.geometry.rotations import rotation_from_twist
 
     rng = np.random.default_rng(0)
@@ -437,7 +437,7 @@ def test_a_continuation_chunk_that_leaves_the_scan_unexplained_is_not_taken(setu
         return c
 
     monkeypatch.setattr(C, "fit_once", fit_that_goes_wrong_on_the_second_chunk)
-    res = C._continue_fit(first, m, None, (P, N), None, None, None, s, 0.0)
+    res = C.continue_fit(first, m, None, (P, N), None, None, None, s, 0.0)
     assert res.diagnostics["stopped_at_a_tail"] and len(calls) == 2
     assert np.array_equal(res.vertices, calls[0].vertices)          # the first chunk stands
     assert res.diagnostics["rounds_continued"] == len(calls[0].log)
@@ -478,7 +478,7 @@ def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_marker
     P = pp.precision[hand]
     assert xi_on @ P @ xi_on < 0.1 * (xi_off @ P @ xi_off)      # the hand takes the learned mean
     # a model saved without a prior still completes, without one
-    bare = replace(model, settings={k: v for k, v in model.settings.items() if k != "pose_prior"})
+    bare = replace(model, pose_prior=None)
     res = complete(bare, Z, marker_map=mm)
     assert not res.diagnostics["pose_prior"] and np.isfinite(res.vertices).all()
 
@@ -527,7 +527,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     """The retry of a marker-free completion whose fit left part of the scan unexplained: a
     runner-up that fits no better is rejected, the next one that explains the scan is taken (and
     every try recorded); when none is better the first completion stands, flagged."""
-    from scape_core.completion.fit import _retry_from_other_starts
+    from scape_core.completion.fit import retry_from_other_starts
     from scape_core.geometry.rotations import rotation_from_twist
 
     m, F = setup["model"], setup["F"]
@@ -553,7 +553,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert first.diagnostics["scan_unexplained"], first.diagnostics["scan_to_model_tail_ratio"]
     err_first = np.linalg.norm(first.vertices - V, axis=1).mean()
     starts = [("runner-up 0", lambda: other_wrong), ("runner-up 1", lambda: right)]
-    res = _retry_from_other_starts(first, starts, m, (P, N), setup["mm"], None, None, s, 0.0)
+    res = retry_from_other_starts(first, starts, m, (P, N), setup["mm"], None, None, s, 0.0)
     tries = res.diagnostics["retries"]
     assert [t["accepted"] for t in tries] == [False, True], tries
     err = np.linalg.norm(res.vertices - V, axis=1).mean()
@@ -561,7 +561,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     assert not res.diagnostics["scan_unexplained"] and res.diagnostics["retried_from"] is not None
     assert res.diagnostics["init"] == "scan"
     # no better runner-up: the first completion is kept, low-confidence, saying so
-    kept = _retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None, s, 0.0)
+    kept = retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None, s, 0.0)
     assert np.array_equal(kept.vertices, first.vertices)
     assert kept.low_confidence and any("no other start" in w for w in kept.warnings), kept.warnings
     assert [t["accepted"] for t in kept.diagnostics["retries"]] == [False]
@@ -571,8 +571,8 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     def record(c):
         return [(t["start"], t["accepted"], round(t["scan_to_model_truncated_mm"], 9)) for t in c.diagnostics["retries"]]
 
-    one_by_one, batched = (_retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None,
-                                                    replace(s, restart_workers=w), 0.0, search_from=lambda st: right)
+    one_by_one, batched = (retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None,
+                                                   replace(s, restart_workers=w), 0.0, search_from=lambda st: right)
                            for w in (1, 2))
     assert record(one_by_one) == record(batched), (record(one_by_one), record(batched))
     assert np.array_equal(one_by_one.vertices, batched.vertices)
@@ -583,7 +583,7 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
     """The last retry start (the search run again from a fit) goes in rounds: a round that
     explains the scan better than the fit it started from but is still flagged is searched from
     again; one that explains it worse ends the rounds; the first round that passes is taken."""
-    from scape_core.completion.fit import _retry_from_other_starts
+    from scape_core.completion.fit import retry_from_other_starts
     from scape_core.completion.articulated import ArticulatedTemplate
     from scape_core.geometry.rotations import rotation_from_twist
 
@@ -613,8 +613,8 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
         return answers[len(calls) - 1]
 
     closer = swung(np.pi / 3)
-    res = _retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None, s, 0.0,
-                                   search_from=lambda st: search_from(st, [closer, CompletionState(R, np.zeros(3), V.mean(0))]))
+    res = retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None, s, 0.0,
+                                  search_from=lambda st: search_from(st, [closer, CompletionState(R, np.zeros(3), V.mean(0))]))
     tries = res.diagnostics["retries"]
     assert [t["start"] for t in tries] == ["search from the fit", "search from the fit, round 2"], tries
     assert [t["accepted"] for t in tries] == [False, True], tries
@@ -625,15 +625,15 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
     # a round that explains the scan worse than its start ends the rounds
     calls.clear()
     worse = swung(np.pi / 2, arm=np.pi / 2)
-    kept = _retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None, s, 0.0,
-                                    search_from=lambda st: search_from(st, [worse, closer, closer]))
+    kept = retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None, s, 0.0,
+                                   search_from=lambda st: search_from(st, [worse, closer, closer]))
     assert len(kept.diagnostics["retries"]) == 1 and len(calls) == 1, kept.diagnostics["retries"]
     assert np.array_equal(kept.vertices, first.vertices) and kept.low_confidence
     # the number of rounds is a setting
     calls.clear()
-    one = _retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None,
-                                   replace(s, retry_search_rounds=1), 0.0,
-                                   search_from=lambda st: search_from(st, [closer, closer]))
+    one = retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None,
+                                  replace(s, retry_search_rounds=1), 0.0,
+                                  search_from=lambda st: search_from(st, [closer, closer]))
     assert len(one.diagnostics["retries"]) == 1 and len(calls) == 1
 
 

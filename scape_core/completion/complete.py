@@ -67,14 +67,15 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import replace
+from functools import partial
 from typing import Any, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scape_core.completion.fit import hop_settings, fit_once
+from scape_core.completion.fit import Refit, fit_once
 from scape_core.completion.free_space import FreeSpaceMap
-from scape_core.completion.hops import part_hop
+from scape_core.completion.hops import hop_settings, part_hop
 from scape_core.completion.objective import completion_objective, standing_warnings
 from scape_core.completion.scan_terms import check_scan
 from scape_core.completion.settings import (
@@ -177,9 +178,8 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     if n_hop > 0 and s.gauss_newton_iterations > 0 and s.refine_rounds > 0 and not diag.get("stopped_at_a_tail"):
         tree = cKDTree(P)
         s_hop = hop_settings(s, best)
-        hopped, hop = part_hop(best, model, P, N, n_hop, s, lambda st: fit_once(
-            model, None, P, N, marker_map=marker_map, init=st, fixed_shape=fixed_shape, pose_candidates=pose_candidates,
-            settings=s_hop, scan_tree=tree, free_space=free_space))
+        refit = Refit(model, None, P, N, marker_map, fixed_shape, pose_candidates, tree, free_space)
+        hopped, hop = part_hop(best, model, P, N, n_hop, s, partial(refit, settings=s_hop))
         if hop["accepted"]:
             hd = hopped.diagnostics
             kept = standing_warnings(diag)

@@ -1,8 +1,9 @@
-"""The part hop: turn the largest parts of a single-view fit out of their basin, refit each turned candidate and keep the one the completion objective prefers."""
+"""The part hop: turn the largest parts of a single-view fit out of their basin, refit each turned candidate and keep the one the completion objective prefers; the refits' settings (:func:`hop_settings`)."""
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -67,3 +68,12 @@ def part_hop(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: i
         c = results[best][0]
     record["seconds"] = time.perf_counter() - t0
     return c, record
+
+
+def hop_settings(s: CompletionSettings, c: Completion) -> CompletionSettings:
+    """The part hop's refit: ``hop_gauss_newton_iterations`` Gauss-Newton iterations and one
+    round from the candidate, gated as the converged fit ``c`` was."""
+    return replace(s, correspondence_rounds=1, refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False,
+                   max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
+                   tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
+                   converged_rounds=max(s.converged_rounds, 3), gauss_newton_iterations=s.hop_gauss_newton_iterations)
