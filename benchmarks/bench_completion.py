@@ -2,7 +2,7 @@
 
     python -m benchmarks.bench_completion [--data DIR | --poses 70 --bodies 37] [--components 10]
         [--cases 3] [--out DIR] [--no-baselines] [--scenarios markers,kinect,kinect+markers,wbx,wbx+markers]
-        [--model model.npz] [--settings '{"scan_weight": 0.3}'] [--oracle-start] [--no-normals]
+        [--model model.npz] [--settings '{"weights": {"scan": 0.3}}'] [--oracle-start] [--no-normals]
 
 Learns the pose model from every pose of the data set (``--data``, else a generated one of
 ``--poses`` poses and ``--bodies`` people, kept under /tmp between runs: /tmp/scape_data_default
@@ -40,7 +40,7 @@ import json
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-render", action="store_true")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--model", default=None, help="Use this model file (with shape model and marker map) instead of learning.")
-    ap.add_argument("--settings", default="{}", help='JSON overrides of CompletionSettings, e.g. \'{"scan_weight": 0.3}\'')
+    ap.add_argument("--settings", default="{}", help='JSON overrides of CompletionSettings groups, e.g. \'{"weights": {"scan": 0.3}}\'')
     ap.add_argument("--no-normals", action="store_true",
                     help="Drop the scanner's normals (a bare point cloud): every method estimates them from the points.")
     ap.add_argument("--oracle-start", action="store_true",
@@ -150,9 +150,9 @@ def main(argv: list[str] | None = None) -> dict:
     from scape_core.completion.settings import CompletionSettings
 
     try:
-        settings = replace(CompletionSettings(), **json.loads(args.settings))
-    except (TypeError, ValueError) as e:
-        raise SystemExit(f"error: --settings: {e} (expected a JSON object of CompletionSettings fields)")
+        settings = CompletionSettings.from_dict(json.loads(args.settings), where="--settings")
+    except ValueError as e:          # JSON errors and InputError (a ValueError) name what is wrong
+        raise SystemExit(f"error: --settings: {e} (expected a JSON object of CompletionSettings groups)")
 
     from scape_core.model.scape_model import ScapeModel
     from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
     ids = np.array([mm[n] for n in names])
     rows: list[dict] = []
     verdicts: dict[str, list[bool]] = {}      # per scenario: does the objective prefer the fit from the truth?
-    report: dict = {"cases": [], "learning": learn_s, "settings": asdict(settings),
+    report: dict = {"cases": [], "learning": learn_s, "settings": settings.to_dict(),
                     "shape": None if stats is None else stats.to_dict(),
                     "training": {"model": args.model} if args.model else {
                         "data": str(data), "poses": args.poses if args.data is None else None,

@@ -146,7 +146,7 @@ def test_the_normal_test_follows_the_kind_of_scan_unless_set(setup):
     P, N, _ = _front_scan(V, F)
     around = -N                                    # turned: half point each way, no shared direction
     around[::2] = N[::2]
-    auto, fixed = CompletionSettings(), CompletionSettings(normal_cos=0.5)
+    auto, fixed = CompletionSettings(), CompletionSettings.from_dict({"correspondences": {"normal_cos": 0.5}})
     assert normal_cos_for(auto, N) == NORMAL_COS_SINGLE_VIEW == 0.7
     assert normal_cos_for(auto, around) == NORMAL_COS_ALL_AROUND == 0.3
     assert normal_cos_for(fixed, N) == normal_cos_for(fixed, around) == 0.5
@@ -162,7 +162,7 @@ def test_restarts_follow_the_kind_of_scan_unless_set(setup):
     around[::2] = N[::2]
     auto = CompletionSettings()
     assert restarts_for(auto, N) == RESTARTS_SINGLE_VIEW == 2 and restarts_for(auto, around) == RESTARTS_ALL_AROUND == 1
-    assert restarts_for(CompletionSettings(restarts=3), N) == restarts_for(CompletionSettings(restarts=3), around) == 3
+    assert restarts_for(CompletionSettings.from_dict({"restarts": {"count": 3}}), N) == restarts_for(CompletionSettings.from_dict({"restarts": {"count": 3}}), around) == 3
 
 
 def test_the_part_hop_follows_the_kind_of_scan_unless_set(setup):
@@ -172,7 +172,7 @@ def test_the_part_hop_follows_the_kind_of_scan_unless_set(setup):
     around = -N
     around[::2] = N[::2]
     assert hop_parts_for(CompletionSettings(), N) == 1 and hop_parts_for(CompletionSettings(), around) == 0
-    assert hop_parts_for(CompletionSettings(hop_parts=4), around) == 4 and hop_parts_for(CompletionSettings(hop_parts=0), N) == 0
+    assert hop_parts_for(CompletionSettings.from_dict({"hop": {"parts": 4}}), around) == 4 and hop_parts_for(CompletionSettings.from_dict({"hop": {"parts": 0}}), N) == 0
 
 
 def test_scan_points_far_from_the_completed_body_are_flagged(setup):
@@ -212,7 +212,7 @@ def test_scan_far_from_any_body_raises_or_is_flagged(setup):
     N = np.tile([0, -1.0, 0], (400, 1))
     try:
         res = complete(setup["model"], scan_points=P, scan_normals=N,
-                       settings=CompletionSettings(headings=1, correspondence_rounds=2))
+                       settings=CompletionSettings.from_dict({"init": {"headings": 1}, "alternation": {"correspondence_rounds": 2}}))
     except InputError as exc:
         assert "covers almost nothing" in str(exc)
     else:
@@ -302,11 +302,9 @@ def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
     Z = _markers(V, mm, sigma=0.01, seed=3)
-    short = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=0,
-                                                                          marker_scan_rounds=None))
+    short = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 2, "marker_scan_rounds": None}, "continuation": {"rounds": 0}}))
     assert not short.diagnostics["converged"] and "rounds_continued" not in short.diagnostics
-    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(correspondence_rounds=2, refine_rounds=10,
-                                                                         marker_scan_rounds=None))
+    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 2, "marker_scan_rounds": None}, "continuation": {"rounds": 10}}))
     d = more.diagnostics
     assert d["rounds_continued"] > 0 and d["iterations"] == len(more.log)
     def no_time(log):
@@ -329,8 +327,10 @@ def test_a_scan_fit_with_markers_runs_marker_scan_rounds_before_its_continuation
     P, N, _ = _front_scan(V, F)
     Z = _markers(V, mm, sigma=0.01, seed=3)
 
-    def first_rounds(**kw):
-        s = CompletionSettings(**{"tolerance": 1e-30, "correspondence_rounds": 4, "refine_rounds": 1, **kw})
+    def first_rounds(marker_scan_rounds, gauss_newton_iterations=20, refine_rounds=1):
+        s = CompletionSettings.from_dict({
+            "alternation": {"tolerance": 1e-30, "correspondence_rounds": 4, "marker_scan_rounds": marker_scan_rounds},
+            "continuation": {"rounds": refine_rounds, "gauss_newton_iterations": gauss_newton_iterations}})
         res = complete(m, Z, P, N, marker_map=mm, settings=s)
         return len({r["stage"] for r in res.log if r["stage"].startswith("scan round")})
 
@@ -349,12 +349,12 @@ def test_the_scan_loop_stops_after_converged_rounds_calm_rounds_in_a_row(setup):
     Z = _markers(V, mm, sigma=0.005, seed=3)
     rounds = {}
     for k in (1, 3):
-        s = CompletionSettings(tolerance=1.0, converged_rounds=k, gauss_newton_iterations=0)
+        s = CompletionSettings.from_dict({"alternation": {"tolerance": 1.0, "converged_rounds": k}, "continuation": {"gauss_newton_iterations": 0}})
         res = complete(m, Z, P, N, marker_map=mm, settings=s)
         assert res.diagnostics["converged"] and "rounds_continued" not in res.diagnostics
         rounds[k] = len({r["stage"] for r in res.log if r["stage"].startswith("scan round")})
     assert rounds == {1: 2, 3: 4}, rounds
-    res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(tolerance=1.0))
+    res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"tolerance": 1.0}}))
     d = res.diagnostics
     assert d["rounds_continued"] > 0 and d["gauss_newton"]["iterations"] > 0 and d["gauss_newton"]["accepted"] > 0
 
@@ -368,9 +368,8 @@ def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_te
     P, N, _ = _front_scan(V, F)
     # (one Gauss-Newton iteration per hop refit: the hop's choice is tested in test_pose_gn.py;
     # one fit, not the single view's two restarts: those have their own test)
-    s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=6,
-                           hop_gauss_newton_iterations=1, restarts=1)
-    off = complete(m, None, P, N, settings=replace(s, refine_rounds=0))
+    s = CompletionSettings.from_dict({"init": {"headings": 2}, "alternation": {"correspondence_rounds": 3, "tolerance": 1.0}, "continuation": {"rounds": 6}, "hop": {"gauss_newton_iterations": 1}, "restarts": {"count": 1}})
+    off = complete(m, None, P, N, settings=s.merged({"continuation": {"rounds": 0}}))
     assert off.diagnostics["converged"] and "rounds_continued" not in off.diagnostics
     on = complete(m, None, P, N, settings=s)
     d = on.diagnostics
@@ -403,15 +402,15 @@ def test_the_continuation_extrapolates_the_state_between_chunks_and_undoes_a_bad
     m, F = setup["model"], setup["F"]
     V = m.synthesize(setup["R"], np.array([0.6, -0.4, 0.2]), translation=np.array([0.0, 0.0, 1.0]))
     P, N, _ = _front_scan(V, F)
-    s = CompletionSettings(headings=2, correspondence_rounds=3, tolerance=1.0, refine_rounds=15, refine_chunk=5)
+    s = CompletionSettings.from_dict({"init": {"headings": 2}, "alternation": {"correspondence_rounds": 3, "tolerance": 1.0}, "continuation": {"rounds": 15, "chunk": 5}})
     res = complete(m, None, P, N, settings=s)
     ex = res.diagnostics["extrapolations"]
     assert ex["kept"] + ex["undone"] >= 1, ex                          # 3 chunks: one jump tried
     assert res.diagnostics["rounds_continued"] == len([r for r in res.log if r["stage"].startswith("continued:")])
-    off = complete(m, None, P, N, settings=replace(s, refine_rounds=0))
+    off = complete(m, None, P, N, settings=s.merged({"continuation": {"rounds": 0}}))
     assert np.linalg.norm(res.vertices - V, axis=1).mean() < np.linalg.norm(off.vertices - V, axis=1).mean()
     if ex["kept"] == 0:                                                 # an undone jump leaves no trace
-        plain = complete(m, None, P, N, settings=replace(s, refine_extrapolation=0.0))
+        plain = complete(m, None, P, N, settings=s.merged({"continuation": {"extrapolation": 0.0}}))
         assert np.allclose(res.vertices, plain.vertices, atol=1e-12)
 
 
@@ -423,8 +422,7 @@ def test_a_continuation_chunk_that_leaves_the_scan_unexplained_is_not_taken(setu
 
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
-    s = CompletionSettings(correspondence_rounds=2, refine_rounds=30, refine_chunk=5, refine_tolerance=1e-12,
-                           refine_extrapolation=0.0)
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 2}, "continuation": {"rounds": 30, "chunk": 5, "tolerance": 1e-12, "extrapolation": 0.0}})
     first = complete(m, None, P, N, init=CompletionState(setup["R"], setup["beta"], V.mean(0)), settings=s)
     assert not first.diagnostics["scan_unexplained"]
     real_fit, calls = C.fit_once, []
@@ -450,7 +448,7 @@ def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(set
     Z = _markers(V, mm, sigma=0.005, seed=3)
     err = {}
     for once in (False, True):
-        res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings(shape_first_step_only=once))
+        res = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"shape_first_step_only": once}}))
         err[once] = np.linalg.norm(res.vertices - V, axis=1).mean()
     assert err[True] < 0.012 and err[True] < 1.1 * err[False], err
 
@@ -470,8 +468,8 @@ def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_marker
     hand = int(vp[mm["RFIN"]])
     Z = {n: z for n, z in _markers(setup["V"], mm, sigma=0.005, seed=3).items() if vp[mm[n]] != hand}
     assert complete(model, Z, marker_map=mm).diagnostics["pose_prior"]          # on by default
-    on = complete(model, Z, marker_map=mm, settings=CompletionSettings(pose_prior=1e-3))   # a strong prior
-    off = complete(model, Z, marker_map=mm, settings=CompletionSettings(pose_prior=0.0))
+    on = complete(model, Z, marker_map=mm, settings=CompletionSettings.from_dict({"weights": {"pose_prior": 1e-3}}))   # a strong prior
+    off = complete(model, Z, marker_map=mm, settings=CompletionSettings.from_dict({"weights": {"pose_prior": 0.0}}))
     assert on.diagnostics["pose_prior"] and not off.diagnostics["pose_prior"]
     xi_on = pp.deviations(on.part_rotations, model.part_parent)[hand]
     xi_off = pp.deviations(off.part_rotations, model.part_parent)[hand]
@@ -499,28 +497,49 @@ def test_shape_for_size_makes_the_mean_body_that_much_larger_or_smaller(setup):
     assert np.abs(shape_for_size(model, 3.0)).max() <= 3.0 + 1e-12   # clipped to 3 SD
 
 
-@pytest.mark.parametrize("field, value", [("correspondence_rounds", 0), ("max_iterations", 0), ("inner_iterations", 1.5),
-                                          ("scan_weight", 0.0), ("pose_prior", -1.0), ("pose_iterations", -1),
-                                          ("marker_weight", float("nan")), ("unexplained_ratio", 0.0), ("unexplained_distance", -1.0),
-                                          ("init_fallback_above", -0.1), ("retry_runners_up", -1),
-                                          ("retry_runners_up", 1.5), ("retry_search_from_fit", 1),
-                                          ("retry_search_rounds", 0), ("refine_rounds", -1),
-                                          ("refine_tolerance", -1e-5), ("converged_rounds", 0),
-                                          ("shape_first_step_only", 1), ("refine_chunk", -1),
-                                          ("refine_extrapolation", float("inf")), ("void_distance", 0.0),
-                                          ("void_area", -0.01), ("normal_cos", 1.0), ("normal_cos", "0.7"),
-                                          ("normal_cos", True), ("free_space", 1), ("free_space_weight", -1.0),
-                                          ("free_space_area", float("nan")), ("restarts", 0), ("restarts", True),
-                                          ("restarts", 1.5), ("restart_workers", -1),
-                                          ("gauss_newton_iterations", 1.5), ("scan_marker_weight", 0.0),
-                                          ("scan_marker_weight", True), ("hop_parts", -1), ("hop_parts", 1.5),
-                                          ("hop_angles_deg", ()), ("hop_angles_deg", (10.0, 180.0)),
-                                          ("hop_angles_deg", 10.0), ("hop_gauss_newton_iterations", -1),
-                                          ("marker_scan_rounds", 0), ("marker_scan_rounds", 2.0),
-                                          ("marker_scan_rounds", True)])
+@pytest.mark.parametrize("field, value", [("alternation.correspondence_rounds", 0), ("alternation.max_iterations", 0), ("alternation.inner_iterations", 1.5),
+                                          ("weights.scan", 0.0), ("weights.pose_prior", -1.0), ("alternation.pose_iterations", -1),
+                                          ("weights.marker", float("nan")), ("checks.unexplained_ratio", 0.0), ("checks.unexplained_distance", -1.0),
+                                          ("init.fallback_above", -0.1), ("retry.runners_up", -1),
+                                          ("retry.runners_up", 1.5), ("retry.search_from_fit", 1),
+                                          ("retry.search_rounds", 0), ("continuation.rounds", -1),
+                                          ("continuation.tolerance", -1e-5), ("alternation.converged_rounds", 0),
+                                          ("alternation.shape_first_step_only", 1), ("continuation.chunk", -1),
+                                          ("continuation.extrapolation", float("inf")), ("checks.void_distance", 0.0),
+                                          ("checks.void_area", -0.01), ("correspondences.normal_cos", 1.0), ("correspondences.normal_cos", "0.7"),
+                                          ("correspondences.normal_cos", True), ("free_space.enabled", 1), ("free_space.weight", -1.0),
+                                          ("checks.free_space_area", float("nan")), ("restarts.count", 0), ("restarts.count", True),
+                                          ("restarts.count", 1.5), ("restarts.workers", -1),
+                                          ("continuation.gauss_newton_iterations", 1.5), ("weights.scan_marker", 0.0),
+                                          ("weights.scan_marker", True), ("hop.parts", -1), ("hop.parts", 1.5),
+                                          ("hop.angles_deg", ()), ("hop.angles_deg", (10.0, 180.0)),
+                                          ("hop.angles_deg", 10.0), ("hop.gauss_newton_iterations", -1),
+                                          ("alternation.marker_scan_rounds", 0), ("alternation.marker_scan_rounds", 2.0),
+                                          ("alternation.marker_scan_rounds", True)])
 def test_completion_settings_reject_values_that_cannot_run(field, value):
+    group, name = field.split(".")
     with pytest.raises(InputError, match=field):
-        CompletionSettings(**{field: value})
+        CompletionSettings.from_dict({group: {name: value}})
+
+
+def test_completion_settings_come_in_groups_from_nested_data():
+    """Settings are nested groups; from_dict reads nested data (TOML, JSON) and names an unknown
+    group or field; merged changes some knobs and keeps the rest; to_dict gives the data back."""
+    from scape_core.completion import Alternation, Continuation
+
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 4}, "seed": 2})
+    assert s == CompletionSettings(alternation=Alternation(correspondence_rounds=4), seed=2)
+    t = s.merged({"continuation": {"rounds": 0}})
+    assert t.continuation == Continuation(rounds=0) and t.alternation == s.alternation and t.seed == 2
+    assert CompletionSettings.from_dict(t.to_dict()) == t
+    with pytest.raises(InputError, match="unknown group 'alternations'"):
+        CompletionSettings.from_dict({"alternations": {}})
+    with pytest.raises(InputError, match="unknown field alternation.rounds"):
+        CompletionSettings.from_dict({"alternation": {"rounds": 3}})
+    with pytest.raises(InputError, match="weights must be a table"):
+        CompletionSettings.from_dict({"weights": 3.0})
+    with pytest.raises(InputError, match="alternation must be Alternation"):
+        CompletionSettings(alternation={"correspondence_rounds": 4})
 
 
 def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(setup):
@@ -534,7 +553,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
     R, V = setup["R"], setup["V"]
     P, N, _ = _front_scan(V, F)
     # without the Gauss-Newton stage, which would swing the limb back (tests/test_pose_gn.py)
-    s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 8}, "continuation": {"gauss_newton_iterations": 0}})
 
     def swung(part, angle):                         # one limb swung about x: a wrong pose
         from scape_core.completion.articulated import ArticulatedTemplate
@@ -572,7 +591,7 @@ def test_a_fit_that_leaves_the_scan_unexplained_is_retried_from_the_runners_up(s
         return [(t["start"], t["accepted"], round(t["scan_to_model_truncated_mm"], 9)) for t in c.diagnostics["retries"]]
 
     one_by_one, batched = (retry_from_other_starts(first, starts[:1], m, (P, N), setup["mm"], None, None,
-                                                   replace(s, restart_workers=w), 0.0, search_from=lambda st: right)
+                                                   s.merged({"restarts": {"workers": w}}), 0.0, search_from=lambda st: right)
                            for w in (1, 2))
     assert record(one_by_one) == record(batched), (record(one_by_one), record(batched))
     assert np.array_equal(one_by_one.vertices, batched.vertices)
@@ -591,7 +610,7 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
     R, V = setup["R"], setup["V"]
     P, N, _ = _front_scan(V, F)
     # without the Gauss-Newton stage, which would swing the limb back (tests/test_pose_gn.py)
-    s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 8}, "continuation": {"gauss_newton_iterations": 0}})
 
     def swung(angle, arm=0.0):                      # the right leg (and an arm) swung about x
         Rw = R.copy()
@@ -632,7 +651,7 @@ def test_the_search_from_the_fit_is_repeated_from_its_own_fit_while_it_gets_clos
     # the number of rounds is a setting
     calls.clear()
     one = retry_from_other_starts(first, [], m, (P, N), setup["mm"], None, None,
-                                  replace(s, retry_search_rounds=1), 0.0,
+                                  s.merged({"retry": {"search_rounds": 1}}), 0.0,
                                   search_from=lambda st: search_from(st, [closer, closer]))
     assert len(one.diagnostics["retries"]) == 1 and len(calls) == 1
 
@@ -672,17 +691,17 @@ def test_an_all_around_completion_with_its_body_in_a_void_is_flagged(setup):
     P = V + rng.normal(scale=0.001, size=V.shape)
     N = np.asarray(trimesh.Trimesh(V, F, process=False).vertex_normals)
     init = CompletionState(R, np.zeros(3), V.mean(0))
-    s = CompletionSettings(correspondence_rounds=4, refine_rounds=0)
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 4}, "continuation": {"rounds": 0}})
     good = complete(m, None, P, N, init=init, settings=s)
     d = good.diagnostics
-    assert not d["model_in_void"] and d["model_void_area_fraction"] < s.void_area, d["model_void_area_fraction"]
+    assert not d["model_in_void"] and d["model_void_area_fraction"] < s.checks.void_area, d["model_void_area_fraction"]
     assert not any("no data" in w for w in good.warnings)
-    strict = complete(m, None, P, N, init=init, settings=replace(s, void_distance=1e-4, void_area=1e-6))
+    strict = complete(m, None, P, N, init=init, settings=s.merged({"checks": {"void_distance": 1e-4, "void_area": 1e-6}}))
     assert strict.diagnostics["model_in_void"] and strict.low_confidence
     assert any("all-around scan has no data" in w for w in strict.warnings), strict.warnings
     # a single view is never tested: its far side is unseen by design
     Pf, Nf, _ = _front_scan(V, F)
-    front = complete(m, None, Pf, Nf, init=init, settings=replace(s, void_distance=1e-4, void_area=1e-6))
+    front = complete(m, None, Pf, Nf, init=init, settings=s.merged({"checks": {"void_distance": 1e-4, "void_area": 1e-6}}))
     assert front.diagnostics["model_void_area_fraction"] is None and not front.diagnostics["model_in_void"]
 
 
@@ -752,10 +771,10 @@ def test_a_scan_without_normals_is_oriented_from_its_points_or_its_sensor(setup)
     # space (none of a right fit); free_space off, no map
     cam = np.array([V[:, 0].mean(), -2.5, V[:, 2].mean()])
     # (a shorter fit from the markers: these only read the free-space figure of a right fit)
-    quick = CompletionSettings(correspondence_rounds=4, refine_rounds=0)
+    quick = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 4}, "continuation": {"rounds": 0}})
     fs = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=quick)
     assert fs.diagnostics["model_free_space_area_fraction"] < 0.002 and not fs.diagnostics["model_in_free_space"]
-    off = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=replace(quick, free_space=False))
+    off = complete(m, Z, P, N, marker_map=setup["mm"], sensor_position=cam, settings=quick.merged({"free_space": {"enabled": False}}))
     assert off.diagnostics["model_free_space_area_fraction"] is None
     assert res.diagnostics["model_free_space_area_fraction"] is None       # no camera, no map
     with pytest.raises(InputError, match="sensor position must be 3 finite numbers"):
@@ -775,7 +794,7 @@ def test_the_completion_objective_counts_every_scan_point_and_prefers_the_right_
     m, F, R, V, beta = setup["model"], setup["F"], setup["R"], setup["V"], setup["beta"]
     P, N, _ = _front_scan(V, F)
     # without the Gauss-Newton stage, which would swing the limb back (tests/test_pose_gn.py)
-    s = CompletionSettings(correspondence_rounds=8, gauss_newton_iterations=0)
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 8}, "continuation": {"gauss_newton_iterations": 0}})
     right = complete(m, None, P, N, init=CompletionState(R, beta, V.mean(0)), settings=s)
     Rw = R.copy()
     D = rotation_from_twist(np.array([np.pi / 2, 0.0, 0.0]))
@@ -790,13 +809,13 @@ def test_the_completion_objective_counts_every_scan_point_and_prefers_the_right_
     # a body nowhere near the scan: every point costs the gate
     far = replace(right, vertices=right.vertices + np.array([5.0, 0.0, 0.0]))
     o_far = completion_objective(m, far, P, N, settings=s, gate=0.03)
-    assert o_far["scan"] == pytest.approx(s.scan_weight * 0.03 ** 2 * len(P) * min(1.0, s.scan_subsample / len(P)))
+    assert o_far["scan"] == pytest.approx(s.weights.scan * 0.03 ** 2 * len(P) * min(1.0, s.correspondences.scan_subsample / len(P)))
     # markers: exact ones cost nothing, moved ones their weighted squared distance
     Z = _markers(right.vertices, setup["mm"])
     assert completion_objective(m, right, markers=Z, marker_map=setup["mm"], settings=s)["markers"] == pytest.approx(0.0, abs=1e-20)
     Z1 = {k: v + np.array([0.0, 0.0, 0.01]) for k, v in Z.items()}
     o_m = completion_objective(m, right, markers=Z1, marker_map=setup["mm"], settings=s)
-    assert o_m["markers"] == pytest.approx(s.marker_weight * 1e-4 * len(Z1)) and o_m["scan"] == 0.0
+    assert o_m["markers"] == pytest.approx(s.weights.marker * 1e-4 * len(Z1)) and o_m["scan"] == 0.0
     with pytest.raises(InputError, match="gate"):
         completion_objective(m, right, P, N, gate=0.0)
 
@@ -808,10 +827,10 @@ def test_markers_beside_a_scan_take_the_scan_marker_weight_and_markers_alone_kee
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)
     Z = _markers(V, mm, sigma=0.01, seed=3)
-    s = CompletionSettings(correspondence_rounds=3, refine_rounds=0, marker_scan_rounds=None)
-    a = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=1.0))
-    b = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=None, marker_weight=1.0))
-    c = complete(m, Z, P, N, marker_map=mm, settings=replace(s, scan_marker_weight=None))
+    s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 3, "marker_scan_rounds": None}, "continuation": {"rounds": 0}})
+    a = complete(m, Z, P, N, marker_map=mm, settings=s.merged({"weights": {"scan_marker": 1.0}}))
+    b = complete(m, Z, P, N, marker_map=mm, settings=s.merged({"weights": {"scan_marker": None, "marker": 1.0}}))
+    c = complete(m, Z, P, N, marker_map=mm, settings=s.merged({"weights": {"scan_marker": None}}))
     assert np.allclose(a.vertices, b.vertices) and not np.allclose(a.vertices, c.vertices)
-    mo = [complete(m, Z, marker_map=mm, settings=replace(s, scan_marker_weight=w)).vertices for w in (1.0, 30.0)]
+    mo = [complete(m, Z, marker_map=mm, settings=s.merged({"weights": {"scan_marker": w}})).vertices for w in (1.0, 30.0)]
     assert np.allclose(mo[0], mo[1])

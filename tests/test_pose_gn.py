@@ -122,13 +122,13 @@ def test_gauss_newton_stage_in_a_fit_is_recorded_and_optional(sm):
     st = CompletionState(R0, np.zeros(3), Vt.mean(axis=0))
     errs = {}
     for gn in (0, 8):
-        s = CompletionSettings(gauss_newton_iterations=gn, correspondence_rounds=4, refine_rounds=0)
+        s = CompletionSettings.from_dict({"continuation": {"gauss_newton_iterations": gn, "rounds": 0}, "alternation": {"correspondence_rounds": 4}})
         c = complete(model, None, Vt, Nt, init=st, settings=s)
         assert ("gauss_newton" in c.diagnostics) == (gn > 0)
         errs[gn] = np.linalg.norm(c.vertices - Vt, axis=1).mean()
     assert errs[8] < errs[0], errs
     with pytest.raises(InputError, match="gauss_newton_iterations"):
-        CompletionSettings(gauss_newton_iterations=-1)
+        CompletionSettings.from_dict({"continuation": {"gauss_newton_iterations": -1}})
 
 
 def test_gauss_newton_swings_a_misplaced_leg_back_onto_the_scan(sm):
@@ -151,8 +151,7 @@ def test_gauss_newton_swings_a_misplaced_leg_back_onto_the_scan(sm):
     st = CompletionState(Rw, np.zeros(3), V.mean(0))
     out = {}
     for gn in (0, 20):
-        c = complete(model, None, P, N, init=st, settings=CompletionSettings(correspondence_rounds=8,
-                                                                                 gauss_newton_iterations=gn))
+        c = complete(model, None, P, N, init=st, settings=CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 8}, "continuation": {"gauss_newton_iterations": gn}}))
         out[gn] = (c.diagnostics["scan_unexplained"], np.linalg.norm(c.vertices - V, axis=1).mean())
     assert out[0][0] and not out[20][0], out
     assert out[20][1] < 0.3 * out[0][1], out
@@ -172,10 +171,10 @@ def test_the_part_hop_turns_a_part_left_in_a_shallow_basin_back_and_keeps_a_righ
     V = model.synthesize(R, beta, translation=np.array([0.1, -0.05, 1.0]))
     P, N, _ = _front_scan(V, model.faces)
     big = int(np.argmax(np.bincount(vertex_part_labels(model), minlength=model.n_parts)))
-    s = CompletionSettings(gauss_newton_iterations=0, correspondence_rounds=1)
+    s = CompletionSettings.from_dict({"continuation": {"gauss_newton_iterations": 0}, "alternation": {"correspondence_rounds": 1}})
     # a refit that cannot go home by itself (one alternation round, no Gauss-Newton): only the
     # candidate turned back lands there, so the hop's choice among the refits is what is tested
-    refit_s = CompletionSettings(correspondence_rounds=1, gauss_newton_iterations=0)
+    refit_s = CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 1}, "continuation": {"gauss_newton_iterations": 0}})
 
     def refit(state):
         return complete(model, None, P, N, init=state, settings=refit_s)

@@ -111,7 +111,7 @@ def test_marker_free_front_scan_completion_beats_whole_body_candidates(setup):
         # one fit each (restarts: their own test), without the continuation (Gauss-Newton and the
         # part hop polish either start: 4.2 against 7.5 mm; the alternation alone 7.5 against 78)
         res = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
-                       settings=CompletionSettings(init_method=method, restarts=1, refine_rounds=0))
+                       settings=CompletionSettings.from_dict({"init": {"method": method}, "restarts": {"count": 1}, "continuation": {"rounds": 0}}))
         assert res.diagnostics["init"] == "scan"
         if method == "articulated":
             assert res.diagnostics["init_info"]["learned_prior"] is True
@@ -209,24 +209,25 @@ def test_restarts_keep_the_fit_the_objective_scores_lowest_in_parallel_or_not(se
     V = model.synthesize(setup["R"], np.array([0.8, -0.5, 0.3]), translation=np.array([0.1, -0.05, 1.0]))
     P, N, _ = _front_scan(V, setup["F"])
     pc = np.stack([model.skeleton.joint_twists(R) for R in setup["cands"]])
-    quick = dict(refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False, correspondence_rounds=6, headings=2)
+    quick = CompletionSettings.from_dict({"continuation": {"rounds": 0}, "retry": {"runners_up": 0, "search_from_fit": False},
+                                          "alternation": {"correspondence_rounds": 6}, "init": {"headings": 2}})
     # each seed's fit on its own (what the restarts run in turn with restart_workers = 1)
     alone = [complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
-                      settings=CompletionSettings(seed=k, restarts=1, **quick)) for k in (0, 1)]
-    objective = [completion_objective(model, c, P, N, settings=CompletionSettings(**quick))["total"] for c in alone]
+                      settings=quick.merged({"seed": k, "restarts": {"count": 1}})) for k in (0, 1)]
+    objective = [completion_objective(model, c, P, N, settings=quick)["total"] for c in alone]
     res = complete(model, scan_points=P, scan_normals=N, pose_candidates=pc,
-                   settings=CompletionSettings(restarts=2, restart_workers=2, **quick))
+                   settings=quick.merged({"restarts": {"count": 2, "workers": 2}}))
     rs = res.diagnostics["restarts"]
     assert [r["seed"] for r in rs] == [0, 1] and sum(r["chosen"] for r in rs) == 1
     best = min(rs, key=lambda r: r["objective"])
     assert best["chosen"]
-    assert completion_objective(model, res, P, N, settings=CompletionSettings(**quick))["total"] == \
+    assert completion_objective(model, res, P, N, settings=quick)["total"] == \
         pytest.approx(best["objective"], rel=1e-12)
     # the forked workers give the same fits as running them alone
     assert [r["objective"] for r in rs] == pytest.approx(objective, rel=1e-12)
     assert np.array_equal(res.vertices, alone[int(np.argmin(objective))].vertices)
     with pytest.raises(InputError, match="restarts"):
-        CompletionSettings(restarts=0)
+        CompletionSettings.from_dict({"restarts": {"count": 0}})
 
 
 def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(setup):
@@ -241,8 +242,7 @@ def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(s
     info = {}
     for above in (0.1, 0.0):
         res = complete(model, scan_points=P, scan_normals=N,
-                       settings=CompletionSettings(headings=2, correspondence_rounds=1, refine_rounds=0,
-                                                   init_fallback_above=above, restarts=1))
+                       settings=CompletionSettings.from_dict({"init": {"headings": 2, "fallback_above": above}, "alternation": {"correspondence_rounds": 1}, "continuation": {"rounds": 0}, "restarts": {"count": 1}}))
         info[above] = res.diagnostics["init_info"]
     assert info[0.1]["rigid_score_mm"] < 100.0
     assert info[0.1]["candidates_score_mm"] is None
@@ -257,7 +257,7 @@ def test_pose_prior_zero_turns_the_learned_prior_off_in_the_marker_free_search_t
     V = model.synthesize(setup["R"], np.zeros(3), translation=np.array([0.0, 0.0, 1.0]))
     P, N, _ = _front_scan(V, setup["F"])
     res = complete(model, scan_points=P, scan_normals=N,
-                   settings=CompletionSettings(pose_prior=0.0, headings=2, correspondence_rounds=1, refine_rounds=0))
+                   settings=CompletionSettings.from_dict({"weights": {"pose_prior": 0.0}, "init": {"headings": 2}, "alternation": {"correspondence_rounds": 1}, "continuation": {"rounds": 0}}))
     assert res.diagnostics["init_info"]["learned_prior"] is False
     assert res.diagnostics["pose_prior"] is False
 

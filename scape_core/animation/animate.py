@@ -57,11 +57,12 @@ log = logging.getLogger(__name__)
 
 
 #: The per-frame completion settings: few iterations from a predicted start.
-TRACKING = CompletionSettings(pose_iterations=3, max_iterations=1, tolerance=1e-3, template_pose_prior=0.01)
+TRACKING = CompletionSettings.from_dict({"alternation": {"pose_iterations": 3, "max_iterations": 1, "tolerance": 1e-3},
+                                         "weights": {"template_pose_prior": 0.01}})
 
 
 #: The free-shape completions of the shape frames (and frame 0).
-SHAPE = CompletionSettings(template_pose_prior=0.01)
+SHAPE = CompletionSettings.from_dict({"weights": {"template_pose_prior": 0.01}})
 
 
 @dataclass(frozen=True)

@@ -128,7 +128,7 @@ def complete(
             source += ", facing the sensor"
     scan = check_scan(scan_points, scan_normals, sensor_position)   # estimated once, for every fit below
     free_space = None
-    if scan is not None and sensor_position is not None and settings.free_space:
+    if scan is not None and sensor_position is not None and settings.free_space.enabled:
 
         if is_single_view(scan[1]):
 
@@ -151,7 +151,7 @@ def complete(
 
 def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
                       s: CompletionSettings, free_space: Any) -> Completion:
-    """``s.restarts`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
+    """``s.restarts.count`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
     the lowest :func:`completion_objective` wins. The fits run in forked worker processes
     (``restart_workers``) where the platform forks, else one after the other; a fit that finishes
     first leaves its CPU to the others (``fork_map(share=True)``). The part hop
@@ -161,21 +161,21 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     t0 = time.perf_counter()
     seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
     P, N = scan
-    s_fit = replace(s, hop_parts=0)                        # the hop comes after the choice
+    s_fit = s.merged({"hop": {"parts": 0}})                        # the hop comes after the choice
 
     def fit(seed: int) -> Completion:
         return fit_once(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
-                    pose_candidates=pose_candidates, settings=replace(s_fit, seed=seed), free_space=free_space)
+                    pose_candidates=pose_candidates, settings=s_fit.merged({"seed": seed}), free_space=free_space)
 
     # share: a fit that finishes first leaves its CPU to the others (their retries, their searches)
-    fits = fork_map(fit, [(k,) for k in seeds], s.restart_workers, share=True)
+    fits = fork_map(fit, [(k,) for k in seeds], s.restarts.workers, share=True)
     objs = [completion_objective(model, c, P, N, settings=s)["total"] for c in fits]
     k = int(np.argmin(objs))
     best = fits[k]
     diag = dict(best.diagnostics)
     log = best.log
     n_hop = hop_parts_for(s, N)
-    if n_hop > 0 and s.gauss_newton_iterations > 0 and s.refine_rounds > 0 and not diag.get("stopped_at_a_tail"):
+    if n_hop > 0 and s.continuation.gauss_newton_iterations > 0 and s.continuation.rounds > 0 and not diag.get("stopped_at_a_tail"):
         tree = cKDTree(P)
         s_hop = hop_settings(s, best)
         refit = Refit(model, None, P, N, marker_map, fixed_shape, pose_candidates, tree, free_space)

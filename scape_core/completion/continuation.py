@@ -21,12 +21,12 @@ from scape_core.geometry.rotations import rotation_from_twist, twist
 
 class Continuation:
     """A scan fit continued from its pose, shape and last distance gate for up to
-    ``s.refine_rounds`` more rounds (limbs slide home only part of the way per round), with the
+    ``s.continuation.rounds`` more rounds (limbs slide home only part of the way per round), with the
     tighter ``refine_tolerance`` held for 3 rounds in a row and the shape refitted once per round.
 
-    The rounds go in chunks of ``s.refine_chunk``; the pose drifts the same way chunk after chunk,
+    The rounds go in chunks of ``s.continuation.chunk``; the pose drifts the same way chunk after chunk,
     so every second chunk starts from the state extrapolated from the two before (each part
-    rotation, the shape and the translation moved ``s.refine_extrapolation`` times the last chunk's
+    rotation, the shape and the translation moved ``s.continuation.extrapolation`` times the last chunk's
     change further); a chunk that ends explaining the scan worse (truncated scan -> mesh distance)
     than the fit it jumped from is run again from that fit. A chunk that leaves part of the scan
     unexplained (the tail test) after a fit that did not ends the continuation, and is not taken
@@ -56,13 +56,8 @@ class Continuation:
         """The settings of the chunk after ``done`` continued rounds, gated as ``c`` ended: no
         continuation or retry of its own, the Gauss-Newton stage in the first chunk only."""
         s = self.s
-        chunk = s.refine_chunk if s.refine_chunk > 0 else s.refine_rounds
-        return replace(s, correspondence_rounds=min(chunk, s.refine_rounds - done), refine_rounds=0,
-                       retry_runners_up=0, retry_search_from_fit=False,
-                       gauss_newton_iterations=s.gauss_newton_iterations if done == 0 else 0,
-                       max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
-                       tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
-                       converged_rounds=max(s.converged_rounds, 3))
+        chunk = s.continuation.chunk if s.continuation.chunk > 0 else s.continuation.rounds
+        return s.merged({"alternation": {"correspondence_rounds": min(chunk, s.continuation.rounds - done), "tolerance": min(s.alternation.tolerance, s.continuation.tolerance), "shape_first_step_only": True, "converged_rounds": max(s.alternation.converged_rounds, 3)}, "continuation": {"rounds": 0, "gauss_newton_iterations": s.continuation.gauss_newton_iterations if done == 0 else 0}, "retry": {"runners_up": 0, "search_from_fit": False}, "correspondences": {"max_distance": max(c.diagnostics["final_max_distance_m"], s.correspondences.min_distance)}})
 
     def next_chunk(self, c: Completion, prev: Completion | None,
                    s_more: CompletionSettings) -> tuple[Completion, Completion | None]:
@@ -70,8 +65,8 @@ class Continuation:
         a ``prev``, undone if it explains the scan worse); returns (it, the ``prev`` of the next)."""
         s = self.s
         jump = None
-        if prev is not None and s.refine_extrapolation > 0:
-            jump = extrapolate_state(prev.state, c.state, s.refine_extrapolation)
+        if prev is not None and s.continuation.extrapolation > 0:
+            jump = extrapolate_state(prev.state, c.state, s.continuation.extrapolation)
         nxt = self.refit(jump if jump is not None else c.state, s_more)
         if jump is not None:
             if nxt.diagnostics["scan_to_model_truncated_mm"] > c.diagnostics["scan_to_model_truncated_mm"]:
@@ -81,7 +76,7 @@ class Continuation:
                 self.extrapolated += 1
             return nxt, None
         # a chunk that began with the Gauss-Newton stage moved far in one go: no drift to extrapolate
-        return nxt, (None if s_more.gauss_newton_iterations else c)
+        return nxt, (None if s_more.continuation.gauss_newton_iterations else c)
 
     def add_log(self, first: Completion, fit: Completion, prefix: str) -> None:
         """``fit``'s log records, numbered on from ``first``'s and those kept so far, their stage
@@ -96,7 +91,7 @@ class Continuation:
         s = self.s
         c, prev = first, None
         done = 0
-        while done < s.refine_rounds:
+        while done < s.continuation.rounds:
             s_more = self.chunk_settings(c, done)
             nxt, prev = self.next_chunk(c, prev, s_more)
             if is_misfit(nxt.diagnostics) and not is_misfit(c.diagnostics):
@@ -104,7 +99,7 @@ class Continuation:
             if "gauss_newton" in nxt.diagnostics:
                 self.gn_record = nxt.diagnostics["gauss_newton"]
             self.add_log(first, nxt, "continued: ")
-            done += s_more.correspondence_rounds
+            done += s_more.alternation.correspondence_rounds
             c = nxt
             if c.diagnostics["converged"]:
                 break
@@ -115,7 +110,7 @@ class Continuation:
         the fit has no markers and did not stop at a tail; returns (the fit, its record or None)."""
         s = self.s
         n_hop = hop_parts_for(s, self.N)
-        if not (n_hop > 0 and s.gauss_newton_iterations > 0 and not self.markers_given and not stopped):
+        if not (n_hop > 0 and s.continuation.gauss_newton_iterations > 0 and not self.markers_given and not stopped):
             return c, None
         s_hop = hop_settings(s, c)
         c, hop = part_hop(c, self.model, self.P, self.N, n_hop, s, partial(self.refit, settings=s_hop))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import partial
 from typing import Any, Mapping
 
@@ -49,6 +49,13 @@ from scape_core.completion.scan_terms import (
 )
 from scape_core.completion.settings import (
     CompletionSettings,
+    INIT_POINTS,
+    INIT_SCORE_WARN,
+    INIT_SHAPE_FROM_SIZE,
+    MIN_COVERAGE,
+    OUTLIER_FACTOR,
+    PLANE_BLEND,
+    POSE_MARKER_WEIGHT,
     normal_cos_for,
 )
 from scape_core.completion.state import Completion, CompletionState
@@ -156,13 +163,13 @@ class CompletionFit:
             mm = validate_marker_map(mm, n)
         self.m_ids, self.Zm, _ = marker_arrays(markers, mm, n)
         self.scan = scan = check_scan(scan_points, scan_normals)
-        if scan is not None and len(self.m_ids) and s.scan_marker_weight is not None:
-            s = replace(s, marker_weight=s.scan_marker_weight)      # markers beside a scan weigh less
+        if scan is not None and len(self.m_ids) and s.weights.scan_marker is not None:
+            s = s.merged({"weights": {"marker": s.weights.scan_marker}})      # markers beside a scan weigh less
         self.settings = s
         if scan is None and len(self.m_ids) == 0:
             raise InputError("nothing to complete from: give markers and/or a scan")
-        if scan is None and len(self.m_ids) < s.min_markers:
-            raise InputError(f"{len(self.m_ids)} marker(s): markers-only completion needs at least {s.min_markers}")
+        if scan is None and len(self.m_ids) < s.checks.min_markers:
+            raise InputError(f"{len(self.m_ids)} marker(s): markers-only completion needs at least {s.checks.min_markers}")
         if scan is not None and len(scan[0]) < 100:
             raise InputError(f"the scan has {len(scan[0])} points: too few to complete a body from (at least 100)")
         if fixed_shape is not None:
@@ -176,15 +183,15 @@ class CompletionFit:
             self.warnings.append("the model has no shape space (learned from one person): the template's body "
                                  "shape is used")
         self.mdl = mdl = CompletionModel(model, fixed_shape)
-        self.prob = AlternationProblem(mdl, s.shape_prior, model.has_shape_model and fixed_shape is None)
-        self.prob_fixed = AlternationProblem(mdl, s.shape_prior, False)
+        self.prob = AlternationProblem(mdl, s.weights.shape_prior, model.has_shape_model and fixed_shape is None)
+        self.prob_fixed = AlternationProblem(mdl, s.weights.shape_prior, False)
         self.beta = None if not model.has_shape_model else (fixed_shape.copy() if fixed_shape is not None
                                                             else np.zeros(mdl.d))
         self.diag: dict[str, Any] = {"n_markers": int(len(self.m_ids)),
                                      "n_scan_points": 0 if scan is None else int(len(scan[0])),
                                      "shape_fitted": bool(self.prob.free)}
         self.it_log: list[dict] = []
-        self.pose_prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
+        self.pose_prior = pose_prior_from_model(model) if s.weights.pose_prior > 0 else None
         self.diag["pose_prior"] = self.pose_prior is not None
         self.t_init = time.perf_counter()        # the initialisation's time includes the scan's tree
         self.tree = self.sub = self.cos_min = self.rng = None
@@ -196,8 +203,8 @@ class CompletionFit:
             self.cos_min = normal_cos_for(s, N)
             self.diag["normal_cos"] = self.cos_min
             self.rng = np.random.default_rng(s.seed)
-            self.sub = np.arange(len(P)) if len(P) <= s.scan_subsample else \
-                np.sort(self.rng.choice(len(P), s.scan_subsample, replace=False))
+            self.sub = np.arange(len(P)) if len(P) <= s.correspondences.scan_subsample else \
+                np.sort(self.rng.choice(len(P), s.correspondences.scan_subsample, replace=False))
         self.tree_order = part_tree_order(model)
 
     # ---- the fit -------------------------------------------------------------------------
@@ -242,21 +249,21 @@ class CompletionFit:
         search-from-a-fit functions for the retries; records ``diagnostics["init_info"]``."""
         s, model, (P, N) = self.settings, self.model, self.scan
         pc = self.pose_candidates if self.pose_candidates is not None else pose_candidates_from_model(model)
-        if len(P) > s.init_points:                 # the coarse search needs far fewer points than the fit
-            keep = np.sort(self.rng.choice(len(P), s.init_points, replace=False))
+        if len(P) > INIT_POINTS:                 # the coarse search needs far fewer points than the fit
+            keep = np.sort(self.rng.choice(len(P), INIT_POINTS, replace=False))
             Pi, Ni, tree_i = P[keep], N[keep], cKDTree(P[keep])
         else:
             Pi, Ni, tree_i = P, N, self.tree
-        R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.headings, s.seed, pc, beta, s.limb_search, s.init_method,
-                                    size_shape=s.init_shape_from_size and self.prob.free,
+        R, Y, info = init_from_scan(model, Pi, Ni, tree_i, s.init.headings, s.seed, pc, beta, False, s.init.method,
+                                    size_shape=INIT_SHAPE_FROM_SIZE and self.prob.free,
                                     learned_prior=self.pose_prior is not None,
-                                    fallback_above_mm=s.init_fallback_above * 1e3,
-                                    free_space=self.free_space, free_space_weight=s.free_space_weight)
+                                    fallback_above_mm=s.init.fallback_above * 1e3,
+                                    free_space=self.free_space, free_space_weight=s.free_space.weight)
         self.runner_up = info.pop("_runner_up", None)
         self.search_from = info.pop("_search_from", None)
         if info.get("init_shape") is not None:
             beta = np.asarray(info["init_shape"], np.float64)
-        if info["rigid_score_mm"] > s.init_score_warn * 1e3:
+        if info["rigid_score_mm"] > INIT_SCORE_WARN * 1e3:
             self.warnings.append(f"the automatic initialisation found no pose that explains the scan well (score "
                                  f"{info['rigid_score_mm']:.0f} mm): the pose is likely wrong; give a few markers")
         self.diag["init"] = "scan"
@@ -270,7 +277,7 @@ class CompletionFit:
         ``solver``; ``marker_w`` (default the marker weight) scales the pose prior. Logs the
         step; returns (Y (n, 3) m, beta, R (L, 3, 3), energy)."""
         s, mdl = self.settings, self.mdl
-        marker_w = s.marker_weight if marker_w is None else marker_w
+        marker_w = s.weights.marker if marker_w is None else marker_w
         u = mdl.unrotated(R)
         if free:
             Y, b, E = self.prob.solve_b(solver, R, ids, w, Z, u, beta_prev)
@@ -280,7 +287,7 @@ class CompletionFit:
         S = mdl.S(b)
         a = u if S is None else edges_from_transforms(S, u)
         R = part_rotations_from_edges(Y, a, mdl.F, mdl.parts, mdl.L, self.tree_order, self.model.part_parent,
-                                      self.pose_prior, s.pose_prior * marker_w, s.template_pose_prior)
+                                      self.pose_prior, s.weights.pose_prior * marker_w, s.weights.template_pose_prior)
         res = np.linalg.norm(Y[ids] - Z, axis=1) if len(ids) else np.zeros(0)
         self.it_log.append({"iteration": len(self.it_log), "stage": stage, "energy": E,
                             "constraint_rms_mm": float(np.sqrt((res ** 2).mean()) * 1e3) if len(res) else 0.0,
@@ -294,23 +301,23 @@ class CompletionFit:
         s, m_ids, Zm = self.settings, self.m_ids, self.Zm
         base_solver = self.model.solver
         E_prev = np.inf
-        w = np.full(len(m_ids), s.pose_marker_weight)
+        w = np.full(len(m_ids), POSE_MARKER_WEIGHT)
         solver = base_solver.with_points(m_ids, w)
-        for _ in range(s.pose_iterations):
+        for _ in range(s.alternation.pose_iterations):
             Y, _, R, E = self.step(solver, m_ids, w, Zm, R, beta, "markers: pose", free=False,
-                                   marker_w=s.pose_marker_weight)
-            if abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30):
+                                   marker_w=POSE_MARKER_WEIGHT)
+            if abs(E_prev - E) <= s.alternation.tolerance * max(abs(E), 1e-30):
                 break
             E_prev = E
-        w = np.full(len(m_ids), s.marker_weight)
-        solver = base_solver.with_points(m_ids, w) if s.marker_weight != s.pose_marker_weight else solver
+        w = np.full(len(m_ids), s.weights.marker)
+        solver = base_solver.with_points(m_ids, w) if s.weights.marker != POSE_MARKER_WEIGHT else solver
         E_prev = np.inf
         converged = False
-        for _ in range(s.max_iterations):
+        for _ in range(s.alternation.max_iterations):
             Y, b, R, E = self.step(solver, m_ids, w, Zm, R, beta, "markers: pose + shape")
             if b is not None:
                 beta = b
-            if abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30):
+            if abs(E_prev - E) <= s.alternation.tolerance * max(abs(E), 1e-30):
                 converged = True
                 break
             E_prev = E
@@ -321,7 +328,7 @@ class CompletionFit:
         median distance where it has one, never above ``gate`` nor below ``min_distance``."""
         s = self.settings
         if np.isfinite(info["median_mm"]):
-            return max(s.min_distance, min(gate, s.outlier_factor * info["median_mm"] * 1e-3))
+            return max(s.correspondences.min_distance, min(gate, OUTLIER_FACTOR * info["median_mm"] * 1e-3))
         return gate
 
     def fit_scan(self, Y: np.ndarray, R: np.ndarray, beta: np.ndarray | None):
@@ -331,16 +338,16 @@ class CompletionFit:
         ``converged_rounds`` rounds in a row meet the tolerance; then :meth:`scan_diagnostics`.
         Returns (Y, R, beta, converged)."""
         s, m_ids, Zm, (P, N) = self.settings, self.m_ids, self.Zm, self.scan
-        max_d = s.max_distance
-        if s.gauss_newton_iterations > 0 and self.init is not None:
+        max_d = s.correspondences.max_distance
+        if s.continuation.gauss_newton_iterations > 0 and self.init is not None:
             Y, R, beta, max_d = self.gauss_newton_stage(R, beta, Y, max_d)
         E_prev = np.inf
         converged = False
         calm = 0                    # rounds in a row that met the convergence test
-        rounds = s.correspondence_rounds
-        if len(m_ids) and self.init is None and s.marker_scan_rounds is not None and s.gauss_newton_iterations > 0 \
-                and s.refine_rounds > 0:
-            rounds = s.marker_scan_rounds   # the markers set the pose; the continuation's Gauss-Newton does the rest
+        rounds = s.alternation.correspondence_rounds
+        if len(m_ids) and self.init is None and s.alternation.marker_scan_rounds is not None and s.continuation.gauss_newton_iterations > 0 \
+                and s.continuation.rounds > 0:
+            rounds = s.alternation.marker_scan_rounds   # the markers set the pose; the continuation's Gauss-Newton does the rest
         for rnd in range(rounds):
             NY = vertex_normals(Y, self.mdl.F)
             c_ids, cP, cN, info = scan_correspondences(Y, NY, P, N, self.tree, self.sub, max_d, self.cos_min)
@@ -348,17 +355,17 @@ class CompletionFit:
                 raise InputError(f"the scan matches only {len(c_ids)} model vertices: it covers almost nothing "
                                  "of the body (or is far from where the model can reach)")
             ids = np.concatenate([c_ids, m_ids])
-            w = np.concatenate([np.full(len(c_ids), s.scan_weight), np.full(len(m_ids), s.marker_weight)])
+            w = np.concatenate([np.full(len(c_ids), s.weights.scan), np.full(len(m_ids), s.weights.marker)])
             solver = self.model.solver.with_points(ids, w)
-            for inner in range(s.inner_iterations):
-                Z = np.concatenate([plane_targets(Y, c_ids, cP, cN, s.plane_blend), Zm]) if len(m_ids) \
-                    else plane_targets(Y, c_ids, cP, cN, s.plane_blend)
+            for inner in range(s.alternation.inner_iterations):
+                Z = np.concatenate([plane_targets(Y, c_ids, cP, cN, PLANE_BLEND), Zm]) if len(m_ids) \
+                    else plane_targets(Y, c_ids, cP, cN, PLANE_BLEND)
                 Y, b, R, E = self.step(solver, ids, w, Z, R, beta, f"scan round {rnd}",
-                                       free=inner == 0 or not s.shape_first_step_only)
+                                       free=inner == 0 or not s.alternation.shape_first_step_only)
                 beta = b if b is not None else beta
             self.it_log[-1]["correspondences"] = info
-            calm = calm + 1 if rnd and abs(E_prev - E) <= s.tolerance * max(abs(E), 1e-30) * 10 else 0
-            if calm >= s.converged_rounds:
+            calm = calm + 1 if rnd and abs(E_prev - E) <= s.alternation.tolerance * max(abs(E), 1e-30) * 10 else 0
+            if calm >= s.alternation.converged_rounds:
                 converged = True
                 break
             E_prev = E
@@ -375,10 +382,10 @@ class CompletionFit:
         s = self.settings
         t0 = time.perf_counter()
         self.gate = max_d
-        res = gauss_newton_fit(self.mdl, R, beta, Y.mean(axis=0), self.gated_pairs, scan_weight=s.scan_weight,
-                               shape_prior=s.shape_prior, free_shape=self.prob.free, marker_ids=self.m_ids,
-                               markers=self.Zm, marker_weight=s.marker_weight, prior=self.pose_prior,
-                               prior_weight=s.pose_prior * s.marker_weight, iterations=s.gauss_newton_iterations)
+        res = gauss_newton_fit(self.mdl, R, beta, Y.mean(axis=0), self.gated_pairs, scan_weight=s.weights.scan,
+                               shape_prior=s.weights.shape_prior, free_shape=self.prob.free, marker_ids=self.m_ids,
+                               markers=self.Zm, marker_weight=s.weights.marker, prior=self.pose_prior,
+                               prior_weight=s.weights.pose_prior * s.weights.marker, iterations=s.continuation.gauss_newton_iterations)
         self.diag["gauss_newton"] = {"iterations": len(res.log), "seconds": time.perf_counter() - t0,
                                      "energy": [r["energy"] for r in res.log],
                                      "accepted": sum(r["accepted"] for r in res.log)}
@@ -407,13 +414,13 @@ class CompletionFit:
         dist, _ = cKDTree(Y).query(P, k=1, workers=-1 if len(P) > 50000 else 1)   # exact either way
         med, p95 = float(np.median(dist)), float(np.percentile(dist, 95))
         tail = p95 / max(med, 1e-12)
-        unexplained = med > 0.02 or (tail > s.unexplained_ratio and p95 > s.unexplained_distance)
-        void = model_void(Y, F, P, N, self.tree, s.void_distance)
-        in_void = bool(s.void_area > 0 and void is not None and void["area_fraction"] > s.void_area)
+        unexplained = med > 0.02 or (tail > s.checks.unexplained_ratio and p95 > s.checks.unexplained_distance)
+        void = model_void(Y, F, P, N, self.tree, s.checks.void_distance)
+        in_void = bool(s.checks.void_area > 0 and void is not None and void["area_fraction"] > s.checks.void_area)
         fs_area = None
         if self.free_space is not None:
             fs_area = self.free_space.area_fraction(Y, vertex_areas(Y, F), above=0.01, normals=NY)
-        in_free = bool(s.free_space_area > 0 and fs_area is not None and fs_area > s.free_space_area)
+        in_free = bool(s.checks.free_space_area > 0 and fs_area is not None and fs_area > s.checks.free_space_area)
         self.diag.update({"coverage": cov, "scan_to_model_median_mm": med * 1e3, "scan_to_model_p95_mm": p95 * 1e3,
                           "scan_to_model_tail_ratio": tail, "scan_unexplained": bool(unexplained),
                           "scan_to_model_truncated_mm": float(np.minimum(dist, TRUNCATE_M).mean() * 1e3),
@@ -423,13 +430,13 @@ class CompletionFit:
                           "model_to_scan_truncated_mm": None if void is None else void["truncated_mm"],
                           "final_max_distance_m": max_d, "correspondences": info})
         warnings = self.warnings
-        if cov < s.min_coverage:
+        if cov < MIN_COVERAGE:
             warnings.append(f"the scan constrains only {100 * cov:.1f} % of the model's vertices: most of the body "
                             "is the model's guess")
         if med > 0.02:
             warnings.append(f"the scan is poorly explained (median distance {med * 1e3:.0f} mm): "
                             "pose or alignment may be wrong")
-        elif tail > s.unexplained_ratio and p95 > s.unexplained_distance:
+        elif tail > s.checks.unexplained_ratio and p95 > s.checks.unexplained_distance:
             # a correct fit leaves a unimodal distance distribution (noise and vertex spacing);
             # a limb placed where the scan has none leaves that part of the scan far away
             warnings.append(f"part of the scan is far from the completed body (95th percentile distance "
@@ -441,13 +448,13 @@ class CompletionFit:
                             "outside the silhouette): a limb is likely misplaced")
         if in_void:
             warnings.append(f"part of the completed body lies where the all-around scan has no data "
-                            f"({100 * void['area_fraction']:.1f} % of its area over {s.void_distance * 1e3:.0f} mm "
+                            f"({100 * void['area_fraction']:.1f} % of its area over {s.checks.void_distance * 1e3:.0f} mm "
                             "from the scan inside the scanned volume): a limb is likely misplaced")
 
     def result(self, Y: np.ndarray, R: np.ndarray, beta: np.ndarray | None, converged: bool) -> Completion:
         """The completion of mesh Y (n, 3) m, R (L, 3, 3), beta: the marker residuals, the
         markers' and the shape's warnings, and the totals, into the diagnostics."""
-        s, m_ids, diag, warnings = self.settings, self.m_ids, self.diag, self.warnings
+        m_ids, diag, warnings = self.m_ids, self.diag, self.warnings
         model = self.model
         if len(m_ids):
             r = np.linalg.norm(Y[m_ids] - self.Zm, axis=1)
@@ -478,11 +485,11 @@ class CompletionFit:
         flag is retried (``retry_runners_up`` runners-up, ``retry_search_from_fit``)."""
         s, d = self.settings, result.diagnostics
         if self.scan is None or len(self.m_ids) or self.init is not None or self.runner_up is None \
-                or not is_misfit(d) or not (s.retry_runners_up > 0 or s.retry_search_from_fit):
+                or not is_misfit(d) or not (s.retry.runners_up > 0 or s.retry.search_from_fit):
             return [], None
         starts = [(f"runner-up {k}", partial(self.runner_up, k))
-                  for k in range(min(s.retry_runners_up, d["init_info"]["runners_up"]))]
-        return starts, (self.search_from if s.retry_search_from_fit else None)
+                  for k in range(min(s.retry.runners_up, d["init_info"]["runners_up"]))]
+        return starts, (self.search_from if s.retry.search_from_fit else None)
 
     def continues(self, result: Completion) -> bool:
         """Whether ``result`` (this fit's, perhaps retried) is continued (:func:`continue_fit`).
@@ -493,5 +500,5 @@ class CompletionFit:
         is continued (it begins the continuation), without it a fit with markers only if it hit
         the cap."""
         s = self.settings
-        return self.scan is not None and self.init is None and s.refine_rounds > 0 \
-            and (not result.diagnostics["converged"] or not len(self.m_ids) or s.gauss_newton_iterations > 0)
+        return self.scan is not None and self.init is None and s.continuation.rounds > 0 \
+            and (not result.diagnostics["converged"] or not len(self.m_ids) or s.continuation.gauss_newton_iterations > 0)

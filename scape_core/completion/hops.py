@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -23,11 +22,11 @@ def part_hop(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: i
     A part whose data decide its rotation only weakly (a head seen from the front: a round shape
     whose face is a few mm of relief in the sensor's noise) can sit 10-25 degrees off in a shallow
     basin of the fit, which neither the alternation nor the Gauss-Newton stage leaves. Each part
-    alone (its children keep their rotations) is turned by +-each of ``s.hop_angles_deg`` about
+    alone (its children keep their rotations) is turned by +-each of ``s.hop.angles_deg`` about
     the world x, y and z axes (its rotation premultiplied; the synthesis keeps the mesh joined at
     its joints), and every candidate is refitted (``refit``: a function of a
     :class:`CompletionState`, a short Gauss-Newton stage and one round from it), in forked worker
-    processes (``s.restart_workers``; one after the other inside a worker already). A candidate
+    processes (``s.restarts.workers``; one after the other inside a worker already). A candidate
     turned alone, before its refit, ranks poorly even where its refit wins: the neck and the
     shape settle around the new head (docs/completion.md, "Twenty-fifth session"). The refit
     with the lowest :func:`completion_objective` on the whole scan among those that leave no scan
@@ -43,7 +42,7 @@ def part_hop(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: i
     cands = []
     for part in parts:
         for ax in range(3):
-            for a in s.hop_angles_deg:
+            for a in s.hop.angles_deg:
                 for sgn in (1.0, -1.0):
                     R = R0.copy()
                     R[part] = rotation_from_twist(np.radians(sgn * a) * np.eye(3)[ax]) @ R0[part]
@@ -53,7 +52,7 @@ def part_hop(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: i
         nxt = refit(CompletionState(cands[i][1], c.shape, c.translation))
         return nxt, float(completion_objective(model, nxt, P, N, settings=s)["total"])
 
-    results = fork_map(one, [(i,) for i in range(len(cands))], s.restart_workers)
+    results = fork_map(one, [(i,) for i in range(len(cands))], s.restarts.workers)
     o_c = float(completion_objective(model, c, P, N, settings=s)["total"])
     was_misfit = is_misfit(c.diagnostics)
     rows = []
@@ -73,7 +72,4 @@ def part_hop(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: i
 def hop_settings(s: CompletionSettings, c: Completion) -> CompletionSettings:
     """The part hop's refit: ``hop_gauss_newton_iterations`` Gauss-Newton iterations and one
     round from the candidate, gated as the converged fit ``c`` was."""
-    return replace(s, correspondence_rounds=1, refine_rounds=0, retry_runners_up=0, retry_search_from_fit=False,
-                   max_distance=max(c.diagnostics["final_max_distance_m"], s.min_distance),
-                   tolerance=min(s.tolerance, s.refine_tolerance), shape_first_step_only=True,
-                   converged_rounds=max(s.converged_rounds, 3), gauss_newton_iterations=s.hop_gauss_newton_iterations)
+    return s.merged({"alternation": {"correspondence_rounds": 1, "tolerance": min(s.alternation.tolerance, s.continuation.tolerance), "shape_first_step_only": True, "converged_rounds": max(s.alternation.converged_rounds, 3)}, "continuation": {"rounds": 0, "gauss_newton_iterations": s.hop.gauss_newton_iterations}, "retry": {"runners_up": 0, "search_from_fit": False}, "correspondences": {"max_distance": max(c.diagnostics["final_max_distance_m"], s.correspondences.min_distance)}})

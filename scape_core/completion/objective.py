@@ -45,7 +45,7 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
     Y = np.asarray(completion.vertices, np.float64)
     beta = None if completion.shape is None or mdl.mu is None else np.asarray(completion.shape, np.float64)
     e = mdl.edges_fixed(R, mdl.unrotated(R), beta)
-    prior = pose_prior_from_model(model) if s.pose_prior > 0 else None
+    prior = pose_prior_from_model(model) if s.weights.pose_prior > 0 else None
     ids, Z = np.zeros(0, np.int64), np.zeros((0, 3))
     if markers:
         mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
@@ -61,19 +61,19 @@ def objective_terms(model: Any, R: np.ndarray, Y: np.ndarray, beta: np.ndarray |
     markers Z (k, 3) on vertices ids, the pose prior (or None)."""
     r = model.solver.edges_of(Y) - e
     out = {"deformation": float((r * r).sum()),
-           "shape_prior": 0.0 if beta is None else float(s.shape_prior * beta @ beta),
+           "shape_prior": 0.0 if beta is None else float(s.weights.shape_prior * beta @ beta),
            "pose_prior": 0.0, "scan": 0.0, "markers": 0.0}
     if prior is not None:
-        out["pose_prior"] = float(s.pose_prior * s.marker_weight * prior.squared_distances(R, model.part_parent).sum())
+        out["pose_prior"] = float(s.weights.pose_prior * s.weights.marker * prior.squared_distances(R, model.part_parent).sum())
     if scan is not None:
         P, N = scan
         NY = vertex_normals(Y, model.faces)
         _, i = cKDTree(Y).query(P, k=1)
         d = np.abs(np.einsum("ij,ij->i", P - Y[i], NY[i]))
         d = np.where(np.einsum("ij,ij->i", NY[i], N) > normal_cos_for(s, N), np.minimum(d, gate), gate)
-        out["scan"] = float(s.scan_weight * (d @ d) * min(1.0, s.scan_subsample / len(P)))
+        out["scan"] = float(s.weights.scan * (d @ d) * min(1.0, s.correspondences.scan_subsample / len(P)))
     if len(ids):
-        out["markers"] = float(s.marker_weight * ((Y[ids] - Z) ** 2).sum())
+        out["markers"] = float(s.weights.marker * ((Y[ids] - Z) ** 2).sum())
     out["total"] = float(sum(out.values()))
     return out
 

@@ -21,7 +21,7 @@ class Retries:
     from other starts in turn: the starts given to :meth:`run` ((label, () -> CompletionState),
     the search's runners-up), then, given ``search_from`` (CompletionState -> CompletionState: the
     articulated search started from a fit's trunk placement and shape), the search from the first
-    fit, repeated from each round's own fit (up to ``s.retry_search_rounds`` rounds) while the
+    fit, repeated from each round's own fit (up to ``s.retry.search_rounds`` rounds) while the
     round explains the scan better than the fit it started from. The first fit that leaves no
     unexplained tail and has a lower truncated scan -> mesh distance than the first completion
     replaces it. Every try is recorded in ``diagnostics["retries"]``; without a better one the
@@ -33,10 +33,10 @@ class Retries:
     def __init__(self, first: Completion, refit: Callable[[CompletionState, CompletionSettings], Completion],
                  s: CompletionSettings, t_start: float, search_from: Callable | None = None):
         self.first, self.refit, self.s, self.t_start, self.search_from = first, refit, s, t_start, search_from
-        self.s_retry = replace(s, retry_runners_up=0, retry_search_from_fit=False, gauss_newton_iterations=0)
+        self.s_retry = s.merged({"retry": {"runners_up": 0, "search_from_fit": False}, "continuation": {"gauss_newton_iterations": 0}})
         self.two_sided = not first.diagnostics["scan_unexplained"]     # retried for the body test alone
         self.first_d = self.distance(first.diagnostics)
-        self.search_rounds = s.retry_search_rounds if search_from is not None else 0
+        self.search_rounds = s.retry.search_rounds if search_from is not None else 0
         self.tries: list[dict] = []
 
     def distance(self, d: dict) -> float:
@@ -79,8 +79,8 @@ class Retries:
         i = 0
         while i < len(jobs):
             # as many as there are CPUs free now (a restart's sibling may have finished meanwhile)
-            batch = jobs[i:i + fork_slots(s.restart_workers, len(jobs) - i)]
-            outs = fork_map(self.attempt, batch, s.restart_workers)       # a batch of one runs here
+            batch = jobs[i:i + fork_slots(s.restarts.workers, len(jobs) - i)]
+            outs = fork_map(self.attempt, batch, s.restarts.workers)       # a batch of one runs here
             for k, (c, ok, record) in enumerate(outs):
                 self.tries.append(record)
                 if ok:

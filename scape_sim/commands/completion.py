@@ -97,7 +97,7 @@ def complete_cmd(
     restarts: int = typer.Option(None, "--restarts", min=1,
                                  help="Marker-free scan: run this many whole fits (seeds 0, 1, ...; in parallel on "
                                       "the CPUs) and keep the one the completion objective scores lowest. "
-                                      "Default: the settings' (CompletionSettings.restarts)."),
+                                      "Default: the settings' (CompletionSettings.restarts.count)."),
 ) -> None:
     """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
     from scape_core.completion.complete import complete
@@ -144,7 +144,7 @@ def complete_cmd(
     fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
     from scape_core.completion.settings import CompletionSettings
 
-    st = CompletionSettings() if restarts is None else CompletionSettings(restarts=restarts)
+    st = CompletionSettings() if restarts is None else CompletionSettings.from_dict({"restarts": {"count": restarts}})
     res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, settings=st)
     save_ply(out, res.vertices, m.faces)
     rep = {"pose": {"part_rotations": res.part_rotations, "joint_twists": res.joint_twists},

@@ -68,7 +68,7 @@ def oracle_fit(model: Any, V_gt: np.ndarray, every: int = 2, marker_weight: floa
 
     ids = np.arange(0, len(V_gt), every)
     return complete(model, {str(i): V_gt[i] for i in ids}, marker_map={str(i): int(i) for i in ids},
-                    settings=CompletionSettings(marker_weight=marker_weight))
+                    settings=CompletionSettings.from_dict({"weights": {"marker": marker_weight}}))
 
 
 def capacity_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray,

@@ -21,8 +21,8 @@ tangential: vertices that slid along the surface.
 
 Ablation ``oracle_start`` (``run_case``): the SCAPE fit started from the truth -- the model fitted
 to every 4th GT vertex as exact markers -- with the same inputs, finished the way a found fit
-is: with the Gauss-Newton stage (``gauss_newton_iterations`` > 0) that stage and the
-continuation's ``refine_rounds`` alternation rounds (the alternation's rounds after it make a
+is: with the Gauss-Newton stage (``continuation.gauss_newton_iterations`` > 0) that stage and the
+continuation's ``continuation.rounds`` alternation rounds (the alternation's rounds after it make a
 fit worse, docs/completion.md), else as many rounds as the first fit and its continuation
 together; its correspondences gated at ``min_distance`` from the first round (where a converged fit's gate ends; a 10 cm gate would first pull the vertices over the
 scan's holes onto far points); method ``scape_from_truth``.
@@ -195,7 +195,6 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     the ablation ``scape_from_truth`` (module docstring). ``scan_normals=False`` drops the scanner's
     normals, as in a bare point cloud: SCAPE estimates its own; the ablation and the baselines share
     one estimate by the same function."""
-    from dataclasses import replace
     from pathlib import Path
 
     from scape_core.completion.settings import CompletionSettings
@@ -225,12 +224,12 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     if oracle_start:
         t = time.perf_counter()
         state = oracle_state(model, V_gt)
-        if P is not None and settings.gauss_newton_iterations > 0:
-            rounds = max(settings.refine_rounds, 1)     # a given start runs the Gauss-Newton stage first
+        if P is not None and settings.continuation.gauss_newton_iterations > 0:
+            rounds = max(settings.continuation.rounds, 1)     # a given start runs the Gauss-Newton stage first
         else:
-            rounds = settings.correspondence_rounds + (settings.refine_rounds if P is not None else 0)
+            rounds = settings.alternation.correspondence_rounds + (settings.continuation.rounds if P is not None else 0)
         c1 = complete(model, markers, P, N, marker_map=marker_map, init=state, sensor_position=sensor,   # gated as a converged fit
-                      settings=replace(settings, correspondence_rounds=rounds, max_distance=settings.min_distance))
+                      settings=settings.merged({"alternation": {"correspondence_rounds": rounds}, "correspondences": {"max_distance": settings.correspondences.min_distance}}))
         met, err = evaluate_completion(V_gt, F, gt_face_parts, c1.vertices, seen, part_names)
         out["scape_from_truth"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
                                    "vertices": c1.vertices}
