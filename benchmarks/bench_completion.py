@@ -26,7 +26,7 @@ the GT mesh (the error a perfect pose search would leave), and both fits' object
 the fit from the truth lower (the search missed a better optimum) or not (the objective itself
 prefers the found fit), and counts the cases at the end. ``--no-normals`` drops the scanner's normals
 (a user's bare point cloud): they are estimated and oriented from the points
-(:mod:`scape_core.normals`). Writes ``report.json`` and error renders
+(:mod:`scape_core.geometry.normals`). Writes ``report.json`` and error renders
 (PNG) under ``--out``.
 
 Targets (issue 6): kinect < 10 mm, WBX < 5 mm, markers < 12 mm mean; SCAPE beats every baseline;

@@ -24,7 +24,7 @@ largest difference between the two Y (m). Then the factorization a completion ma
 correspondence round: a fresh ``DeformationSolver.build`` with the point set against
 ``with_points`` (the assembled edge matrix and CHOLMOD's symbolic factorization reused), best of
 ``--repeats`` random point sets, and the largest difference between their solves. Last, the
-Jacobian one Gauss-Newton iteration of :mod:`scape_core.pose_gn` solves for, dY/dw of every part
+Jacobian one Gauss-Newton iteration of :mod:`scape_core.completion.gauss_newton` solves for, dY/dw of every part
 rotation (the rigid share and the pose deformations' through Q): ``sparse rows`` (what the fit
 uses: the edge columns as a CSR matrix with the model's fixed pattern, a triangle moving with at
 most 5 parts, then one back-substitution) against ``dense columns`` (the baseline, the

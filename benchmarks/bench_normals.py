@@ -3,7 +3,7 @@
     python -m benchmarks.bench_normals [--cases 12] [--seed 1234] [--rigs kinect_v1_front,cyberware_wbx,...]
 
 Scans held-out people (``make_heldout_cases``) with each rig, drops the scanner's normals and
-estimates them from the points alone (:func:`scape_core.normals.estimate_oriented_normals`, as
+estimates them from the points alone (:func:`scape_core.geometry.normals.estimate_oriented_normals`, as
 completion does for a scan file without normals). Prints per case and per rig: the share of scan
 points whose normal is on the wrong side of the GT surface's (``flipped``), the median angle to the
 GT normal, whether the scan was taken for a single view, and the estimation time; the scanner's

@@ -75,7 +75,7 @@ class RegisterConfig:
 
 @dataclass(frozen=True)
 class PoseModelConfig:
-    """Skeleton and SCAPE pose model (scape_core.skeleton, pose_model), evaluated on held-out poses."""
+    """Skeleton and SCAPE pose model (scape_core.model.skeleton, pose_model), evaluated on held-out poses."""
 
     meshes: str = field(default="ground_truth", metadata=spec(
         choices=("ground_truth",), doc="learn from the GT meshes (oracle registration)"))

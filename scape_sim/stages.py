@@ -87,7 +87,7 @@ def stage_scan(ctx: StageContext) -> dict:
 def stage_register(ctx: StageContext) -> dict:
     """Template from the template-pose scan, simulated hand clicks, Correlated Correspondence
     and non-rigid registration of the template to scans, evaluated against GT
-    (scape_core.template/correspondence/registration; scape_sim.markers, evaluate.registration)."""
+    (scape_core.registration.template/correspondence/registration; scape_sim.markers, evaluate.registration)."""
     from scape_core.io.markers import write_markers
     from scape_core.io.mesh import load_mesh, save_ply
     from scape_core.registration.config import FitChecks, PassSchedule, RegistrationConfig
@@ -232,7 +232,7 @@ def stage_sweep(ctx: StageContext) -> dict:
 def stage_completion(ctx: StageContext) -> dict:
     """Body-shape model (PCA over the body data set) on top of the run's pose model, then
     completion of held-out people in held-out poses from markers and/or scans, against GT and
-    the baselines (scape_core.shape_model/completion, scape_sim.evaluate.completion)."""
+    the baselines (scape_core.model.shape_model/completion, scape_sim.evaluate.completion)."""
     from scape_core.completion.marker_map import with_marker_map
     from scape_core.model.scape_model import ScapeModel, load_registered_meshes
     from scape_core.model.shape_model import learn_shape_model

@@ -709,9 +709,9 @@ def test_config_groups_validate_each_field_by_its_dotted_name():
     for cls, bad, name in cases:
         with pytest.raises(InputError, match=name.replace(".", r"\.")):
             cls(**bad)
-    with pytest.raises(InputError, match="levels is a dict"):
+    with pytest.raises(InputError, match="levels must be LevelSchedule.*got dict"):
         RegistrationConfig(levels={"stiffness": (1.0,)})
-    with pytest.raises(InputError, match="sampling is a dict"):
+    with pytest.raises(InputError, match="sampling must be CCSampling.*got dict"):
         CCConfig(sampling={"n_nodes": 10})
     cfg = RegistrationConfig().updated("passes", refine_passes=3)
     assert cfg.passes.refine_passes == 3 and cfg.passes.stiff_passes == PassSchedule().stiff_passes

@@ -78,7 +78,7 @@ def part_rotations_from_edges(Y: np.ndarray, a: np.ndarray, F: np.ndarray, parts
 
     - a learned ``prior`` with ``weight`` > 0 (m^2): each part also pays ``weight * xi^T P xi``
       for its relative rotation's deviation xi from the training mean
-      (:func:`scape_core.pose_prior.prior_rotation_step`);
+      (:func:`scape_core.model.pose_prior.prior_rotation_step`);
     - ``template_prior`` > 0: each part pays ``template_prior * |part| ||R_l - R_parent||_F^2``
       (|part| = its sum of ||a||^2), a pull toward the template's relative pose (animation's
       tracking uses it to keep frames from drifting)."""

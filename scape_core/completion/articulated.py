@@ -160,7 +160,7 @@ class PartScorer:
 
     def free_cost(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray) -> np.ndarray:
         """(...,) free_space_weight x sum of a_v v(v) over the points W (..., k, 3) with normals NW
-        and areas aw (k,): their area in the scan's free space (:mod:`scape_core.free_space`),
+        and areas aw (k,): their area in the scan's free space (:mod:`scape_core.completion.free_space`),
         weighted by how deep; 0 without a free-space map."""
         if self.free_space is None:
             return np.zeros(W.shape[:-2])

@@ -17,7 +17,7 @@ mesh Y, its part rotations R and shape coefficients beta minimising
 (b) **Y and beta given R**: one *joint* linear least-squares solve. Edges are affine in beta,
     ``e(beta) = e_0 + sum_c beta_c e_c``, so ``Y(beta) = Y_0 + sum_c beta_c Y_c`` where
     ``Y_c = A^{-1}(G^T e_c)`` with the prefactored normal matrix A of the
-    :class:`~scape_core.deformation.DeformationSolver` (d + 1 back-substitutions, three
+    :class:`~scape_core.model.deformation.DeformationSolver` (d + 1 back-substitutions, three
     right-hand sides each); the remaining energy is a d x d dense quadratic in beta (Schur
     complement), solved exactly. No alternation between Y and beta is needed;
 (c) **correspondences** (scans): every model vertex takes its closest scan point if it lies
@@ -35,7 +35,7 @@ per part Procrustes where a part carries >= 3 well-spread markers (others inheri
 rotation); with markers *and* a scan, the whole markers-only completion (stiff pose phase, then
 pose + shape) runs before the scan rounds, so the correspondences start from the markers' pose.
 Without markers (a single depth image usually has none): the hierarchical articulated
-search of :mod:`scape_core.pose_search` (up axis = world z, the scanner's convention; trunk
+search of :mod:`scape_core.completion.pose_search` (up axis = world z, the scanner's convention; trunk
 placement over headings and tilts, then every part about its joint, seeded by the model's stored
 pose candidates, ``settings["pose_candidates"]``), and the alternation refines pose and shape from
 there. A fit that leaves part of the scan unexplained (a limb placed where the scan has none), or
@@ -46,7 +46,7 @@ such a tail replaces it (``retry_runners_up``, ``retry_search_from_fit``, ``retr
 the independent tries run in batches on the CPUs, taken in order, with the result of trying them
 in turn);
 every self-initialised scan fit is then continued: Levenberg-Marquardt on the model's part
-rotations, shape and translation at once (:mod:`scape_core.pose_gn`, ``gauss_newton_iterations``),
+rotations, shape and translation at once (:mod:`scape_core.completion.gauss_newton`, ``gauss_newton_iterations``),
 which takes home the limbs the alternation lets slide only a little per round, then
 ``refine_rounds`` (default 1) alternation rounds with a tighter convergence test. That whole
 marker-free fit hangs on near-ties (a handful of changed normals can pick another basin), so a
@@ -54,7 +54,7 @@ single view runs it twice by default, with other subsamples, in parallel, and ke
 :func:`completion_objective` scores lowest (``restarts``); on a single view a part hop then turns
 the part with the most vertices (the head) out of its basin, refits every turned candidate and
 keeps the refit that the completion objective prefers, if it beats the fit (``hop_parts``). With the sensor's position given, a
-single view's free space (:mod:`scape_core.free_space`) is measured on the result: a body placed
+single view's free space (:mod:`scape_core.completion.free_space`) is measured on the result: a body placed
 where the camera saw empty space is warned of. Occluded limbs and bodies far from the template's
 size can still go wrong (measured: docs/completion.md); a poor final fit says so (low confidence).
 
@@ -108,7 +108,7 @@ def complete(
     (k, 3) m, ``scan_normals`` (k, 3) unit, pointing out of the body, towards the sensor).
 
     Without ``scan_normals`` they are estimated from the points and oriented outward
-    (:func:`scape_core.normals.estimate_oriented_normals`); ``sensor_position`` (3,) m, where
+    (:func:`scape_core.geometry.normals.estimate_oriented_normals`); ``sensor_position`` (3,) m, where
     known (a depth image in camera coordinates: the origin), turns every normal, given or
     estimated, to face it. ``diagnostics["scan_normals"]`` says which.
 

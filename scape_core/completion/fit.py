@@ -71,7 +71,7 @@ def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndar
          fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings,
          scan_tree: cKDTree | None = None, free_space: Any = None) -> Completion:
     """:func:`complete` without logging its warnings (the retry and the continuation call it);
-    ``free_space``: the scan's :class:`~scape_core.free_space.FreeSpaceMap` (a single view with a
+    ``free_space``: the scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` (a single view with a
     known sensor position), or None.
     ``scan_tree``: a k-d tree of ``scan_points`` already built (the retry and the continuation
     refit the same scan many times; an all-around scan's tree takes about 0.15 s to build).

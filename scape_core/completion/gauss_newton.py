@@ -7,7 +7,7 @@ rotations follow only that little. A twist about a limb's axis, which point-to-p
 sees per vertex, creeps home over hundreds of steps.
 
 Here the mesh *is* the model, Y(R, beta, t) = synthesis (the prefactored linear solve of
-:class:`scape_core.deformation.DeformationSolver`, its vertex mean placed at t), and its
+:class:`scape_core.model.deformation.DeformationSolver`, its vertex mean placed at t), and its
 derivatives are exact through that solve (:func:`rotation_edge_columns`): perturbing part k's
 rotation by exp([w_k]) changes its triangles' edges by w_k x e, and changes the pose deformations
 Q of the triangles next to its joints (Q is linear in the joint twists); dY/dbeta_c =
@@ -90,7 +90,7 @@ def rotation_edge_columns(mdl: Any, R: np.ndarray, beta: np.ndarray | None, E: n
 
     The rigid share: part k's own triangles change by e_a x E. With ``pose_deformation`` also the
     share through Q(R): Q is linear in the joint twists t_j = log(R_parent^T R_child)
-    (:func:`scape_core.pose_model.predict_deformations`), a twist direction b of joint j changes
+    (:func:`scape_core.model.pose_model.predict_deformations`), a twist direction b of joint j changes
     triangle k's edges by R_k S_k A_kjb v_hat_k, and dt_j = J_r^-1(t_j) R_child^T (w_child - w_parent).
     Both are combined per triangle before the solve (the solve is linear), so one back-substitution
     of 3 L columns gives dY/dw."""

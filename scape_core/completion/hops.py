@@ -28,7 +28,7 @@ def part_hop(c: Completion, model: Any, P: np.ndarray, N: np.ndarray, n_parts: i
     :class:`CompletionState`, a short Gauss-Newton stage and one round from it), in forked worker
     processes (``s.restarts.workers``; one after the other inside a worker already). A candidate
     turned alone, before its refit, ranks poorly even where its refit wins: the neck and the
-    shape settle around the new head (docs/completion.md, "Twenty-fifth session"). The refit
+    shape settle around the new head, so every candidate is refitted. The refit
     with the lowest :func:`completion_objective` on the whole scan among those that leave no scan
     tail or void the fit did not replaces the fit when it scores lower than the fit. Returns (the
     completion, a record: parts, candidates tried, per candidate its part / axis / angle,

@@ -61,7 +61,7 @@ def plane_targets(Y: np.ndarray, ids: np.ndarray, P: np.ndarray, N: np.ndarray, 
 
 
 def check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.normals`) when
+    """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.geometry.normals`) when
     None; with ``sensor`` (3,) m every normal is turned to face it."""
     if points is None:
         if normals is not None:

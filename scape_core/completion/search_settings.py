@@ -16,25 +16,7 @@ from typing import Any
 import numpy as np
 
 from scape_core.errors import InputError
-
-
-def _check_int(group: str, name: str, v: Any, low: int) -> None:
-    if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v < low:
-        raise InputError(f"pose search settings: {group}.{name} must be an integer >= {low}, got {v!r}")
-
-
-def _check_number(group: str, name: str, v: Any, low: float, low_open: bool, high: float = math.inf) -> None:
-    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
-        and math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
-    if not ok:
-        bound = f"> {low}" if low_open else f">= {low}"
-        rng = f" and <= {high}" if math.isfinite(high) else ""
-        raise InputError(f"pose search settings: {group}.{name} must be a number {bound}{rng}, got {v!r}")
-
-
-def _check_bool(group: str, name: str, v: Any) -> None:
-    if not isinstance(v, (bool, np.bool_)):
-        raise InputError(f"pose search settings: {group}.{name} must be true or false, got {v!r}")
+from scape_core.settings_groups import GroupedSettings, check_bool, check_int, check_number
 
 
 def _check_numbers(obj: Any, group: str, name: str, positive: bool, nonempty: bool = False) -> None:
@@ -67,9 +49,9 @@ class SamplingSettings:
 
     def __post_init__(self) -> None:
         for name in ("scan_points", "max_part_vertices"):
-            _check_int("sampling", name, getattr(self, name), 1)
-        _check_int("sampling", "seed", self.seed, 0)
-        _check_number("sampling", "voxel", self.voxel, 0.0, True)
+            check_int(f"pose search settings: sampling.{name}", getattr(self, name), 1)
+        check_int("pose search settings: sampling.seed", self.seed, 0)
+        check_number("pose search settings: sampling.voxel", self.voxel, 0.0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -94,13 +76,13 @@ class TrunkSettings:
     root_polish: bool = True
 
     def __post_init__(self) -> None:
-        _check_int("trunk", "headings", self.headings, 1)
+        check_int("pose search settings: trunk.headings", self.headings, 1)
         _check_numbers(self, "trunk", "tilt_deg", positive=False)
         if self.rigid not in ("chain", "root"):
             raise InputError(f"pose search settings: trunk.rigid must be 'chain' or 'root', got {self.rigid!r}")
-        _check_int("trunk", "trunk_iterations", self.trunk_iterations, 0)
-        _check_int("trunk", "trunk_points", self.trunk_points, 1)
-        _check_bool("trunk", "root_polish", self.root_polish)
+        check_int("pose search settings: trunk.trunk_iterations", self.trunk_iterations, 0)
+        check_int("pose search settings: trunk.trunk_points", self.trunk_points, 1)
+        check_bool("pose search settings: trunk.root_polish", self.root_polish)
 
 
 @dataclass(frozen=True)
@@ -127,13 +109,13 @@ class PartSettings:
 
     def __post_init__(self) -> None:
         for name in ("grid_axes", "refine_axes"):
-            _check_int("parts", name, getattr(self, name), 1)
+            check_int(f"pose search settings: parts.{name}", getattr(self, name), 1)
         for name in ("icp_iterations", "beam"):
-            _check_int("parts", name, getattr(self, name), 0)
+            check_int(f"pose search settings: parts.{name}", getattr(self, name), 0)
         for name in ("grid_angles_deg", "refine_angles_deg"):
             _check_numbers(self, "parts", name, positive=False)
-        _check_number("parts", "trim", self.trim, 0.0, True, 1.0)
-        _check_number("parts", "beam_separation_deg", self.beam_separation_deg, 0.0, False)
+        check_number("pose search settings: parts.trim", self.trim, 0.0, low_open=True, high=1.0)
+        check_number("pose search settings: parts.beam_separation_deg", self.beam_separation_deg, 0.0, low_open=False)
 
 
 @dataclass(frozen=True)
@@ -165,11 +147,11 @@ class ScoreSettings:
 
     def __post_init__(self) -> None:
         for name in ("truncation", "prior_angle_deg", "prior_sd"):
-            _check_number("scoring", name, getattr(self, name), 0.0, True)
+            check_number(f"pose search settings: scoring.{name}", getattr(self, name), 0.0, low_open=True)
         for name in ("prior_weight", "prior_cap", "free_space_weight", "free_space_margin"):
-            _check_number("scoring", name, getattr(self, name), 0.0, False)
+            check_number(f"pose search settings: scoring.{name}", getattr(self, name), 0.0, low_open=False)
         for name in ("learned_prior", "prior_in_total"):
-            _check_bool("scoring", name, getattr(self, name))
+            check_bool(f"pose search settings: scoring.{name}", getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -195,9 +177,9 @@ class SelectionSettings:
 
     def __post_init__(self) -> None:
         for name in ("keep_headings", "full_searches", "sweeps"):
-            _check_int("selection", name, getattr(self, name), 1)
-        _check_int("selection", "flip_twins", self.flip_twins, 0)
-        _check_bool("selection", "root_before_full", self.root_before_full)
+            check_int(f"pose search settings: selection.{name}", getattr(self, name), 1)
+        check_int("pose search settings: selection.flip_twins", self.flip_twins, 0)
+        check_bool("pose search settings: selection.root_before_full", self.root_before_full)
         _check_numbers(self, "selection", "scales", positive=True, nonempty=True)
 
 
@@ -211,7 +193,7 @@ class ParallelSettings:
     workers: int = 0
 
     def __post_init__(self) -> None:
-        _check_int("parallel", "workers", self.workers, 0)
+        check_int("pose search settings: parallel.workers", self.workers, 0)
 
 
 #: the groups of :class:`PoseSearchSettings`: attribute name -> settings class
@@ -220,23 +202,24 @@ GROUPS = MappingProxyType({"sampling": SamplingSettings, "trunk": TrunkSettings,
 
 
 #: what :meth:`PoseSearchSettings.for_view` changes for a single view. It takes no trunk twin, no
-#: second full search and no root re-placement: the view already tells front from back (on
-#: all-around scans they halved the error); it keeps the trunk starts at +-30 degrees of tilt (the
-#: 60-degree ones changed none of 24 held-out Kinect completions) and takes no ``root_polish``
-#: (the chest alone is too flat from the front to fix its tilt). On all-around scans the two
-#: found a deep bend and a strong lean the search had missed (docs/completion.md).
+#: second full search and no root re-placement: the view already tells front from back; it keeps
+#: the trunk starts at +-30 degrees of tilt and takes no ``root_polish`` (the chest alone is too
+#: flat from the front to fix its tilt). All-around scans keep them: there they find deep bends
+#: and strong leans.
 SINGLE_VIEW_KNOBS = MappingProxyType({"flip_twins": 0, "full_searches": 1, "root_before_full": False,
                                       "root_polish": False, "tilt_deg": (30.0,)})
 
 
 @dataclass(frozen=True)
-class PoseSearchSettings:
+class PoseSearchSettings(GroupedSettings):
     """Knobs of :func:`~scape_core.completion.pose_search.articulated_search`, one group each:
     ``sampling`` (:class:`SamplingSettings`), ``trunk`` (:class:`TrunkSettings`), ``parts``
     (:class:`PartSettings`), ``scoring`` (:class:`ScoreSettings`), ``selection``
     (:class:`SelectionSettings`), ``parallel`` (:class:`ParallelSettings`). The defaults are those
     of an all-around scan; :meth:`for_view` gives them per kind of scan, :meth:`from_knobs` the
-    defaults with some knobs changed by name."""
+    defaults with some knobs changed by name (every field name belongs to one group);
+    ``from_dict`` / ``merged`` / ``to_dict`` take nested data
+    (:class:`scape_core.settings_groups.GroupedSettings`)."""
 
     sampling: SamplingSettings = field(default_factory=SamplingSettings)
     trunk: TrunkSettings = field(default_factory=TrunkSettings)
@@ -245,11 +228,10 @@ class PoseSearchSettings:
     selection: SelectionSettings = field(default_factory=SelectionSettings)
     parallel: ParallelSettings = field(default_factory=ParallelSettings)
 
+    LABEL = "pose search settings"
+
     def __post_init__(self) -> None:
-        for name, cls in GROUPS.items():
-            if not isinstance(getattr(self, name), cls):
-                raise InputError(f"pose search settings: {name} must be a {cls.__name__}, "
-                                 f"got {getattr(self, name)!r}")
+        self.check_groups()
 
     def with_knobs(self, **knobs: Any) -> "PoseSearchSettings":
         """These settings with the given knobs changed: each keyword is a field of one group

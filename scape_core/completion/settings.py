@@ -15,13 +15,13 @@ Every value is validated on construction; a bad one raises
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, is_dataclass, replace
-from typing import Any, Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from scape_core.errors import InputError
 from scape_core.geometry.pointcloud import is_single_view
+from scape_core.settings_groups import GroupedSettings, check_bool, check_int, check_number
 
 #: Marker weight of the markers-only pose phase that starts a fit with markers (stiff: the
 #: markers set the pose before the shape is freed).
@@ -39,30 +39,6 @@ INIT_SHAPE_FROM_SIZE = True
 INIT_SCORE_WARN = 0.1
 #: A completion that matched fewer than this fraction of the model's vertices is flagged.
 MIN_COVERAGE = 0.05
-
-
-def _int(group: str, name: str, v: Any, lo: int, none_means: str | None = None) -> None:
-    if v is None and none_means is not None:
-        return
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-        what = f"null ({none_means}) or an integer >= {lo}" if none_means else f"an integer >= {lo}"
-        raise InputError(f"completion settings: {group}.{name} must be {what}, got {v!r}")
-
-
-def _num(group: str, name: str, v: Any, positive: bool, none_means: str | None = None) -> None:
-    if v is None and none_means is not None:
-        return
-    ok = isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) and np.isfinite(v) \
-        and (v > 0 if positive else v >= 0)
-    if not ok:
-        what = "a positive number" if positive else "a number >= 0"
-        what = f"null ({none_means}) or {what}" if none_means else what
-        raise InputError(f"completion settings: {group}.{name} must be {what}, got {v!r}")
-
-
-def _bool(group: str, name: str, v: Any) -> None:
-    if not isinstance(v, (bool, np.bool_)):
-        raise InputError(f"completion settings: {group}.{name} must be true or false, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -85,11 +61,11 @@ class Weights:
     template_pose_prior: float = 0.0
 
     def __post_init__(self) -> None:
-        _num("weights", "marker", self.marker, True)
-        _num("weights", "scan", self.scan, True)
-        _num("weights", "scan_marker", self.scan_marker, True, none_means="weights.marker")
+        check_number("completion settings: weights.marker", self.marker, 0.0, low_open=True)
+        check_number("completion settings: weights.scan", self.scan, 0.0, low_open=True)
+        check_number("completion settings: weights.scan_marker", self.scan_marker, 0.0, low_open=True, none_means="weights.marker")
         for name in ("shape_prior", "pose_prior", "template_pose_prior"):
-            _num("weights", name, getattr(self, name), False)
+            check_number(f"completion settings: weights.{name}", getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -115,13 +91,13 @@ class Alternation:
     shape_first_step_only: bool = False
 
     def __post_init__(self) -> None:
-        _int("alternation", "pose_iterations", self.pose_iterations, 0)
+        check_int("completion settings: alternation.pose_iterations", self.pose_iterations, 0)
         for name in ("max_iterations", "correspondence_rounds", "inner_iterations", "converged_rounds"):
-            _int("alternation", name, getattr(self, name), 1)
-        _int("alternation", "marker_scan_rounds", self.marker_scan_rounds, 1,
+            check_int(f"completion settings: alternation.{name}", getattr(self, name), 1)
+        check_int("completion settings: alternation.marker_scan_rounds", self.marker_scan_rounds, 1,
              none_means="alternation.correspondence_rounds")
-        _num("alternation", "tolerance", self.tolerance, False)
-        _bool("alternation", "shape_first_step_only", self.shape_first_step_only)
+        check_number("completion settings: alternation.tolerance", self.tolerance)
+        check_bool("completion settings: alternation.shape_first_step_only", self.shape_first_step_only)
 
 
 @dataclass(frozen=True)
@@ -138,9 +114,9 @@ class Correspondences:
     scan_subsample: int = 20000
 
     def __post_init__(self) -> None:
-        _num("correspondences", "max_distance", self.max_distance, True)
-        _num("correspondences", "min_distance", self.min_distance, True)
-        _int("correspondences", "scan_subsample", self.scan_subsample, 1)
+        check_number("completion settings: correspondences.max_distance", self.max_distance, 0.0, low_open=True)
+        check_number("completion settings: correspondences.min_distance", self.min_distance, 0.0, low_open=True)
+        check_int("completion settings: correspondences.scan_subsample", self.scan_subsample, 1)
         c = self.normal_cos
         if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not -1.0 <= c < 1.0):
             raise InputError(f"completion settings: correspondences.normal_cos must be null (by the kind of scan) "
@@ -164,8 +140,8 @@ class Initialisation:
         if self.method not in ("articulated", "candidates"):
             raise InputError(f"completion settings: init.method must be 'articulated' or 'candidates', "
                              f"got {self.method!r}")
-        _int("init", "headings", self.headings, 1)
-        _num("init", "fallback_above", self.fallback_above, False)
+        check_int("completion settings: init.headings", self.headings, 1)
+        check_number("completion settings: init.fallback_above", self.fallback_above)
 
 
 @dataclass(frozen=True)
@@ -189,11 +165,11 @@ class QualityChecks:
     free_space_area: float = 0.005
 
     def __post_init__(self) -> None:
-        _int("checks", "min_markers", self.min_markers, 1)
+        check_int("completion settings: checks.min_markers", self.min_markers, 1)
         for name in ("unexplained_ratio", "unexplained_distance", "void_distance"):
-            _num("checks", name, getattr(self, name), True)
-        _num("checks", "void_area", self.void_area, False)
-        _num("checks", "free_space_area", self.free_space_area, False)
+            check_number(f"completion settings: checks.{name}", getattr(self, name), 0.0, low_open=True)
+        check_number("completion settings: checks.void_area", self.void_area)
+        check_number("completion settings: checks.free_space_area", self.free_space_area)
 
 
 @dataclass(frozen=True)
@@ -211,9 +187,9 @@ class Retries:
     search_rounds: int = 3
 
     def __post_init__(self) -> None:
-        _int("retry", "runners_up", self.runners_up, 0)
-        _int("retry", "search_rounds", self.search_rounds, 1)
-        _bool("retry", "search_from_fit", self.search_from_fit)
+        check_int("completion settings: retry.runners_up", self.runners_up, 0)
+        check_int("completion settings: retry.search_rounds", self.search_rounds, 1)
+        check_bool("completion settings: retry.search_from_fit", self.search_from_fit)
 
 
 @dataclass(frozen=True)
@@ -236,9 +212,9 @@ class Continuation:
 
     def __post_init__(self) -> None:
         for name in ("gauss_newton_iterations", "rounds", "chunk"):
-            _int("continuation", name, getattr(self, name), 0)
-        _num("continuation", "tolerance", self.tolerance, False)
-        _num("continuation", "extrapolation", self.extrapolation, False)
+            check_int(f"completion settings: continuation.{name}", getattr(self, name), 0)
+        check_number("completion settings: continuation.tolerance", self.tolerance)
+        check_number("completion settings: continuation.extrapolation", self.extrapolation)
 
 
 @dataclass(frozen=True)
@@ -256,8 +232,8 @@ class PartHop:
     gauss_newton_iterations: int = 4
 
     def __post_init__(self) -> None:
-        _int("hop", "parts", self.parts, 0, none_means="by the kind of scan")
-        _int("hop", "gauss_newton_iterations", self.gauss_newton_iterations, 0)
+        check_int("completion settings: hop.parts", self.parts, 0, none_means="by the kind of scan")
+        check_int("completion settings: hop.gauss_newton_iterations", self.gauss_newton_iterations, 0)
         a = self.angles_deg
         if isinstance(a, (list, tuple)) and a and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                       and 0 < x < 180 for x in a):
@@ -280,8 +256,8 @@ class FreeSpace:
     weight: float = 0.0
 
     def __post_init__(self) -> None:
-        _bool("free_space", "enabled", self.enabled)
-        _num("free_space", "weight", self.weight, False)
+        check_bool("completion settings: free_space.enabled", self.enabled)
+        check_number("completion settings: free_space.weight", self.weight)
 
 
 @dataclass(frozen=True)
@@ -297,19 +273,15 @@ class Restarts:
     workers: int = 0
 
     def __post_init__(self) -> None:
-        _int("restarts", "count", self.count, 1, none_means="by the kind of scan")
-        _int("restarts", "workers", self.workers, 0)
-
-
-GROUPS = {"weights": Weights, "alternation": Alternation, "correspondences": Correspondences,
-          "init": Initialisation, "checks": QualityChecks, "retry": Retries, "continuation": Continuation,
-          "hop": PartHop, "free_space": FreeSpace, "restarts": Restarts}
+        check_int("completion settings: restarts.count", self.count, 1, none_means="by the kind of scan")
+        check_int("completion settings: restarts.workers", self.workers, 0)
 
 
 @dataclass(frozen=True)
-class CompletionSettings:
+class CompletionSettings(GroupedSettings):
     """Everything :func:`scape_core.completion.complete` can be told, in groups (see each
-    group's docstring); seed: the random subsamples of the search and the fit."""
+    group's docstring); seed: the random subsamples of the search and the fit. ``from_dict``,
+    ``merged`` and ``to_dict``: :class:`scape_core.settings_groups.GroupedSettings`."""
 
     weights: Weights = field(default_factory=Weights)
     alternation: Alternation = field(default_factory=Alternation)
@@ -323,51 +295,11 @@ class CompletionSettings:
     restarts: Restarts = field(default_factory=Restarts)
     seed: int = 0
 
+    LABEL = "completion settings"
+
     def __post_init__(self) -> None:
-        for name, cls in GROUPS.items():
-            if not isinstance(getattr(self, name), cls):
-                raise InputError(f"completion settings: {name} must be {cls.__name__}(...) (a table through "
-                                 f"from_dict), got {type(getattr(self, name)).__name__}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise InputError(f"completion settings: seed must be an integer >= 0, got {self.seed!r}")
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | None, where: str = "completion settings") -> "CompletionSettings":
-        """Settings from nested data (a TOML table or JSON object): group tables of field values;
-        unknown groups or fields raise InputError naming ``where``."""
-        return cls().merged(d or {}, where)
-
-    def merged(self, changes: Mapping[str, Any], where: str = "completion settings") -> "CompletionSettings":
-        """A copy with the knobs in ``changes`` (nested like :meth:`from_dict`) set."""
-        if not isinstance(changes, Mapping):
-            raise InputError(f"{where}: expected a table of groups ({', '.join(GROUPS)}, seed), "
-                             f"got {type(changes).__name__}")
-        top: dict[str, Any] = {}
-        for key, val in changes.items():
-            if key == "seed":
-                top["seed"] = val
-                continue
-            if key not in GROUPS:
-                raise InputError(f"{where}: unknown group {key!r} (allowed: {', '.join(GROUPS)}, seed)")
-            if is_dataclass(val):
-                top[key] = val
-                continue
-            if not isinstance(val, Mapping):
-                raise InputError(f"{where}: {key} must be a table of fields, got {type(val).__name__}")
-            known = {f.name for f in fields(GROUPS[key])}
-            bad = [k for k in val if k not in known]
-            if bad:
-                raise InputError(f"{where}: unknown field {key}.{bad[0]} (allowed: {', '.join(sorted(known))})")
-            top[key] = replace(getattr(self, key), **dict(val))
-        return replace(self, **top)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The nested data :meth:`from_dict` reads (JSON-able)."""
-        out: dict[str, Any] = {name: {f.name: getattr(getattr(self, name), f.name) for f in fields(cls)}
-                               for name, cls in GROUPS.items()}
-        out["hop"]["angles_deg"] = list(self.hop.angles_deg)
-        out["seed"] = int(self.seed)
-        return out
+        self.check_groups()
+        check_int("completion settings: seed", self.seed, 0)
 
 
 #: The correspondences' normal test by kind of scan (``correspondences.normal_cos`` null). A

@@ -84,7 +84,7 @@ class Scan:
         one camera head saw every point (a single depth image), read from the rig recorded in
         ``settings["rig"]`` (the instrument's calibration, never the subject); None otherwise
         (several heads, laser-stripe heads, or no rig recorded). ``complete`` uses it to tell
-        the free space the camera saw (:mod:`scape_core.free_space`)."""
+        the free space the camera saw (:mod:`scape_core.completion.free_space`)."""
         heads = (self.settings.get("rig") or {}).get("heads") or []
         seen = set(np.unique(self.head_id).tolist())
         used = [h for h in heads if isinstance(h, dict) and h.get("name") in self.head_names

@@ -5,7 +5,7 @@
     v_kj = R_l[k] S_k Q_k(pose) v_hat_kj
 
 and solves the least-squares over triangle edges for the vertices with the one prefactored
-:class:`~scape_core.deformation.DeformationSolver` (factored on first use, reused by every call).
+:class:`~scape_core.model.deformation.DeformationSolver` (factored on first use, reused by every call).
 
 The shape model is optional (a later stage fills it): ``shape_mean`` (m, 9) and ``shape_basis``
 (d, m, 9) -- the PCA of the flattened S matrices, S_k = reshape(mean_k + sum_d beta_d basis_dk).
@@ -65,7 +65,7 @@ class ScapeModel:
 
     - template_vertices (n, 3) m, faces (m, 3)
     - face_parts (m,), root (int), part_parent (L,), joint_parent (J,), joint_child (J,),
-      joint_centres (J, 3) m: the skeleton (:class:`scape_core.skeleton.Skeleton`)
+      joint_centres (J, 3) m: the skeleton (:class:`scape_core.model.skeleton.Skeleton`)
     - triangle_joints (m, 2): each triangle's two nearest joints; regression (m, 9, 7): a_k,lm
       on [twist_j1 (rad), twist_j2 (rad), 1]
     - anchor ("mean" or "vertex"), anchor_vertex: global placement of synthesized meshes
@@ -363,7 +363,7 @@ def _json_field(d: dict, name: str, path: Path, default: Any) -> Any:
 
 @dataclass(frozen=True)
 class PoseLearningSettings:
-    """Settings of :func:`learn_pose_model` (see :mod:`scape_core.skeleton` and :mod:`scape_core.pose_model`).
+    """Settings of :func:`learn_pose_model` (see :mod:`scape_core.model.skeleton` and :mod:`scape_core.model.pose_model`).
 
     n_parts: rigid parts (16); n_patches, potts, em_iterations, joint_ridge (rad^2), seed: skeleton;
     smoothness (w_s / h^2), identity_weight (eps / h^2): Q estimation; ridge (rad^2): regression;

@@ -12,7 +12,7 @@ instance i with part rotations R^i and the pose model's deformations Q^i_k = Q_k
 
 ``w_s = smoothness * h^2``, ``eps = identity_weight * h^2`` (h the template's mean edge length, m;
 both dimensionless like the pose model's). R^i comes from per-part Procrustes of the instance
-against the template (:func:`scape_core.skeleton.part_motions`), Q^i from the pose regression.
+against the template (:func:`scape_core.model.skeleton.part_motions`), Q^i from the pose regression.
 Since R is orthogonal the data term is ``||S_k u_kj - R^T v_kj||^2`` with ``u_kj = Q_k v_hat_kj``:
 the three rows of S decouple and share one 3m x 3m sparse SPD matrix (which depends on Q^i, so
 it is factored once per instance and solved for 3 right-hand sides). Unlike the pose model's,
@@ -111,7 +111,7 @@ def estimate_shape_deformations(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-triangle shape deformations S (N, m, 3, 3) of every instance (module docstring).
 
-    ``model``: a :class:`~scape_core.model.ScapeModel` (template, parts, pose regression);
+    ``model``: a :class:`~scape_core.model.scape_model.ScapeModel` (template, parts, pose regression);
     ``Ys`` (N, n, 3) m instances in the template's topology; ``R`` (N, L, 3, 3) part rotations
     (default: per-part Procrustes against the template). Returns (S, R).
     """

@@ -36,7 +36,7 @@ fixes the free direction of a hinge. The kinematic tree is the maximum spanning 
 adjacency graph weighted by shared boundary length, rooted at the most central part (least total
 hop distance to the others; ties to the larger part). Joint j links parent part
 ``joint_parent[j]`` to child part ``joint_child[j]``; its relative rotation in instance i is
-``R^i_parent^T R^i_child`` and its twist follows :func:`scape_core.rotations.twist`.
+``R^i_parent^T R^i_child`` and its twist follows :func:`scape_core.geometry.rotations.twist`.
 """
 
 from __future__ import annotations

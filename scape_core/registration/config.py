@@ -10,13 +10,14 @@ Lengths are metres, angles degrees.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from scape_core.errors import InputError
 from scape_core.results import fit_status
+from scape_core.settings_groups import GroupedSettings
 
 REST_SHAPES = ("template", "init", "level")
 
@@ -273,17 +274,8 @@ class PassSchedule:
         require(self.refine_anderson >= 0, w + "refine_anderson", self.refine_anderson, ">= 0 (0 = off)")
 
 
-def _check_groups(obj: Any, where: str) -> None:
-    """Every field of ``obj`` holds an instance of its declared group class."""
-    for f in fields(obj):
-        cls = f.default_factory
-        value = getattr(obj, f.name)
-        if not isinstance(value, cls):
-            raise InputError(f"{where}: {f.name} is a {type(value).__name__}, expected a {cls.__name__}")
-
-
 @dataclass(frozen=True)
-class RegistrationConfig:
+class RegistrationConfig(GroupedSettings):
     """Knobs of :func:`register` and :func:`register_scan`, in groups (see each group's doc).
 
     levels  the coarse-to-fine levels and their ICP iterations (:class:`LevelSchedule`)
@@ -303,12 +295,15 @@ class RegistrationConfig:
     checks: FitChecks = field(default_factory=FitChecks)
     passes: PassSchedule = field(default_factory=PassSchedule)
 
+    LABEL = "registration config"
+
     def __post_init__(self):
-        _check_groups(self, "registration config")
+        self.check_groups()
 
     def updated(self, group: str, **changes: Any) -> "RegistrationConfig":
-        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again)."""
-        return replace(self, **{group: replace(getattr(self, group), **changes)})
+        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again);
+        the same as ``merged({group: changes})``."""
+        return self.merged({group: changes})
 
 
 @dataclass(frozen=True)
@@ -418,7 +413,7 @@ class CCInference:
 
 
 @dataclass(frozen=True)
-class CCConfig:
+class CCConfig(GroupedSettings):
     """Knobs of :func:`correlated_correspondence`, in groups (see each group's doc).
 
     sampling   template nodes and scan candidates (:class:`CCSampling`)
@@ -432,12 +427,15 @@ class CCConfig:
     pairwise: CCPairwise = field(default_factory=CCPairwise)
     inference: CCInference = field(default_factory=CCInference)
 
+    LABEL = "cc config"
+
     def __post_init__(self):
-        _check_groups(self, "cc config")
+        self.check_groups()
 
     def updated(self, group: str, **changes: Any) -> "CCConfig":
-        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again)."""
-        return replace(self, **{group: replace(getattr(self, group), **changes)})
+        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again);
+        the same as ``merged({group: changes})``."""
+        return self.merged({group: changes})
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,6 @@ import scipy.sparse as sp
 
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import (
-    check_template,
     cotangent_edges,
     triangle_areas,
     triangle_stretch,
@@ -548,7 +547,7 @@ def registration_distortion(X: np.ndarray, X0: np.ndarray, F: np.ndarray, stretc
     """How far a registered mesh X (n, 3) is stretched from the template X0 (n, 3), F (m, 3).
 
     The template is first scaled to X's surface area (a bigger person is not a distortion); then
-    per triangle the principal stretches s1 >= s2 (:func:`scape_core.deformation.triangle_stretch`).
+    per triangle the principal stretches s1 >= s2 (:func:`scape_core.model.deformation.triangle_stretch`).
     Returns (distortion, stretched): the area-weighted mean of (s1 - 1)^2 + (s2 - 1)^2 (0 for an
     isometry; unitless) and the share of the template's area with s1 > ``stretch_limit``."""
     a0 = triangle_areas(X0, F)

@@ -4,7 +4,7 @@ The stiff passes of :func:`scape_core.registration.refine` move whole limbs (the
 the first, marker-driven pass placed or twisted wrong); that is low-frequency work, and a
 template of about 3,000 vertices does it for a quarter of the cost of the 12,500-vertex one,
 so more passes fit in the same time. The proxy is the template decimated (quadric error,
-open3d, :func:`scape_core.template.decimate`) and two maps:
+open3d, :func:`scape_core.registration.template.decimate`) and two maps:
 
 * restriction, fine -> proxy: each proxy vertex is a point on the fine template's surface
   (face, barycentric coordinates) plus an offset carried in that fine triangle's frame, so a

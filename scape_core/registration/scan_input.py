@@ -86,7 +86,7 @@ def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "
 
 
 def scan_arrays(scan: Any) -> tuple[np.ndarray, np.ndarray | None]:
-    """(points, normals or None) from a ``scape_core.scan.Scan``, a (points, normals) pair or an array."""
+    """(points, normals or None) from a ``scape_core.io.scan.Scan``, a (points, normals) pair or an array."""
     if hasattr(scan, "points") and hasattr(scan, "normals"):
         return np.asarray(scan.points, float), np.asarray(scan.normals, float)
     if isinstance(scan, tuple) and len(scan) == 2:
@@ -97,7 +97,7 @@ def scan_arrays(scan: Any) -> tuple[np.ndarray, np.ndarray | None]:
 def load_scan_file(path) -> tuple[np.ndarray, np.ndarray | None]:
     """Points and normals (or None) from any scan file.
 
-    A ``scape-scan/1`` PLY (with its JSON sidecar) loads as a :class:`~scape_core.scan.Scan`;
+    A ``scape-scan/1`` PLY (with its JSON sidecar) loads as a :class:`~scape_core.io.scan.Scan`;
     any other PLY/OBJ/OFF/STL point cloud or mesh gives its vertices, with ``nx ny nz``
     properties (PLY) or the mesh's vertex normals where present.
     """

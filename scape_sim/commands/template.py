@@ -20,7 +20,6 @@ def template(
     gt: Path = typer.Option(None, "--gt", help="GT mesh of the template pose (input frame of `scape scan`): report the template's surface error."),
 ) -> None:
     """Build the template mesh (screened Poisson hole filling + decimation) and write T.ply + T.json."""
-    import numpy as np
 
     from scape_core.io.files import write_json
     from scape_core.io.mesh import load_mesh, save_ply

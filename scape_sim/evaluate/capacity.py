@@ -76,7 +76,6 @@ def capacity_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np
     """Figures (mm) of one GT mesh: ``synthesis`` (oracle fit synthesized: mean, p95, per part),
     ``part_rigid_residual_mean_mm`` (after per-part rigid alignment), ``perfect_scan_mean_mm``
     (completion from the oracle state to every GT vertex as scan points; None when skipped)."""
-    from scape_core.completion.state import CompletionState
     from scape_core.completion.complete import complete
     from scape_core.geometry.rigid import procrustes
 

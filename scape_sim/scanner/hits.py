@@ -28,8 +28,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from scape_core.io.scan import grid_normals_at
-from scape_sim.scanner import noise as noise_mod
-from scape_sim.scanner import physics as phys
+import scape_sim.scanner.noise as noise_mod
+import scape_sim.scanner.physics as phys
 from scape_sim.scanner.rig import Noise, Physics, Volume
 from scape_sim.scanner.truth import FLAG_MIXED, FLAG_ONE_WITNESS, FLAG_OUTLIER
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from scape_core.errors import InputError
 from scape_core.io.scan import Scan
-from scape_sim.scanner import noise as noise_mod
+import scape_sim.scanner.noise as noise_mod
 from scape_sim.scanner.backends import Backend, make_backend
 from scape_sim.scanner.hits import (HeadTable, Hits, confidence, dropout, exact_hits, grid_normals, measured_points,
                                     mixed_pixels, outliers, quantize, range_noise, shadowing)

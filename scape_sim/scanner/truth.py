@@ -1,6 +1,6 @@
 """``ScanTruth``: what only the simulation knows about a scan (evaluation only).
 
-For every point of a :class:`scape_core.scan.Scan`, in the same order: the GT face it
+For every point of a :class:`scape_core.io.scan.Scan`, in the same order: the GT face it
 came from (-1 for an occluder object), barycentric coordinates on that face, the
 noise-free GT surface point, the true incidence angle and flags (outlier, mixed pixel,
 occluder, seen by one camera only). Plus the area-weighted GT surface coverage of the
