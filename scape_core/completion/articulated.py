@@ -9,7 +9,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from scape_core.completion.alternation import part_tree_order, vertex_part_labels
-from scape_core.completion.search_settings import PoseSearchSettings, ScoreSettings
+from scape_core.completion.search_settings import (
+    FREE_SPACE_MARGIN,
+    PRIOR_ANGLE_DEG,
+    PRIOR_CAP,
+    PRIOR_SD,
+    PoseSearchSettings,
+    ScoreSettings,
+)
 from scape_core.geometry.mesh import vertex_areas, vertex_normals
 from scape_core.geometry.pointcloud import is_single_view
 from scape_core.geometry.rotations import rotation_from_covariance
@@ -165,7 +172,7 @@ class PartScorer:
         if self.free_space is None:
             return np.zeros(W.shape[:-2])
         v = self.free_space.violation(W.reshape(-1, 3), NW.reshape(-1, 3),
-                                      margin=self.scoring.free_space_margin).reshape(W.shape[:-1])
+                                      margin=FREE_SPACE_MARGIN).reshape(W.shape[:-1])
         return self.scoring.free_space_weight * (v * aw).sum(-1)
 
     def score(self, W: np.ndarray, NW: np.ndarray, aw: np.ndarray, d_fixed: np.ndarray, local: np.ndarray,
@@ -348,9 +355,9 @@ def relative_candidates(art: ArticulatedTemplate, pose_candidates_R: np.ndarray 
 class PriorCost:
     """The pose prior of a placement (m^3, like the score's data terms). With the model's learned
     prior (:mod:`scape_core.model.pose_prior`): a part costs ``prior_weight`` x tau x (its area) x
-    min(prior_cap, m^2 / prior_sd^2), m the Mahalanobis distance of its relative rotation from the
+    min(PRIOR_CAP, m^2 / PRIOR_SD^2), m the Mahalanobis distance of its relative rotation from the
     learned mean. Else each part's relative rotation should be near that of some candidate pose:
-    ``prior_weight`` x tau x (its area) x min(1, (angle to the nearest / prior_angle_deg)^2); with
+    ``prior_weight`` x tau x (its area) x min(1, (angle to the nearest / PRIOR_ANGLE_DEG)^2); with
     neither, nothing. Halved for a single view; the root costs nothing."""
 
     def __init__(self, art: ArticulatedTemplate, learned: Any, rel_cands: np.ndarray | None, scoring: ScoreSettings,
@@ -374,7 +381,7 @@ class PriorCost:
                 return 0.0
             ps_ = np.asarray(ps_)
             m2 = self.learned.part_squared_distances(np.einsum("pba,pbc->pac", Rc[art.parent[ps_]], Rc[ps_]), ps_)
-            cost = np.minimum(s.prior_cap, m2 / s.prior_sd ** 2)
+            cost = np.minimum(PRIOR_CAP, m2 / PRIOR_SD ** 2)
             return s.prior_weight * self.tau * float((self.part_area[ps_] * cost).sum()) * (0.5 if self.single_view else 1.0)
         if self.rel_cands is None:
             return 0.0
@@ -385,7 +392,7 @@ class PriorCost:
             rel = Rc[art.parent[p]].T @ Rc[p]
             cos = (np.einsum("kab,ab->k", self.rel_cands[:, p], rel) - 1) / 2
             ang = np.arccos(np.clip(cos.max(), -1, 1))
-            out += self.part_area[p] * min(1.0, (ang / np.radians(s.prior_angle_deg)) ** 2)
+            out += self.part_area[p] * min(1.0, (ang / np.radians(PRIOR_ANGLE_DEG)) ** 2)
         return s.prior_weight * self.tau * out * (0.5 if self.single_view else 1.0)
 
     def many(self, Rs: np.ndarray, parts) -> np.ndarray:
@@ -398,7 +405,7 @@ class PriorCost:
             if not len(ps_):
                 return np.zeros(len(Rs))
             rel = np.einsum("kpba,kpbc->kpac", Rs[:, art.parent[ps_]], Rs[:, ps_])
-            cost = np.minimum(s.prior_cap, self.learned.part_squared_distances(rel, ps_) / s.prior_sd ** 2)
+            cost = np.minimum(PRIOR_CAP, self.learned.part_squared_distances(rel, ps_) / PRIOR_SD ** 2)
             return s.prior_weight * self.tau * (self.part_area[ps_] * cost).sum(1) * (0.5 if self.single_view else 1.0)
         return np.array([self.total(Rc, parts) for Rc in Rs])
 
@@ -417,11 +424,11 @@ class PriorCost:
             return np.full(h, base)
         rel = np.einsum("ba,hbc,cd->had", Rb[p], D, Rb[l])              # R_p^T (D R_l)
         if self.learned is not None:
-            cost = np.minimum(s.prior_cap, self.learned.part_squared_distances(rel, l) / s.prior_sd ** 2)
+            cost = np.minimum(PRIOR_CAP, self.learned.part_squared_distances(rel, l) / PRIOR_SD ** 2)
         else:
             cos = (np.einsum("kab,hab->hk", self.rel_cands[:, l], rel) - 1) / 2
             ang = np.arccos(np.clip(cos.max(1), -1, 1))
-            cost = np.minimum(1.0, (ang / np.radians(s.prior_angle_deg)) ** 2)
+            cost = np.minimum(1.0, (ang / np.radians(PRIOR_ANGLE_DEG)) ** 2)
         return base + s.prior_weight * self.tau * self.part_area[l] * cost * (0.5 if self.single_view else 1.0)
 
 

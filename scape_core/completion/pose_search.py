@@ -19,9 +19,9 @@ of degrees). This module finds such a pose from the scan alone, with the model's
    its parts' tilts, and the whole-body score below picks between the two.
 3. **Limbs, coarse to fine.** Parts in tree order (parents first); each part is scored with its
    whole subtree. Hypotheses: world rotations about the part's joint (identity and a grid of
-   ``parts.grid_axes`` Fibonacci axes x ``parts.grid_angles_deg``) of the subtree's current configuration, and
+   ``GRID_AXES`` Fibonacci axes x ``GRID_ANGLES_DEG``) of the subtree's current configuration, and
    the subtree in the relative rotations of every stored pose candidate (the training poses).
-   A part with one child (upper arm, thigh, ...) gets a one-level look-ahead: its ``parts.beam`` best
+   A part with one child (upper arm, thigh, ...) gets a one-level look-ahead: its ``BEAM`` best
    placements alone, each with the child's best coarse configuration, join the hypotheses (a
    straight limb cannot fit a bent one). The three best are refined by a finer grid and
    rotation-about-the-joint ICP.
@@ -45,8 +45,8 @@ Score of a placement (lower is better; areas in m^2, distances truncated at ``sc
 a part cannot lower its cost by turning away); ``w_s``: the scan's area per sample; ``d_fixed``:
 distance to the parts placed so far. For an all-around scan (mean scan normal near zero) every
 vertex counts as facing. Plus the pose prior: with the model's learned prior
-(:mod:`scape_core.model.pose_prior`) each part costs ``prior_weight * tau * area * min(prior_cap,
-m^2 / prior_sd^2)``, m the Mahalanobis distance of its relative rotation from the learned mean
+(:mod:`scape_core.model.pose_prior`) each part costs ``prior_weight * tau * area * min(PRIOR_CAP,
+m^2 / PRIOR_SD^2)``, m the Mahalanobis distance of its relative rotation from the learned mean
 (a body built backwards on a flipped trunk needs knees and elbows bent the wrong way: tens of
 SDs); without one, a capped angle to the nearest stored pose candidate. Plus, for a single view
 whose camera position is known, the free space (:mod:`scape_core.completion.free_space`): ``w_f sum_{v in
@@ -62,11 +62,8 @@ the other way); the subtree in every stored candidate's rotations (not one rotat
 joint) is scored in one batch too, the scan samples carried into each part's own frame and
 looked up in a tree of that part built once per search; and a scan sample whose distance to a
 hypothesis's bounding box already exceeds what it could gain is not queried. All give the same
-scores as one evaluation per hypothesis (the found poses agreed to 3e-15 on 8 held-out scans).
-The independent stages (trunk starts, quick sweeps, full searches) run in forked worker processes
-(``parallel.workers``), with the same result as in one.
-
-Code: :class:`PoseSearch` holds one scan's search: the data built once (articulated template,
+scores as one evaluation per hypothesis (tested). The independent stages (trunk starts, quick sweeps, full searches) run in forked worker processes
+(``parallel.workers``), with the same result as in one. Code: :class:`PoseSearch` holds one scan's search: the data built once (articulated template,
 scorer, subsampled parts, rotation grids, candidates' relative rotations, prior) and one method
 per step (trunk placement, part search, sweeps, root refinement, full search, runners-up); the
 body's size is an explicit ``scale`` argument of every step that poses the body (the trunk
@@ -97,7 +94,10 @@ from scape_core.completion.articulated import (
     rotate_subtree,
     sample_parts,
 )
-from scape_core.completion.search_settings import PoseSearchSettings
+from scape_core.completion.search_settings import (BEAM, BEAM_SEPARATION_DEG, GRID_ANGLES_DEG, GRID_AXES,
+                                                   ICP_ITERATIONS, MAX_PART_VERTICES, PRIOR_IN_TOTAL,
+                                                   REFINE_ANGLES_DEG, REFINE_AXES, TRUNK_ITERATIONS,
+                                                   TRUNK_POINTS, PoseSearchSettings)
 from scape_core.geometry.rotations import rotation_from_twist, rotation_grid
 from scape_core.parallel import fork_map
 
@@ -109,7 +109,7 @@ TEMPLATE_SIZE = 1.0
 #: placements, their twins)
 DISTINCT_DEG = 30.0
 
-#: each kept trunk placement (and twin) gets this many times ``trunk.trunk_iterations`` ICP steps
+#: each kept trunk placement (and twin) gets this many times ``TRUNK_ITERATIONS`` ICP steps
 POLISH_ITERATIONS = 3
 
 #: look-ahead placements of a part with one child in a quick sweep
@@ -118,7 +118,7 @@ QUICK_BEAM = 2
 #: coarse hypotheses of a part refined by the fine grid and ICP about its joint
 REFINED_HYPOTHESES = 3
 
-#: the root refinement: this many passes over ``parts.refine_axes`` axes x these angles (degrees)
+#: the root refinement: this many passes over ``REFINE_AXES`` axes x these angles (degrees)
 ROOT_TURNS = 2
 ROOT_TURN_DEG = (15.0, 30.0)
 
@@ -200,10 +200,10 @@ class PoseSearch:
         self.sc = sc = PartScorer(art, np.asarray(points, np.float64), np.asarray(normals, np.float64), s, rng,
                                   free_space)
         self.trunk = art.trunk() if s.trunk.rigid == "chain" else [art.root]
-        self.samples = sample_parts(art, rng, s.sampling.max_part_vertices, self.trunk)
-        self.grid = rotation_grid(s.parts.grid_axes, s.parts.grid_angles_deg)
-        self.fine = rotation_grid(s.parts.refine_axes, s.parts.refine_angles_deg)
-        self.root_grid = rotation_grid(s.parts.refine_axes, ROOT_TURN_DEG)
+        self.samples = sample_parts(art, rng, MAX_PART_VERTICES, self.trunk)
+        self.grid = rotation_grid(GRID_AXES, GRID_ANGLES_DEG)
+        self.fine = rotation_grid(REFINE_AXES, REFINE_ANGLES_DEG)
+        self.root_grid = rotation_grid(REFINE_AXES, ROOT_TURN_DEG)
         self.rel_cands = relative_candidates(art, pose_candidates_R)
         self.learned = pose_prior if s.scoring.learned_prior else None
         self.prior = PriorCost(art, self.learned, self.rel_cands, s.scoring, sc.tau, sc.single_view)
@@ -213,9 +213,9 @@ class PoseSearch:
         self.d0 = sc.fixed_distances(None)
         # the trunk ICP's vertices (a subsample of the trunk's), and the root's for root_polish
         order = np.concatenate([art.members[l] for l in self.trunk])
-        self.trunk_keep = np.isin(order, _subsample(order, s.trunk.trunk_points, rng))
+        self.trunk_keep = np.isin(order, _subsample(order, TRUNK_POINTS, rng))
         root = art.members[art.root]
-        self.root_ids = {art.root: _subsample(root, s.trunk.trunk_points, rng) if s.trunk.root_polish else root}
+        self.root_ids = {art.root: _subsample(root, TRUNK_POINTS, rng) if s.trunk.root_polish else root}
         self.distinct_trace = 1 + 2 * np.cos(np.radians(DISTINCT_DEG))
         self.n_evals = 0
         self.alts: list[dict] = []
@@ -231,12 +231,12 @@ class PoseSearch:
         return X[idx], N[idx], aw
 
     def total_score(self, R: np.ndarray, t: np.ndarray, scale: float) -> float:
-        """The whole body's score, with the pose prior when ``scoring.prior_in_total``."""
+        """The whole body's score, with the pose prior when ``PRIOR_IN_TOTAL``."""
         L = self.art.L
         W, NW, aw = self.gather(R, t, range(L), scale)
         fw = np.concatenate([self.samples.free[l] for l in range(L)])
         data = self.sc.score(W, NW, aw, self.sc.fixed_distances(None), np.arange(len(self.sc.S)), fw)
-        return data + self.prior.total(R, range(L)) if self.s.scoring.prior_in_total else data
+        return data + self.prior.total(R, range(L)) if PRIOR_IN_TOTAL else data
 
     def trunk_score(self, R: np.ndarray, t: np.ndarray) -> float:
         """The trunk parts' score alone (no prior, no free space), at the template's size."""
@@ -282,7 +282,7 @@ class PoseSearch:
         Xall, Nall = art.pose(R, np.zeros(3), TEMPLATE_SIZE)
         f = sc.facing(Nall)
         t = self.scan_c - Xall[f].mean(0) if f.any() else self.scan_c - Xall.mean(0)
-        R, t = self.rigid_icp(R, t, st.trunk_iterations, self.trunk_pose)
+        R, t = self.rigid_icp(R, t, TRUNK_ITERATIONS, self.trunk_pose)
         return Placement(self.trunk_score(R, t), h, R, t)
 
     def trunk_placements(self, start: tuple[np.ndarray, np.ndarray] | None) -> list[Placement]:
@@ -309,7 +309,7 @@ class PoseSearch:
         """Each placement after longer ICP; with ``trunk.root_polish`` also after ICP of its root
         part alone (on a strong lean or bend the chain, one rigid body, sits between its parts'
         tilts)."""
-        iters = POLISH_ITERATIONS * self.s.trunk.trunk_iterations
+        iters = POLISH_ITERATIONS * TRUNK_ITERATIONS
         heads = []
         for p in distinct:
             R, t = self.rigid_icp(p.R, p.t, iters, self.trunk_pose)
@@ -330,7 +330,7 @@ class PoseSearch:
             D = rotation_from_twist(np.pi * (p.R[root] @ art.up))
             Rf = np.einsum("ab,lbc->lac", D, p.R)
             tf = D @ (art.pivot[root] + p.t - c) + c - art.pivot[root]
-            Rf, tf = self.rigid_icp(Rf, tf, POLISH_ITERATIONS * self.s.trunk.trunk_iterations, self.trunk_pose)
+            Rf, tf = self.rigid_icp(Rf, tf, POLISH_ITERATIONS * TRUNK_ITERATIONS, self.trunk_pose)
             if all(np.trace(Rf[root] @ o.R[root].T) < self.distinct_trace for o in out):
                 out.append(Placement(self.trunk_score(Rf, tf), p.heading + 0.5 * self.s.trunk.headings, Rf, tf))
         return out
@@ -368,8 +368,8 @@ class PoseSearch:
         c = art.posed_pivots(R, t, scale)[l]
         whole = self.scorer(t, art.subtree(l), d_fixed, c, scale)
         configs = self.coarse(R, l)
-        if len(art.children[l]) == 1 and self.s.parts.beam > 0:
-            beam = QUICK_BEAM if quick else self.s.parts.beam
+        if len(art.children[l]) == 1 and BEAM > 0:
+            beam = QUICK_BEAM if quick else BEAM
             configs = configs + self.look_ahead(R, t, l, configs, d_fixed, c, beam, scale)
         n_grid = len(self.grid)
         scores = np.concatenate([whole.rotated(R, self.grid), whole.many(configs[n_grid:])])
@@ -385,7 +385,7 @@ class PoseSearch:
     def look_ahead(self, R: np.ndarray, t: np.ndarray, l: int, configs: list[np.ndarray], d_fixed: np.ndarray,
                    c: np.ndarray, beam: int, scale: float) -> list[np.ndarray]:
         """A straight limb cannot fit a bent one: the ``beam`` best coarse placements of part l
-        alone (at least ``parts.beam_separation_deg`` apart), each with l's child in its best
+        alone (at least ``BEAM_SEPARATION_DEG`` apart), each with l's child in its best
         coarse configuration (list of (L, 3, 3))."""
         art, sc, smp = self.art, self.sc, self.samples
         n_grid = len(self.grid)
@@ -393,7 +393,7 @@ class PoseSearch:
         # every coarse configuration moves part l alone rigidly about its joint
         D_alone = np.concatenate([self.grid, np.reshape([Rc[l] @ R[l].T for Rc in configs[n_grid:]], (-1, 3, 3))])
         scores = alone.rotated(R, D_alone)
-        separate = 1 + 2 * np.cos(np.radians(self.s.parts.beam_separation_deg))
+        separate = 1 + 2 * np.cos(np.radians(BEAM_SEPARATION_DEG))
         picked: list[int] = []
         for i in np.argsort(scores):
             if all(np.trace(configs[i][l] @ configs[j][l].T) < separate for j in picked):
@@ -420,7 +420,7 @@ class PoseSearch:
         W, NW = art.pose_parts(Rc, whole.t, whole.parts, self.samples.members, whole.scale)
         fs = sc.score_rotated(W, NW, aw, d_fixed, local, c, self.fine, fw) + self.prior.rotated(Rc, [l], self.fine)
         D1 = self.fine[int(np.argmin(fs))]
-        Dicp = icp_about(rotate_about(W, D1, c), NW @ D1.T, c, sc, local, d_fixed, s.parts.icp_iterations,
+        Dicp = icp_about(rotate_about(W, D1, c), NW @ D1.T, c, sc, local, d_fixed, ICP_ITERATIONS,
                          s.parts.trim) @ D1
         v_icp = (sc.score(rotate_about(W, Dicp, c), NW @ Dicp.T, aw, d_fixed, local, fw)
                  + self.prior.total(rotate_subtree(Rc, Dicp, self.st_sets[l]), [l]))

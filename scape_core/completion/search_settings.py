@@ -33,23 +33,49 @@ def _check_numbers(obj: Any, group: str, name: str, positive: bool, nonempty: bo
     object.__setattr__(obj, name, tuple(v))
 
 
+#: Fixed choices of the search (no scenario, test or benchmark turns them):
+#: template vertices scored per part (a random subsample of a larger part)
+MAX_PART_VERTICES = 150
+#: rigid ICP steps per trunk start (``POLISH_ITERATIONS`` times as many for each kept placement)
+TRUNK_ITERATIONS = 8
+#: trunk vertices (a random subsample) that the trunk's rigid ICP aligns
+TRUNK_POINTS = 1000
+#: the coarse rotation grid about a joint: the identity and a rotation by each angle (degrees)
+#: about each of ``GRID_AXES`` Fibonacci axes
+GRID_AXES, GRID_ANGLES_DEG = 20, (35.0, 70.0, 110.0, 150.0)
+#: the fine grid around each of the three best coarse hypotheses (axes, degrees)
+REFINE_AXES, REFINE_ANGLES_DEG = 12, (15.0,)
+#: rotation-about-the-joint ICP steps per refined hypothesis
+ICP_ITERATIONS = 5
+#: look-ahead placements of a part with one child, each completed by the child's best coarse
+#: configuration, at least ``BEAM_SEPARATION_DEG`` degrees apart
+BEAM, BEAM_SEPARATION_DEG = 4, 30.0
+#: without a learned prior, the angle (degrees) from every candidate pose's relative rotation at
+#: which a part pays the full prior
+PRIOR_ANGLE_DEG = 40.0
+#: with the learned prior, a part costs min(PRIOR_CAP, m^2 / PRIOR_SD^2), m its Mahalanobis
+#: distance from the learned mean (in SDs)
+PRIOR_SD, PRIOR_CAP = 3.0, 100.0
+#: the prior also counts in the whole-body score that ranks hypotheses and drives the root refinement
+PRIOR_IN_TOTAL = True
+#: the free-space term's margin (m; wider than the map's own 3 cm: the template's body is not the person's)
+FREE_SPACE_MARGIN = 0.06
+
+
 @dataclass(frozen=True)
 class SamplingSettings:
     """What the score looks at: subsamples of the scan and of the template, the distance field.
 
     scan_points: scan samples (count, a random subsample) in the scan -> model term of the score;
-    max_part_vertices: template vertices scored per part (count, a random subsample of a larger
-    part); voxel: spacing (m) of the scan's truncated distance field (the model -> scan term);
+    voxel: spacing (m) of the scan's truncated distance field (the model -> scan term);
     seed: seed of those random subsamples (and of the trunk's ICP vertices)."""
 
     scan_points: int = 2000
-    max_part_vertices: int = 150
     voxel: float = 0.01
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("scan_points", "max_part_vertices"):
-            check_int(f"pose search settings: sampling.{name}", getattr(self, name), 1)
+        check_int("pose search settings: sampling.scan_points", self.scan_points, 1)
         check_int("pose search settings: sampling.seed", self.seed, 0)
         check_number("pose search settings: sampling.voxel", self.voxel, 0.0, low_open=True)
 
@@ -62,17 +88,13 @@ class TrunkSettings:
     tilt_deg: each heading is also tried tilted forward, back and sideways (about x and y, both
     signs) by each of these angles (degrees; () = upright only); rigid: the parts aligned as one
     rigid body, "chain" (the root and the parts down to the first branching part) or "root" (the
-    root part alone); trunk_iterations: rigid ICP steps per start (three times as many for each kept
-    placement); trunk_points: trunk vertices (count, a random subsample) that ICP aligns;
-    root_polish: every kept placement also goes on with its root part re-aligned alone (rigid ICP
+    root part alone); root_polish: every kept placement also goes on with its root part re-aligned alone (rigid ICP
     of the root's vertices, the body turning with it), since a chain aligned as one rigid body
     sits between the tilts of its parts on a strong lean or bend."""
 
     headings: int = 8
     tilt_deg: tuple[float, ...] = (30.0, 60.0)
     rigid: str = "chain"
-    trunk_iterations: int = 8
-    trunk_points: int = 1000
     root_polish: bool = True
 
     def __post_init__(self) -> None:
@@ -80,42 +102,20 @@ class TrunkSettings:
         _check_numbers(self, "trunk", "tilt_deg", positive=False)
         if self.rigid not in ("chain", "root"):
             raise InputError(f"pose search settings: trunk.rigid must be 'chain' or 'root', got {self.rigid!r}")
-        check_int("pose search settings: trunk.trunk_iterations", self.trunk_iterations, 0)
-        check_int("pose search settings: trunk.trunk_points", self.trunk_points, 1)
         check_bool("pose search settings: trunk.root_polish", self.root_polish)
 
 
 @dataclass(frozen=True)
 class PartSettings:
-    """The search of each part about its joint, with its subtree.
+    """The search of each part about its joint, with its subtree (the grids, the ICP steps and the
+    look-ahead are fixed: ``GRID_AXES`` ... ``BEAM_SEPARATION_DEG``).
 
-    grid_axes / grid_angles_deg: the coarse rotation grid about the joint: the identity and a
-    rotation by each angle (degrees) about each of grid_axes Fibonacci axes (count);
-    refine_axes / refine_angles_deg: the fine grid around each of the three best coarse
-    hypotheses (count, degrees); icp_iterations: rotation-about-the-joint ICP steps per refined
-    hypothesis; trim: the fraction (0, 1] of closest pairs every ICP keeps (these and the
-    trunk's); beam: look-ahead placements (count) of a part with one child, each completed by the
-    child's best coarse configuration (0: no look-ahead); beam_separation_deg: the least angle
-    (degrees) between two look-ahead placements."""
+    trim: the fraction (0, 1] of closest pairs every ICP keeps (the parts' and the trunk's)."""
 
-    grid_axes: int = 20
-    grid_angles_deg: tuple[float, ...] = (35.0, 70.0, 110.0, 150.0)
-    refine_axes: int = 12
-    refine_angles_deg: tuple[float, ...] = (15.0,)
-    icp_iterations: int = 5
     trim: float = 0.8
-    beam: int = 4
-    beam_separation_deg: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("grid_axes", "refine_axes"):
-            check_int(f"pose search settings: parts.{name}", getattr(self, name), 1)
-        for name in ("icp_iterations", "beam"):
-            check_int(f"pose search settings: parts.{name}", getattr(self, name), 0)
-        for name in ("grid_angles_deg", "refine_angles_deg"):
-            _check_numbers(self, "parts", name, positive=False)
         check_number("pose search settings: parts.trim", self.trim, 0.0, low_open=True, high=1.0)
-        check_number("pose search settings: parts.beam_separation_deg", self.beam_separation_deg, 0.0, low_open=False)
 
 
 @dataclass(frozen=True)
@@ -124,34 +124,22 @@ class ScoreSettings:
 
     truncation: tau (m), the distance at which every scan / model distance of the score is cut;
     prior_weight: weight of the pose prior (a part's relative rotation costs up to prior_weight x
-    tau x its area, m^3; 0: no prior); prior_angle_deg: without a learned prior, the angle
-    (degrees) from every candidate pose's relative rotation at which a part pays the full prior;
-    learned_prior: the model's learned prior (when given) replaces the candidate one; prior_sd /
-    prior_cap: with the learned prior, a part costs min(prior_cap, m^2 / prior_sd^2) (m: its
-    Mahalanobis distance from the learned mean, in SDs); prior_in_total: the prior also counts in
-    the whole-body score that ranks hypotheses and drives the root refinement;
+    tau x its area, m^3; 0: no prior; its shape: ``PRIOR_ANGLE_DEG``, ``PRIOR_SD``, ``PRIOR_CAP``);
+    learned_prior: the model's learned prior (when given) replaces the candidate one;
     free_space_weight: with the scan's free space given, every scored vertex also costs this x
-    its area (m^2) x how far (m, beyond the margin, capped) it lies in the space the camera saw
-    empty (0: off); free_space_margin: that margin (m; wider than the map's own 3 cm: the
-    template's body is not the person's)."""
+    its area (m^2) x how far (m, beyond ``FREE_SPACE_MARGIN``, capped) it lies in the space the
+    camera saw empty (0: off)."""
 
     truncation: float = 0.08
     prior_weight: float = 0.5
-    prior_angle_deg: float = 40.0
     learned_prior: bool = True
-    prior_sd: float = 3.0
-    prior_cap: float = 100.0
-    prior_in_total: bool = True
     free_space_weight: float = 0.0
-    free_space_margin: float = 0.06
 
     def __post_init__(self) -> None:
-        for name in ("truncation", "prior_angle_deg", "prior_sd"):
-            check_number(f"pose search settings: scoring.{name}", getattr(self, name), 0.0, low_open=True)
-        for name in ("prior_weight", "prior_cap", "free_space_weight", "free_space_margin"):
+        check_number("pose search settings: scoring.truncation", self.truncation, 0.0, low_open=True)
+        for name in ("prior_weight", "free_space_weight"):
             check_number(f"pose search settings: scoring.{name}", getattr(self, name), 0.0, low_open=False)
-        for name in ("learned_prior", "prior_in_total"):
-            check_bool(f"pose search settings: scoring.{name}", getattr(self, name))
+        check_bool("pose search settings: scoring.learned_prior", self.learned_prior)
 
 
 @dataclass(frozen=True)
