@@ -62,10 +62,14 @@ def check_bool(where: str, v: Any) -> None:
 
 
 class GroupedSettings:
-    """from_dict / merged / to_dict for a frozen dataclass of settings groups (module docstring).
+    """from_dict / merged / updated / to_dict for a frozen dataclass of settings groups (module
+    docstring); its ``__post_init__`` checks that every group field holds its group class.
     ``LABEL`` names the settings in error messages."""
 
     LABEL = "settings"
+
+    def __post_init__(self) -> None:
+        self.check_groups()
 
     def check_groups(self) -> None:
         """InputError unless every group field holds an instance of its group class."""
@@ -113,6 +117,11 @@ class GroupedSettings:
                 top[key] = replace(current, **{k: tuple(v) if isinstance(v, list) and isinstance(getattr(current, k), tuple)
                                                else v for k, v in val.items()})
         return replace(self, **top)
+
+    def updated(self, group: str, **changes: Any):
+        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again);
+        the same as ``merged({group: changes})``."""
+        return self.merged({group: changes})
 
     def to_dict(self) -> dict[str, Any]:
         """The nested data :meth:`from_dict` reads (JSON-able: tuples become lists)."""

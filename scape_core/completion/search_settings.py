@@ -218,9 +218,6 @@ class PoseSearchSettings(GroupedSettings):
 
     LABEL = "pose search settings"
 
-    def __post_init__(self) -> None:
-        self.check_groups()
-
     def with_knobs(self, **knobs: Any) -> "PoseSearchSettings":
         """These settings with the given knobs changed: each keyword is a field of one group
         (``headings=4``, ``workers=1``) or a group's name with a whole group

@@ -297,14 +297,6 @@ class RegistrationConfig(GroupedSettings):
 
     LABEL = "registration config"
 
-    def __post_init__(self):
-        self.check_groups()
-
-    def updated(self, group: str, **changes: Any) -> "RegistrationConfig":
-        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again);
-        the same as ``merged({group: changes})``."""
-        return self.merged({group: changes})
-
 
 @dataclass(frozen=True)
 class CCSampling:
@@ -428,14 +420,6 @@ class CCConfig(GroupedSettings):
     inference: CCInference = field(default_factory=CCInference)
 
     LABEL = "cc config"
-
-    def __post_init__(self):
-        self.check_groups()
-
-    def updated(self, group: str, **changes: Any) -> "CCConfig":
-        """A copy with the fields ``changes`` of the group ``group`` replaced (validated again);
-        the same as ``merged({group: changes})``."""
-        return self.merged({group: changes})
 
 
 @dataclass(frozen=True)
