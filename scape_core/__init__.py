@@ -16,37 +16,32 @@ and ``model`` -> ``completion`` -> ``animation``. The names a user needs are her
     body = sc.complete(model, None, scan.points, scan.normals)
 """
 
-from scape_core.animation import Animation, AnimationSettings, animate
-from scape_core.completion import Completion, CompletionSettings, CompletionState, complete, completion_objective
-from scape_core.errors import InputError
-from scape_core.io import Scan, load_mesh, read_json, read_markers, save_ply, write_json, write_markers
-from scape_core.model import (
-    PoseLearningSettings,
-    ScapeModel,
-    ShapeLearningSettings,
-    fit_pose,
-    learn_pose_model,
-    learn_shape_model,
-    load_registered_meshes,
-)
-from scape_core.registration import (
-    RegistrationConfig,
-    RegistrationResult,
-    register_one_scan,
-    register_scan,
-    template_from_mesh,
-    template_from_scan,
-)
+import lazy_loader
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "Animation", "AnimationSettings", "animate",
-    "Completion", "CompletionSettings", "CompletionState", "complete", "completion_objective",
-    "InputError",
-    "Scan", "load_mesh", "read_json", "read_markers", "save_ply", "write_json", "write_markers",
-    "PoseLearningSettings", "ScapeModel", "ShapeLearningSettings", "fit_pose", "learn_pose_model",
-    "learn_shape_model", "load_registered_meshes",
-    "RegistrationConfig", "RegistrationResult", "register_one_scan", "register_scan",
-    "template_from_mesh", "template_from_scan",
-]
+# the public names, each imported from its module on first use (importing one module of the
+# package does not import the rest)
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "animation": ["Animation", "AnimationSettings", "animate"],
+    "completion": ["Completion", "CompletionSettings", "CompletionState", "complete", "completion_objective"],
+    "errors": ["InputError"],
+    "io": ["Scan", "load_mesh", "read_json", "read_markers", "save_ply", "write_json", "write_markers"],
+    "model": [
+        "PoseLearningSettings",
+        "ScapeModel",
+        "ShapeLearningSettings",
+        "fit_pose",
+        "learn_pose_model",
+        "learn_shape_model",
+        "load_registered_meshes",
+    ],
+    "registration": [
+        "RegistrationConfig",
+        "RegistrationResult",
+        "register_one_scan",
+        "register_scan",
+        "template_from_mesh",
+        "template_from_scan",
+    ],
+})

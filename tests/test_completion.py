@@ -455,12 +455,10 @@ def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(set
 
 def test_learned_pose_prior_is_stored_with_the_model_and_decides_what_the_markers_leave_free(setup):
     from dataclasses import replace
-
-    from scape_core.completion.marker_map import pose_prior_from_model
     from scape_core.model.pose_prior import PosePrior
 
     model, mm = setup["model"], setup["mm"]
-    pp = pose_prior_from_model(model)
+    pp = model.pose_prior
     assert isinstance(pp, PosePrior) and pp.n_poses == len(setup["poses"])
     # one hand without any marker of its own: only the prior (and E_H) place it
     vp = np.zeros(model.n_vertices, int)

@@ -167,6 +167,24 @@ def test_importing_every_scape_core_module_loads_no_scape_sim():
     assert res.returncode == 0, res.stdout + res.stderr
 
 
+def test_package_exports_load_on_first_use_and_all_resolve():
+    """A package re-exports its public names lazily: importing one module (the CLI imports
+    scape_core.errors) loads none of the others, and every exported name resolves."""
+    code = (
+        "import sys, importlib\n"
+        "import scape_core.errors\n"
+        "heavy = [m for m in sys.modules if m.startswith(('scape_core.completion', 'scape_core.registration'))]\n"
+        "assert not heavy, heavy\n"
+        "for pkg in ['scape_core'] + ['scape_core.' + p for p in ('geometry', 'io', 'registration', 'model',\n"
+        "                                                         'completion', 'animation')]:\n"
+        "    mod = importlib.import_module(pkg)\n"
+        "    missing = [n for n in mod.__all__ if getattr(mod, n, None) is None]\n"
+        "    assert not missing, (pkg, missing)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
 def test_the_checks_themselves_can_fail(tmp_path):
     pkg = tmp_path / "pkg"
     (pkg / "sub").mkdir(parents=True)

@@ -266,10 +266,9 @@ def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
     """A torso is nearly front-back symmetric: from a single start heading the trunk fit alone
     cannot tell the body from its twin turned 180 degrees. The search tries the twin and the
     whole-body score with the learned pose prior picks the right one."""
-    from scape_core.completion.marker_map import pose_prior_from_model
 
     model = setup["model"]
-    prior = pose_prior_from_model(model)
+    prior = model.pose_prior
     assert prior is not None
     art = ArticulatedTemplate(model)
     Rz = rotation_from_twist(np.array([0.0, 0.0, np.pi]))
@@ -290,14 +289,13 @@ def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(s
     """``alternative(k)``: the hypotheses that lost, for a caller that can reject the winner. A
     runner-up searched in full on request equals the same one searched in full up front, and the
     facing-away body's runner-up is its twin turned about the up axis."""
-    from scape_core.completion.marker_map import pose_prior_from_model
 
     model = setup["model"]
     art = ArticulatedTemplate(model)
     Rz = rotation_from_twist(np.array([0.0, 0.0, np.pi]))
     R_true = np.einsum("ab,lbc->lac", Rz, setup["R"])
     X, N = art.pose(R_true, np.array([0.1, 0.2, 0.0]))
-    prior = pose_prior_from_model(model)
+    prior = model.pose_prior
     kw = dict(headings=1, tilt_deg=(), flip_twins=1, root_polish=False)
     lazy = articulated_search(model, X, N, setup["cands"], PoseSearchSettings.from_knobs(full_searches=1, **kw), pose_prior=prior)
     eager = articulated_search(model, X, N, setup["cands"], PoseSearchSettings.from_knobs(full_searches=2, **kw), pose_prior=prior)

@@ -1,10 +1,10 @@
 """Animation from marker sequences (mocap): one completion per frame, tracked from the last.
 """
 
-from scape_core.animation.animate import Animation, AnimationSettings, animate
+import lazy_loader
 
-__all__ = [
-    "Animation",
-    "AnimationSettings",
-    "animate",
-]
+# the public names, each imported from its module on first use (importing one module of the
+# package does not import the rest)
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "animate": ["Animation", "AnimationSettings", "animate"],
+})

@@ -2,45 +2,28 @@
 (partial) scan, by the SCAPE objective.
 """
 
-from scape_core.completion.settings import (
-    Alternation,
-    CompletionSettings,
-    Continuation,
-    Correspondences,
-    FreeSpace,
-    Initialisation,
-    PartHop,
-    QualityChecks,
-    Restarts,
-    Retries,
-    Weights,
-)
-from scape_core.completion.state import Completion, CompletionState
-from scape_core.completion.marker_map import with_marker_map, marker_map_from_model
-from scape_core.completion.objective import completion_objective
-from scape_core.completion.search_settings import PoseSearchSettings
-from scape_core.completion.free_space import FreeSpaceMap, FreeSpaceSettings
-from scape_core.completion.complete import complete
+import lazy_loader
 
-__all__ = [
-    "CompletionSettings",
-    "Alternation",
-    "Continuation",
-    "Correspondences",
-    "FreeSpace",
-    "Initialisation",
-    "PartHop",
-    "QualityChecks",
-    "Restarts",
-    "Retries",
-    "Weights",
-    "Completion",
-    "CompletionState",
-    "with_marker_map",
-    "marker_map_from_model",
-    "completion_objective",
-    "PoseSearchSettings",
-    "FreeSpaceMap",
-    "FreeSpaceSettings",
-    "complete",
-]
+# the public names, each imported from its module on first use (importing one module of the
+# package does not import the rest)
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "settings": [
+        "Alternation",
+        "CompletionSettings",
+        "Continuation",
+        "Correspondences",
+        "FreeSpace",
+        "Initialisation",
+        "PartHop",
+        "QualityChecks",
+        "Restarts",
+        "Retries",
+        "Weights",
+    ],
+    "state": ["Completion", "CompletionState"],
+    "marker_map": ["with_marker_map", "marker_map_from_model"],
+    "objective": ["completion_objective"],
+    "search_settings": ["PoseSearchSettings"],
+    "free_space": ["FreeSpaceMap", "FreeSpaceSettings"],
+    "complete": ["complete"],
+})

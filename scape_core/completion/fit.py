@@ -33,7 +33,6 @@ from scape_core.completion.init import (
 from scape_core.completion.marker_map import (
     marker_arrays,
     marker_map_from_model,
-    pose_prior_from_model,
     validate_marker_map,
 )
 from scape_core.completion.objective import (
@@ -191,7 +190,7 @@ class CompletionFit:
                                      "n_scan_points": 0 if scan is None else int(len(scan[0])),
                                      "shape_fitted": bool(self.prob.free)}
         self.it_log: list[dict] = []
-        self.pose_prior = pose_prior_from_model(model) if s.weights.pose_prior > 0 else None
+        self.pose_prior = model.pose_prior if s.weights.pose_prior > 0 else None
         self.diag["pose_prior"] = self.pose_prior is not None
         self.t_init = time.perf_counter()        # the initialisation's time includes the scan's tree
         self.tree = self.sub = self.cos_min = self.rng = None

@@ -9,7 +9,6 @@ from scipy.spatial import cKDTree
 
 from scape_core.completion.alternation import part_tree_order, vertex_part_labels
 from scape_core.completion.articulated import ArticulatedTemplate
-from scape_core.completion.marker_map import pose_prior_from_model
 from scape_core.completion.pose_search import articulated_search
 from scape_core.completion.search_settings import PoseSearchSettings
 from scape_core.completion.state import CompletionState
@@ -155,7 +154,7 @@ class ArticulatedStart:
         self.settings = PoseSearchSettings.for_view(
             self.single, headings=max(1, headings), seed=seed,
             free_space_weight=free_space_weight if free_space is not None else 0.0)
-        self.prior = pose_prior_from_model(model) if learned_prior else None
+        self.prior = model.pose_prior if learned_prior else None
         r = articulated_search(model, points, normals, self.Rc, self.settings, pose_prior=self.prior,
                                free_space=free_space)
         self.result = r

@@ -1,4 +1,4 @@
-"""The learned data a model carries for completion (marker map: marker name -> template vertex; pose prior) and the marker checks."""
+"""The marker map a model carries for completion (marker name -> template vertex id) and the marker checks."""
 
 from __future__ import annotations
 
@@ -8,12 +8,6 @@ from typing import Any, Mapping
 import numpy as np
 
 from scape_core.errors import InputError
-from scape_core.model.pose_prior import PosePrior
-
-
-def pose_prior_from_model(model: Any) -> PosePrior | None:
-    """The model's learned relative-rotation prior (None if it has none)."""
-    return model.pose_prior
 
 
 def marker_map_from_model(model: Any) -> dict[str, int]:

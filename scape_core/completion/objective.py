@@ -11,7 +11,6 @@ from scape_core.completion.alternation import CompletionModel
 from scape_core.completion.marker_map import (
     marker_arrays,
     marker_map_from_model,
-    pose_prior_from_model,
 )
 from scape_core.completion.scan_terms import check_scan
 from scape_core.completion.settings import CompletionSettings, normal_cos_for
@@ -45,7 +44,7 @@ def completion_objective(model: Any, completion: Completion, scan_points: Any = 
     Y = np.asarray(completion.vertices, np.float64)
     beta = None if completion.shape is None or mdl.mu is None else np.asarray(completion.shape, np.float64)
     e = mdl.edges_fixed(R, mdl.unrotated(R), beta)
-    prior = pose_prior_from_model(model) if s.weights.pose_prior > 0 else None
+    prior = model.pose_prior if s.weights.pose_prior > 0 else None
     ids, Z = np.zeros(0, np.int64), np.zeros((0, 3))
     if markers:
         mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)

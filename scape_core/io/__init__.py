@@ -2,21 +2,13 @@
 (JSON), models and arrays (NPZ), metrics (JSON); every write atomic.
 """
 
-from scape_core.io.files import atomic_path, read_json, write_json, save_npz, load_npz
-from scape_core.io.mesh import load_mesh, save_ply, MESH_SUFFIXES
-from scape_core.io.markers import read_markers, write_markers
-from scape_core.io.scan import Scan
+import lazy_loader
 
-__all__ = [
-    "atomic_path",
-    "read_json",
-    "write_json",
-    "save_npz",
-    "load_npz",
-    "load_mesh",
-    "save_ply",
-    "MESH_SUFFIXES",
-    "read_markers",
-    "write_markers",
-    "Scan",
-]
+# the public names, each imported from its module on first use (importing one module of the
+# package does not import the rest)
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "files": ["atomic_path", "read_json", "write_json", "save_npz", "load_npz"],
+    "mesh": ["load_mesh", "save_ply", "MESH_SUFFIXES"],
+    "markers": ["read_markers", "write_markers"],
+    "scan": ["Scan"],
+})

@@ -3,25 +3,21 @@ model Q (regression on joint twists), the body-shape model S (PCA), and the one 
 sparse solver that turns per-triangle deformations into vertices.
 """
 
-from scape_core.model.deformation import DeformationSolver
-from scape_core.model.skeleton import Skeleton, recover_skeleton
-from scape_core.model.pose_prior import PosePrior, learn_pose_prior
-from scape_core.model.shape_model import ShapeLearningSettings, learn_shape_model, project_shape
-from scape_core.model.scape_model import ScapeModel, PoseLearningSettings, learn_pose_model, PoseFit, fit_pose, load_registered_meshes
+import lazy_loader
 
-__all__ = [
-    "DeformationSolver",
-    "Skeleton",
-    "recover_skeleton",
-    "PosePrior",
-    "learn_pose_prior",
-    "ShapeLearningSettings",
-    "learn_shape_model",
-    "project_shape",
-    "ScapeModel",
-    "PoseLearningSettings",
-    "learn_pose_model",
-    "PoseFit",
-    "fit_pose",
-    "load_registered_meshes",
-]
+# the public names, each imported from its module on first use (importing one module of the
+# package does not import the rest)
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "deformation": ["DeformationSolver"],
+    "skeleton": ["Skeleton", "recover_skeleton"],
+    "pose_prior": ["PosePrior", "learn_pose_prior"],
+    "shape_model": ["ShapeLearningSettings", "learn_shape_model", "project_shape"],
+    "scape_model": [
+        "ScapeModel",
+        "PoseLearningSettings",
+        "learn_pose_model",
+        "PoseFit",
+        "fit_pose",
+        "load_registered_meshes",
+    ],
+})

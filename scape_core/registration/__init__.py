@@ -5,60 +5,32 @@ Build one :class:`PreparedTemplate` per template and pass it to every scan: it k
 per-template work (surface index, geodesic rows, CC nodes, proxy).
 """
 
-from scape_core.registration.template import TemplateResult, build_template, template_from_mesh, template_from_scan
-from scape_core.registration.config import (
-    ArapPrior,
-    CCConfig,
-    CCInference,
-    CCPairwise,
-    CCSampling,
-    CCUnary,
-    DataTerm,
-    FitChecks,
-    InitialAlignment,
-    LevelSchedule,
-    PassSchedule,
-    RegistrationConfig,
-    RegistrationResult,
-    ScanPreparation,
-)
-from scape_core.registration.prepared import PreparedTemplate, bind_markers, template_proxy
-from scape_core.registration.correspondence import CCResult, correlated_correspondence
-from scape_core.registration.markers import MarkerPairs
-from scape_core.registration.scan_input import PreparedScan, prepare_scan, load_scan_file
-from scape_core.registration.nonrigid import register
-from scape_core.registration.pipeline import register_scan, register_one_scan, refine
+import lazy_loader
 
-__all__ = [
-    "TemplateResult",
-    "build_template",
-    "template_from_mesh",
-    "template_from_scan",
-    "RegistrationConfig",
-    "LevelSchedule",
-    "DataTerm",
-    "ScanPreparation",
-    "InitialAlignment",
-    "ArapPrior",
-    "FitChecks",
-    "PassSchedule",
-    "RegistrationResult",
-    "CCConfig",
-    "CCSampling",
-    "CCUnary",
-    "CCPairwise",
-    "CCInference",
-    "CCResult",
-    "correlated_correspondence",
-    "PreparedTemplate",
-    "template_proxy",
-    "MarkerPairs",
-    "bind_markers",
-    "PreparedScan",
-    "prepare_scan",
-    "load_scan_file",
-    "register",
-    "register_scan",
-    "register_one_scan",
-    "refine",
-]
+# the public names, each imported from its module on first use (importing one module of the
+# package does not import the rest)
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "template": ["TemplateResult", "build_template", "template_from_mesh", "template_from_scan"],
+    "config": [
+        "ArapPrior",
+        "CCConfig",
+        "CCInference",
+        "CCPairwise",
+        "CCSampling",
+        "CCUnary",
+        "DataTerm",
+        "FitChecks",
+        "InitialAlignment",
+        "LevelSchedule",
+        "PassSchedule",
+        "RegistrationConfig",
+        "RegistrationResult",
+        "ScanPreparation",
+    ],
+    "prepared": ["PreparedTemplate", "bind_markers", "template_proxy"],
+    "correspondence": ["CCResult", "correlated_correspondence"],
+    "markers": ["MarkerPairs"],
+    "scan_input": ["PreparedScan", "prepare_scan", "load_scan_file"],
+    "nonrigid": ["register"],
+    "pipeline": ["register_scan", "register_one_scan", "refine"],
+})
