@@ -23,7 +23,7 @@ SIM = Path(scape_sim.__file__).parent
 
 #: scape_core's layers, lowest first; a module may import its own layer and those before it.
 LAYERS = [
-    {"errors", "parallel", "results", "settings_groups"},
+    {"errors", "parallel", "results", "settings_groups", "validate"},
     {"geometry"},
     {"io"},
     {"registration", "model"},
