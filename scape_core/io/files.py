@@ -18,6 +18,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from scape_core.errors import InputError
+from scape_core.validate import read_text
 
 
 @contextlib.contextmanager
@@ -80,17 +81,22 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
-def read_json(path: str | os.PathLike) -> Any:
-    """Read a JSON file, raising :class:`InputError` naming the file on failure."""
+def read_json(path: str | os.PathLike, expect: type | None = None) -> Any:
+    """Read a JSON file, raising :class:`InputError` naming the file on failure.
+
+    With ``expect`` (``dict`` or ``list``) the top-level value must be of that type."""
     path = Path(path)
+    text = read_text(path, "JSON file")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, expected a JSON file") from None
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid JSON (nested too deeply)") from None
+    if expect is not None and not isinstance(data, expect):
+        want = {dict: "an object ({...})", list: "a list ([...])"}.get(expect, expect.__name__)
+        raise InputError(f"{path}: expected {want} at the top level, got {type(data).__name__}")
+    return data
 
 
 def save_npz(path: str | os.PathLike, **arrays: Any) -> None:
