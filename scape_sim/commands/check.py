@@ -1,14 +1,46 @@
-"""``scape check``: a run's metrics against the accuracy thresholds stored in the repository."""
+"""``scape check``: a run's metrics against the accuracy thresholds stored in the repository.
+
+Exit 0 when every figure is within its bounds, 1 naming every figure that moved (or is
+missing, or not a number), 2 with a one-line error for unreadable or malformed input.
+"""
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
+from typing import IO
 
 import typer
 
+from scape_core.errors import InputError
 from scape_sim.commands.base import command
 
 DEFAULT = Path(__file__).resolve().parents[2] / "tests" / "regression" / "quickstart.toml"
+
+
+def metrics_file(path: Path) -> Path:
+    """The metrics.json that ``path`` names: the file itself, or the one in a run directory.
+
+    InputError when ``path`` is a folder without a metrics.json."""
+    if not path.is_dir():
+        return path
+    f = path / "metrics.json"
+    if not f.exists():
+        raise InputError(f"{f}: file not found; {path} is a folder without a metrics.json "
+                         f"(expected a run directory or its metrics.json)")
+    return f
+
+
+def writes_onto(path: Path, stream: IO | None = None) -> bool:
+    """True when ``stream`` (standard output by default) is the file ``path``, as in
+    ``scape check ... --suggest > path``: the shell has emptied it before scape reads it."""
+    stream = sys.stdout if stream is None else stream
+    try:
+        out, st = os.fstat(stream.fileno()), os.stat(path)
+    except (OSError, ValueError, AttributeError):  # not a real file (CliRunner, a pipe), or no path
+        return False
+    return (out.st_dev, out.st_ino) == (st.st_dev, st.st_ino)
 
 
 @command("check")
@@ -21,12 +53,17 @@ def check(
     from scape_core.io.files import read_json
     from scape_sim import regression
 
-    m = read_json(metrics / "metrics.json" if metrics.is_dir() else metrics)
+    path = metrics_file(metrics)
+    if suggest and writes_onto(thresholds):
+        raise InputError(f"--suggest: standard output is the thresholds file {thresholds}, which the shell "
+                         f"emptied before scape could read it; restore it from git and write the "
+                         f"suggestion to another file, then move that over it")
+    m = read_json(path, expect=dict)
     th = regression.load_thresholds(thresholds)
     if suggest:
-        typer.echo(regression.suggest(m, th), nl=False)
+        typer.echo(regression.suggest(m, th, where=path), nl=False)
         return
-    rows = regression.check(m, th)
+    rows = regression.check(m, th, where=path)
     for r in rows:
         typer.echo(("ok    " if r.ok else "FAIL  ") + r.message)
     bad = [r for r in rows if not r.ok]
