@@ -32,7 +32,10 @@ def _is_int(v: Any) -> bool:
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, _NUMBERS) and not isinstance(v, (bool, np.bool_)) and math.isfinite(v)
+    try:
+        return isinstance(v, _NUMBERS) and not isinstance(v, (bool, np.bool_)) and math.isfinite(v)
+    except OverflowError:  # an integer too large for a float
+        return False
 
 
 def check_int(where: str, v: Any, low: int, none_means: str | None = None) -> None:

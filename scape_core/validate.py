@@ -60,8 +60,11 @@ def check_count(where: str, v: Any, low: int, high: int) -> int:
 def check_real(where: str, v: Any, low: float = -math.inf, high: float = math.inf,
                low_open: bool = False) -> float:
     """``v`` as a float when it is a finite number in [low, high] ((low, high] with ``low_open``)."""
-    ok = (not isinstance(v, (bool, np.bool_)) and isinstance(v, (int, float, np.integer, np.floating))
-          and math.isfinite(v) and (v > low if low_open else v >= low) and v <= high)
+    try:
+        ok = (not isinstance(v, (bool, np.bool_)) and isinstance(v, (int, float, np.integer, np.floating))
+              and math.isfinite(v) and (v > low if low_open else v >= low) and v <= high)
+    except OverflowError:  # an integer too large for a float
+        ok = False
     if not ok:
         rng = f"{'>' if low_open else '>='} {low:g}" if math.isfinite(low) else ""
         if math.isfinite(high):
@@ -105,22 +108,35 @@ def read_text(path: str | os.PathLike, what: str = "text file") -> str:
         raise InputError(f"{path}: not UTF-8 text at byte {exc.start}, expected a {what}") from None
 
 
-def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
-    """``path`` as a Path once it is (or can be made) a writable folder.
+def read_toml(path: str | os.PathLike, what: str = "TOML file") -> dict[str, Any]:
+    """The parsed TOML of ``path``; InputError for a missing, folder, binary or non-UTF-8 file and
+    for TOML that does not parse (including numbers too long to convert and nesting too deep)."""
+    import tomllib
 
-    Refused, before any work starts: a path that is an existing file, a path under a file,
-    a folder that cannot be created or written. The folder is created."""
+    path = Path(path)
+    text = read_text(path, what)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # an integer of more digits than Python converts
+        raise InputError(f"{path}: not valid TOML ({str(exc)[:80] or 'nested too deeply'})") from None
+
+
+def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """``path`` as a Path once it is, or can be made, a writable folder (nothing is created).
+
+    Refused, before any work starts: a path that is an existing file, a path under a file, a
+    path whose nearest existing folder is not writable."""
     path = Path(path)
     for p in (path, *path.parents):
-        if p.exists() and not p.is_dir():
-            where = "is a file" if p == path else f"lies under the file {p}"
-            raise InputError(f"{flag} {path}: {where}; expected a folder (or a path where one can be made)")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{flag} {path}: cannot create the folder ({exc.strerror or exc})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise InputError(f"{flag} {path}: the folder is not writable")
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                where = "is a file" if p == path else f"lies under the file {p}"
+                raise InputError(f"{flag} {path}: {where}; expected a folder (or a path where one can be made)")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise InputError(f"{flag} {path}: {'the folder' if p == path else f'the folder {p}'} is not writable")
+            break
     return path
 
 
@@ -129,5 +145,8 @@ def check_output_file(path: str | os.PathLike, flag: str = "--out") -> Path:
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{flag} {path}: is a folder, expected a file name")
+    for p in path.parents:
+        if p.exists() and not p.is_dir():
+            raise InputError(f"{flag} {path}: lies under the file {p}; expected a file name in a folder")
     check_output_dir(path.parent, flag=flag)
     return path

@@ -15,13 +15,13 @@ the dotted key and what is allowed, so the CLI prints them as one line.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any
 
 from scape_core.errors import InputError
+from scape_core.validate import read_toml
 
 
 class ConfigError(InputError):
@@ -154,15 +154,9 @@ def load_toml(path: str | Path, cls: type) -> Any:
     """Read a TOML file and validate it into ``cls``. Errors name the file and the key."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a UTF-8 text file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        data = read_toml(path)
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
     return from_mapping(cls, data, str(path))
 
 

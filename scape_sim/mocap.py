@@ -37,6 +37,7 @@ import numpy as np
 
 from scape_core.errors import InputError
 from scape_core.io.files import atomic_write_text, load_npz, save_npz
+from scape_core.validate import check_memory, read_text
 
 # name -> (bone, direction, allowed parts, fraction along the bone's segment)
 
@@ -172,44 +173,112 @@ def save_mocap(path: str | Path, markers: np.ndarray, names: tuple[str, ...] | l
 
 
 def load_mocap(path: str | Path) -> tuple[np.ndarray, tuple[str, ...], float]:
-    """Read a marker sequence: (markers (F, M, 3) m with NaN for missing, names, fps)."""
+    """Read a marker sequence: (markers (F, M, 3) m with NaN for missing, names, fps).
+
+    InputError naming the file and the field for: a missing file, a folder, a file that is not
+    a readable NPZ / UTF-8 CSV, a missing field or column, ``fps`` that is not a finite number
+    > 0, names that are empty, repeated or have control characters, ragged CSV rows, a value
+    that is not a number, infinite coordinates, no frames, or no marker seen in any frame (a
+    file whose every value is NaN). Gaps (NaN) are allowed."""
     path = Path(path)
-    if path.suffix == ".npz":
-        d = load_npz(path, required=("markers", "names", "fps"))
-        markers = d["markers"].astype(np.float64)
-        names = tuple(str(n) for n in d["names"])
-        fps = float(d["fps"])
-    elif path.suffix == ".csv":
-        try:
-            lines = path.read_text(encoding="utf-8").splitlines()
-        except FileNotFoundError:
-            raise InputError(f"{path}: file not found") from None
-        rows = list(csv.reader(lines))
-        if len(rows) < 3 or not rows[0] or not rows[0][0].startswith("# fps="):
-            raise InputError(f"{path}: expected a first line '# fps=N', a header 'frame,NAME.x,...' and data rows")
-        fps = float(rows[0][0].split("=", 1)[1])
-        header = rows[1][1:]
-        bad = len(header) % 3 or any(not h.endswith("." + "xyz"[i % 3]) or h[:-2] != header[i - i % 3][:-2]
-                                     for i, h in enumerate(header))
-        if bad:
-            raise InputError(f"{path}: header must be frame followed by NAME.x, NAME.y, NAME.z per marker")
-        names = tuple(h[:-2] for h in header[::3])
-        try:
-            data = np.array([[float(v) if v != "" else np.nan for v in r[1:]] for r in rows[2:]], dtype=np.float64)
-        except ValueError as exc:
-            raise InputError(f"{path}: a value is not a number ({exc})") from None
-        if data.shape[1] != len(header):
-            raise InputError(f"{path}: rows have {data.shape[1]} values, the header names {len(header)}")
-        markers = data.reshape(len(data), len(names), 3)
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        markers, names, fps = _read_mocap_npz(path)
+    elif suffix == ".csv":
+        markers, names, fps = _read_mocap_csv(path)
     else:
         raise InputError(f"{path}: unsupported marker file type {path.suffix!r}; allowed: .npz, .csv")
-    if not np.isfinite(fps) or fps <= 0:
-        raise InputError(f"{path}: fps must be > 0, got {fps}")
+    if not (np.isfinite(fps) and fps > 0):
+        raise InputError(f"{path}: fps must be a finite number > 0, got {fps}")
     if markers.ndim != 3 or markers.shape[2] != 3:
         raise InputError(f"{path}: markers must be (frames, markers, 3), got {markers.shape}")
+    if markers.shape[1] != len(names):
+        raise InputError(f"{path}: markers has {markers.shape[1]} markers, names has {len(names)}")
+    if markers.shape[0] == 0 or markers.shape[1] == 0:
+        raise InputError(f"{path}: markers: {markers.shape[0]} frames of {markers.shape[1]} markers, expected "
+                         f"at least one of each")
+    _check_mocap_names(path, names)
     if np.isinf(markers).any():
         raise InputError(f"{path}: marker coordinates must be finite or NaN (missing)")
+    if np.isnan(markers).all():
+        raise InputError(f"{path}: markers: every value is NaN (no marker seen in any frame)")
     return markers, names, fps
+
+
+def _check_mocap_names(path: Path, names: tuple[str, ...]) -> None:
+    from scape_core.io.markers import marker_name_problem
+
+    for n in names:
+        why = marker_name_problem(n)
+        if why is not None:
+            raise InputError(f"{path}: marker name {n[:60]!r}: {why}")
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise InputError(f"{path}: marker name(s) {', '.join(repr(n[:60]) for n in dup[:5])} given more than once")
+
+
+def _read_mocap_npz(path: Path) -> tuple[np.ndarray, tuple[str, ...], float]:
+    d = load_npz(path, required=("markers", "names", "fps"))
+    m, n, f = d["markers"], d["names"], d["fps"]
+    if m.dtype.kind not in "fiu":
+        raise InputError(f"{path}: field markers has type {m.dtype}, expected float (frames, markers, 3)")
+    if n.ndim != 1 or n.dtype.kind != "U":
+        raise InputError(f"{path}: field names: expected a 1-D array of strings, got {n.dtype} {n.shape}")
+    if f.size != 1 or f.dtype.kind not in "fiu":
+        raise InputError(f"{path}: field fps: expected one number, got {f.dtype} {f.shape}")
+    check_memory(f"{path}: field markers", 8.0 * m.size, f"{m.size} marker coordinates")
+    return m.astype(np.float64), tuple(str(x) for x in n), float(f.reshape(()))
+
+
+def _read_mocap_csv(path: Path) -> tuple[np.ndarray, tuple[str, ...], float]:
+    text = read_text(path, "mocap CSV file")
+    check_memory(str(path), 40.0 * len(text), f"reading a {len(text)}-byte CSV file")
+    try:
+        rows = [r for r in csv.reader(io.StringIO(text, newline=""))]
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a readable CSV file ({exc})") from None
+    if len(rows) < 3 or not rows[0] or not rows[0][0].startswith("# fps="):
+        raise InputError(f"{path}: expected a first line '# fps=N', a header 'frame,NAME.x,...' and data rows")
+    raw = rows[0][0].split("=", 1)[1].strip()
+    try:
+        fps = float(raw)
+    except ValueError:
+        raise InputError(f"{path}: line 1: fps {raw[:40]!r} is not a number, expected '# fps=N' with N > 0") from None
+    if len(rows[0]) != 1 or not (np.isfinite(fps) and fps > 0):
+        raise InputError(f"{path}: line 1: fps must be a finite number > 0, expected '# fps=N', got "
+                         f"{','.join(rows[0])[:40]!r}")
+    if not rows[1] or rows[1][0] != "frame":
+        raise InputError(f"{path}: line 2: header must start with 'frame', then NAME.x, NAME.y, NAME.z per marker")
+    header = rows[1][1:]
+    bad = len(header) % 3 or any(not h.endswith("." + "xyz"[i % 3]) or h[:-2] != header[i - i % 3][:-2]
+                                 for i, h in enumerate(header))
+    if bad or not header:
+        raise InputError(f"{path}: line 2: header must be frame followed by NAME.x, NAME.y, NAME.z per marker")
+    names = tuple(h[:-2] for h in header[::3])
+    width = 1 + len(header)
+    data = np.empty((len(rows) - 2, len(header)), np.float64)
+    for i, r in enumerate(rows[2:]):
+        line = i + 3
+        if len(r) != width:
+            raise InputError(f"{path}: line {line}: {len(r)} values, the header names {width} columns")
+        try:
+            frame = float(r[0])
+            data[i] = [float(v) if v.strip() != "" else np.nan for v in r[1:]]
+        except ValueError:
+            cell = next((v for v in r if v.strip() != "" and not _is_number(v)), "")
+            raise InputError(f"{path}: line {line}: value {cell[:40]!r} is not a number (empty cells are "
+                             f"missing values)") from None
+        if not (np.isfinite(frame) and frame == int(frame)):
+            raise InputError(f"{path}: line {line}: frame {r[0][:40]!r}, expected an integer frame number")
+    return data.reshape(len(data), len(names), 3), names, fps
+
+
+def _is_number(v: str) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -251,14 +320,19 @@ def capture_motion(motion_name: str, out_dir: str | Path, seed: int = 0, fps: fl
     from scape_sim.motions import make_motion
     from scape_sim.subjects import body_model, sample_body_phenotypes
 
+    from scape_core.validate import check_memory
+
     out_dir = Path(out_dir)
     rng = np.random.default_rng(seed)
+    motion = make_motion(motion_name, fps)
     model = body_model()
+    # every frame's posed vertices are kept (the truth file), about four float64 triples a vertex
+    check_memory("--fps", motion.n_frames * model.n_vertices * 3 * 8 * 4,
+                 f"{motion.n_frames} frames of a {model.n_vertices}-vertex body")
     if phenotype is None:
         # drawn from its own stream so that it is nobody of the body data set
         phenotype = sample_body_phenotypes(1, np.random.default_rng([seed, 7919]), model.local_change_labels)[0]
     rest = model.rest_shape(phenotype)
-    motion = make_motion(motion_name, fps)
     mv = marker_vertices()
     verts, rots, true_m, normals = [], [], [], []
     for f in range(motion.n_frames):

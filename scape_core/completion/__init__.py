@@ -21,7 +21,7 @@ __getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
         "Weights",
     ],
     "state": ["Completion", "CompletionState"],
-    "marker_map": ["with_marker_map", "marker_map_from_model"],
+    "marker_map": ["with_marker_map", "marker_map_from_model", "read_marker_map"],
     "objective": ["completion_objective"],
     "search_settings": ["PoseSearchSettings"],
     "free_space": ["FreeSpaceMap", "FreeSpaceSettings"],

@@ -93,6 +93,8 @@ def read_json(path: str | os.PathLike, expect: type | None = None) -> Any:
         raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     except RecursionError:
         raise InputError(f"{path}: not valid JSON (nested too deeply)") from None
+    except ValueError as exc:  # an integer of more digits than Python converts
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
     if expect is not None and not isinstance(data, expect):
         want = {dict: "an object ({...})", list: "a list ([...])"}.get(expect, expect.__name__)
         raise InputError(f"{path}: expected {want} at the top level, got {type(data).__name__}")

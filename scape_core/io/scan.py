@@ -25,6 +25,7 @@ import numpy as np
 from scape_core.errors import InputError
 from scape_core.io.files import read_json, write_json
 from scape_core.io.mesh import read_ply_vertex_attributes, save_ply
+from scape_core.validate import check_finite, check_memory
 
 SCAN_FORMAT = "scape-scan/1"
 
@@ -91,7 +92,10 @@ class Scan:
                 and self.head_names.index(h["name"]) in seen]
         if len(used) != 1 or used[0].get("kind") != "camera":
             return None
-        pos = np.asarray(used[0].get("position", ()), np.float64)
+        try:
+            pos = np.asarray(used[0].get("position", ()), np.float64)
+        except (TypeError, ValueError):
+            return None
         if pos.shape != (3,) or not np.isfinite(pos).all():
             return None
         return pos                      # heads and points are both in the scanner frame
@@ -129,32 +133,60 @@ class Scan:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Scan":
-        """Read a scan written by :meth:`save` (InputError naming the file on failure)."""
+        """Read a scan written by :meth:`save`.
+
+        InputError naming the file (the PLY or its JSON sidecar) and the field for: a missing
+        file, a sidecar that is not a JSON object or lacks a field (``format``, ``rig_name``,
+        ``head_names``, ``grid_shapes``) or has one of the wrong type, a PLY without the scan's
+        vertex properties, NaN/inf values, head ids or grid indices outside the sidecar's heads
+        and grids, grids too large for ``SCAPE_MAX_MEMORY_GB``."""
         path = Path(path)
         if not path.exists():
             raise InputError(f"{path}: file not found")
-        meta = read_json(sidecar_path(path))
-        if meta.get("format") != SCAN_FORMAT:
-            raise InputError(f"{sidecar_path(path)}: not a scan sidecar (format {meta.get('format')!r})")
+        side = sidecar_path(path)
+        meta = _read_sidecar(side)
         a = read_ply_vertex_attributes(path)
         need = ("x", "y", "z", "nx", "ny", "nz", "head_id", "confidence", "row", "col", "range")
         missing = [k for k in need if k not in a]
         if missing:
-            raise InputError(f"{path}: missing vertex properties {', '.join(missing)}")
-        pts = np.column_stack([a["x"], a["y"], a["z"]]).astype(np.float64)
-        nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(np.float64)
-        hid = a["head_id"].astype(np.uint8)
-        gi = np.column_stack([a["row"], a["col"]]).astype(np.int32)
+            raise InputError(f"{path}: missing vertex properties {', '.join(missing)} (a scan PLY has "
+                             f"{' '.join(need)})")
+        n = len(a["x"])
+        if meta["n_points"] is not None and meta["n_points"] != n:
+            raise InputError(f"{side}: n_points is {meta['n_points']}, the PLY {path.name} has {n} points")
+        for k in ("nx", "ny", "nz", "confidence", "range"):
+            check_finite(f"{path}: vertex property {k}", a[k])
+        for k in ("head_id", "row", "col"):
+            if a[k].dtype.kind not in "iu":
+                raise InputError(f"{path}: vertex property {k} has type {a[k].dtype}, expected integers")
+        conf = a["confidence"]
+        if conf.size and (conf.min() < 0 or conf.max() > 1):
+            raise InputError(f"{path}: vertex property confidence: values from {conf.min():g} to {conf.max():g}, "
+                             f"expected values in [0, 1]")
+        pts = np.column_stack([a["x"], a["y"], a["z"]]).astype(np.float64).reshape(-1, 3)
+        nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(np.float64).reshape(-1, 3)
+        shapes = meta["grid_shapes"]
+        hid64 = a["head_id"].astype(np.int64)
+        if n and (hid64.min() < 0 or hid64.max() >= len(shapes)):
+            raise InputError(f"{path}: vertex property head_id: values from {hid64.min()} to {hid64.max()}, "
+                             f"the sidecar {side.name} names {len(shapes)} heads")
+        hid = hid64.astype(np.uint8)
+        r64, c64 = a["row"].astype(np.int64), a["col"].astype(np.int64)
         grids = []
-        for h, shape in enumerate(meta["grid_shapes"]):
-            g = np.full(tuple(shape), np.nan, np.float32)
+        for h, shape in enumerate(shapes):
             m = hid == h
-            g[gi[m, 0], gi[m, 1]] = a["range"][m]
+            if m.any():
+                r, c = r64[m], c64[m]
+                if r.min() < 0 or r.max() >= shape[0] or c.min() < 0 or c.max() >= shape[1]:
+                    raise InputError(f"{path}: vertex properties row/col of head {h} ({meta['head_names'][h]}) "
+                                     f"outside its {shape[0]} x {shape[1]} range grid (sidecar {side.name})")
+            g = np.full(shape, np.nan, np.float32)
+            g[r64[m], c64[m]] = a["range"][m]
             grids.append(g)
-        return cls(points=pts, normals=nrm, head_id=hid, confidence=a["confidence"].astype(np.float32),
-                   grid_index=gi, range_grids=tuple(grids), head_names=tuple(meta["head_names"]),
-                   rig_name=meta["rig_name"], settings=meta.get("settings", {}),
-                   transform=np.asarray(meta.get("transform", np.eye(4)), dtype=np.float64))
+        gi = np.column_stack([r64, c64]).astype(np.int32).reshape(-1, 2)
+        return cls(points=pts, normals=nrm, head_id=hid, confidence=conf.astype(np.float32),
+                   grid_index=gi, range_grids=tuple(grids), head_names=meta["head_names"],
+                   rig_name=meta["rig_name"], settings=meta["settings"], transform=meta["transform"])
 
     # ------------------------------------------------------------ conversions
     def to_open3d(self):
@@ -180,6 +212,77 @@ class Scan:
 def sidecar_path(path: str | os.PathLike) -> Path:
     """``NAME.ply`` -> ``NAME.json``."""
     return Path(path).with_suffix(".json")
+
+
+def _read_sidecar(side: Path) -> dict[str, Any]:
+    """The checked fields of a scan's JSON sidecar: format, rig_name, head_names (tuple of str),
+    grid_shapes (list of (rows, cols)), n_points (int or None), settings (dict), transform (4, 4)."""
+    if not side.exists():
+        raise InputError(f"{side}: scan sidecar not found (a scan is NAME.ply plus NAME.json)")
+    meta = read_json(side, expect=dict)
+
+    def field_error(name: str, expected: str) -> InputError:
+        got = meta.get(name, None)
+        shown = "missing" if name not in meta else f"got {_short(got)}"
+        return InputError(f"{side}: field {name}: expected {expected}, {shown}")
+
+    if meta.get("format") != SCAN_FORMAT:
+        if "format" not in meta:
+            raise field_error("format", repr(SCAN_FORMAT))
+        raise InputError(f"{side}: not a scan sidecar (field format {_short(meta.get('format'))}, "
+                         f"expected {SCAN_FORMAT!r})")
+    rig_name = meta.get("rig_name")
+    if not isinstance(rig_name, str):
+        raise field_error("rig_name", "a string")
+    names = meta.get("head_names")
+    if not isinstance(names, list) or not all(isinstance(h, str) and h for h in names):
+        raise field_error("head_names", "a list of head names (non-empty strings)")
+    if len(set(names)) != len(names):
+        raise field_error("head_names", "distinct head names")
+    if len(names) > 256:
+        raise field_error("head_names", "at most 256 heads (a point's head id is one byte)")
+    shapes = meta.get("grid_shapes")
+    if (not isinstance(shapes, list) or len(shapes) != len(names)
+            or not all(isinstance(g, list) and len(g) == 2
+                       and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**31 for v in g)
+                       for g in shapes)):
+        raise field_error("grid_shapes", f"a list of {len(names)} [rows, cols] pairs of integers >= 0 "
+                                         f"(one per head in head_names)")
+    cells = float(sum(r * c for r, c in shapes))
+    check_memory(f"{side}: field grid_shapes", 4.0 * cells, f"range grids of {cells:.0f} samples")
+    n_points = meta.get("n_points")
+    if n_points is not None and (isinstance(n_points, bool) or not isinstance(n_points, int) or n_points < 0):
+        raise field_error("n_points", "an integer >= 0")
+    settings = meta.get("settings", {})
+    if settings is None:
+        settings = {}
+    if not isinstance(settings, dict):
+        raise field_error("settings", "an object ({...})")
+    rig = settings.get("rig")
+    if rig is not None and (not isinstance(rig, dict) or not isinstance(rig.get("heads", []), list)):
+        raise InputError(f"{side}: field settings.rig: expected an object with a list of heads, got {_short(rig)}")
+    tr = meta.get("transform")
+    if tr is None:
+        T = np.eye(4)
+    else:
+        ok = (isinstance(tr, list) and len(tr) == 4
+              and all(isinstance(r, list) and len(r) == 4
+                      and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in r) for r in tr))
+        try:
+            T = np.asarray(tr, dtype=np.float64) if ok else None
+        except OverflowError:  # an integer beyond the float range
+            T = None
+        if T is None or not np.isfinite(T).all():
+            raise field_error("transform", "a 4 x 4 list of finite numbers")
+    return {"format": SCAN_FORMAT, "rig_name": rig_name, "head_names": tuple(names),
+            "grid_shapes": [tuple(g) for g in shapes], "n_points": n_points, "settings": settings,
+            "transform": T}
+
+
+def _short(v: Any) -> str:
+    """A value for an error message, at most 60 characters."""
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 def grid_normals_at(P: np.ndarray, shape: tuple[int, int], idx: np.ndarray, view_dirs: np.ndarray,

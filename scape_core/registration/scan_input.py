@@ -15,8 +15,8 @@ from scape_core.geometry.pointcloud import (
     remove_outliers,
     voxel_downsample,
 )
-from scape_core.io.mesh import load_mesh, read_ply_vertex_attributes
-from scape_core.io.scan import Scan
+from scape_core.io.mesh import MESH_SUFFIXES, load_mesh, read_ply
+from scape_core.io.scan import SCAN_FORMAT, Scan, sidecar_path
 from scape_core.registration.config import RegistrationConfig
 
 MIN_SCAN_POINTS = 100
@@ -99,30 +99,71 @@ def load_scan_file(path) -> tuple[np.ndarray, np.ndarray | None]:
 
     A ``scape-scan/1`` PLY (with its JSON sidecar) loads as a :class:`~scape_core.io.scan.Scan`;
     any other PLY/OBJ/OFF/STL point cloud or mesh gives its vertices, with ``nx ny nz``
-    properties (PLY) or the mesh's vertex normals where present.
+    properties (PLY) or the mesh's vertex normals where present. A ``NAME.json`` beside the PLY
+    that is not a scan sidecar (no ``"format": "scape-scan/1"``) is ignored.
+
+    InputError naming the file for a missing, unreadable or malformed file (see
+    :func:`~scape_core.io.mesh.read_ply`, :meth:`Scan.load <scape_core.io.scan.Scan.load>`,
+    :func:`~scape_core.io.mesh.load_mesh`), no points, or NaN/inf/zero-length normals.
     """
     from pathlib import Path
 
-
     path = Path(path)
-    side = path.with_suffix(".json")
-    if path.suffix.lower() == ".ply" and side.exists():
-        try:
-
-            return scan_arrays(Scan.load(path))
-        except InputError:
-            pass
-        except ImportError:  # pragma: no cover
-            pass
-    V, F = load_mesh(path, require_faces=False)
-    Nrm = None
-    if path.suffix.lower() == ".ply":
-        a = read_ply_vertex_attributes(path)
+    if not path.exists():
+        raise InputError(f"{path}: file not found")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a scan file ({', '.join(MESH_SUFFIXES)})")
+    is_ply = path.suffix.lower() == ".ply"
+    if is_ply and _is_scan_sidecar(sidecar_path(path)):
+        scan = Scan.load(path)
+        P, Nrm = scan_arrays(scan)
+        where = f"{path} (scan)"
+    elif is_ply:
+        ply = read_ply(path)
+        if ply.vertex is None:
+            raise InputError(f"{path}: no vertex element, expected a point cloud or mesh")
+        P, F = ply.points(), ply.faces
+        a = ply.vertex
+        Nrm = None
         if all(k in a for k in ("nx", "ny", "nz")):
-            Nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(float)
-    if Nrm is None and len(F):
+            Nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(np.float64).reshape(-1, 3)
+        elif len(F):
+            Nrm = _mesh_normals(P, F)
+        where = str(path)
+    else:
+        P, F = load_mesh(path, require_faces=False)
+        Nrm = _mesh_normals(P, F) if len(F) else None
+        where = str(path)
+    if len(P) == 0:
+        raise InputError(f"{where}: no points")
+    if Nrm is not None:
+        bad = ~np.isfinite(Nrm).all(axis=1)
+        if bad.any():
+            raise InputError(f"{where}: normals (nx, ny, nz) of {int(bad.sum())} of {len(P)} points are NaN or "
+                             f"infinite")
+        zero = np.linalg.norm(Nrm, axis=1) < 1e-9
+        if zero.any():
+            raise InputError(f"{where}: normals (nx, ny, nz) of {int(zero.sum())} of {len(P)} points have zero "
+                             f"length")
+    return P, Nrm
+
+
+def _mesh_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray | None:
+    """The mesh's vertex normals, or None when some vertex has none (unreferenced vertices:
+    the normals are estimated instead)."""
+    with np.errstate(all="ignore"):
         Nrm = vertex_normals(V, F)
-        # unreferenced vertices of a mesh get no normal: estimate instead
-        if not np.isfinite(Nrm).all() or (np.linalg.norm(Nrm, axis=1) < 0.5).any():
-            Nrm = None
-    return V, Nrm
+    if not np.isfinite(Nrm).all() or (np.linalg.norm(Nrm, axis=1) < 0.5).any():
+        return None
+    return Nrm
+
+
+def _is_scan_sidecar(side) -> bool:
+    """True when ``side`` names the ``scape-scan/1`` format in its first MiB (a scan's sidecar,
+    possibly damaged: :meth:`Scan.load` then says what is wrong); False when it is missing, a
+    folder or another file (e.g. a registration's diagnostics beside its mesh)."""
+    try:
+        with open(side, "rb") as fh:
+            return SCAN_FORMAT.encode("ascii") in fh.read(1 << 20)
+    except OSError:
+        return False
