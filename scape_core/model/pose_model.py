@@ -43,8 +43,26 @@ from scape_core.errors import InputError
 from scape_core.geometry.mesh import face_adjacency, mean_edge_length, template_edges
 from scape_core.geometry.sparse import factorize
 from scape_core.model.skeleton import Skeleton
+from scape_core.settings_groups import check_number
 
 log = logging.getLogger(__name__)
+
+
+try:  # CHOLMOD's failures (not positive definite, ...); optional like CHOLMOD itself
+    from sksparse.cholmod import CholmodError as _CholmodError  # type: ignore
+except ImportError:  # pragma: no cover - depends on the environment
+    class _CholmodError(Exception):
+        pass
+
+
+def factorize_spd(A: sp.spmatrix, backend: str, where: str, cause: str):
+    """:func:`scape_core.geometry.sparse.factorize`, with a failed factorization (CHOLMOD: not
+    positive definite; SuperLU: singular) as an InputError naming ``where`` and the likely
+    ``cause`` instead of a solver traceback."""
+    try:
+        return factorize(A, backend)
+    except (_CholmodError, RuntimeError) as exc:
+        raise InputError(f"{where}: the sparse solve failed ({exc}); likely cause: {cause}") from None
 
 
 #: Regression features per triangle: two joints' twists (3 + 3) and a constant.
@@ -70,8 +88,11 @@ def estimate_deformations(
 
     X (n, 3) m template; F (m, 3); Ys (N, n, 3) m instances; face_parts (m,) part of each triangle;
     R (N, L, 3, 3) part rotations; ``smoothness`` w_s / h^2 and ``identity_weight`` eps / h^2
-    (dimensionless). One sparse factorization for all instances.
+    (dimensionless; smoothness >= 0, identity_weight > 0: InputError otherwise). One sparse
+    factorization for all instances.
     """
+    check_number("pose deformations: smoothness", smoothness, 0.0)
+    check_number("pose deformations: identity_weight", identity_weight, 0.0, low_open=True)
     t0 = time.perf_counter()
     X = np.asarray(X, np.float64)
     F = np.asarray(F, np.int64)
@@ -90,7 +111,9 @@ def estimate_deformations(
     rows = np.repeat(np.arange(3 * m).reshape(m, 3), 3, axis=1).ravel()
     cols = np.tile(np.arange(3 * m).reshape(m, 3), (1, 3)).ravel()
     A = sp.coo_matrix((Dk.reshape(-1), (rows, cols)), shape=(3 * m, 3 * m)) + ws * sp.kron(Lap, sp.eye(3))
-    solve, name = factorize(A.tocsc(), backend)
+    solve, name = factorize_spd(A.tocsc(), backend, "pose deformations",
+                                f"smoothness={smoothness:g} / identity_weight={identity_weight:g}, or degenerate "
+                                f"template triangles")
     # targets: edges rotated back into the template frame, R^T v (N, m, 2, 3)
     v = np.stack([Ys[:, F[:, 1]] - Ys[:, F[:, 0]], Ys[:, F[:, 2]] - Ys[:, F[:, 0]]], axis=2)
     Rk = R[:, face_parts]                                       # (N, m, 3, 3)
@@ -138,8 +161,10 @@ def features(twists: np.ndarray, tri_joints: np.ndarray) -> np.ndarray:
 def fit_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge: float = 1e-4) -> np.ndarray:
     """Least-squares regression a (m, 9, 7) of Q's entries on the features (module docstring).
 
-    Q (N, m, 3, 3), twists (N, J, 3) rad, tri_joints (m, 2); ``ridge`` rad^2 (per instance).
-    Raises InputError with fewer than MIN_POSES instances."""
+    Q (N, m, 3, 3), twists (N, J, 3) rad, tri_joints (m, 2); ``ridge`` rad^2 (per instance, a
+    finite number >= 0). Raises InputError with fewer than MIN_POSES instances, a bad ridge, or
+    (ridge 0) a joint pair whose twists do not vary enough to fit."""
+    check_number("pose regression: ridge", ridge, 0.0)
     N, m = Q.shape[:2]
     if N < MIN_POSES:
         raise InputError(f"the pose regression needs at least {MIN_POSES} poses (7 coefficients per entry), got {N}")
@@ -153,7 +178,13 @@ def fit_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ri
         f = features(twists, tri_joints[tri[:1]])[:, 0, :]              # (N, 7)
         M = f.T @ f + reg
         rhs = np.einsum("if,ikp->fkp", f, q[:, tri])                    # (7, |g|, 9)
-        sol = np.linalg.solve(M, rhs.reshape(N_FEATURES, -1)).reshape(N_FEATURES, len(tri), 9)
+        try:
+            sol = np.linalg.solve(M, rhs.reshape(N_FEATURES, -1)).reshape(N_FEATURES, len(tri), 9)
+        except np.linalg.LinAlgError:
+            j1, j2 = (int(v) for v in tri_joints[tri[0]])
+            raise InputError(f"pose regression: the twists of joints {j1} and {j2} do not vary across the {N} "
+                             f"poses, so their coefficients are undetermined with ridge={ridge:g}; use a ridge > 0 "
+                             f"(--ridge) or poses that move those joints") from None
         A[tri] = sol.transpose(1, 2, 0)
     return A
 

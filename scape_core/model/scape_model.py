@@ -32,6 +32,8 @@ import numpy as np
 
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import check_triangles
+from scape_core.settings_groups import check_int, check_number
+from scape_core.validate import check_output_file
 from scape_core.io.files import json_default, load_npz, save_npz
 from scape_core.io.mesh import MESH_SUFFIXES, load_mesh
 from scape_core.model.deformation import DeformationSolver
@@ -235,7 +237,11 @@ class ScapeModel:
     # -- I/O ---------------------------------------------------------------------------------
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the model as one NPZ (see the module docstring)."""
+        """Write the model as one NPZ (see the module docstring), once :meth:`validate` passes
+        (a model with NaN coefficients is never written); InputError naming the file when the
+        path is a folder or its folder cannot be written, or the model is invalid."""
+        path = check_output_file(path, flag="model file")
+        self.validate(str(path), problem="not written, the model is invalid")
         arrays: dict[str, Any] = {
             "format": np.array(MODEL_FORMAT), "version": np.array(MODEL_VERSION),
             # timings are not saved: the same data and settings give the same bytes
@@ -274,6 +280,8 @@ class ScapeModel:
             raise InputError(f"{path}: model version {ver} is not supported (this code reads versions "
                              f"{', '.join(map(str, READ_VERSIONS))})")
         settings = _json_field(d, "settings", path, {})
+        if not isinstance(settings, dict):
+            raise InputError(f"{path}: field settings must be a JSON object, got {type(settings).__name__}")
         # version 1 kept the learned extras in its settings
         prior = _json_field(d, "pose_prior", path, settings.pop("pose_prior", None))
         mm = _json_field(d, "marker_map", path, settings.pop("marker_map", None) or {})
@@ -284,30 +292,46 @@ class ScapeModel:
             pc = None if pc is None else np.asarray(pc, np.float64)
         except (TypeError, ValueError):
             raise InputError(f"{path}: field pose_candidates must be an array (K, J, 3) of joint twists") from None
-        n_parts = len(d["part_parent"])
+        def arr(name: str, dtype: type, ndim: int) -> np.ndarray:
+            a = d[name]
+            if a.ndim != ndim or a.dtype.kind not in ("iu" if dtype is np.int64 else "iuf"):
+                raise InputError(f"{path}: field {name} must be a {ndim}-d {'integer' if dtype is np.int64 else 'number'} "
+                                 f"array, got {a.ndim}-d {a.dtype}")
+            return a.astype(dtype)
+
+        def integer(name: str, default: int) -> int:
+            if name not in d:
+                return default
+            a = d[name]
+            if a.shape != () or a.dtype.kind not in "iu":
+                raise InputError(f"{path}: field {name} must be one integer, got a {a.dtype} array of shape {a.shape}")
+            return int(a)
+
+        n_parts = len(arr("part_parent", np.int64, 1))
         m = cls(
-            template_vertices=d["template_vertices"].astype(np.float64), faces=d["faces"].astype(np.int64),
-            face_parts=d["face_parts"].astype(np.int64), root=int(d["root"]),
-            part_parent=d["part_parent"].astype(np.int64), joint_parent=d["joint_parent"].astype(np.int64),
-            joint_child=d["joint_child"].astype(np.int64), joint_centres=d["joint_centres"].astype(np.float64),
-            triangle_joints=d["triangle_joints"].astype(np.int64), regression=d["regression"].astype(np.float64),
+            template_vertices=arr("template_vertices", np.float64, 2), faces=arr("faces", np.int64, 2),
+            face_parts=arr("face_parts", np.int64, 1), root=integer("root", 0),
+            part_parent=arr("part_parent", np.int64, 1), joint_parent=arr("joint_parent", np.int64, 1),
+            joint_child=arr("joint_child", np.int64, 1), joint_centres=arr("joint_centres", np.float64, 2),
+            triangle_joints=arr("triangle_joints", np.int64, 2), regression=arr("regression", np.float64, 3),
             anchor=str(d["anchor"]) if "anchor" in d else "mean",
-            anchor_vertex=int(d["anchor_vertex"]) if "anchor_vertex" in d else 0, settings=settings,
-            shape_mean=d["shape_mean"].astype(np.float64) if "shape_mean" in d else None,
-            shape_basis=d["shape_basis"].astype(np.float64) if "shape_basis" in d else None,
+            anchor_vertex=integer("anchor_vertex", 0), settings=settings,
+            shape_mean=arr("shape_mean", np.float64, 2) if "shape_mean" in d else None,
+            shape_basis=arr("shape_basis", np.float64, 3) if "shape_basis" in d else None,
             pose_prior=None if prior is None else PosePrior.from_dict(prior, n_parts, f"{path}: field pose_prior"),
             pose_candidates=pc, marker_map=mm,
         )
         m.validate(str(path))
         return m
 
-    def validate(self, where: str = "model") -> None:
-        """Check shapes, index ranges and finiteness; InputError naming ``where``."""
+    def validate(self, where: str = "model", problem: str = "corrupt model") -> None:
+        """Check shapes, index ranges and finiteness; InputError naming ``where`` (and ``problem``,
+        what an invalid model means there)."""
         n, m, L = self.n_vertices, self.n_faces, self.n_parts
         J = self.n_joints
 
         def bad(msg: str) -> InputError:
-            return InputError(f"{where}: corrupt model: {msg}")
+            return InputError(f"{where}: {problem}: {msg}")
 
         if self.template_vertices.ndim != 2 or self.template_vertices.shape[1] != 3:
             raise bad(f"template_vertices shape {self.template_vertices.shape}, expected (n, 3)")
@@ -329,8 +353,9 @@ class ScapeModel:
         if len(self.triangle_joints) and J and (self.triangle_joints.min() < 0 or self.triangle_joints.max() >= J):
             raise bad("triangle_joints out of range")
         for name in ("template_vertices", "joint_centres", "regression"):
-            if not np.isfinite(getattr(self, name)).all():
-                raise bad(f"{name} has NaN or infinite values")
+            a = np.asarray(getattr(self, name))
+            if not np.isfinite(a).all():
+                raise bad(f"{name} has {int((~np.isfinite(a)).sum())} of {a.size} values NaN or infinite")
         if self.anchor not in ("mean", "vertex") or not (0 <= self.anchor_vertex < n):
             raise bad(f"anchor {self.anchor!r} / anchor_vertex {self.anchor_vertex}")
         if (self.shape_mean is None) != (self.shape_basis is None):
@@ -338,6 +363,15 @@ class ScapeModel:
         if self.shape_mean is not None:
             if self.shape_mean.shape != (m, 9) or self.shape_basis.ndim != 3 or self.shape_basis.shape[1:] != (m, 9):
                 raise bad(f"shape model shapes {self.shape_mean.shape}, {self.shape_basis.shape}")
+            for name in ("shape_mean", "shape_basis"):
+                a = np.asarray(getattr(self, name))
+                if not np.isfinite(a).all():
+                    raise bad(f"{name} has {int((~np.isfinite(a)).sum())} of {a.size} values NaN or infinite")
+        if self.pose_prior is not None:
+            for name in ("mean_twist", "precision"):
+                a = np.asarray(getattr(self.pose_prior, name), np.float64)
+                if not np.isfinite(a).all():
+                    raise bad(f"pose_prior.{name} has {int((~np.isfinite(a)).sum())} of {a.size} values NaN or infinite")
         if self.pose_candidates is not None and (self.pose_candidates.ndim != 3 or self.pose_candidates.shape[1:] != (J, 3)
                                                  or not np.isfinite(self.pose_candidates).all()):
             raise bad(f"pose_candidates shape {self.pose_candidates.shape}, expected (K, {J}, 3), finite")
@@ -382,6 +416,28 @@ class PoseLearningSettings:
     ridge: float = 1e-4
     prior_min_sd_deg: float = 3.0
 
+    def __post_init__(self) -> None:
+        """InputError naming the field (and its ``scape learn-pose`` flag) unless every value is a
+        finite number in its range: n_parts >= 2 (the regression needs a joint), n_patches >= 1,
+        em_iterations >= 0, seed >= 0 (integers); potts, smoothness, ridge >= 0; joint_ridge and
+        identity_weight > 0 (they keep the joint and Q solves positive definite);
+        0 < prior_min_sd_deg <= 180."""
+        flags = {"n_parts": "--parts", "seed": "--seed", "smoothness": "--smoothness", "ridge": "--ridge"}
+
+        def w(name: str) -> str:
+            return f"PoseLearningSettings.{name}" + (f" ({flags[name]})" if name in flags else "")
+
+        check_int(w("n_parts"), self.n_parts, 2)
+        check_int(w("n_patches"), self.n_patches, 1)
+        check_number(w("potts"), self.potts, 0.0)
+        check_int(w("em_iterations"), self.em_iterations, 0)
+        check_number(w("joint_ridge"), self.joint_ridge, 0.0, low_open=True)
+        check_int(w("seed"), self.seed, 0)
+        check_number(w("smoothness"), self.smoothness, 0.0)
+        check_number(w("identity_weight"), self.identity_weight, 0.0, low_open=True)
+        check_number(w("ridge"), self.ridge, 0.0)
+        check_number(w("prior_min_sd_deg"), self.prior_min_sd_deg, 0.0, low_open=True, high=180.0)
+
 
 def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
                      settings: PoseLearningSettings = PoseLearningSettings(),
@@ -390,32 +446,54 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
 
     X (n, 3) m template; F (m, 3); Ys (N, n, 3) m instances (the template itself may be one of
     them, and should be: it anchors Q = I at the template pose). Raises InputError (naming
-    ``where``) with fewer than MIN_POSES instances or degenerate template triangles.
+    ``where``) with fewer than MIN_POSES instances, degenerate template triangles, meshes that
+    do not move (:func:`~scape_core.model.skeleton.recover_skeleton`) or a learned array that is
+    not finite. Joints that barely move and tiny parts are logged as warnings and listed in
+    ``settings["skeleton"]["warnings"]``.
     """
     t0 = time.perf_counter()
+    if not isinstance(settings, PoseLearningSettings):
+        raise InputError(f"{where}: settings must be PoseLearningSettings, got {type(settings).__name__}")
     X = np.asarray(X, np.float64)
     F = np.asarray(F, np.int64)
     Ys = np.asarray(Ys, np.float64)
     check_triangles(X, F, where + " (template)")
+    if Ys.ndim != 3 or Ys.shape[1:] != X.shape:
+        raise InputError(f"{where}: meshes must be (N, {len(X)}, 3) like the template, got {Ys.shape}")
+    if not np.isfinite(Ys).all():
+        raise InputError(f"{where}: {int((~np.isfinite(Ys).all(axis=2)).sum())} mesh vertices are NaN or infinite")
     if len(Ys) < MIN_POSES:
         raise InputError(f"{where}: {len(Ys)} poses, the pose regression needs at least {MIN_POSES}")
     s = settings
     skel, sdiag = recover_skeleton(X, Ys, F, s.n_parts, n_patches=s.n_patches, potts=s.potts,
-                                   em_iterations=s.em_iterations, joint_ridge=s.joint_ridge, seed=s.seed)
+                                   em_iterations=s.em_iterations, joint_ridge=s.joint_ridge, seed=s.seed,
+                                   where=where)
+    _check_learned(where, "joint centres", skel.joint_centres,
+                   f"joint_ridge={s.joint_ridge:g} too small for joints that barely move, or extreme coordinates")
     t1 = time.perf_counter()
     R, _ = part_motions(X, Ys, F, skel.face_parts, skel.n_parts)
     Q = estimate_deformations(X, F, Ys, skel.face_parts, R, smoothness=s.smoothness,
                               identity_weight=s.identity_weight)
+    _check_learned(where, "pose deformations Q", Q,
+                   f"smoothness={s.smoothness:g} / identity_weight={s.identity_weight:g} make the Q solve "
+                   f"singular or overflow, or extreme coordinates")
     t2 = time.perf_counter()
     tj = triangle_joints(skel, X, F)
     A = fit_regression(Q, skel.joint_twists(R), tj, s.ridge)
+    _check_learned(where, "regression coefficients", A,
+                   f"ridge={s.ridge:g} leaves the twist regression singular or overflows")
     prior = learn_pose_prior(R, skel.part_parent, s.prior_min_sd_deg)
+    _check_learned(where, "pose prior", np.concatenate([prior.mean_twist.ravel(), prior.precision.ravel()]),
+                   f"prior_min_sd_deg={s.prior_min_sd_deg:g}")
     t3 = time.perf_counter()
     info = {
         "learning": {k: getattr(s, k) for k in s.__dataclass_fields__},
         "n_instances": int(len(Ys)),
         "skeleton": {"part_sizes": list(sdiag.part_sizes), "potts_lambda_m2": sdiag.potts_lambda,
-                     "em_iterations": sdiag.em_iterations},
+                     "em_iterations": sdiag.em_iterations,
+                     "largest_patch_rotation_deg": round(sdiag.largest_patch_rotation_deg, 3),
+                     "joint_max_rotation_deg": [round(a, 3) for a in sdiag.joint_max_rotation_deg],
+                     "warnings": list(sdiag.warnings)},
         "seconds": {"skeleton": t1 - t0, "deformations": t2 - t1, "regression": t3 - t2, "total": t3 - t0},
     }
     log.info("pose model learned from %d meshes in %.1f s (skeleton %.1f, Q %.1f, regression %.1f)",
@@ -425,6 +503,15 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
         joint_parent=skel.joint_parent, joint_child=skel.joint_child, joint_centres=skel.joint_centres,
         triangle_joints=tj, regression=A, settings=info, pose_prior=prior,
     )
+
+
+def _check_learned(where: str, what: str, a: np.ndarray, cause: str) -> None:
+    """InputError when a learned array has NaN or infinite values: nothing is written then."""
+    a = np.asarray(a)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        raise InputError(f"{where}: the learned {what} have {int(bad.sum())} of {a.size} values NaN or infinite "
+                         f"(likely cause: {cause}); no model was written")
 
 
 @dataclass(frozen=True, eq=False)  # array fields: compare explicitly

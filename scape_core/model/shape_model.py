@@ -42,8 +42,9 @@ from scape_core.geometry.mesh import (
     mean_edge_length,
     template_edges,
 )
-from scape_core.geometry.sparse import factorize
+from scape_core.model.pose_model import factorize_spd
 from scape_core.model.skeleton import part_motions
+from scape_core.settings_groups import check_int, check_number
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,14 @@ class ShapeLearningSettings:
     n_components: int = 10
     smoothness: float = 0.1
     identity_weight: float = 1e-4
+
+    def __post_init__(self) -> None:
+        """InputError naming the field (and its ``scape learn-shape`` flag) unless n_components is
+        an integer >= 1, smoothness a finite number >= 0 (a negative one makes the S solve
+        indefinite) and identity_weight a finite number > 0 (it keeps the solve positive definite)."""
+        check_int("ShapeLearningSettings.n_components (--components)", self.n_components, 1)
+        check_number("ShapeLearningSettings.smoothness (--smoothness)", self.smoothness, 0.0)
+        check_number("ShapeLearningSettings.identity_weight", self.identity_weight, 0.0, low_open=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,8 +122,11 @@ def estimate_shape_deformations(
 
     ``model``: a :class:`~scape_core.model.scape_model.ScapeModel` (template, parts, pose regression);
     ``Ys`` (N, n, 3) m instances in the template's topology; ``R`` (N, L, 3, 3) part rotations
-    (default: per-part Procrustes against the template). Returns (S, R).
+    (default: per-part Procrustes against the template); ``smoothness`` >= 0 and
+    ``identity_weight`` > 0 (InputError otherwise). Returns (S, R).
     """
+    check_number("shape deformations: smoothness", smoothness, 0.0)
+    check_number("shape deformations: identity_weight", identity_weight, 0.0, low_open=True)
     X = model.template_vertices
     F = model.faces
     Ys = np.asarray(Ys, np.float64)
@@ -139,7 +151,9 @@ def estimate_shape_deformations(
         t = np.einsum("kba,kjb->kja", R[i][model.face_parts], v)             # R^T v (m, 2, 3)
         D = np.einsum("kja,kjb->kab", u, u) + eps * np.eye(3)
         A = sp.coo_matrix((D.reshape(-1), (rows, cols)), shape=(3 * m, 3 * m)).tocsr() + Lap
-        solve, _ = factorize(A.tocsc(), backend)
+        solve, _ = factorize_spd(A.tocsc(), backend, f"shape deformations (body mesh {i})",
+                                 f"smoothness={smoothness:g} / identity_weight={identity_weight:g}, or the "
+                                 f"pose model's deformations are degenerate")
         B = np.einsum("kjc,kjr->kcr", u, t) + eps * np.eye(3)                # [k, c, r]
         sol = np.asarray(solve(B.reshape(3 * m, 3))).reshape(m, 3, 3)        # [k, c, r] = S[r, c]
         S[i] = sol.transpose(0, 2, 1)
@@ -154,11 +168,12 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     ``model``: a ScapeModel with a pose model; ``X`` (n, 3), ``F`` (m, 3): the meshes' template
     (checked against the model's; None skips the check); ``Ys`` (N, n, 3) m: N >= 2 people (the
     same person twice adds nothing). Returns (model with ``shape_mean``/``shape_basis`` and
-    ``settings["shape"]``, :class:`ShapeStats`). Raises InputError naming ``where``.
+    ``settings["shape"]``, :class:`ShapeStats`). Raises InputError naming ``where`` (also when a
+    learned array is not finite: nothing is attached then).
     """
     t0 = time.perf_counter()
-    s = settings or ShapeLearningSettings(n_components=n_components)
-    s = replace(s, n_components=n_components)
+    if settings is not None and not isinstance(settings, ShapeLearningSettings):
+        raise InputError(f"{where}: settings must be ShapeLearningSettings, got {type(settings).__name__}")
     Ys = np.asarray(Ys, np.float64)
     if F is not None:
         F = np.asarray(F)
@@ -172,11 +187,17 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
         raise InputError(f"{where}: {len(Ys)} body mesh(es); the shape PCA needs at least 2 people")
     if not np.isfinite(Ys).all():
         raise InputError(f"{where}: body meshes contain NaN or infinite coordinates")
-    if n_components < 1:
-        raise InputError(f"{where}: n_components must be >= 1, got {n_components}")
+    if isinstance(n_components, (bool, np.bool_)) or not isinstance(n_components, (int, np.integer)) \
+            or n_components < 1:
+        raise InputError(f"{where}: n_components must be an integer >= 1, got {n_components!r}")
+    s = settings or ShapeLearningSettings(n_components=n_components)
+    s = replace(s, n_components=n_components)
     check_triangles(model.template_vertices, model.faces, where + " (template)")
     N, m = len(Ys), model.n_faces
     S, R = estimate_shape_deformations(model, Ys, smoothness=s.smoothness, identity_weight=s.identity_weight)
+    _check_learned(where, "shape deformations S", S,
+                   f"smoothness={s.smoothness:g} / identity_weight={s.identity_weight:g} make the S solve singular "
+                   f"or overflow, the pose model's deformations are extreme, or the meshes have extreme coordinates")
     t1 = time.perf_counter()
     flat = S.reshape(N, m * 9)
     mu = flat.mean(axis=0)
@@ -197,6 +218,8 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     basis = U * np.sqrt(var[:d])[:, None]                               # unit-variance coefficients
     coeffs = (C @ U.T) / np.where(var[:d] > 0, np.sqrt(var[:d]), 1.0)   # (N, d)
     frac = var[:d] / total if total > 0 else np.zeros(d)
+    _check_learned(where, "shape PCA (mean and basis)", np.concatenate([mu, basis.ravel()]),
+                   "the shape deformations overflow in the PCA")
     t2 = time.perf_counter()
     # diagnostics: re-synthesis from the estimated S and from its projection
     Sd = (mu + coeffs @ basis).reshape(N, m, 3, 3)
@@ -216,6 +239,15 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     log.info("shape model: %d people, %d components (%.1f %% of the variance) in %.1f s", N, d,
              100 * frac.sum(), t3 - t0)
     return out, stats
+
+
+def _check_learned(where: str, what: str, a: np.ndarray, cause: str) -> None:
+    """InputError when a learned array has NaN or infinite values (nothing is attached or written)."""
+    a = np.asarray(a)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        raise InputError(f"{where}: the learned {what} have {int(bad.sum())} of {a.size} values NaN or infinite "
+                         f"(likely cause: {cause}); no model was written")
 
 
 def project_shape(model: Any, S: np.ndarray) -> np.ndarray:

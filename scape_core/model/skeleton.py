@@ -37,6 +37,19 @@ adjacency graph weighted by shared boundary length, rooted at the most central p
 hop distance to the others; ties to the larger part). Joint j links parent part
 ``joint_parent[j]`` to child part ``joint_child[j]``; its relative rotation in instance i is
 ``R^i_parent^T R^i_child`` and its twist follows :func:`scape_core.geometry.rotations.twist`.
+
+**Motion checks.** Parts can only be found where the meshes move. Before segmenting,
+:func:`region_rotations_deg` measures how far every over-segmentation patch turns in every mesh
+relative to the template, once each mesh's overall rigid motion is removed; when no patch turns
+by ``MIN_MOTION_DEG`` (1 deg) the data set is refused (the same pose N times, or one pose turned
+rigidly). Measured: the anny pose data sets (``scape subjects --poses 8`` and ``--poses 12``,
+seed 1) turn their patches by up to 175-178 deg (median patch 4-37 deg); 9 identical meshes by
+2.4e-6 deg; 9 identical meshes with 1 mm vertex noise by 3.5 deg. After segmenting, joints that
+never rotate by ``MIN_JOINT_MOTION_DEG`` (5 deg) across the meshes and parts with fewer than
+``TINY_PART_FRACTION`` of the triangles are reported as warnings (logged, and kept in the
+diagnostics): on those data sets the least-moving joint turns by 8.9 deg (8 poses) and 27.7 deg
+(12 poses), the smallest part has 42 and 167 of 26692 triangles; with 1 mm noise alone every
+joint stays under 1.9 deg, and the identical meshes give parts of 6-23 triangles.
 """
 
 from __future__ import annotations
@@ -68,6 +81,56 @@ from scape_core.model.segmentation import (
 )
 
 log = logging.getLogger(__name__)
+
+
+#: The data set is refused when no surface patch turns by this much (deg) in any mesh relative
+#: to the template, after removing each mesh's overall rigid motion (module docstring).
+MIN_MOTION_DEG = 1.0
+
+#: A joint that never rotates by this much (deg) across the meshes is reported (module docstring).
+MIN_JOINT_MOTION_DEG = 5.0
+
+#: Parts with fewer triangles than this fraction of the template's (at least 3) are reported.
+TINY_PART_FRACTION = 0.001
+
+
+def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Angles (deg) of rotations (..., 3, 3)."""
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def region_rotations_deg(X: np.ndarray, Ys: np.ndarray, F: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(N, G) how far (deg) every region (triangle label 0..G-1) turns in every instance relative
+    to the template, after removing the instance's overall rigid motion: the angle of
+    ``R_all^T R_region`` where both are Procrustes rotations (the region's vertices, each weighted
+    by how many of the region's triangles it touches, as :func:`part_motions`; the whole mesh's
+    with the same weights summed over the regions). Regions without triangles give 0. Sparse sums, one instance at a time
+    (memory O(n))."""
+    X = np.asarray(X, np.float64)
+    Ys = np.asarray(Ys, np.float64)
+    F = np.asarray(F, np.int64)
+    labels = np.asarray(labels, np.int64)
+    n, N, G = len(X), len(Ys), int(labels.max()) + 1
+    W = vertex_face_counts(F, labels, n, G).T.tocsr()                 # (G, n)
+    total = np.asarray(W.sum(axis=0))                                 # (1, n): the same weights, all regions
+    Wt = sp.vstack([W, sp.csr_matrix(total)]).tocsr()                 # row G: the whole mesh
+    w = np.asarray(Wt.sum(axis=1)).ravel()
+    wsafe = np.where(w > 0, w, 1.0)
+    cx = (Wt @ X) / wsafe[:, None]                                   # (G+1, 3)
+    out = np.empty((N, G))
+    for i in range(N):
+        Y = Ys[i]
+        cy = (Wt @ Y) / wsafe[:, None]
+        syx = (Wt @ (Y[:, :, None] * X[:, None, :]).reshape(n, 9)).reshape(-1, 3, 3)
+        H = syx - w[:, None, None] * cy[:, :, None] * cx[:, None, :]
+        U, _, Vt = np.linalg.svd(H)
+        d = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
+        U[:, :, 2] *= d[:, None]
+        R = U @ Vt                                                   # (G+1, 3, 3): y ~ R x
+        out[i] = _rotation_angle_deg(np.einsum("ba,gbc->gac", R[G], R[:G]))
+    out[:, w[:G] <= 0] = 0.0
+    return out
 
 
 def weighted_part_motions(
@@ -292,6 +355,13 @@ class SkeletonDiagnostics:
     boundary_edges: int
     part_sizes: tuple[int, ...]
     seconds: float
+    #: the largest turn (deg) of any over-segmentation patch in any instance, overall rigid
+    #: motion removed (:func:`region_rotations_deg`)
+    largest_patch_rotation_deg: float = float("nan")
+    #: (J,) the largest rotation (deg) of every joint across the instances
+    joint_max_rotation_deg: tuple[float, ...] = ()
+    #: what the motion checks found questionable (also logged as warnings)
+    warnings: tuple[str, ...] = ()
 
 
 def recover_skeleton(
@@ -306,13 +376,16 @@ def recover_skeleton(
     extra_parts: int | None = None,
     joint_ridge: float = 0.01,
     seed: int = 0,
+    where: str = "pose data set",
 ) -> tuple[Skeleton, SkeletonDiagnostics]:
     """Segment the template into ``n_parts`` rigid parts and build joints and tree (module docstring).
 
     X (n, 3) m template; Ys (N, n, 3) m registered instances (may include the template itself);
     F (m, 3). ``n_patches`` initial over-segmentation size; ``potts`` the dimensionless Potts weight
     (lambda = potts * N * h^2); ``em_iterations`` EM rounds; ``joint_ridge`` rad^2; ``seed`` for the
-    farthest-point start and ICM's random halves. Raises InputError for bad arguments.
+    farthest-point start and ICM's random halves. Raises InputError for bad arguments, and
+    (naming ``where``) when the instances do not move (module docstring, motion checks); logs a
+    warning for joints that barely move and for tiny parts.
     """
     t0 = time.perf_counter()
     X = np.asarray(X, np.float64)
@@ -330,6 +403,12 @@ def recover_skeleton(
     n_grow = min(n_grow, len(F))
     n_patches = max(min(n_patches, len(F)), n_grow)
     patches = over_segment(X, F, adj, n_patches, seed)
+    largest = float(region_rotations_deg(X, Ys, F, patches).max())
+    if not largest >= MIN_MOTION_DEG:
+        raise InputError(
+            f"{where}: the meshes do not move, so no parts can be found: {N} meshes, largest rotation of a "
+            f"surface patch {largest:.2g} deg relative to the template (each mesh's overall rigid motion "
+            f"removed; at least {MIN_MOTION_DEG:g} deg needed); a pose data set needs the person in different poses")
     labels = agglomerate(X, Ys, F, adj, patches, n_grow)
 
     h = mean_edge_length(X, F)
@@ -348,11 +427,42 @@ def recover_skeleton(
     root, parent, jp, jc, c0 = build_tree(X, F, labels, L, adj)
     centres = estimate_joint_centres(R, t, jp, jc, c0, joint_ridge)
     D = data_costs(X, Ys, F, R, t)
+    skel = Skeleton(labels.astype(np.int64), root, parent, jp, jc, centres)
+    sizes = np.bincount(labels, minlength=L)
+    jmax = np.degrees(np.linalg.norm(skel.joint_twists(R), axis=-1)).max(axis=0) if len(jp) else np.zeros(0)
+    warnings = _motion_warnings(where, N, len(F), sizes, jmax, jp, jc)
+    for w in warnings:
+        log.warning("%s", w)
     diag = SkeletonDiagnostics(
         n_patches=int(patches.max()) + 1, potts_lambda=float(lam), em_iterations=it,
         data_energy=float(D[np.arange(len(F)), labels].sum()),
         boundary_edges=int((labels[adj[:, 0]] != labels[adj[:, 1]]).sum()),
-        part_sizes=tuple(int(s) for s in np.bincount(labels, minlength=L)), seconds=time.perf_counter() - t0,
+        part_sizes=tuple(int(s) for s in sizes), seconds=time.perf_counter() - t0,
+        largest_patch_rotation_deg=largest, joint_max_rotation_deg=tuple(float(a) for a in jmax),
+        warnings=tuple(warnings),
     )
     log.info("skeleton: %d parts, %d joints, root %d, %.1f s", L, len(jp), root, diag.seconds)
-    return Skeleton(labels.astype(np.int64), root, parent, jp, jc, centres), diag
+    return skel, diag
+
+
+def _motion_warnings(where: str, n_instances: int, n_faces: int, sizes: np.ndarray, jmax: np.ndarray,
+                     jp: np.ndarray, jc: np.ndarray) -> list[str]:
+    """The questionable parts of a segmentation (module docstring): joints that barely rotate,
+    tiny parts. One message per kind, with the numbers."""
+    out = []
+    still = np.flatnonzero(jmax < MIN_JOINT_MOTION_DEG)
+    if len(still):
+        pairs = ", ".join(f"{int(jp[j])}-{int(jc[j])} ({jmax[j]:.2g} deg)" for j in still[np.argsort(jmax[still])][:6])
+        out.append(
+            f"{where}: {len(still)} of {len(jmax)} joints never rotate by {MIN_JOINT_MOTION_DEG:g} deg across the "
+            f"{n_instances} meshes (parent-child parts: {pairs}{', ...' if len(still) > 6 else ''}): the parts they "
+            f"separate barely move relative to each other, so those boundaries are guesses; use poses that bend "
+            f"every joint, or fewer parts")
+    thr = max(3, int(np.ceil(TINY_PART_FRACTION * n_faces)))
+    tiny = np.flatnonzero(sizes < thr)
+    if len(tiny):
+        out.append(
+            f"{where}: {len(tiny)} of {len(sizes)} parts have fewer than {thr} triangles (sizes "
+            f"{', '.join(str(int(sizes[p])) for p in tiny[np.argsort(sizes[tiny])][:8])}{', ...' if len(tiny) > 8 else ''}"
+            f" of {n_faces}): the data set does not support that many parts; use more varied poses, or fewer parts")
+    return out

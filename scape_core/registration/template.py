@@ -31,6 +31,21 @@ log = logging.getLogger(__name__)
 
 DEFAULT_VERTICES = 12500
 
+#: The fewest distinct scan points a template is built from (what ``validate_scan`` asks of the
+#: point count, asked again of the distinct points and after the outlier test).
+MIN_TEMPLATE_POINTS = 1000
+
+#: The smallest bounding-box diagonal (m) of a template scan: a body is about 2 m; points within
+#: 1 cm are not a body surface (or not in metres).
+MIN_EXTENT_M = 0.01
+
+#: The smallest ratio of the centred points' least to largest standard deviation (a standing body:
+#: about 0.2): below it the points lie on a plane or a line and enclose no volume.
+MIN_THICKNESS_RATIO = 0.01
+
+#: What a template scan must be, said by every refusal.
+_NEEDS = "a template scan must sample a closed body surface (in metres)"
+
 
 @dataclass(frozen=True)
 class TemplateResult:
@@ -83,7 +98,7 @@ def _clean(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return V[used], inv.reshape(-1, 3).astype(np.int64)
 
 
-def decimate(V: np.ndarray, F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+def decimate(V: np.ndarray, F: np.ndarray, n_vertices: int, where: str = "template") -> tuple[np.ndarray, np.ndarray]:
     """Quadric-error decimation (open3d) of a closed mesh to about ``n_vertices`` vertices.
 
     Retries with slightly different targets until the result is a clean closed manifold.
@@ -115,7 +130,35 @@ def decimate(V: np.ndarray, F: np.ndarray, n_vertices: int) -> tuple[np.ndarray,
         if chk["watertight"] and chk["edge_manifold"] and chk["winding_consistent"]:
             return V2, F2
     V2, F2, chk = last
-    raise InputError(f"template: decimation to {n_vertices} vertices did not give a closed manifold mesh ({chk})")
+    raise InputError(f"{where}: decimation to {n_vertices} vertices did not give a closed manifold mesh ({chk}); "
+                     f"the points may not sample one closed surface (or try another --depth or --vertices)")
+
+
+def check_point_spread(P: np.ndarray, where: str = "template scan") -> None:
+    """InputError naming ``where`` unless the points ``P`` (p, 3) can enclose a body: at least
+    MIN_TEMPLATE_POINTS distinct points, a bounding-box diagonal of at least MIN_EXTENT_M and
+    centred points of full rank (least / largest standard deviation at least MIN_THICKNESS_RATIO;
+    a plane or a line encloses nothing). What Poisson reconstruction and the normal orientation
+    (qhull) need; checked before either runs."""
+    P = np.asarray(P, np.float64)
+    ext = P.max(axis=0) - P.min(axis=0)
+    diag = float(np.linalg.norm(ext))
+    if diag < MIN_EXTENT_M:
+        raise InputError(f"{where}: all {len(P)} points lie within {diag:.3g} m (bounding box "
+                         f"{ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g} m, at least {MIN_EXTENT_M:g} m across "
+                         f"needed); {_NEEDS}")
+    n_distinct = len(np.unique(P, axis=0))
+    if n_distinct < MIN_TEMPLATE_POINTS:
+        raise InputError(f"{where}: only {n_distinct} distinct points (of {len(P)}), need at least "
+                         f"{MIN_TEMPLATE_POINTS}; {_NEEDS}")
+    sd = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov((P - P.mean(axis=0)).T)), 0.0))[::-1]   # descending
+    if sd[1] < MIN_THICKNESS_RATIO * sd[0]:
+        raise InputError(f"{where}: the points lie on a line (standard deviations {sd[0]:.3g}, {sd[1]:.3g}, "
+                         f"{sd[2]:.3g} m along their principal axes); {_NEEDS}")
+    if sd[2] < MIN_THICKNESS_RATIO * sd[0]:
+        raise InputError(f"{where}: the points lie on a plane (standard deviations {sd[0]:.3g}, {sd[1]:.3g}, "
+                         f"{sd[2]:.3g} m along their principal axes, the least under {MIN_THICKNESS_RATIO:g} x "
+                         f"the largest); {_NEEDS}")
 
 
 def build_template(
@@ -125,25 +168,50 @@ def build_template(
     depth: int = 9,
     point_weight: float = 4.0,
     remove_outlier_points: bool = True,
+    where: str = "template scan",
 ) -> TemplateResult:
     """Closed, manifold, hole-filled template from a scan of the template pose.
 
     points (p, 3), normals (p, 3) oriented outward (or None: estimated and oriented by
-    consistent tangent planes, slower and less reliable); n_vertices: target size;
-    depth: Poisson octree depth (9 -> ~4 mm cells over a 2 m body); point_weight: the
-    screening weight (interpolation of the samples). Raises InputError on bad input or
-    when no closed manifold mesh results.
+    consistent tangent planes, slower and less reliable); n_vertices: target size (>= 100);
+    depth: Poisson octree depth (1-12; 9 -> ~4 mm cells over a 2 m body); point_weight: the
+    screening weight (interpolation of the samples). Raises InputError naming ``where`` on bad
+    input (too few or degenerate points: :func:`check_point_spread`), when a solver fails on the
+    points (qhull, Poisson) or when no closed manifold mesh results.
     """
-    import open3d as o3d
+    from scipy.spatial import QhullError
 
     t0 = time.perf_counter()
-    P, N = validate_scan(points, normals, where="template scan", min_points=1000)
-    if n_vertices < 100:
-        raise InputError(f"template: --vertices must be >= 100, got {n_vertices}")
+    P, N = validate_scan(points, normals, where=where, min_points=MIN_TEMPLATE_POINTS)
+    if isinstance(n_vertices, (bool, np.bool_)) or not isinstance(n_vertices, (int, np.integer)) or n_vertices < 100:
+        raise InputError(f"template: --vertices must be an integer >= 100, got {n_vertices!r}")
+    if isinstance(depth, (bool, np.bool_)) or not isinstance(depth, (int, np.integer)) or not 1 <= depth <= 12:
+        raise InputError(f"template: --depth must be an integer from 1 to 12 (the Poisson octree depth), got {depth!r}")
+    if not (isinstance(point_weight, (int, float, np.integer, np.floating)) and np.isfinite(point_weight)
+            and point_weight >= 0):
+        raise InputError(f"template: point_weight must be a finite number >= 0, got {point_weight!r}")
+    check_point_spread(P, where)
     if remove_outlier_points:
         keep = remove_outliers(P)
         P = P[keep]
         N = N[keep] if N is not None else None
+        if len(P) < MIN_TEMPLATE_POINTS:
+            raise InputError(f"{where}: only {len(P)} points pass the outlier test (of {len(keep)}), need at "
+                             f"least {MIN_TEMPLATE_POINTS}; {_NEEDS}")
+        check_point_spread(P, where + " (after the outlier test)")
+    try:
+        return _build_template(P, N, n_vertices, depth, point_weight, t0, where)
+    except (QhullError, RuntimeError, np.linalg.LinAlgError) as exc:
+        # open3d reports qhull's and its own failures as RuntimeError: one line, naming the scan
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{where}: building the template failed ({first}); {_NEEDS}") from None
+
+
+def _build_template(P: np.ndarray, N: np.ndarray | None, n_vertices: int, depth: int, point_weight: float,
+                    t0: float, where: str) -> TemplateResult:
+    """:func:`build_template` once the points are checked: normals, Poisson, decimation."""
+    import open3d as o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     if N is None:
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
@@ -161,10 +229,14 @@ def build_template(
     t_poisson = time.perf_counter() - t0
     V = np.asarray(mesh.vertices, dtype=np.float64).copy()
     F = np.asarray(mesh.triangles, dtype=np.int64).copy()
+    if len(F) == 0:
+        raise InputError(f"{where}: Poisson reconstruction (depth {depth}) gave no surface; {_NEEDS}")
     V, F = _largest_component(*_clean(V, F))
+    if len(F) == 0:
+        raise InputError(f"{where}: Poisson reconstruction (depth {depth}) gave only degenerate triangles; {_NEEDS}")
     chk0 = mesh_checks(V, F)   # marching cubes may leave a few stray boundary edges; decimate() repairs
-    Vd, Fd = decimate(V, F, n_vertices)
-    check_template(Vd, Fd)
+    Vd, Fd = decimate(V, F, n_vertices, where)
+    check_template(Vd, Fd, where + " (the built template)")
     # distance of the template to the scan points it was built from (how faithful the fill is where data exist)
     from scipy.spatial import cKDTree
 
@@ -181,16 +253,33 @@ def build_template(
     return TemplateResult(Vd, Fd, diag)
 
 
-def template_from_mesh(V: np.ndarray, F: np.ndarray, n_vertices: int | None = None) -> TemplateResult:
+def check_usable_template(V: np.ndarray, F: np.ndarray, where: str = "template") -> None:
+    """:func:`~scape_core.geometry.mesh.check_template`, whose message for a mesh that is not a
+    clean manifold says that ``scape template`` on it rebuilds a usable template from its points."""
+    try:
+        check_template(V, F, where)
+    except InputError as exc:
+        msg = str(exc)
+        if any(k in msg for k in ("not manifold", "not a clean mesh", "zero-area", "expected a triangle mesh")):
+            name = where if where != "template" else "MESH"
+            raise InputError(f"{msg}; it cannot be used as it is, but `scape template {name} --out T.ply` "
+                             f"(without --oracle) rebuilds a closed manifold template from its points") from None
+        raise
+
+
+def template_from_mesh(V: np.ndarray, F: np.ndarray, n_vertices: int | None = None,
+                       where: str = "template") -> TemplateResult:
     """Use an existing closed mesh as the template (the ``oracle`` ablation uses the GT mesh).
 
-    With ``n_vertices`` it is decimated to that size; otherwise kept as is. Checked manifold.
+    With ``n_vertices`` it is decimated to that size; otherwise kept as is. Checked manifold:
+    InputError naming ``where`` otherwise, saying that ``scape template`` on the mesh (it reads
+    the vertices and normals as a scan and rebuilds the surface) makes a usable template.
     """
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    check_template(V, F)
+    check_usable_template(V, F, where)
     if n_vertices is not None and n_vertices < len(V):
-        V, F = decimate(V, F, n_vertices)
+        V, F = decimate(V, F, n_vertices, where)
     return TemplateResult(V, F, {"method": "mesh", **mesh_checks(V, F)})
 
 

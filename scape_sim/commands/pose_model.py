@@ -32,19 +32,26 @@ def learn_pose(
 ) -> None:
     """Learn the articulated skeleton and the SCAPE pose deformation model from registered meshes."""
     from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model, load_registered_meshes
+    from scape_core.validate import check_output_file
 
     t0 = time.time()
+    # refused before any work: a --out that is a folder or lies under a file, a bad setting
+    check_output_file(out)
+    settings = PoseLearningSettings(n_parts=parts, seed=seed, smoothness=smoothness, ridge=ridge)
     X, F, Ys, names = load_registered_meshes(mesh_dir, template)
     typer.echo(f"read {len(Ys)} meshes ({len(X)} vertices, {len(F)} triangles), template {names[0]}", err=True)
-    settings = PoseLearningSettings(n_parts=parts, seed=seed, smoothness=smoothness, ridge=ridge)
     model = learn_pose_model(X, F, Ys, settings, where=str(mesh_dir))
     model = dataclasses.replace(model, settings={**model.settings, "template": names[0], "meshes": names})
     model.save(out)
     s = model.settings["seconds"]
+    sk = model.settings["skeleton"]
+    n_warn = len(sk.get("warnings", []))
     typer.echo(
         f"wrote {out}: {model.n_parts} parts, {model.n_joints} joints, learned from {len(Ys)} meshes in "
         f"{s['total']:.1f} s (skeleton {s['skeleton']:.1f}, Q {s['deformations']:.1f}, regression "
-        f"{s['regression']:.1f}); total {time.time() - t0:.1f} s"
+        f"{s['regression']:.1f}); total {time.time() - t0:.1f} s; largest patch rotation "
+        f"{sk['largest_patch_rotation_deg']:.1f} deg"
+        + (f"; {n_warn} warning{'s' if n_warn > 1 else ''} about the skeleton (logged above)" if n_warn else "")
     )
 
 

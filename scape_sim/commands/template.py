@@ -26,14 +26,23 @@ def template(
     from scape_core.registration.scan_input import load_scan_file
     from scape_core.registration.template import build_template, template_from_mesh
 
+    from scape_core.validate import check_output_file
+
     if out.suffix.lower() != ".ply":
         raise InputError(f"{out}: the template is written as .ply")
+    # refused before any work: --out (or its .json sidecar) a folder, or under a file; bad sizes
+    check_output_file(out)
+    check_output_file(out.with_suffix(".json"), flag="--out (its .json report)")
+    if vertices < 100:
+        raise InputError(f"--vertices must be >= 100, got {vertices}")
+    if not 1 <= depth <= 12:
+        raise InputError(f"--depth must be from 1 to 12 (the Poisson octree depth), got {depth}")
     if oracle is not None:
         V, F = load_mesh(oracle)
-        res = template_from_mesh(V, F, vertices if vertices < len(V) else None)
+        res = template_from_mesh(V, F, vertices if vertices < len(V) else None, where=str(oracle))
     else:
         P, N = load_scan_file(scan)
-        res = build_template(P, N, n_vertices=vertices, depth=depth)
+        res = build_template(P, N, n_vertices=vertices, depth=depth, where=str(scan))
     diag = dict(res.diagnostics)
     if gt is not None:
         from scape_sim.evaluate.registration import evaluate_template
