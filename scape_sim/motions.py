@@ -135,12 +135,17 @@ def _catmull_rom(times: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.nda
     return 0.5 * ((2 * p1) + (-p0 + p2) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * u**3)
 
 
+#: the highest capture rate (frames per second); optical mocap systems record at 60-480
+MAX_FPS = 1000.0
+
+
 def make_motion(name: str, fps: float = 30.0) -> Motion:
-    """Sample a library motion at ``fps`` (>= 1). Angles stay within the joint limits."""
+    """Sample a library motion at ``fps`` (1 to :data:`MAX_FPS`). Angles stay within the joint limits."""
     if name not in MOTIONS:
         raise InputError(f"unknown motion {name!r}; allowed: {', '.join(MOTIONS)}")
-    if not (np.isfinite(fps) and fps >= 1):
-        raise InputError(f"fps must be >= 1, got {fps}")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.integer, np.floating)) \
+            or not (np.isfinite(fps) and 1 <= fps <= MAX_FPS):
+        raise InputError(f"fps: expected a number from 1 to {MAX_FPS:g} frames per second, got {fps!r}")
     keys, _ = MOTIONS[name]()
     times = np.array([k.time for k in keys])
     angles = np.stack([P.pose_to_array(P.validate_pose(k.pose, where=f"motion {name}")) for k in keys])

@@ -30,13 +30,12 @@ from __future__ import annotations
 
 import math
 import numbers
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from scape_core.errors import InputError
-from scape_core.validate import check_real, read_text
+from scape_core.validate import check_real, read_toml
 
 
 @dataclass(frozen=True)
@@ -115,12 +114,7 @@ def load_thresholds(path: str | Path) -> dict[str, dict[str, float]]:
     InputError naming the file when it is missing, a folder, binary, not UTF-8, not TOML, or
     fails :func:`check_thresholds`."""
     path = Path(path)
-    text = read_text(path, "thresholds TOML file")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
-    return check_thresholds(data, path)
+    return check_thresholds(read_toml(path, "thresholds TOML file"), path)
 
 
 def check_metrics(metrics: Any, where: str | Path = "metrics") -> dict[str, dict]:

@@ -146,14 +146,18 @@ class SweepConfig:
     subjects: int = field(default=2, metadata=spec(min=1, max=100, doc="held-out people per level"))
     poses: tuple[str, ...] = field(default=("heldout_0", "heldout_1"), metadata=spec(
         doc="heldout_K (a pose sampled apart from every data set) or a library pose name"))
-    scheduler: str = field(default="local", metadata=spec(doc="serial, local or tcp://HOST:PORT"))
+    scheduler: str = field(default="local", metadata=spec(
+        doc="serial, local, or cluster (the address from scape run --scheduler or DASK_SCHEDULER_ADDRESS)"))
     workers: int = field(default=2, metadata=spec(min=1, max=256, doc="local dask worker processes"))
     complete: bool = field(default=True, metadata=spec(
         doc="complete every scan with the run's SCAPE model (needs the shape_model stage)"))
 
     def validate(self) -> None:
-        if not (self.scheduler in ("serial", "local") or self.scheduler.startswith("tcp://")):
-            raise ConfigError(f"scheduler: {self.scheduler!r} is not allowed; allowed: serial, local, tcp://HOST:PORT")
+        if self.scheduler not in ("serial", "local", "cluster"):
+            hint = (" (a scenario file may not name a network address: use scheduler = \"cluster\" and give "
+                    "the address to scape run --scheduler, or set DASK_SCHEDULER_ADDRESS)"
+                    if "://" in self.scheduler or ":" in self.scheduler else "")
+            raise ConfigError(f"scheduler: {self.scheduler!r} is not allowed; allowed: serial, local, cluster{hint}")
         names = [lv.name for lv in self.levels]
         if len(set(names)) != len(names):
             raise ConfigError("levels: every level needs its own name")
@@ -223,7 +227,28 @@ def load_scenario(path: str | Path) -> Scenario:
 
     path = Path(path)
     scn = load_toml(path, Scenario)
-    return dataclasses.replace(scn, source=str(path.resolve()))
+    scn = dataclasses.replace(scn, source=str(path.resolve()))
+    check_rigs(scn, where=str(path))
+    return scn
+
+
+def check_rigs(scn: Scenario, where: str) -> None:
+    """Load every rig the scenario names (``scan.rig``, ``sweep.levels[i].rig`` and its heads), so
+    a bad rig fails before any work starts; ConfigError names the scenario file and the key."""
+    from scape_sim.scanner.rig import RigError, load_rig
+
+    items: list[tuple[str, str, tuple[str, ...] | None]] = []
+    if scn.scan is not None:
+        items.append(("scan.rig", scn.scan.rig, None))
+    if scn.sweep is not None:
+        items += [(f"sweep.levels[{i}].rig", lv.rig, lv.heads) for i, lv in enumerate(scn.sweep.levels)]
+    for key, value, heads in items:
+        try:
+            rig = load_rig(resolve_rig(scn, value))
+            if heads:
+                rig.with_heads(list(heads))
+        except RigError as exc:
+            raise ConfigError(f"{where}: {key}: {exc}") from None
 
 
 def resolve_rig(scn: Scenario, value: str) -> str:

@@ -518,6 +518,10 @@ def _generate(model: BodyModel, kind: str, items: list[tuple[str, Phenotype, str
     )
 
 
+#: the most meshes of one data set (as the scenario files allow)
+MAX_MESHES = 1000
+
+
 def generate_datasets(out_dir: str | Path, n_poses: int = 70, n_bodies: int = 37, seed: int = 0,
                       tissue: float = 1.0, stance_jitter: float = 5.0,
                       progress: Progress | None = None) -> dict:
@@ -527,15 +531,19 @@ def generate_datasets(out_dir: str | Path, n_poses: int = 70, n_bodies: int = 37
     ``truth/pose.npz`` and ``truth/body.npz`` (:class:`DatasetTruth`), ``manifest.json``.
     The same arguments give byte-identical files. Returns the manifest.
     """
-    if n_poses < 1:
-        raise InputError(f"--poses must be >= 1, got {n_poses}")
-    if n_bodies < 0:
-        raise InputError(f"--bodies must be >= 0, got {n_bodies}")
-    if not (np.isfinite(tissue) and tissue >= 0):
-        raise InputError(f"--tissue must be >= 0, got {tissue}")
+    from scape_core.validate import check_count, check_memory, check_real
+
+    check_count("--poses", n_poses, 1, MAX_MESHES)
+    check_count("--bodies", n_bodies, 0, MAX_MESHES)
+    check_count("--seed", seed, 0, 2**63 - 1)
+    check_real("--tissue", tissue, 0.0, 5.0)
+    check_real("stance_jitter", stance_jitter, 0.0, 30.0)
     out_dir = Path(out_dir)
     t0 = time.time()
     model = body_model()
+    # the truth files hold every mesh's vertices and per-vertex data: about 10 float64 triples a vertex
+    check_memory("--poses/--bodies", (n_poses + n_bodies) * model.n_vertices * 3 * 8 * 10,
+                 f"{n_poses + n_bodies} meshes of {model.n_vertices} vertices")
     rng = np.random.default_rng(seed)
     pose_rng, body_rng, stance_rng = (np.random.default_rng(s) for s in rng.integers(0, 2**63, size=3))
     pose_person = Phenotype(**POSE_SUBJECT)

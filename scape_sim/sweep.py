@@ -7,10 +7,14 @@ the same result wherever it runs. :func:`run_cases` runs the cases
 - serially (``scheduler="serial"``),
 - on a local dask cluster of worker processes (``scheduler="local"``, the default; the
   cluster binds to 127.0.0.1 only), or
-- on an existing dask.distributed cluster (``scheduler="tcp://HOST:PORT"``). Start one with
-  ``dask scheduler --host 127.0.0.1`` and ``dask worker tcp://127.0.0.1:8786`` on each
-  machine (use the scheduler's real address across machines; the workers need this
-  package installed, and the case function's inputs must be readable where they run).
+- on an existing dask.distributed cluster (``scheduler="cluster"``). Its address comes from
+  the caller (``address=``, ``scape run --scheduler tcp://HOST:PORT``) or from dask's own
+  configuration (``DASK_SCHEDULER_ADDRESS``, or ``scheduler-address`` in dask.config), never
+  from a scenario file: a scenario is data someone may hand you, and must not choose where
+  the tool connects. Start a cluster with ``dask scheduler --host 127.0.0.1`` and
+  ``dask worker tcp://127.0.0.1:8786`` on each machine (use the scheduler's real address
+  across machines; the workers need this package installed, and the case function's inputs
+  must be readable where they run).
 
 Results come back in case order, identical to the serial run: every case runs with one
 BLAS/OpenMP thread and one torch thread wherever it runs (dask workers do so by default),
@@ -22,6 +26,7 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import uuid
 from typing import Any, Callable, Iterable
 
 log = logging.getLogger(__name__)
@@ -57,13 +62,37 @@ class _SingleThreaded:
                 torch.set_num_threads(old)
 
 
+SCHEDULERS = ("serial", "local", "cluster")
+
+
+def cluster_address(address: str | None = None) -> str:
+    """The address of the dask cluster for ``scheduler="cluster"``: ``address`` when given, else
+    dask's ``scheduler-address`` setting (``DASK_SCHEDULER_ADDRESS``); InputError when neither is set."""
+    if address is None:
+        import dask
+
+        address = dask.config.get("scheduler-address", None)
+    if not address:
+        from scape_core.errors import InputError
+
+        raise InputError("scheduler = \"cluster\" needs the cluster's address: pass --scheduler tcp://HOST:PORT "
+                         "to scape run, or set DASK_SCHEDULER_ADDRESS")
+    return str(address)
+
+
 def run_cases(fn: Callable[[dict], dict], cases: list[dict], scheduler: str = "local",
-              workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> list[dict]:
+              workers: int | None = None, progress: Callable[[int, int], None] | None = None,
+              address: str | None = None) -> list[dict]:
     """Run ``fn`` on every case; returns the results in case order.
 
     scheduler: "serial", "local" (a LocalCluster of ``workers`` processes, default the
-    number of cores, bound to 127.0.0.1) or a ``tcp://host:port`` address.
+    number of cores, bound to 127.0.0.1) or "cluster" (an existing cluster at ``address``, or at
+    dask's configured ``scheduler-address``; see :func:`cluster_address`).
     """
+    if scheduler not in SCHEDULERS:
+        from scape_core.errors import InputError
+
+        raise InputError(f"scheduler: {scheduler!r} is not allowed; allowed: {', '.join(SCHEDULERS)}")
     if not cases:
         return []
     fn = _SingleThreaded(fn)
@@ -82,14 +111,12 @@ def run_cases(fn: Callable[[dict], dict], cases: list[dict], scheduler: str = "l
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address=None, silence_logs=logging.WARNING)
         client = Client(cluster)
-    elif scheduler.startswith("tcp://"):
-        client = Client(scheduler)
     else:
-        from scape_core.errors import InputError
-
-        raise InputError(f"--scheduler: {scheduler!r} is not allowed; allowed: serial, local, tcp://HOST:PORT")
+        client = Client(cluster_address(address))
     try:
-        futures = [client.submit(fn, case, key=f"case-{i}", pure=False) for i, case in enumerate(cases)]
+        # keys unique to this call: two sweeps on one long-lived cluster never share a result
+        token = uuid.uuid4().hex[:12]
+        futures = [client.submit(fn, case, key=f"case-{token}-{i}", pure=False) for i, case in enumerate(cases)]
         index = {f.key: i for i, f in enumerate(futures)}
         results: list[Any] = [None] * len(cases)
         for done, fut in enumerate(as_completed(futures), start=1):

@@ -24,9 +24,9 @@ def scape(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     "args, expected",
     [
-        (["subjects", "--out", "{tmp}/s", "--poses", "0"], "--poses must be >= 1, got 0"),
-        (["subjects", "--out", "{tmp}/s", "--bodies", "-1"], "--bodies must be >= 0"),
-        (["subjects", "--out", "{tmp}/s", "--tissue", "-2"], "--tissue must be >= 0"),
+        (["subjects", "--out", "{tmp}/s", "--poses", "0"], "--poses: expected an integer from 1 to 1000, got 0"),
+        (["subjects", "--out", "{tmp}/s", "--bodies", "-1"], "--bodies: expected an integer from 0 to 1000, got -1"),
+        (["subjects", "--out", "{tmp}/s", "--tissue", "-2"], "--tissue: expected a finite number >= 0 and <= 5, got -2.0"),
         (["run", "{tmp}/missing.toml", "--out", "{tmp}/r"], "missing.toml: file not found"),
     ],
 )

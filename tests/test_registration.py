@@ -718,3 +718,27 @@ def test_config_groups_validate_each_field_by_its_dotted_name():
     assert cfg.levels == LevelSchedule()
     with pytest.raises(InputError, match="passes.refine_passes"):
         cfg.updated("passes", refine_passes=-1)
+
+
+def test_cli_register_a_scan_that_covers_nothing_names_the_scan_not_an_output(tmp_path, body):
+    """A scan that matches no part of the template (a tiny cloud far away): Correlated
+    Correspondence accepts no markers; the command warns naming the scan, writes no empty
+    .cc.json, and reports the registration as not converged (exit 1), not an error about its output."""
+    from typer.testing import CliRunner
+
+    from scape_core.io.markers import write_markers
+    from scape_core.io.mesh import save_ply
+    from scape_sim.cli import app
+
+    V, F, X, ids = body
+    P, N = samples(X, F, n=2000, seed=8)
+    save_ply(tmp_path / "T.ply", V, F)
+    save_ply(tmp_path / "s1.ply", P * 0.01 + 5.0, None, vertex_attributes={"nx": N[:, 0], "ny": N[:, 1], "nz": N[:, 2]})
+    write_markers(tmp_path / "TM.json", {f"m{i}": V[j] for i, j in enumerate(ids)})
+    write_markers(tmp_path / "s1.markers.json", {f"m{i}": X[j] * 0.01 + 5.0 for i, j in enumerate(ids)})
+    res = CliRunner().invoke(app, ["register", "--template", str(tmp_path / "T.ply"), "--template-markers",
+                                   str(tmp_path / "TM.json"), str(tmp_path / "s1.ply"), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 1, res.output
+    assert "s1.ply: Correlated Correspondence accepted no markers" in res.output
+    assert "cc.json" not in res.output and not (tmp_path / "out" / "s1.cc.json").exists()
+    assert (tmp_path / "out" / "s1.unconverged.ply").exists()

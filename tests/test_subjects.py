@@ -129,5 +129,5 @@ def test_bad_phenotype_and_pose_inputs_name_the_field():
         P.validate_pose({"knee_l": (170, 0, 0)})
     with pytest.raises(InputError, match="unknown bone 'wing.L'"):
         model.bone("wing.L")
-    with pytest.raises(InputError, match="--poses must be >= 1"):
+    with pytest.raises(InputError, match="--poses: expected an integer from 1 to 1000"):
         generate_datasets("/nonexistent-never-written", n_poses=0)

@@ -24,5 +24,63 @@ def test_local_cluster_results_are_identical_to_the_serial_run():
 
 
 def test_unknown_scheduler_is_refused():
-    with pytest.raises(InputError, match="allowed: serial, local, tcp://HOST:PORT"):
+    with pytest.raises(InputError, match="allowed: serial, local, cluster"):
         run_cases(tissue_case, grid(pose=["squat", "t_pose"], tissue=[0.0]), scheduler="yarn")
+    with pytest.raises(InputError, match="allowed: serial, local, cluster"):
+        run_cases(tissue_case, grid(pose=["squat", "t_pose"], tissue=[0.0]), scheduler="tcp://127.0.0.1:1")
+
+
+def test_cluster_scheduler_takes_its_address_from_the_caller_or_dask_config():
+    """scheduler="cluster" runs on an existing cluster at the address the caller or dask's
+    configuration gives, with the same results as a serial run; two sweeps on one cluster keep
+    their own results (their task keys differ)."""
+    import dask
+    from dask.distributed import LocalCluster
+
+    from scape_sim.sweep import cluster_address
+
+    with dask.config.set({"scheduler-address": None}):
+        with pytest.raises(InputError, match="needs the cluster's address"):
+            cluster_address()
+    cases = grid(pose=["elbows_bent", "squat"], tissue=[0.0, 1.0])
+    other = grid(pose=["t_pose", "knees_bent"], tissue=[1.0])
+    serial = run_cases(tissue_case, cases, scheduler="serial")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        assert run_cases(tissue_case, cases, scheduler="cluster", address=cluster.scheduler_address) == serial
+        with dask.config.set({"scheduler-address": cluster.scheduler_address}):
+            assert run_cases(tissue_case, other, scheduler="cluster") == run_cases(tissue_case, other,
+                                                                                    scheduler="serial")
+            assert run_cases(tissue_case, cases, scheduler="cluster") == serial
+
+
+def test_a_scenario_cannot_make_the_tool_open_a_network_connection(tmp_path):
+    """A scenario naming a scheduler address is refused before any work, and a scenario asking for
+    "cluster" without an address from the command line or dask's configuration is refused too:
+    a listening socket on this machine sees no connection either way."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    srv.settimeout(0.5)
+    port = srv.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DASK_")}
+    try:
+        for sched, message in ((f"tcp://127.0.0.1:{port}", "may not name a network address"),
+                               (f"127.0.0.1:{port}", "may not name a network address"),
+                               ("cluster", "needs the cluster's address")):
+            scn = tmp_path / "s.toml"
+            scn.write_text(f'name = "x"\n[sweep]\nscheduler = "{sched}"\ncomplete = false\n')
+            res = subprocess.run([sys.executable, "-m", "scape_sim", "run", str(scn), "--out", str(tmp_path / "r")],
+                                 capture_output=True, text=True, timeout=120, env=env)
+            assert res.returncode == 2, res.stderr
+            assert message in res.stderr and "Traceback" not in res.stderr
+            with pytest.raises(socket.timeout):
+                srv.accept()
+        assert not (tmp_path / "r" / "stages").exists()
+    finally:
+        srv.close()

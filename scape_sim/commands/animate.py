@@ -65,22 +65,24 @@ def animate_cmd(
 ) -> None:
     """Animate a SCAPE model from a motion-capture marker sequence (one shape, per-frame completion)."""
     from scape_core.animation.animate import AnimationSettings, animate
-    from scape_core.completion.marker_map import marker_map_from_model, validate_marker_map
+    from scape_core.completion.marker_map import marker_map_from_model, read_marker_map
     from scape_core.errors import InputError
-    from scape_core.io.files import read_json, write_json
+    from scape_core.io.files import write_json
     from scape_core.model.scape_model import ScapeModel
+    from scape_core.validate import check_count, check_output_dir
     from scape_sim.mocap import CaptureTruth, load_mocap
 
+    check_output_dir(out)
+    check_count("--gif-step", gif_step, 1, 10**6)
+    check_count("--shape-frames", shape_frames, 0, 1000)
     if not Path(model).exists():
         raise InputError(f"{model}: no such model file")
     if not Path(markers).exists():
         raise InputError(f"{markers}: no such marker file")
     m = ScapeModel.load(model)
-    mm = (validate_marker_map(read_json(marker_map), m.n_vertices, where=str(marker_map)) if marker_map is not None
+    mm = (read_marker_map(marker_map, m.n_vertices) if marker_map is not None
           else marker_map_from_model(m))
     Z, names, fps = load_mocap(markers)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     settings = AnimationSettings(shape_frames=shape_frames, fill_missing=fill)
 
     def progress(i, n):

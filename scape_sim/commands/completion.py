@@ -37,14 +37,18 @@ def learn_shape(
     from scape_core.completion.init import select_pose_candidates
     from scape_core.completion.marker_map import with_marker_map
     from scape_core.errors import InputError
-    from scape_core.io.files import read_json
     from scape_core.model.scape_model import ScapeModel, load_registered_meshes
     from scape_core.model.pose_prior import learn_pose_prior
     from scape_core.model.shape_model import ShapeLearningSettings, learn_shape_model
     from scape_core.model.skeleton import part_motions
 
+    from scape_core.completion.marker_map import read_marker_map
+    from scape_core.validate import check_output_file
+
+    check_output_file(out)
     t0 = time.time()
     m = ScapeModel.load(model)
+    mm = read_marker_map(marker_map, m.n_vertices) if marker_map is not None else None
     mesh_dir = Path(mesh_dir)
     # the folder's meshes share one topology (checked, naming the file); it must be the model's
     X, F, Ys, names = load_registered_meshes(mesh_dir)
@@ -56,9 +60,8 @@ def learn_shape(
     typer.echo(f"read {len(Ys)} body meshes", err=True)
     m2, stats = learn_shape_model(m, None, None, Ys, components,
                                   ShapeLearningSettings(n_components=components, smoothness=smoothness), where=str(mesh_dir))
-    if marker_map is not None:
-        mm = read_json(marker_map)
-        m2 = with_marker_map(m2, mm.get("markers", mm) if isinstance(mm, dict) else mm)
+    if mm is not None:
+        m2 = with_marker_map(m2, mm)
     if pose_dir is not None:
         _, _, P, _ = load_registered_meshes(pose_dir)
         if P.shape[1:] != m.template_vertices.shape:
@@ -94,7 +97,7 @@ def complete_cmd(
                                     "completed body lies where the camera saw empty space; '0,0,0' for a depth "
                                     "image in camera coordinates. Default: the camera a scape-scan from one depth camera "
                                     "records; else none (a scan without normals is oriented from its shape)."),
-    restarts: int = typer.Option(None, "--restarts", min=1,
+    restarts: int = typer.Option(None, "--restarts", min=1, max=64,
                                  help="Marker-free scan: run this many whole fits (seeds 0, 1, ...; in parallel on "
                                       "the CPUs) and keep the one the completion objective scores lowest. "
                                       "Default: the settings' (CompletionSettings.restarts.count)."),
@@ -102,20 +105,21 @@ def complete_cmd(
     """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
     from scape_core.completion.complete import complete
     from scape_core.errors import InputError
-    from scape_core.io.files import read_json, write_json
+    from scape_core.io.files import write_json
     from scape_core.io.markers import read_markers
     from scape_core.io.mesh import save_ply
     from scape_core.model.scape_model import ScapeModel
     from scape_core.registration.scan_input import load_scan_file
 
+    from scape_core.completion.marker_map import read_marker_map
+    from scape_core.validate import check_output_file
+
     if scan is None and markers is None:
         raise InputError("give a SCAN and/or --markers")
+    check_output_file(out)
     m = ScapeModel.load(model)
     Z = read_markers(markers) if markers is not None else None
-    mm = None
-    if marker_map is not None:
-        obj = read_json(marker_map)
-        mm = obj.get("markers", obj) if isinstance(obj, dict) else obj
+    mm = read_marker_map(marker_map, m.n_vertices) if marker_map is not None else None
     P = N = None
     if scan is not None:
         if not Path(scan).exists():
@@ -169,8 +173,10 @@ def complete_cmd(
 def marker_map_cmd(out: Path = typer.Argument(..., help="JSON file to write (name -> template vertex id).")) -> None:
     """Write the simulated mocap layout (52 markers) as a marker map on the anny template topology."""
     from scape_core.io.files import write_json
+    from scape_core.validate import check_output_file
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
 
+    check_output_file(out, flag="OUT")
     ids = marker_vertices()
     write_json(out, {n: int(i) for n, i in zip(MARKER_NAMES, ids)})
     typer.echo(f"wrote {out}: {len(ids)} markers")

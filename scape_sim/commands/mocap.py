@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from scape_sim.commands.base import command
+from scape_sim.commands.base import check_seed, command
 
 
 @command("mocap")
@@ -21,8 +21,11 @@ def mocap(
     dropout_rate: float = typer.Option(0.05, "--dropout-rate", help="Dropouts per marker-second."),
 ) -> None:
     """Animate a new person through a motion and capture it with simulated mocap (52 markers)."""
+    from scape_core.validate import check_output_dir
     from scape_sim.mocap import MocapSettings, capture_motion
 
+    check_seed("--seed", seed)
+    check_output_dir(out)
     summary = capture_motion(motion, out, seed=seed, fps=fps, tissue=tissue,
                              settings=MocapSettings(noise_sigma=noise, slide_sigma=slide, dropout_rate=dropout_rate))
     typer.echo(f"{summary['motion']}: {summary['frames']} frames at {summary['fps']:g} fps, "

@@ -84,7 +84,8 @@ def load_register_settings(path: Path | None):
     return s.registration, s.cc
 
 
-@command("register")
+@command("register", on_interrupt="finished registrations are kept; rerun the same command to go on "
+                             "where it stopped")
 def register_cmd(
     scans: list[Path] = typer.Argument(..., help="Scan files (scape scan PLY, or PLY/OBJ/OFF point clouds or meshes) or folders."),
     template: Path = typer.Option(..., "--template", help="Template mesh (closed, manifold)."),
@@ -92,23 +93,26 @@ def register_cmd(
     scan_markers: Path = typer.Option(None, "--scan-markers", help="Folder of NAME.json marker files (default: beside each scan, NAME.markers.json)."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
     cc: bool = typer.Option(True, "--cc/--no-cc", help="Add Correlated Correspondence markers."),
-    config: Path = typer.Option(None, "--config", help="TOML settings: [registration.GROUP] and [cc.GROUP] tables (see docs/registration.md)."),
+    config: Path = typer.Option(None, "--config", help="TOML settings: \\[registration.GROUP] and \\[cc.GROUP] tables (see docs/registration.md)."),
     force: bool = typer.Option(False, "--force", help="Register every scan again, even one already done with the same inputs."),
 ) -> None:
     """Register the template to every scan (hand markers -> CC markers -> coarse-to-fine non-rigid ICP)."""
     from scape_core.io.files import write_json
     from scape_core.io.markers import read_markers, write_markers
     from scape_core.io.mesh import MESH_SUFFIXES, load_mesh, save_ply
-    from scape_core.geometry.mesh import check_template
+    from scape_core.registration.template import check_usable_template
     from scape_core.registration.scan_input import load_scan_file
     from scape_core.registration.pipeline import register_scan
     from scape_core.registration.prepared import PreparedTemplate
 
     from scape_sim.config import to_dict
 
+    from scape_core.validate import check_output_dir
+
+    check_output_dir(out)
     reg_cfg, cc_cfg = load_register_settings(config)
     TV, TF = load_mesh(template)
-    check_template(TV, TF, where=str(template))
+    check_usable_template(TV, TF, where=str(template))
     prepared = PreparedTemplate(TV, TF)             # the per-template work, shared by every scan
     tmk = read_markers(template_markers)
     files: list[Path] = []
@@ -141,11 +145,17 @@ def register_cmd(
         diag["scan"] = str(f)
         diag["inputs"] = inputs
         diag["settings"] = settings
+        cc_file = out / f"{f.stem}.cc.json"
+        cc_file.unlink(missing_ok=True)                # a stale file of an earlier run
         if ccr is not None:
             diag["correlated_correspondence"] = ccr.diagnostics
-            write_markers(out / f"{f.stem}.cc.json",
-                          {n: t for n, t in zip(ccr.markers.names, ccr.markers.targets)},
-                          comment="Correlated Correspondence markers: cc_<template vertex> -> scan position")
+            if len(ccr.markers.names):
+                write_markers(cc_file, {n: t for n, t in zip(ccr.markers.names, ccr.markers.targets)},
+                              comment="Correlated Correspondence markers: cc_<template vertex> -> scan position")
+            else:
+                typer.echo(f"warning: {f}: Correlated Correspondence accepted no markers: the scan matches no part "
+                           "of the template (is it in metres, and the same kind of body?); registered with the "
+                           "hand markers alone", err=True)
         target = out / (f"{f.stem}.ply" if res.converged else f"{f.stem}.unconverged.ply")
         other = out / (f"{f.stem}.unconverged.ply" if res.converged else f"{f.stem}.ply")
         save_ply(target, res.vertices, TF)

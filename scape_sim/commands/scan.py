@@ -16,7 +16,7 @@ import typer
 
 from scape_core.errors import InputError
 from scape_core.io.mesh import MESH_SUFFIXES
-from scape_sim.commands.base import command
+from scape_sim.commands.base import check_seed, command
 
 
 def collect_inputs(inputs: list[Path]) -> list[Path]:
@@ -58,8 +58,13 @@ def scan(
     from scape_sim.progress import progress_bar
     from scape_sim.scanner import load_rig, place_mesh, scan_mesh, truth_path
 
+    from scape_core.validate import check_output_dir, check_real
+
     if up not in ("x", "y", "z"):
         raise InputError(f"--up {up!r}: allowed x, y, z")
+    check_real("--fov", fov, 0.0, 1.0, low_open=True)
+    check_seed("--seed", seed)
+    check_output_dir(out)
     r = load_rig(rig)
     if heads:
         r = r.with_heads([h.strip() for h in heads.split(",") if h.strip()])

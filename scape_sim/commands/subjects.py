@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from scape_sim.commands.base import command
+from scape_sim.commands.base import check_seed, command
 from scape_sim.progress import progress_bar
 
 
@@ -20,8 +20,11 @@ def subjects(
     tissue: float = typer.Option(1.0, "--tissue", help="Soft-tissue amplitude (0 = plain dual-quaternion skinning)."),
 ) -> None:
     """Generate GT people: one person in N poses and M people in a similar stance (anny body model)."""
+    from scape_core.validate import check_output_dir
     from scape_sim.subjects import generate_datasets
 
+    check_seed("--seed", seed)
+    check_output_dir(out)
     t0 = time.time()
     with progress_bar() as bar:
         tasks: dict[str, int] = {}

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,10 @@ from typing import Any
 from scape_core.errors import InputError
 
 RIGS_DIR = Path(__file__).resolve().parents[2] / "scanner_rigs"
+
+
+#: peak memory of one scan per primary ray (bytes; measured about 256 on a four-head WBX scan)
+BYTES_PER_RAY = 300
 
 
 class RigError(InputError):
@@ -184,6 +187,12 @@ class Rig:
         return tuple(h for h in self.heads if h.enabled)
 
     @property
+    def n_rays(self) -> int:
+        """Primary rays of one scan with the enabled heads (profiles x samples, or pixels)."""
+        return sum(self.sweep.n_profiles * h.samples if isinstance(h, StripeHead) else h.width * h.height
+                   for h in self.enabled_heads)
+
+    @property
     def nominal_spacing(self) -> float:
         """Largest nominal sample spacing (m) of the enabled heads at their look-at point."""
         out = 0.0
@@ -335,6 +344,9 @@ def rig_from_dict(data: dict[str, Any], source: str = "<rig>") -> Rig:
     _positive(chk, "sweep", sweep, ("z_step",))
     if sweep.z_top < sweep.z_bottom:
         chk.fail("sweep", "z_top", f"{sweep.z_top} must be >= z_bottom ({sweep.z_bottom})")
+    if not (sweep.z_top - sweep.z_bottom) / sweep.z_step <= 1e6:
+        chk.fail("sweep", "z_step", f"{sweep.z_step} gives more than a million profiles over "
+                 f"{sweep.z_top - sweep.z_bottom:g} m")
     physics = chk.table("physics", data.get("physics", {}), Physics)
     _unit(chk, "physics", physics, ("dropout_base", "mixed_pixel_prob", "outlier_rate"))
     _positive(chk, "physics", physics, ("mixed_pixel_jump",))
@@ -398,8 +410,12 @@ def rig_from_dict(data: dict[str, Any], source: str = "<rig>") -> Rig:
         if min(occ.size) <= 0:
             chk.fail(where, "size", f"{list(occ.size)} must be three numbers > 0")
         occluders.append(occ)
-    return Rig(name=name, description=desc, volume=volume, sweep=sweep, heads=tuple(heads),
-               physics=physics, noise=noise, occluders=tuple(occluders), source=source)
+    rig = Rig(name=name, description=desc, volume=volume, sweep=sweep, heads=tuple(heads),
+              physics=physics, noise=noise, occluders=tuple(occluders), source=source)
+    from scape_core.validate import check_memory
+
+    check_memory(f"{source}: head", rig.n_rays * BYTES_PER_RAY, f"{rig.n_rays} rays a scan")
+    return rig
 
 
 def list_rigs() -> list[str]:
@@ -416,10 +432,14 @@ def load_rig(name_or_path: str | Path) -> Rig:
             raise RigError(f"unknown rig {str(name_or_path)!r} (allowed: {', '.join(list_rigs())} or a .toml path)")
     if not p.exists():
         raise RigError(f"{p}: rig file not found")
+    from scape_core.validate import read_toml
+
+    if not str(name_or_path).strip():
+        raise RigError(f"rig {str(name_or_path)!r}: expected a rig name ({', '.join(list_rigs())}) or a .toml path")
+    if p.is_dir():
+        raise RigError(f"{p}: is a folder, expected a rig file (TOML)")
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise RigError(f"{p}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise RigError(f"{p}: not a text (TOML) file") from None
+        data = read_toml(p, "rig file (TOML)")
+    except InputError as exc:
+        raise RigError(str(exc)) from None
     return rig_from_dict(data, source=str(p))
