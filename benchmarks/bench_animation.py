@@ -13,9 +13,14 @@ how many dropout frames the result moves more than the GT), and frames per secon
 shape estimate included, and for the tracking alone). Writes ``report.json`` and one error plot
 per motion under ``--out``.
 
-The model: ``--model`` (a file with a shape model and marker map), else the one
-``benchmarks.bench_completion`` writes (``/tmp/scape_completion_bench/model.npz``) when present,
-else learned here the same way (70 poses, 37 bodies; several minutes).
+The model: ``--model`` (a file with a shape model and marker map), else the model
+``benchmarks.bench_completion`` learns by default (70 poses, 37 bodies, 10 components), reused
+from the keyed cache (:mod:`benchmarks.cache`, under ``$SCAPE_BENCH_CACHE``, default
+/tmp/scape_bench_cache) when either benchmark stored it there: ``model-DIGEST/model.npz``, keyed
+on the generated data set's key (poses, bodies, seed, tissue, stance jitter, package and anny
+versions), the components and the learning settings. Else it is learned here the same way
+(several minutes), stored in the cache and written to ``--out``/model.npz. ``--no-cache`` learns
+it afresh from a data set generated in a temporary folder and stores nothing in the cache.
 
 Targets (issue 7): mean per-frame error < 12 mm; no jump larger than the motion itself at a
 dropout; > 2 frames/s on 2 cores.
@@ -31,22 +36,22 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import cache
 
-def _model(arg: str | None, out: Path):
+
+def _model(arg: str | None, out: Path, fresh: bool = False):
     from scape_core.completion.marker_map import marker_map_from_model, with_marker_map
     from scape_core.model.scape_model import ScapeModel
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
 
-    cached = Path("/tmp/scape_completion_bench/model.npz")
     if arg:
         m = ScapeModel.load(arg)
-    elif cached.exists():
-        m = ScapeModel.load(cached)
     else:
-        from benchmarks.bench_completion import _dataset, learn_models
+        from benchmarks.bench_completion import DEFAULT_COMPONENTS, _dataset, trained_model
 
-        m, _, _, _ = learn_models(_dataset(None), 10)
-        m.save(out / "model.npz")
+        m, learned = trained_model(_dataset(None, fresh=fresh), DEFAULT_COMPONENTS, fresh=fresh)
+        if learned:
+            m.save(out / "model.npz")
     if not marker_map_from_model(m):
         m = with_marker_map(m, {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())})
     return m
@@ -61,6 +66,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--shape-frames", type=int, default=3)
     ap.add_argument("--out", default="/tmp/scape_animation_bench")
     ap.add_argument("--gif", action="store_true", help="Also render animation.gif per motion (slow).")
+    cache.add_cache_arg(ap)
     args = ap.parse_args(argv)
 
     from scape_core.animation.animate import AnimationSettings, animate
@@ -70,7 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    model = _model(args.model, out)
+    model = _model(args.model, out, fresh=args.no_cache)
     mm = marker_map_from_model(model)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(f"model: {model.n_vertices} vertices, {model.n_parts} parts, "

@@ -5,9 +5,8 @@
         [--model model.npz] [--settings '{"weights": {"scan": 0.3}}'] [--oracle-start] [--no-normals]
 
 Learns the pose model from every pose of the data set (``--data``, else a generated one of
-``--poses`` poses and ``--bodies`` people, kept under /tmp between runs: /tmp/scape_data_default
-for the seed's 70 / 37, else /tmp/scape_data_p{poses}_b{bodies}) and the shape model
-(``--components``) from every body, then completes held-out people (phenotypes from an
+``--poses`` poses and ``--bodies`` people) and the shape model (``--components``) from every
+body, then completes held-out people (phenotypes from an
 independent seed) in held-out random poses (an independent pose seed) from
 
 - ``markers``: the 52-marker mocap layout with 1 cm Gaussian noise per axis;
@@ -29,6 +28,15 @@ prefers the found fit), and counts the cases at the end. ``--no-normals`` drops 
 (:mod:`scape_core.geometry.normals`). Writes ``report.json`` and error renders
 (PNG) under ``--out``.
 
+Caches (:mod:`benchmarks.cache`, under ``$SCAPE_BENCH_CACHE``, default /tmp/scape_bench_cache):
+the generated data set is kept in ``data-DIGEST``, keyed on poses, bodies, seed (0), tissue (1),
+stance jitter (5 deg) and the package and anny versions; the learned model is stored in
+``model-DIGEST`` (for ``benchmarks.bench_animation`` and ``bench_completion_step``), keyed on the
+data set's key, ``--components`` and the learning settings; this benchmark itself always learns
+(it reports the learning) and writes ``model.npz`` under ``--out``. A data set named with
+``--data`` is used as given and its model is not cached. ``--no-cache`` generates the data set
+afresh in a temporary folder and stores nothing.
+
 Targets (issue 6): kinect < 10 mm, WBX < 5 mm, markers < 12 mm mean; SCAPE beats every baseline;
 < 10 s per scan completion on 2 cores.
 """
@@ -37,45 +45,80 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import cache
+
 SCENARIOS = ("markers", "kinect", "kinect+markers", "wbx", "wbx+markers")
 #: the generated training data and shape space by default: the seed's sizes (70 poses of one
 #: person; 37 people, 10 components). ``--bodies 120 --components 40`` completes marker-free scans
 #: better at 1.3-1.7 x the time (docs/completion.md, "Training-set size")
 DEFAULT_POSES, DEFAULT_BODIES, DEFAULT_COMPONENTS = 70, 37, 10
+#: the pose candidates the marker-free initialisation searches (learn_models)
+POSE_CANDIDATES = 24
 RIGS = {"kinect": "kinect_v1_front", "wbx": "cyberware_wbx"}
 
 
-def _dataset(arg: str | None, poses: int = DEFAULT_POSES, bodies: int = DEFAULT_BODIES) -> Path:
+def _dataset(arg: str | None, poses: int = DEFAULT_POSES, bodies: int = DEFAULT_BODIES,
+             fresh: bool = False) -> Path:
     """The data set the models are learned from: ``--data`` when given, else the generated one of
-    ``poses`` poses and ``bodies`` bodies (seed 0, tissue 1), kept between runs under /tmp
-    (``/tmp/scape_data_default`` for 70 / 37, else ``/tmp/scape_data_p{poses}_b{bodies}``; written
-    to a sibling folder and renamed, so an interrupted run leaves none half-written)."""
+    ``poses`` poses and ``bodies`` bodies (seed 0, tissue 1, stance jitter 5 deg) from the keyed
+    cache (:func:`benchmarks.cache.dataset`: reused only when made with exactly these settings and
+    versions), or made afresh in a temporary folder with ``fresh`` (``--no-cache``)."""
     if arg:
         return Path(arg)
-    cache = Path("/tmp/scape_data_default" if (poses, bodies) == (70, 37) else f"/tmp/scape_data_p{poses}_b{bodies}")
-    manifest = cache / "manifest.json"
-    if manifest.exists() and (cache / "truth" / "body.npz").exists():
-        m = json.loads(manifest.read_text())
-        if len(m["pose"]["meshes"]) == poses and len(m["body"]["meshes"]) == bodies:
-            return cache
-        raise SystemExit(f"error: {cache} holds {len(m['pose']['meshes'])} poses and {len(m['body']['meshes'])} "
-                         f"bodies, not {poses} / {bodies}: remove it or pass --data")
-    from scape_sim.subjects import generate_datasets
+    return cache.dataset(poses, bodies, fresh=fresh)
 
-    part = Path(tempfile.mkdtemp(prefix=cache.name + ".part-", dir=cache.parent))
-    generate_datasets(part, n_poses=poses, n_bodies=bodies, seed=0, tissue=1.0)
-    if cache.exists():
-        shutil.rmtree(cache)
-    part.rename(cache)
-    return cache
+
+def model_key(data: Path, components: int) -> dict | None:
+    """The settings a model learned by :func:`learn_models` from ``data`` is cached under: the data
+    set's own cache key, ``components``, the pose-learning settings and the pose candidates;
+    None for a data set that is not a cache entry (``--data``: what made it is unknown)."""
+    from dataclasses import asdict
+
+    from scape_core.model.scape_model import PoseLearningSettings
+
+    dkey = cache.key_of(data)
+    if dkey is None or dkey["kind"] != "data":
+        return None
+    return {"learner": "benchmarks.bench_completion.learn_models", "data": dkey, "components": int(components),
+            "pose_learning": asdict(PoseLearningSettings()), "pose_candidates": POSE_CANDIDATES,
+            "marker_map": "scape_sim.mocap.MARKER_NAMES"}
+
+
+def store_model(model_file: Path, data: Path, components: int) -> None:
+    """Copy a model file just learned by :func:`learn_models` from a cached data set into the model
+    cache (no-op for ``--data``, or when that entry exists), for the benchmarks that reuse it
+    (:func:`trained_model`)."""
+    import shutil
+
+    settings = model_key(data, components)
+    if settings is not None:
+        cache.cached("model", settings, lambda d: shutil.copyfile(model_file, d / "model.npz"), announce=False)
+
+
+def trained_model(data: Path, components: int, fresh: bool = False):
+    """(model, learned): the model :func:`learn_models` makes from ``data``, from the keyed model
+    cache (``model-DIGEST/model.npz``, :func:`model_key`) when ``data`` is a cache entry, else
+    (``--data`` or ``fresh``) learned here; ``learned`` says whether it was learned in this call."""
+    from scape_core.model.scape_model import ScapeModel
+
+    settings = None if fresh else model_key(data, components)
+    if settings is None:
+        return learn_models(data, components)[0], True
+    learned = []
+
+    def build(folder: Path) -> None:
+        model = learn_models(data, components)[0]
+        model.save(folder / "model.npz")
+        learned.append(model)
+
+    folder = cache.cached("model", settings, build)
+    return (learned[0], True) if learned else (ScapeModel.load(folder / "model.npz"), False)
 
 
 def _retry_note(tries: list | None) -> str:
@@ -119,7 +162,7 @@ def learn_models(data: Path, components: int):
     mm = {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())}
     model = with_marker_map(model, mm)
     R, _ = part_motions(X, Ys, F, model.face_parts, model.n_parts)
-    pc = select_pose_candidates(model, model.skeleton.joint_twists(R), 24)
+    pc = select_pose_candidates(model, model.skeleton.joint_twists(R), POSE_CANDIDATES)
     model = replace(model, pose_candidates=pc)
     return model, stats, mm, {"pose_model_s": t1 - t0, "shape_model_s": t2 - t1}
 
@@ -146,6 +189,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help="Drop the scanner's normals (a bare point cloud): every method estimates them from the points.")
     ap.add_argument("--oracle-start", action="store_true",
                     help="Also run the fit from the truth (the model fitted to the GT mesh): the fit's own floor.")
+    cache.add_cache_arg(ap)
     args = ap.parse_args(argv)
     from scape_core.completion.settings import CompletionSettings
 
@@ -168,9 +212,11 @@ def main(argv: list[str] | None = None) -> dict:
 
         mm, stats, learn_s = marker_map_from_model(model), None, {}
     else:
-        data = _dataset(args.data, args.poses, args.bodies)
+        data = _dataset(args.data, args.poses, args.bodies, fresh=args.no_cache)
         model, stats, mm, learn_s = learn_models(data, args.components)
         model.save(out / "model.npz")
+        if not args.no_cache:
+            store_model(out / "model.npz", data, args.components)
     bm = body_model()
     F, gt_parts = bm.faces, bm.face_parts
     if stats is not None:

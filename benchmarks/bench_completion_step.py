@@ -31,6 +31,14 @@ most 5 parts, then one back-substitution) against ``dense columns`` (the baselin
 implementation before 2026-12-22: a (m, 2, L, 3, 3) array filled by fancy indexing, mostly zeros),
 and the largest difference between the two Jacobians. Needs a model with a shape space
 (``--model``, else one is learned from the data set as in ``bench_completion``).
+
+Without ``--model`` the data set is ``--data`` (used as given; the model is then learned in every
+run), else the default generated one, and the model comes from the keyed cache
+(:mod:`benchmarks.cache`, under ``$SCAPE_BENCH_CACHE``, default /tmp/scape_bench_cache):
+``data-DIGEST`` keyed on poses, bodies, seed, tissue, stance jitter and the package and anny
+versions; ``model-DIGEST/model.npz`` keyed on that data set's key, ``--components`` and the
+learning settings (shared with ``bench_completion`` and ``bench_animation``). ``--no-cache``
+generates and learns both afresh in a temporary folder.
 """
 
 from __future__ import annotations
@@ -39,6 +47,8 @@ import argparse
 import time
 
 import numpy as np
+
+from benchmarks.cache import add_cache_arg
 
 
 def per_basis_step(mdl, solver, R, ids, w, Z, u, lam):
@@ -106,6 +116,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--components", type=int, default=10)
     ap.add_argument("--constrained", type=int, default=8000)
     ap.add_argument("--repeats", type=int, default=20)
+    add_cache_arg(ap)
     args = ap.parse_args(argv)
 
     from scape_core.completion.alternation import CompletionModel, AlternationProblem
@@ -115,9 +126,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.model:
         model = ScapeModel.load(args.model)
     else:
-        from benchmarks.bench_completion import _dataset, learn_models
+        from benchmarks.bench_completion import _dataset, trained_model
 
-        model = learn_models(_dataset(args.data), args.components)[0]
+        model = trained_model(_dataset(args.data, fresh=args.no_cache), args.components, fresh=args.no_cache)[0]
     if not model.has_shape_model:
         raise SystemExit(f"{args.model}: the model has no shape space; the (b) step then solves Y alone")
     rng = np.random.default_rng(0)

@@ -17,6 +17,10 @@ prints (mm, per-vertex against the GT mesh):
 
 With no ``--model``, the pose and shape models are learned as in ``bench_completion`` (the
 default data set, or one of ``--poses`` / ``--bodies``, and ``--components``). Writes ``report.json`` under ``--out``.
+The generated data set comes from the keyed cache (:mod:`benchmarks.cache`, under
+``$SCAPE_BENCH_CACHE``, default /tmp/scape_bench_cache: ``data-DIGEST``, keyed on poses, bodies,
+seed, tissue, stance jitter and the package and anny versions), made there when missing;
+``--no-cache`` generates it in a temporary folder. The models are learned in every run.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks import cache
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -40,6 +46,7 @@ def main(argv: list[str] | None = None) -> dict:
     add_training_args(ap)
     ap.add_argument("--no-perfect-scan", action="store_true", help="Skip the perfect-scan completions (faster).")
     ap.add_argument("--out", default="/tmp/scape_capacity_bench")
+    cache.add_cache_arg(ap)
     args = ap.parse_args(argv)
     if args.cases < 1:
         raise SystemExit(f"error: --cases must be >= 1, got {args.cases}")
@@ -54,7 +61,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.model:
         model = ScapeModel.load(args.model)
     else:
-        model, stats, _, learn_s = learn_models(_dataset(args.data, args.poses, args.bodies), args.components)
+        model, stats, _, learn_s = learn_models(_dataset(args.data, args.poses, args.bodies, fresh=args.no_cache),
+                                                   args.components)
         print(f"learned: shape model {stats.n_components} components from {stats.n_instances} people "
               f"({100 * stats.cumulative_explained[-1]:.1f} % of the variance); {learn_s}")
     if not model.has_shape_model:

@@ -2,23 +2,37 @@
 ours without CC, and trimesh.registration.nricp_amberg, on the same template, markers and scans,
 in the same run. Prints one table per scanner condition and the targets of ISSUE 4.
 
-    python -m benchmarks.bench_registration [--data /tmp/scape_data_default]
+    python -m benchmarks.bench_registration [--data DIR]
         [--scans 1,2,5,8,10,12,15,18,23,30,40,50] [--conditions noise_free,default] [--no-amberg]
-        [--template-cache /tmp/bench_T.ply] [--config '{"arap": {"rest_shape": "level"}}'] [--oracle-start]
+        [--vertices 12500] [--template-cache DIR] [--no-cache]
+        [--config '{"arap": {"rest_shape": "level"}}'] [--oracle-start]
 
 The default scans are 12 of the 70 poses: the scripted extremes (arms raised, arms up, akimbo,
 flexing, knees bent, lunge, leg lifted, bend back, head turn) and three random poses.
 
-The template is built from the WBX scan of pose_000 (screened Poisson + decimation to 12.5k
-vertices) unless cached, and prepared once (scape_core.registration.PreparedTemplate) for every
-registration of the run. Errors are per-vertex correspondence errors against the dense GT
-correspondence (scape_sim.evaluate.registration). ``--config`` / ``--cc-config`` take JSON nested
+The data set: ``--data`` (a ``scape subjects`` folder, used as given), else the default
+generated one that ``benchmarks.bench_completion`` also learns from (70 poses -- more when
+``--scans`` asks for them --, 37 bodies, seed 0, tissue 1, stance jitter 5 deg) from the keyed
+cache (:mod:`benchmarks.cache`, under ``$SCAPE_BENCH_CACHE``, default /tmp/scape_bench_cache:
+``data-DIGEST``, keyed on those settings and the package and anny versions).
+
+The template is built from the WBX scan of pose_000 (screened Poisson at depth 9 + decimation to
+``--vertices``, 12.5k) and prepared once (scape_core.registration.PreparedTemplate) for every
+registration of the run. It is cached in ``template-DIGEST/template.ply`` under
+``--template-cache`` (default the same cache root), keyed on the scan it came from (a digest of
+pose_000's vertices and faces, the rig's name and settings, the scan seed), ``--vertices``, the
+Poisson depth and screening weight and the package version: a template made from another mesh or
+with other settings is never reused. ``--no-cache`` builds both afresh in a temporary folder.
+
+Errors are per-vertex correspondence errors against the dense GT correspondence
+(scape_sim.evaluate.registration). ``--config`` / ``--cc-config`` take JSON nested
 like the configs' groups (and like ``scape register``'s TOML tables), validated the same way.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -27,16 +41,21 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks import cache
+
 
 def parse_args(argv=None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default="/tmp/scape_data_default")
+    ap.add_argument("--data", default=None, help="A `scape subjects` folder (default: the generated data set, "
+                                                 "from the keyed cache; see the module docstring)")
     ap.add_argument("--scans", default="1,2,5,8,10,12,15,18,23,30,40,50")
     ap.add_argument("--conditions", default="noise_free,default")
     ap.add_argument("--no-amberg", action="store_true")
     ap.add_argument("--amberg-points", type=int, default=60000, help="scan subsample given to nricp_amberg")
-    ap.add_argument("--template-cache", default="/tmp/bench_registration_T.ply")
+    ap.add_argument("--template-cache", default=None,
+                    help=f"folder of the keyed template cache (default ${cache.ENV}, else {cache.DEFAULT_ROOT})")
     ap.add_argument("--vertices", type=int, default=12500)
+    cache.add_cache_arg(ap)
     ap.add_argument("--json", default=None)
     ap.add_argument("--config", default="{}", help="JSON overrides of RegistrationConfig by group, e.g. "
                                                    "'{\"passes\": {\"refine_passes\": 4}}' (lists for tuples)")
@@ -71,21 +90,48 @@ class Bench:
     names: tuple[str, ...]
 
 
+#: the template's Poisson octree depth and screening weight (build_template's defaults, fixed here
+#: so that they are part of the template cache's key)
+TEMPLATE_DEPTH, TEMPLATE_POINT_WEIGHT = 9, 4.0
+TEMPLATE_SCAN_SEED = 0
+
+
+def template_key(a: argparse.Namespace, rig, gtV0: np.ndarray, gtF: np.ndarray) -> dict:
+    """What makes the template: the scan (pose_000's mesh by content, the rig, the seed) and the
+    reconstruction settings (``--vertices``, depth, screening weight)."""
+    h = hashlib.blake2b(digest_size=16)
+    for arr, dtype in ((gtV0, np.float64), (gtF, np.int64)):
+        arr = np.ascontiguousarray(arr, dtype)
+        h.update(repr(arr.shape).encode())
+        h.update(arr.tobytes())
+    return {"builder": "scape_core.registration.template.build_template",
+            "scan": {"mesh": "pose/pose_000.ply", "mesh_digest": h.hexdigest(), "n_vertices": int(len(gtV0)),
+                     "rig": rig.name, "rig_digest": cache.digest(rig.to_dict()), "seed": TEMPLATE_SCAN_SEED},
+            "vertices": int(a.vertices), "depth": TEMPLATE_DEPTH, "point_weight": TEMPLATE_POINT_WEIGHT}
+
+
 def load_template(a: argparse.Namespace, rig, gtV0: np.ndarray, gtF: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-    """The template from ``--template-cache``, else built from the WBX scan of pose_000 and cached."""
+    """The template from the keyed cache (:func:`template_key`), else built from the WBX scan of
+    pose_000 and cached (``--no-cache``: built in a temporary folder)."""
     from scape_core.io.mesh import load_mesh, save_ply
     from scape_core.registration.template import build_template
     from scape_sim.scanner import scan_mesh
 
-    cache = Path(a.template_cache)
-    if cache.exists():
-        TV, TF = load_mesh(cache)
-        return TV, TF, {"cached": str(cache)}
-    s0, _ = scan_mesh(gtV0, gtF, rig, seed=0, compute_coverage=False)
-    t0 = time.perf_counter()
-    tr = build_template(s0.points, s0.normals, a.vertices)
-    save_ply(cache, tr.vertices, tr.faces)
-    return tr.vertices, tr.faces, {**tr.diagnostics, "build_s": time.perf_counter() - t0}
+    root = Path(a.template_cache) if a.template_cache else None
+    if root is not None and root.exists() and not root.is_dir():
+        raise SystemExit(f"error: --template-cache {root}: names the cache folder now, not a mesh file")
+    built = {}
+
+    def build(folder: Path) -> None:
+        s0, _ = scan_mesh(gtV0, gtF, rig, seed=TEMPLATE_SCAN_SEED, compute_coverage=False)
+        t0 = time.perf_counter()
+        tr = build_template(s0.points, s0.normals, a.vertices, depth=TEMPLATE_DEPTH, point_weight=TEMPLATE_POINT_WEIGHT)
+        built.update(tr.diagnostics, build_s=time.perf_counter() - t0)
+        save_ply(folder / "template.ply", tr.vertices, tr.faces)
+
+    folder = cache.cached("template", template_key(a, rig, gtV0, gtF), build, root, fresh=a.no_cache)
+    TV, TF = load_mesh(folder / "template.ply")
+    return TV, TF, built or {"cached": str(folder)}
 
 
 def scan_row(b: Bench, k: int, rig, click: float, tmk: dict) -> dict:
@@ -242,13 +288,16 @@ def main(argv=None) -> None:
 
     cfg = from_mapping(RegistrationConfig, json.loads(a.config), "--config")
     cccfg = from_mapping(CCConfig, json.loads(a.cc_config), "--cc-config")
-    data = Path(a.data)
     ids = [int(x) for x in a.scans.split(",")]
-    if not (data / "truth" / "pose.npz").exists():
-        from scape_sim.subjects import generate_datasets
+    if a.data:
+        data = Path(a.data)
+        if not (data / "truth" / "pose.npz").exists():
+            raise SystemExit(f"error: --data {data}: no pose data set (truth/pose.npz); make one with "
+                             "`scape subjects`, or leave --data out for the generated one")
+    else:
+        from benchmarks.bench_completion import DEFAULT_POSES, _dataset
 
-        print(f"{data}: no data set, generating {max(ids) + 1} poses (seed 0)")
-        generate_datasets(data, n_poses=max(ids) + 1, n_bodies=0, seed=0)
+        data = _dataset(None, max(DEFAULT_POSES, max(ids) + 1), fresh=a.no_cache)
     truth = DatasetTruth.load(data / "truth" / "pose.npz")
     gtV0, gtF = load_mesh(data / "pose" / "pose_000.ply")
     rig_default = load_rig("cyberware_wbx")

@@ -1,7 +1,7 @@
 """Benchmark of the virtual scanner: backends' rays/s and the WBX scan time vs the bare cast.
 
 Run ``python -m benchmarks.bench_scanner [--mesh PATH] [--repeats N]``. The mesh defaults
-to /tmp/scape_samples/rest_body.ply when present, else ``scape_sim.subjects.template_body()``.
+to ``scape_sim.subjects.template_body()``, made in every run (nothing is cached).
 Prints, per backend: BVH build time; rays/s of the accelerated first-hit cast of the WBX's
 culled laser rays (packed float32, as the scanner casts them), of the public ``cast()``
 (float64 in and out, refinement included) and of the shadow (occlusion) rays; the bare
@@ -18,7 +18,6 @@ import argparse
 import os
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
@@ -28,9 +27,6 @@ def _load_mesh(path: str | None):
 
     if path:
         return load_mesh(path), path
-    default = Path("/tmp/scape_samples/rest_body.ply")
-    if default.exists():
-        return load_mesh(default), str(default)
     from scape_sim.subjects import template_body
 
     return template_body(), "scape_sim.subjects.template_body()"
