@@ -83,6 +83,16 @@ def check_finite(where: str, a: np.ndarray) -> np.ndarray:
     return a
 
 
+def check_learned(where: str, what: str, a: np.ndarray, cause: str) -> None:
+    """InputError when a learned array ``a`` has NaN or infinite values, naming ``what`` and the
+    likely ``cause``: a model that fails it is never written."""
+    a = np.asarray(a)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        raise InputError(f"{where}: the learned {what} have {int(bad.sum())} of {a.size} values NaN or infinite "
+                         f"(likely cause: {cause}); no model was written")
+
+
 def read_bytes(path: str | os.PathLike, what: str = "file") -> bytes:
     """The bytes of ``path``; InputError when it is missing, a folder or unreadable."""
     path = Path(path)

@@ -33,7 +33,7 @@ import numpy as np
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import check_triangles
 from scape_core.settings_groups import check_int, check_number
-from scape_core.validate import check_output_file
+from scape_core.validate import check_learned, check_output_file
 from scape_core.io.files import json_default, load_npz, save_npz
 from scape_core.io.mesh import MESH_SUFFIXES, load_mesh
 from scape_core.model.deformation import DeformationSolver
@@ -468,22 +468,22 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     skel, sdiag = recover_skeleton(X, Ys, F, s.n_parts, n_patches=s.n_patches, potts=s.potts,
                                    em_iterations=s.em_iterations, joint_ridge=s.joint_ridge, seed=s.seed,
                                    where=where)
-    _check_learned(where, "joint centres", skel.joint_centres,
+    check_learned(where, "joint centres", skel.joint_centres,
                    f"joint_ridge={s.joint_ridge:g} too small for joints that barely move, or extreme coordinates")
     t1 = time.perf_counter()
     R, _ = part_motions(X, Ys, F, skel.face_parts, skel.n_parts)
     Q = estimate_deformations(X, F, Ys, skel.face_parts, R, smoothness=s.smoothness,
                               identity_weight=s.identity_weight)
-    _check_learned(where, "pose deformations Q", Q,
+    check_learned(where, "pose deformations Q", Q,
                    f"smoothness={s.smoothness:g} / identity_weight={s.identity_weight:g} make the Q solve "
                    f"singular or overflow, or extreme coordinates")
     t2 = time.perf_counter()
     tj = triangle_joints(skel, X, F)
     A = fit_regression(Q, skel.joint_twists(R), tj, s.ridge)
-    _check_learned(where, "regression coefficients", A,
+    check_learned(where, "regression coefficients", A,
                    f"ridge={s.ridge:g} leaves the twist regression singular or overflows")
     prior = learn_pose_prior(R, skel.part_parent, s.prior_min_sd_deg)
-    _check_learned(where, "pose prior", np.concatenate([prior.mean_twist.ravel(), prior.precision.ravel()]),
+    check_learned(where, "pose prior", np.concatenate([prior.mean_twist.ravel(), prior.precision.ravel()]),
                    f"prior_min_sd_deg={s.prior_min_sd_deg:g}")
     t3 = time.perf_counter()
     info = {
@@ -504,14 +504,6 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
         triangle_joints=tj, regression=A, settings=info, pose_prior=prior,
     )
 
-
-def _check_learned(where: str, what: str, a: np.ndarray, cause: str) -> None:
-    """InputError when a learned array has NaN or infinite values: nothing is written then."""
-    a = np.asarray(a)
-    bad = ~np.isfinite(a)
-    if bad.any():
-        raise InputError(f"{where}: the learned {what} have {int(bad.sum())} of {a.size} values NaN or infinite "
-                         f"(likely cause: {cause}); no model was written")
 
 
 @dataclass(frozen=True, eq=False)  # array fields: compare explicitly

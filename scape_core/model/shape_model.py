@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from scape_core.errors import InputError
+from scape_core.validate import check_learned
 from scape_core.geometry.mesh import (
     check_triangles,
     face_adjacency,
@@ -195,7 +196,7 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     check_triangles(model.template_vertices, model.faces, where + " (template)")
     N, m = len(Ys), model.n_faces
     S, R = estimate_shape_deformations(model, Ys, smoothness=s.smoothness, identity_weight=s.identity_weight)
-    _check_learned(where, "shape deformations S", S,
+    check_learned(where, "shape deformations S", S,
                    f"smoothness={s.smoothness:g} / identity_weight={s.identity_weight:g} make the S solve singular "
                    f"or overflow, the pose model's deformations are extreme, or the meshes have extreme coordinates")
     t1 = time.perf_counter()
@@ -218,7 +219,7 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     basis = U * np.sqrt(var[:d])[:, None]                               # unit-variance coefficients
     coeffs = (C @ U.T) / np.where(var[:d] > 0, np.sqrt(var[:d]), 1.0)   # (N, d)
     frac = var[:d] / total if total > 0 else np.zeros(d)
-    _check_learned(where, "shape PCA (mean and basis)", np.concatenate([mu, basis.ravel()]),
+    check_learned(where, "shape PCA (mean and basis)", np.concatenate([mu, basis.ravel()]),
                    "the shape deformations overflow in the PCA")
     t2 = time.perf_counter()
     # diagnostics: re-synthesis from the estimated S and from its projection
@@ -240,14 +241,6 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
              100 * frac.sum(), t3 - t0)
     return out, stats
 
-
-def _check_learned(where: str, what: str, a: np.ndarray, cause: str) -> None:
-    """InputError when a learned array has NaN or infinite values (nothing is attached or written)."""
-    a = np.asarray(a)
-    bad = ~np.isfinite(a)
-    if bad.any():
-        raise InputError(f"{where}: the learned {what} have {int(bad.sum())} of {a.size} values NaN or infinite "
-                         f"(likely cause: {cause}); no model was written")
 
 
 def project_shape(model: Any, S: np.ndarray) -> np.ndarray:
