@@ -94,6 +94,9 @@ class CompletionConfig:
         doc="what completion gets: the 52 markers, a scan (WBX or Kinect front), or both"))
     marker_noise: float = field(default=0.01, metadata=spec(min=0.0, max=0.1, doc="marker noise sigma (m)"))
     baselines: bool = field(default=True, metadata=spec(doc="mean shape, screened Poisson, nricp_amberg"))
+    baseline_cases: int | None = field(default=None, metadata=spec(
+        min=1, max=100, doc="the first N cases also run the baselines (default: every case); "
+                            "nricp_amberg takes about 40 s a scan"))
 
 
 @dataclass(frozen=True)

@@ -148,15 +148,22 @@ def stage_register(ctx: StageContext) -> dict:
                                                       "scans": rows})
     if heat is not None:
         save_npz(ctx.stage_dir / "heat_example.npz", vertices=heat[0], errors=heat[1], faces=TF, name=np.array(heat[2]))
-    def mean(key):
-        vals = [r[key] for r in rows if key in r and r[key] == r[key]]
+    # the template was made from (or is the truth of) pose_000: its own registration says little
+    # about registering other scans, so the correspondence figures are over the other scans only
+    own = "pose/pose_000"
+    others = [r for r in rows if r["scan"] != own]
+
+    def mean(key, of=others):
+        vals = [r[key] for r in of if key in r and r[key] == r[key]]
         return round(float(np.mean(vals)), 3) if vals else None
     return {"template": cfg.template, "template_vertices": int(len(TV)), "template_seconds": round(t_template, 1),
             **{f"template_{k}": round(v, 3) for k, v in tmpl_eval.items() if isinstance(v, float)},
             "n_registered": len(rows), "n_converged": int(sum(r["converged"] for r in rows)),
+            "n_scored": len(others),
             "corr_mean_mm": mean("corr_mean_mm"), "corr_median_mm": mean("corr_median_mm"),
             "corr_p95_mm": mean("corr_p95_mm"), "corr_within_10mm": mean("corr_within_10mm"),
-            "mesh_to_scan_mean_mm": mean("mesh_to_scan_mean_mm"), "seconds_per_scan": mean("seconds")}
+            "template_scan_corr_mean_mm": mean("corr_mean_mm", [r for r in rows if r["scan"] == own]),
+            "mesh_to_scan_mean_mm": mean("mesh_to_scan_mean_mm", rows), "seconds_per_scan": mean("seconds", rows)}
 
 
 def stage_pose_model(ctx: StageContext) -> dict:
@@ -188,6 +195,9 @@ def stage_pose_model(ctx: StageContext) -> dict:
         "skeleton_agreement": round(rep["skeleton"]["agreement"], 4),
         **{f"heldout_{k}_mean_mm": round(v["mean_mm"], 3) for k, v in he.items()},
         **{f"heldout_{k}_p95_mm": round(v["p95_mm"], 3) for k, v in he.items()},
+        # how much SCAPE beats each baseline on the held-out poses (mm; positive: SCAPE is better)
+        **{f"gain_vs_{k}_mm": round(v["mean_mm"] - he["scape"]["mean_mm"], 3) for k, v in he.items()
+           if k != "scape" and "oracle" not in k},
         "learn_seconds": round(rep["seconds"]["learn"], 2),
         "fit_ms_per_mesh": round(rep["seconds"]["fit_per_mesh"] * 1e3, 1),
         "solver": rep["solver_backend"],
@@ -215,7 +225,10 @@ def stage_sweep(ctx: StageContext) -> dict:
                               "tissue": ctx.scenario.subjects.tissue,
                               "model": str(model) if cfg.complete and model.exists() else None})
     t0 = time.time()
-    results = run_cases(scan_case, cases, scheduler=cfg.scheduler, workers=cfg.workers)
+    def progress(done: int, total: int) -> None:
+        log.info("sweep: %d of %d cases done", done, total)
+
+    results = run_cases(scan_case, cases, scheduler=cfg.scheduler, workers=cfg.workers, progress=progress)
     write_json(ctx.stage_dir / "results.json", {"kind": cfg.kind, "cases": results})
     out = {"kind": cfg.kind, "n_cases": len(results), "scheduler": cfg.scheduler,
            "seconds_per_case": round((time.time() - t0) / max(1, len(results)), 2),
@@ -267,9 +280,11 @@ def stage_completion(ctx: StageContext) -> dict:
             if rig_key in rigs:
                 scan, truth = scan_mesh(V, F, load_rig(rigs[rig_key]), seed=ci, compute_coverage=False)
             use_markers = inp == "markers" or inp.endswith("+markers")
+            with_baselines = cfg.baselines and (cfg.baseline_cases is None or ci < cfg.baseline_cases)
             res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm, scan=scan,
-                           truth=truth, part_names=list(PARTS), baselines=cfg.baselines,
-                           render_dir=ctx.stage_dir / "renders", tag=f"{case['name']}_{inp.replace('+', '_')}")
+                           truth=truth, part_names=list(PARTS), baselines=with_baselines,
+                           render_dir=ctx.stage_dir / "renders" if ctx.scenario.report.renders else None,
+                           tag=f"{case['name']}_{inp.replace('+', '_')}")
             comp = res.pop("_completion")
             for meth, r in res.items():
                 m = r["metrics"]
@@ -290,6 +305,25 @@ def stage_completion(ctx: StageContext) -> dict:
                 out[f"{inp}.{meth}_mean_mm"] = round(float(np.mean(vals)), 2)
         secs = [r["seconds"] for r in rows if r["input"] == inp and r["method"] == "scape"]
         out[f"{inp}.scape_seconds"] = round(float(np.mean(secs)), 2)
+        out.update(completion_gains(rows, inp))
+    return out
+
+
+def completion_gains(rows: list[dict], inp: str) -> dict[str, float]:
+    """How much SCAPE beats each baseline on one input, over the cases both ran (mm; positive:
+    SCAPE's error is lower): ``INPUT.gain_vs_METHOD_mm`` from the mean per-vertex errors, and for
+    screened Poisson ``INPUT.gain_vs_poisson_unseen_mm`` on the surface the scan did not see
+    (SCAPE's per-vertex error there against Poisson's surface distance, which cannot exceed a
+    per-vertex error: the comparison favours Poisson)."""
+    by = {(r["case"], r["method"]): r for r in rows if r["input"] == inp}
+    out = {}
+    for meth in sorted({m for _, m in by} - {"scape"}):
+        key = "unseen_mean_mm" if meth == "poisson" else "mean_mm"
+        diffs = [by[(c, meth)][key] - by[(c, "scape")][key] for c, m in by if m == meth and (c, "scape") in by
+                 and by[(c, meth)][key] is not None and by[(c, "scape")][key] is not None
+                 and np.isfinite(by[(c, meth)][key]) and np.isfinite(by[(c, "scape")][key])]
+        if diffs:
+            out[f"{inp}.gain_vs_{meth}{'_unseen' if meth == 'poisson' else ''}_mm"] = round(float(np.mean(diffs)), 2)
     return out
 
 
@@ -344,7 +378,9 @@ STAGES: list[Stage] = [
           needs=("subjects", "scan")),
     Stage("pose_model", stage_pose_model, lambda s: s.pose_model, lambda s: s.pose_model is not None,
           needs=("subjects",)),
-    Stage("completion", stage_completion, lambda s: s.completion, lambda s: s.completion is not None,
+    # the error renders are the report's: made only when the report renders (report.renders > 0)
+    Stage("completion", stage_completion, lambda s: (s.completion, s.report.renders > 0),
+          lambda s: s.completion is not None,
           needs=("subjects", "pose_model")),
     Stage("animation", stage_animation, lambda s: s.animation, lambda s: s.animation is not None,
           needs=("completion",)),

@@ -58,8 +58,9 @@ def test_animation_follows_the_markers_and_beats_a_static_template(clip):
     static = np.stack([model.template_vertices - model.template_vertices[vids].mean(0) + np.nanmean(z, axis=0)
                        for z in clip["Zd"]])
     err_static = np.linalg.norm(static - G, axis=2).mean(axis=1)
-    # loose: the 8-pose test model has a coarse skeleton (the benchmark's full model: ~9 mm)
-    assert err.mean() < 0.06, err
+    # the 8-pose test model has a coarse skeleton: 32.8-34.3 mm on walks of seeds 3-5 (the
+    # benchmark's full model: ~9 mm); bound 25 % above
+    assert err.mean() < 0.042, err
     assert err.mean() < 0.5 * err_static.mean(), (err.mean(), err_static.mean())
     r = anim.diagnostics["marker_residual_mm"]
     assert np.all(np.isfinite(r)) and r.mean() < 30.0, r
@@ -94,8 +95,10 @@ def test_evaluation_and_lbs_baseline(clip):
         assert m["per_frame_mean_mm"].shape == (len(clip["Z"]),)
         assert np.all(m["per_frame_p95_mm"] >= m["per_frame_mean_mm"])
         assert m["mean_mm"] > 0
-    # LBS from the same markers follows the body too (loosely)
+    # LBS from the same markers follows the body too, but SCAPE animation beats it clearly
+    # (measured on walks of seeds 3-5: SCAPE 32.8-34.3 mm, LBS 76.6-90.8 mm)
     assert met["lbs"]["mean_mm"] < 100.0
+    assert met["scape"]["mean_mm"] < 0.6 * met["lbs"]["mean_mm"], (met["scape"]["mean_mm"], met["lbs"]["mean_mm"])
     # a perfect animation scores zero
     perfect = evaluate_animation(clip["truth"].vertices, clip["truth"])
     assert perfect["scape"]["mean_mm"] == 0.0 and perfect["scape"]["max_jump_ratio"] <= 1.0 + 1e-9

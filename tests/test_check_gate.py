@@ -223,6 +223,6 @@ def test_suggest_round_trips_and_keeps_the_current_values_inside(tmp_path):
     new = _write(tmp_path / "new.toml", r.output)
     back = load_thresholds(new)
     assert set(back) == set(load_thresholds(th)) and back["a.err_mm"]["max"] == pytest.approx(-1.5)
-    assert back["a.share"]["min"] == pytest.approx(0.9025) and back["a.share"]["max"] == pytest.approx(1.188, 1e-3)
+    assert back["a.share"]["min"] == pytest.approx(0.7125) and back["a.share"]["max"] == pytest.approx(1.188, 1e-3)
     assert all(row.ok for row in check(good, back))
     assert _cli(m, "--thresholds", new).exit_code == 0

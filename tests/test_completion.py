@@ -832,3 +832,37 @@ def test_markers_beside_a_scan_take_the_scan_marker_weight_and_markers_alone_kee
     assert np.allclose(a.vertices, b.vertices) and not np.allclose(a.vertices, c.vertices)
     mo = [complete(m, Z, marker_map=mm, settings=s.merged({"weights": {"scan_marker": w}})).vertices for w in (1.0, 30.0)]
     assert np.allclose(mo[0], mo[1])
+
+
+@pytest.fixture(scope="module")
+def heldout_case(setup):
+    """A person the model never saw (anny, no shape coefficients make them), in a pose sampled apart
+    from every data set, scanned by the noisy WBX, with 52 markers of 1 cm noise."""
+    from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers
+    from scape_sim.scanner import load_rig, scan_mesh
+
+    case = make_heldout_cases(1, seed=11)[0]
+    V = case["vertices"]
+    names = list(setup["mm"])
+    ids = np.array([setup["mm"][n] for n in names])
+    Z = noisy_markers(V, names, ids, 0.01, np.random.default_rng(11))
+    scan, _ = scan_mesh(V, setup["F"], load_rig("cyberware_wbx"), seed=11, compute_coverage=False)
+    return {"V": V, "Z": Z, "scan": scan}
+
+
+@pytest.mark.slow
+def test_a_held_out_person_in_a_held_out_pose_is_completed_or_flagged(setup, heldout_case):
+    """Targets the model cannot represent exactly: a held-out anny person in a held-out pose, a
+    noisy WBX scan, markers with 1 cm noise, and the 8-pose, 3-component test model. Measured:
+    markers alone 47.6 mm (bound 25 % above); scan + markers 73.9 mm (a limb misplaced: 8 training
+    poses do not span the held-out pose), which the completion must not report as a confident
+    result: a scan fit worse than the markers' own is flagged low confidence, with warnings."""
+    model = with_marker_map(setup["model"], setup["mm"])
+    V, Z, scan = heldout_case["V"], heldout_case["Z"], heldout_case["scan"]
+    markers = complete(model, Z)
+    both = complete(model, Z, scan.points, scan.normals)
+    err = {k: float(np.linalg.norm(c.vertices - V, axis=1).mean() * 1e3)
+           for k, c in (("markers", markers), ("scan+markers", both))}
+    assert err["markers"] < 1.25 * 47.6, err
+    if err["scan+markers"] > err["markers"]:
+        assert both.low_confidence and both.warnings, (err, both.warnings)

@@ -339,7 +339,6 @@ def test_heldout_evaluation_scape_beats_baselines(tmp_path_factory):
     assert e["scape"]["mean_mm"] < e["lbs"]["mean_mm"]
 
 
-@pytest.mark.slow
 def test_learning_is_deterministic(learned, tmp_path):
     from scape_sim.cli import app
 

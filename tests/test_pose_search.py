@@ -199,6 +199,7 @@ def test_the_free_space_term_scores_a_limb_in_front_of_the_scan_and_is_batched_a
     assert runs[2].score != runs[0].score
 
 
+@pytest.mark.slow   # 42 s on 2 cores; the default suite is at its 10-minute budget
 def test_restarts_keep_the_fit_the_objective_scores_lowest_in_parallel_or_not(setup):
     """``restarts``: whole marker-free fits from seeds seed, seed + 1, ...; the one with the lowest
     completion objective is kept, and the forked workers give the same fits as running them in turn."""

@@ -36,12 +36,23 @@ def test_check_names_the_figure_that_moved():
 
 
 def test_suggest_recentres_bounds_and_round_trips(tmp_path):
-    th = {"a.err_mm": {"max": 5.0}, "a.share": {"min": 0.9}}
+    """The documented rule: the worst run plus 25 % (or the table's margin), or the runs' spread
+    where that is larger; every bound gets a generated comment and the margin is kept."""
+    th = {"a.err_mm": {"max": 5.0}, "a.share": {"min": 0.9, "margin": 0.05}}
     text = suggest(_metrics(a__err_mm=4.0, a__share=0.95), th)
     p = tmp_path / "t.toml"
     p.write_text(text)
     back = load_thresholds(p)
     assert back["a.err_mm"]["max"] == pytest.approx(5.0) and back["a.share"]["min"] == pytest.approx(0.9025)
+    assert back["a.share"]["margin"] == 0.05
+    assert "max = 5    # measured 4; rule: +25 %" in text and "min = 0.9025    # measured 0.95; rule: -5 %" in text
+    # two runs: the worst one is the base; a spread wider than the margin widens the bound
+    text = suggest(_metrics(a__err_mm=4.0, a__share=0.95), th, others=[(_metrics(a__err_mm=3.0, a__share=0.7), "b")])
+    p.write_text(text)
+    back = load_thresholds(p)
+    assert back["a.err_mm"]["max"] == pytest.approx(5.0)          # 4 + max(1.0, 1.0)
+    assert back["a.share"]["min"] == pytest.approx(0.7 - 0.25)     # spread 0.25 > 5 % of 0.7
+    assert "rule: spread 0.25 of 2 runs" in text
 
 
 def test_bad_thresholds_file_is_a_clear_error(tmp_path):
@@ -52,10 +63,16 @@ def test_bad_thresholds_file_is_a_clear_error(tmp_path):
 
 
 def test_quickstart_metrics_are_within_the_stored_thresholds(tmp_path):
+    """The quickstart end to end, as make demo runs it but for the report's renders (the report
+    has its own tests; no figure depends on them)."""
+    import dataclasses
+
     from scape_sim.runner import run_scenario
     from scape_sim.scenario import load_scenario
 
-    metrics = run_scenario(load_scenario(REPO / "scenarios" / "quickstart.toml"), tmp_path / "quickstart")
+    scn = load_scenario(REPO / "scenarios" / "quickstart.toml")
+    scn = dataclasses.replace(scn, report=dataclasses.replace(scn.report, renders=0))
+    metrics = run_scenario(scn, tmp_path / "quickstart")
     rows = check(metrics, load_thresholds(THRESHOLDS))
     bad = [r.message for r in rows if not r.ok]
     assert not bad, "accuracy regression: " + "; ".join(bad)

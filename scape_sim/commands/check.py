@@ -45,24 +45,29 @@ def writes_onto(path: Path, stream: IO | None = None) -> bool:
 
 @command("check")
 def check(
-    metrics: Path = typer.Argument(..., help="A run's metrics.json (or the run directory holding it)."),
+    metrics: list[Path] = typer.Argument(..., help="A run's metrics.json (or the run directory holding it); with "
+                                         "--suggest, one or more runs (their spread widens the bounds)."),
     thresholds: Path = typer.Option(DEFAULT, "--thresholds", help="Thresholds TOML (STAGE.FIGURE -> min/max)."),
-    suggest: bool = typer.Option(False, "--suggest", help="Print a thresholds file re-centred on these metrics."),
+    suggest: bool = typer.Option(False, "--suggest", help="Print a thresholds file with every bound re-derived "
+                                                          "from these runs by the documented rule."),
 ) -> None:
     """Check accuracy figures against thresholds; exit 1 naming every figure that moved."""
     from scape_core.io.files import read_json
     from scape_sim import regression
 
-    path = metrics_file(metrics)
+    if len(metrics) > 1 and not suggest:
+        raise InputError(f"{len(metrics)} metrics files given: checking takes one run (several only with --suggest)")
+    paths = [metrics_file(p) for p in metrics]
     if suggest and writes_onto(thresholds):
         raise InputError(f"--suggest: standard output is the thresholds file {thresholds}, which the shell "
                          f"emptied before scape could read it; restore it from git and write the "
                          f"suggestion to another file, then move that over it")
-    m = read_json(path, expect=dict)
+    runs = [read_json(p, expect=dict) for p in paths]
     th = regression.load_thresholds(thresholds)
     if suggest:
-        typer.echo(regression.suggest(m, th, where=path), nl=False)
+        typer.echo(regression.suggest(runs[0], th, where=paths[0], others=list(zip(runs[1:], paths[1:]))), nl=False)
         return
+    path, m = paths[0], runs[0]
     rows = regression.check(m, th, where=path)
     for r in rows:
         typer.echo(("ok    " if r.ok else "FAIL  ") + r.message)

@@ -8,8 +8,10 @@ noise-free scan sample lies within ``seen_radius`` of it. Baselines:
 - ``poisson``: screened Poisson reconstruction of the scan (open3d, depth 9); it has no
   correspondence, so its errors are surface distances: GT vertices -> reconstruction
   (``err`` per GT vertex, split seen / unseen like the others) and reconstruction -> GT;
-- ``nricp``: the template, rigidly aligned (ICP), registered to the scan with
-  ``trimesh.registration.nricp_amberg`` (default steps; correspondence kept, per-vertex error);
+- ``nricp``: the template registered to the scan with ``trimesh.registration.nricp_amberg``
+  (default steps; correspondence kept, per-vertex error), started as a user would start it:
+  rigidly aligned on the same markers SCAPE gets (Procrustes), which it also gets as landmarks;
+  without markers, aligned by the centroids and a trimmed rigid ICP (no model, no pose search);
 - ``scape_mean_shape``: SCAPE completion with the shape fixed to the PCA mean;
 - ``template_deform`` (markers only): the template deformed to the markers by the same edge
   solver with the template's own edges (no pose or shape model: what mesh-deformation tools do).
@@ -103,25 +105,38 @@ def poisson_baseline(points: np.ndarray, normals: np.ndarray, depth: int = 9,
 
 
 def nricp_baseline(X: np.ndarray, F: np.ndarray, points: np.ndarray, init_vertices: np.ndarray | None = None,
-                   steps: Any = None) -> np.ndarray:
+                   steps: Any = None, landmark_ids: np.ndarray | None = None,
+                   landmark_targets: np.ndarray | None = None) -> np.ndarray:
     """The template (or ``init_vertices``, a rigid alignment) registered non-rigidly to the scan
-    points with trimesh's nricp_amberg. Returns (n, 3) vertices in correspondence."""
+    points with trimesh's nricp_amberg, with the markers as landmarks when given (vertex ids (k,)
+    and their targets (k, 3) m). Returns (n, 3) vertices in correspondence."""
     import trimesh
 
     src = trimesh.Trimesh(init_vertices if init_vertices is not None else X, F, process=False)
+    kw = {}
+    if landmark_ids is not None and len(landmark_ids):
+        kw = {"source_landmarks": np.asarray(landmark_ids), "target_positions": np.asarray(landmark_targets)}
     out = trimesh.registration.nricp_amberg(src, np.asarray(points), steps=steps, use_faces=False,
-                                            use_vertex_normals=True)
+                                            use_vertex_normals=True, **kw)
     return np.asarray(out, np.float64)
 
 
-def rigid_template(model: Any, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """The template rigidly aligned to a scan (heading 0, trimmed ICP): (n, 3)."""
+def rigid_template(model: Any, points: np.ndarray, marker_ids: np.ndarray | None = None,
+                   marker_targets: np.ndarray | None = None) -> np.ndarray:
+    """The template rigidly aligned to a scan as a user of a registration tool would align it:
+    Procrustes on the markers when there are at least three, else the centroids matched and a
+    trimmed rigid ICP (rotation about the vertical only). (n, 3) m."""
     from scipy.spatial import cKDTree
 
-    from scape_core.completion.init import init_from_scan
+    from scape_core.geometry.rigid import procrustes, rigid_icp
 
-    _, Y, _ = init_from_scan(model, points, normals, cKDTree(points), headings=1)
-    return Y
+    X = model.template_vertices
+    if marker_ids is not None and len(marker_ids) >= 3:
+        R, t = procrustes(X[marker_ids], marker_targets)
+        return X @ R.T + t
+    X0 = X - X.mean(axis=0) + np.asarray(points).mean(axis=0)
+    R, t, _ = rigid_icp(X0[:: max(1, len(X0) // 2000)], cKDTree(points), np.asarray(points), iters=20)
+    return X0 @ R.T + t
 
 
 def template_deform_markers(model: Any, ids: np.ndarray, Z: np.ndarray, weight: float = 3.0) -> np.ndarray:
@@ -260,7 +275,13 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
                               "mesh": (rV, rF)}
             t = time.perf_counter()
             try:
-                Vn = nricp_baseline(model.template_vertices, model.faces, P, rigid_template(model, P, N))
+                ids = Zm = None
+                if markers and marker_map:
+                    names = [k for k in markers if k in marker_map and np.isfinite(markers[k]).all()]
+                    ids = np.array([marker_map[k] for k in names], dtype=np.int64)
+                    Zm = np.array([markers[k] for k in names], dtype=np.float64)
+                Vn = nricp_baseline(model.template_vertices, model.faces, P, rigid_template(model, P, ids, Zm),
+                                    landmark_ids=ids, landmark_targets=Zm)
                 met, err = evaluate_completion(V_gt, F, gt_face_parts, Vn, seen, part_names)
                 out["nricp"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err, "vertices": Vn}
             except Exception as exc:  # pragma: no cover - a baseline failing is a result, not a crash
