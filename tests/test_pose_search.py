@@ -231,6 +231,7 @@ def test_restarts_keep_the_fit_the_objective_scores_lowest_in_parallel_or_not(se
         CompletionSettings.from_dict({"restarts": {"count": 0}})
 
 
+@pytest.mark.slow   # 18-27 s on 2 cores; the default suite is at its 10-minute budget
 def test_candidate_fallback_runs_only_when_the_articulated_search_scores_badly(setup):
     """The whole-body candidate search is a fallback: skipped when the articulated search already
     explains the scan (its two-sided score under ``init_fallback_above``), run (and recorded)
@@ -286,6 +287,7 @@ def test_all_around_scan_of_a_body_facing_away_is_not_built_backwards(setup):
     assert chest[0] > 90.0, chest          # without the twin the only start heading faces the wrong way
 
 
+@pytest.mark.slow   # 18-27 s on 2 cores; the default suite is at its 10-minute budget
 def test_runners_up_are_the_other_trunk_placements_searched_in_full_on_request(setup):
     """``alternative(k)``: the hypotheses that lost, for a caller that can reject the winner. A
     runner-up searched in full on request equals the same one searched in full up front, and the
@@ -334,6 +336,7 @@ def test_search_from_a_fitted_state_keeps_a_right_pose_and_the_state_shape(setup
     assert np.median(err) < 0.02, np.median(err)
 
 
+@pytest.mark.slow   # 18-27 s on 2 cores; the default suite is at its 10-minute budget
 def test_root_polish_places_the_root_of_a_bent_trunk(setup):
     """A bent trunk: the root part's side of the body leans one way, the rest of the trunk chain
     (and what hangs from it) the other. The chain, aligned as one rigid body, sits between its
