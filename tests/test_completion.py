@@ -359,6 +359,7 @@ def test_the_scan_loop_stops_after_converged_rounds_calm_rounds_in_a_row(setup):
     assert d["rounds_continued"] > 0 and d["gauss_newton"]["iterations"] > 0 and d["gauss_newton"]["accepted"] > 0
 
 
+@pytest.mark.slow   # 32 s on 2 cores; the default suite is at its 10-minute budget
 def test_a_marker_free_scan_fit_is_continued_even_when_it_met_the_convergence_test(setup):
     """Without markers the energy flattens before the limbs stop sliding home: a self-initialised
     fit that converged by ``tolerance`` is still continued (with ``refine_tolerance``, the shape
@@ -866,3 +867,27 @@ def test_a_held_out_person_in_a_held_out_pose_is_completed_or_flagged(setup, hel
     assert err["markers"] < 1.25 * 47.6, err
     if err["scan+markers"] > err["markers"]:
         assert both.low_confidence and both.warnings, (err, both.warnings)
+
+
+def test_the_nricp_baseline_starts_as_a_user_would_from_the_markers_or_rigid_icp():
+    """rigid_template: Procrustes on the markers when there are any (exact for exact markers), else
+    the centroids matched and a trimmed rigid ICP about the vertical, without SCAPE's pose search."""
+    from types import SimpleNamespace
+
+    import trimesh
+
+    from scape_core.geometry.rotations import rotation_from_twist
+    from scape_sim.evaluate.completion import rigid_template
+
+    box = trimesh.creation.box(extents=(0.4, 0.25, 1.7)).subdivide().subdivide()
+    X = np.asarray(box.vertices, np.float64)
+    R = rotation_from_twist(np.array([0.0, 0.0, 0.35]))
+    Y = X @ R.T + np.array([0.3, -0.2, 0.9])
+    model = SimpleNamespace(template_vertices=X)
+    ids = np.array([0, 5, 17, 40, 77])
+    assert np.allclose(rigid_template(model, Y, ids, Y[ids]), Y, atol=1e-9)
+    P = trimesh.sample.sample_surface(trimesh.Trimesh(Y, box.faces, process=False), 20000, seed=1)[0]
+    Yi = rigid_template(model, P)
+    centroids_only = X - X.mean(axis=0) + P.mean(axis=0)
+    err, err0 = (np.linalg.norm(A - Y, axis=1).mean() for A in (Yi, centroids_only))
+    assert err < 0.05 and err < 0.5 * err0, (err, err0)   # measured 0.030 m against 0.060
