@@ -22,27 +22,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from scape_core.errors import InputError
-
-_INTS = (int, np.integer)
-_NUMBERS = (int, float, np.integer, np.floating)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, _INTS) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_number(v: Any) -> bool:
-    try:
-        return isinstance(v, _NUMBERS) and not isinstance(v, (bool, np.bool_)) and math.isfinite(v)
-    except OverflowError:  # an integer too large for a float
-        return False
-
+from scape_core.validate import is_finite_number, is_int
 
 def check_int(where: str, v: Any, low: int, none_means: str | None = None) -> None:
     """InputError unless ``v`` is an integer >= low (or None, when ``none_means`` says what None does)."""
     if v is None and none_means is not None:
         return
-    if not _is_int(v) or v < low:
+    if not is_int(v) or v < low:
         what = f"an integer >= {low}"
         raise InputError(f"{where} must be {f'null ({none_means}) or ' if none_means else ''}{what}, got {v!r}")
 
@@ -53,7 +39,7 @@ def check_number(where: str, v: Any, low: float = 0.0, low_open: bool = False, h
     None, when ``none_means`` says what None does)."""
     if v is None and none_means is not None:
         return
-    if not (_is_number(v) and (v > low if low_open else v >= low) and v <= high):
+    if not (is_finite_number(v) and (v > low if low_open else v >= low) and v <= high):
         what = f"a number {'>' if low_open else '>='} {low:g}" + (f" and <= {high:g}" if math.isfinite(high) else "")
         raise InputError(f"{where} must be {f'null ({none_means}) or ' if none_means else ''}{what}, got {v!r}")
 

@@ -50,9 +50,23 @@ def check_memory(where: str, nbytes: float, what: str) -> None:
                          f"{limit / 2**30:.3g} GiB (set SCAPE_MAX_MEMORY_GB to raise it)")
 
 
+def is_int(v: Any) -> bool:
+    """True for a Python or numpy integer (not a bool)."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def is_finite_number(v: Any) -> bool:
+    """True for a finite Python or numpy number (not a bool; an integer too large for a float is not)."""
+    try:
+        return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+                and math.isfinite(v))
+    except OverflowError:
+        return False
+
+
 def check_count(where: str, v: Any, low: int, high: int) -> int:
     """``v`` as an int when it is an integer in [low, high]; InputError otherwise."""
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
+    if not is_int(v) or not low <= v <= high:
         raise InputError(f"{where}: expected an integer from {low} to {high}, got {v!r}")
     return int(v)
 
@@ -60,12 +74,7 @@ def check_count(where: str, v: Any, low: int, high: int) -> int:
 def check_real(where: str, v: Any, low: float = -math.inf, high: float = math.inf,
                low_open: bool = False) -> float:
     """``v`` as a float when it is a finite number in [low, high] ((low, high] with ``low_open``)."""
-    try:
-        ok = (not isinstance(v, (bool, np.bool_)) and isinstance(v, (int, float, np.integer, np.floating))
-              and math.isfinite(v) and (v > low if low_open else v >= low) and v <= high)
-    except OverflowError:  # an integer too large for a float
-        ok = False
-    if not ok:
+    if not (is_finite_number(v) and (v > low if low_open else v >= low) and v <= high):
         rng = f"{'>' if low_open else '>='} {low:g}" if math.isfinite(low) else ""
         if math.isfinite(high):
             rng = f"{rng} and <= {high:g}" if rng else f"<= {high:g}"

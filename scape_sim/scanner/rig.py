@@ -436,8 +436,6 @@ def load_rig(name_or_path: str | Path) -> Rig:
 
     if not str(name_or_path).strip():
         raise RigError(f"rig {str(name_or_path)!r}: expected a rig name ({', '.join(list_rigs())}) or a .toml path")
-    if p.is_dir():
-        raise RigError(f"{p}: is a folder, expected a rig file (TOML)")
     try:
         data = read_toml(p, "rig file (TOML)")
     except InputError as exc:
