@@ -10,10 +10,15 @@ and ``model`` -> ``completion`` -> ``animation``. The names a user needs are her
 
     scan = sc.Scan.load("scan.ply")
     template = sc.template_from_scan(scan)
-    result, _ = sc.register_scan(template.vertices, template.faces, scan.points, scan.normals,
+    result, _ = sc.register_scan(template.vertices, template.faces, scan, None,
                                  template_markers, scan_markers)
     model = sc.ScapeModel.load("model.npz")
-    body = sc.complete(model, None, scan.points, scan.normals)
+    body = sc.complete(model, markers, open3d_point_cloud)
+    Z, names, fps = sc.read_mocap("walk.c3d")
+    frames = sc.animate(model, Z, names, fps)
+
+Meshes and point clouds go in as numpy arrays, ``trimesh`` or ``open3d`` objects, ``Scan`` s or
+files (:mod:`scape_core.io.adapters`). docs/python.md walks through every step.
 """
 
 import lazy_loader
@@ -26,7 +31,8 @@ __getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
     "animation": ["Animation", "AnimationSettings", "animate"],
     "completion": ["Completion", "CompletionSettings", "CompletionState", "complete", "completion_objective"],
     "errors": ["InputError"],
-    "io": ["Scan", "load_mesh", "read_json", "read_markers", "save_ply", "write_json", "write_markers"],
+    "io": ["Scan", "load_mesh", "load_scan_file", "mesh_arrays", "point_arrays", "read_json", "read_markers",
+           "read_mocap", "save_ply", "write_json", "write_markers", "write_mocap"],
     "model": [
         "PoseLearningSettings",
         "ScapeModel",

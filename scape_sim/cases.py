@@ -1,7 +1,15 @@
 """Case functions for sweeps (:mod:`scape_sim.sweep`): each computes one case's figures
-from its parameters alone, so it gives the same result serially or on any dask worker."""
+from its parameters (and the sweep's shared inputs) alone, so it gives the same result
+serially or on any dask worker, on any machine.
+
+A case holds no path of the submitting machine: a rig is a name (the rigs that ship with the
+package) or a custom rig file's content, and the SCAPE model is the model file's bytes, a
+shared input of the sweep (:func:`sweep_cases` builds both from a scenario)."""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
 
 
 def tissue_case(case: dict) -> dict:
@@ -57,25 +65,66 @@ def held_out_person(seed: int, subject: int, pose_name: str, tissue: float = 1.0
     return inst.vertices, model.faces, inst.part_rotations
 
 
-def scan_case(case: dict) -> dict:
+def rig_for_case(value: str, path: str | Path | None = None) -> str | dict:
+    """What a case carries for a rig (read on the submitting machine): a rig name as it is, or,
+    for a custom rig file at ``path`` (``value`` ends in .toml), ``{"toml": its text, "source":
+    its path}``; the worker parses the text (:func:`case_rig`) and never opens the file."""
+    if not value.endswith(".toml"):
+        return value
+    from scape_core.validate import read_text
+
+    p = Path(path if path is not None else value)
+    return {"toml": read_text(p, "rig file (TOML)"), "source": str(p)}
+
+
+def case_rig(value: Any):
+    """The :class:`~scape_sim.scanner.rig.Rig` a case names: a rig name, or ``{"toml": TEXT,
+    "source": NAME}`` (a custom rig's content, validated as :func:`~scape_sim.scanner.load_rig`
+    validates a file; ``source`` only names it in messages). A path is refused: on a cluster it
+    would be a path of another machine."""
+    from scape_core.errors import InputError
+    from scape_sim.scanner import load_rig
+    from scape_sim.scanner.rig import rig_from_toml
+
+    if isinstance(value, dict):
+        extra = sorted(set(value) - {"toml", "source"})
+        if "toml" not in value or extra:
+            raise InputError(f"case rig: a custom rig is {{\"toml\": TEXT, \"source\": NAME}}; "
+                             f"got the key(s) {', '.join(map(repr, sorted(value)))}")
+        return rig_from_toml(value["toml"], source=str(value.get("source") or "<rig>"))
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(f"case rig: expected a rig name or {{\"toml\": TEXT, \"source\": NAME}}, got {value!r}")
+    if value.endswith(".toml") or "/" in value or "\\" in value:
+        raise InputError(f"case rig: {value!r} is a file path, which a dask worker on another machine cannot "
+                         f"read; send the rig's content instead (scape_sim.cases.rig_for_case)")
+    return load_rig(value)
+
+
+def scan_case(case: dict, model: bytes | None = None) -> dict:
     """Scan a held-out person under one occlusion/noise level and report what was seen.
 
-    case keys: level (name), rig (name or .toml path), heads (list or None), fov (0..1],
-    occluders (list of dicts for :class:`scape_sim.scanner.rig.Occluder`), noise_sigma (m or
-    None for the rig's), subject (int), pose (library name), seed (int), tissue (float),
-    and optionally model (path of a SCAPE model with a shape space) and out (folder for
-    the scan): with a model, the scan is completed and the completion error measured
-    (scape_sim.evaluate.completion).
+    case keys: level (name), rig (a rig name, or ``{"toml": TEXT, "source": NAME}`` for a custom
+    rig: :func:`case_rig`), heads (list or None), fov (0..1], occluders (list of dicts for
+    :class:`scape_sim.scanner.rig.Occluder`), noise_sigma (m or None for the rig's), subject
+    (int), pose (library name), seed (int), tissue (float).
+    model: the bytes of a SCAPE model file with a shape space (the sweep's shared input): with
+    it, the scan is completed and the completion error measured (scape_sim.evaluate.completion).
     Returns the case's identity plus coverage (GT surface share sampled), missing
     (1 - coverage), points, and completion figures when a model was given.
     """
     import dataclasses
 
-    from scape_sim.scanner import load_rig, scan_mesh
+    from scape_core.errors import InputError
+    from scape_sim.scanner import scan_mesh
     from scape_sim.scanner.rig import Occluder
 
+    if "model" in case:
+        raise InputError("case model: a case does not carry the model; pass the model file's bytes as the "
+                         "sweep's shared input (run_cases(..., shared={\"model\": data}))")
+    if model is not None and not isinstance(model, (bytes, bytearray, memoryview)):
+        raise InputError(f"model: expected the bytes of a SCAPE model file, got {type(model).__name__}")
+    rig = case_rig(case["rig"])
     V, F, _ = held_out_person(int(case["seed"]), int(case["subject"]), case["pose"], float(case.get("tissue", 1.0)))
-    rig = load_rig(case["rig"])
     if case.get("heads"):
         rig = rig.with_heads(list(case["heads"]))
     if float(case.get("fov", 1.0)) != 1.0:
@@ -88,9 +137,37 @@ def scan_case(case: dict) -> dict:
     scan, truth = scan_mesh(V, F, rig, seed=int(case["seed"]) + 17 * int(case["subject"]))
     out = {"level": case["level"], "subject": int(case["subject"]), "pose": case["pose"],
            "coverage": float(truth.coverage), "missing": float(1.0 - truth.coverage), "points": int(scan.n_points)}
-    if case.get("model"):
+    if model is not None:
         from scape_sim.evaluate.completion import complete_and_evaluate  # issue 6
 
-        out.update(complete_and_evaluate(case["model"], scan, truth, V, F,
+        out.update(complete_and_evaluate(bytes(model), scan, truth, V, F,
                                          seed=int(case["seed"]) + 101 * int(case["subject"])))
     return out
+
+
+def sweep_cases(scenario: Any, seed: int, model: str | Path | None = None) -> tuple[list[dict], dict[str, Any]]:
+    """The cases of a scenario's ``[sweep]`` for :func:`scan_case` (levels x subjects x poses;
+    ``seed``: the sweep stage's seed) and the sweep's shared inputs, read here, on the
+    submitting machine: custom rig files go into
+    the cases as their text, the SCAPE model file at ``model`` (None: no completion) into
+    ``shared["model"]`` as its bytes. Nothing in either is a path a worker would open."""
+    from scape_sim.config import to_dict
+    from scape_sim.scenario import resolve_rig
+
+    cfg = scenario.sweep
+    rigs = {lv.rig: rig_for_case(lv.rig, resolve_rig(scenario, lv.rig)) for lv in cfg.levels}
+    cases = []
+    for lv in cfg.levels:
+        for subj in range(cfg.subjects):
+            for pose in cfg.poses:
+                cases.append({"level": lv.name, "rig": rigs[lv.rig],
+                              "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
+                              "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
+                              "subject": subj, "pose": pose, "seed": seed % (2**31),
+                              "tissue": scenario.subjects.tissue})
+    shared: dict[str, Any] = {}
+    if model is not None:
+        from scape_core.validate import read_bytes
+
+        shared["model"] = read_bytes(model, "SCAPE model file")
+    return cases, shared

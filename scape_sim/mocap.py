@@ -21,23 +21,25 @@ instance's vertices. The simulated capture (:func:`simulate_mocap`) then adds, p
 - dropouts: a marker goes missing (NaN) at a rate of ``dropout_rate`` per marker-second for
   a duration drawn uniformly from ``dropout_frames``.
 
-File format (:func:`save_mocap` / :func:`load_mocap`): an NPZ with ``markers`` float64
-(F, M, 3) metres (NaN where a marker is missing), ``names`` (M,) strings and ``fps``; or a
-CSV with a header ``frame,NAME.x,NAME.y,NAME.z,...`` and empty cells for missing values.
+File formats (:func:`save_mocap` / :func:`load_mocap`, which are
+:func:`scape_core.io.mocap.write_mocap` / :func:`~scape_core.io.mocap.read_mocap`): markers
+(F, M, 3) metres with NaN where a marker is missing, their names and fps, as NPZ, CSV, C3D (float,
+mm, a gap with residual -1) or TRC (mm, empty cells for gaps); the suffix picks the format.
+:func:`capture_motion` writes NPZ, CSV and C3D.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from scape_core.errors import InputError
-from scape_core.io.files import atomic_write_text, load_npz, save_npz
-from scape_core.validate import check_memory, read_text
+from scape_core.io.files import load_npz, save_npz
+from scape_core.io.mocap import read_mocap as load_mocap  # noqa: F401  (re-exported: the mocap file reader)
+from scape_core.io.mocap import write_mocap as save_mocap
 
 # name -> (bone, direction, allowed parts, fraction along the bone's segment)
 
@@ -152,135 +154,6 @@ def simulate_mocap(true_positions: np.ndarray, normals: np.ndarray, fps: float, 
     return obs
 
 
-def save_mocap(path: str | Path, markers: np.ndarray, names: tuple[str, ...] | list[str], fps: float) -> None:
-    """Write a marker sequence as NPZ (``.npz``) or CSV (``.csv``), atomically."""
-    path = Path(path)
-    markers = np.asarray(markers, dtype=np.float64)
-    if markers.ndim != 3 or markers.shape[1:] != (len(names), 3):
-        raise InputError(f"{path}: markers must be (frames, {len(names)}, 3), got {markers.shape}")
-    if path.suffix == ".npz":
-        save_npz(path, markers=markers, names=np.array(list(names)), fps=np.array(float(fps)))
-    elif path.suffix == ".csv":
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow([f"# fps={fps:g}"])
-        w.writerow(["frame"] + [f"{n}.{a}" for n in names for a in "xyz"])
-        for f, row in enumerate(markers.reshape(len(markers), -1)):
-            w.writerow([f] + ["" if np.isnan(v) else f"{v:.6f}" for v in row])
-        atomic_write_text(path, buf.getvalue())
-    else:
-        raise InputError(f"{path}: unsupported marker file type {path.suffix!r}; allowed: .npz, .csv")
-
-
-def load_mocap(path: str | Path) -> tuple[np.ndarray, tuple[str, ...], float]:
-    """Read a marker sequence: (markers (F, M, 3) m with NaN for missing, names, fps).
-
-    InputError naming the file and the field for: a missing file, a folder, a file that is not
-    a readable NPZ / UTF-8 CSV, a missing field or column, ``fps`` that is not a finite number
-    > 0, names that are empty, repeated or have control characters, ragged CSV rows, a value
-    that is not a number, infinite coordinates, no frames, or no marker seen in any frame (a
-    file whose every value is NaN). Gaps (NaN) are allowed."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".npz":
-        markers, names, fps = _read_mocap_npz(path)
-    elif suffix == ".csv":
-        markers, names, fps = _read_mocap_csv(path)
-    else:
-        raise InputError(f"{path}: unsupported marker file type {path.suffix!r}; allowed: .npz, .csv")
-    if not (np.isfinite(fps) and fps > 0):
-        raise InputError(f"{path}: fps must be a finite number > 0, got {fps}")
-    if markers.ndim != 3 or markers.shape[2] != 3:
-        raise InputError(f"{path}: markers must be (frames, markers, 3), got {markers.shape}")
-    if markers.shape[1] != len(names):
-        raise InputError(f"{path}: markers has {markers.shape[1]} markers, names has {len(names)}")
-    if markers.shape[0] == 0 or markers.shape[1] == 0:
-        raise InputError(f"{path}: markers: {markers.shape[0]} frames of {markers.shape[1]} markers, expected "
-                         f"at least one of each")
-    _check_mocap_names(path, names)
-    if np.isinf(markers).any():
-        raise InputError(f"{path}: marker coordinates must be finite or NaN (missing)")
-    if np.isnan(markers).all():
-        raise InputError(f"{path}: markers: every value is NaN (no marker seen in any frame)")
-    return markers, names, fps
-
-
-def _check_mocap_names(path: Path, names: tuple[str, ...]) -> None:
-    from scape_core.io.markers import marker_name_problem
-
-    for n in names:
-        why = marker_name_problem(n)
-        if why is not None:
-            raise InputError(f"{path}: marker name {n[:60]!r}: {why}")
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})
-        raise InputError(f"{path}: marker name(s) {', '.join(repr(n[:60]) for n in dup[:5])} given more than once")
-
-
-def _read_mocap_npz(path: Path) -> tuple[np.ndarray, tuple[str, ...], float]:
-    d = load_npz(path, required=("markers", "names", "fps"))
-    m, n, f = d["markers"], d["names"], d["fps"]
-    if m.dtype.kind not in "fiu":
-        raise InputError(f"{path}: field markers has type {m.dtype}, expected float (frames, markers, 3)")
-    if n.ndim != 1 or n.dtype.kind != "U":
-        raise InputError(f"{path}: field names: expected a 1-D array of strings, got {n.dtype} {n.shape}")
-    if f.size != 1 or f.dtype.kind not in "fiu":
-        raise InputError(f"{path}: field fps: expected one number, got {f.dtype} {f.shape}")
-    check_memory(f"{path}: field markers", 8.0 * m.size, f"{m.size} marker coordinates")
-    return m.astype(np.float64), tuple(str(x) for x in n), float(f.reshape(()))
-
-
-def _read_mocap_csv(path: Path) -> tuple[np.ndarray, tuple[str, ...], float]:
-    text = read_text(path, "mocap CSV file")
-    check_memory(str(path), 40.0 * len(text), f"reading a {len(text)}-byte CSV file")
-    try:
-        rows = [r for r in csv.reader(io.StringIO(text, newline=""))]
-    except csv.Error as exc:
-        raise InputError(f"{path}: not a readable CSV file ({exc})") from None
-    if len(rows) < 3 or not rows[0] or not rows[0][0].startswith("# fps="):
-        raise InputError(f"{path}: expected a first line '# fps=N', a header 'frame,NAME.x,...' and data rows")
-    raw = rows[0][0].split("=", 1)[1].strip()
-    try:
-        fps = float(raw)
-    except ValueError:
-        raise InputError(f"{path}: line 1: fps {raw[:40]!r} is not a number, expected '# fps=N' with N > 0") from None
-    if len(rows[0]) != 1 or not (np.isfinite(fps) and fps > 0):
-        raise InputError(f"{path}: line 1: fps must be a finite number > 0, expected '# fps=N', got "
-                         f"{','.join(rows[0])[:40]!r}")
-    if not rows[1] or rows[1][0] != "frame":
-        raise InputError(f"{path}: line 2: header must start with 'frame', then NAME.x, NAME.y, NAME.z per marker")
-    header = rows[1][1:]
-    bad = len(header) % 3 or any(not h.endswith("." + "xyz"[i % 3]) or h[:-2] != header[i - i % 3][:-2]
-                                 for i, h in enumerate(header))
-    if bad or not header:
-        raise InputError(f"{path}: line 2: header must be frame followed by NAME.x, NAME.y, NAME.z per marker")
-    names = tuple(h[:-2] for h in header[::3])
-    width = 1 + len(header)
-    data = np.empty((len(rows) - 2, len(header)), np.float64)
-    for i, r in enumerate(rows[2:]):
-        line = i + 3
-        if len(r) != width:
-            raise InputError(f"{path}: line {line}: {len(r)} values, the header names {width} columns")
-        try:
-            frame = float(r[0])
-            data[i] = [float(v) if v.strip() != "" else np.nan for v in r[1:]]
-        except ValueError:
-            cell = next((v for v in r if v.strip() != "" and not _is_number(v)), "")
-            raise InputError(f"{path}: line {line}: value {cell[:40]!r} is not a number (empty cells are "
-                             f"missing values)") from None
-        if not (np.isfinite(frame) and frame == int(frame)):
-            raise InputError(f"{path}: line {line}: frame {r[0][:40]!r}, expected an integer frame number")
-    return data.reshape(len(data), len(names), 3), names, fps
-
-
-def _is_number(v: str) -> bool:
-    try:
-        float(v)
-    except ValueError:
-        return False
-    return True
-
-
 @dataclass(frozen=True)
 class CaptureTruth:
     """GT of a captured sequence (evaluation only): vertices (F, n, 3) m, part rotations
@@ -307,13 +180,16 @@ class CaptureTruth:
 
 
 def capture_motion(motion_name: str, out_dir: str | Path, seed: int = 0, fps: float = 30.0, tissue: float = 1.0,
-                   settings: MocapSettings = MocapSettings(), phenotype=None) -> dict:
+                   settings: MocapSettings = MocapSettings(), phenotype=None,
+                   progress: Callable[[int, int, str], None] | None = None) -> dict:
     """Animate a person through a library motion and capture it with simulated mocap.
 
-    Writes ``OUT/markers.npz`` (what a mocap system gives: noisy, with dropouts),
-    ``OUT/markers.csv`` (the same as CSV) and ``OUT/truth.npz`` (:class:`CaptureTruth`).
+    Writes ``OUT/markers.npz`` (what a mocap system gives: noisy, with dropouts), the same as
+    ``OUT/markers.csv`` and ``OUT/markers.c3d`` (float C3D in mm), and ``OUT/truth.npz``
+    (:class:`CaptureTruth`).
     ``phenotype`` defaults to a person drawn from ``seed`` who is in neither training set.
-    Returns a summary dict.
+    ``progress``: optional ``progress(done, total, what)``, done = 0, 1, ..., frames as the body is
+    posed frame by frame. Returns a summary dict.
     """
     import trimesh
 
@@ -335,6 +211,8 @@ def capture_motion(motion_name: str, out_dir: str | Path, seed: int = 0, fps: fl
     rest = model.rest_shape(phenotype)
     mv = marker_vertices()
     verts, rots, true_m, normals = [], [], [], []
+    if progress:
+        progress(0, motion.n_frames, "posing the body")
     for f in range(motion.n_frames):
         inst = model.pose(rest, motion.pose(f), tissue, heading_deg=float(motion.heading_deg[f]),
                           offset=tuple(motion.offset[f]))
@@ -343,10 +221,13 @@ def capture_motion(motion_name: str, out_dir: str | Path, seed: int = 0, fps: fl
         true_m.append(inst.vertices[mv])
         vn = trimesh.Trimesh(inst.vertices, model.faces, process=False).vertex_normals
         normals.append(np.asarray(vn)[mv])
+        if progress:
+            progress(f + 1, motion.n_frames, "posing the body")
     true_m = np.stack(true_m)
     observed = simulate_mocap(true_m, np.stack(normals), fps, settings, rng)
     save_mocap(out_dir / "markers.npz", observed, MARKER_NAMES, fps)
     save_mocap(out_dir / "markers.csv", observed, MARKER_NAMES, fps)
+    save_mocap(out_dir / "markers.c3d", observed, MARKER_NAMES, fps)
     CaptureTruth(motion_name, fps, np.stack(verts), np.stack(rots), true_m, mv, phenotype.values()).save(
         out_dir / "truth.npz")
     err = np.linalg.norm(observed - true_m, axis=-1)

@@ -1,4 +1,4 @@
-"""Accuracy regression checks: a run's metrics against thresholds stored in the repository.
+"""Accuracy regression checks: a run's metrics against thresholds stored in the package.
 
 A thresholds file is TOML; each table is named by a dotted path into ``metrics.json``'s
 ``stages`` (``"STAGE.FIGURE"``, quoted) and holds ``min`` and/or ``max``::
@@ -31,8 +31,8 @@ Updating after an intended change (documented in README): run the quickstart (mo
 with other seeds, to measure the spread), then
 ``scape check runs/quickstart/metrics.json [OTHER_RUN...] --suggest > NEW.toml`` (not the thresholds file
 itself: the shell empties it before scape reads it), move NEW.toml over
-tests/regression/quickstart.toml, review the diff (every loosened bound needs a reason in
-the commit message), commit.
+scape_sim/thresholds/quickstart.toml (:data:`QUICKSTART_THRESHOLDS`), review the diff (every
+loosened bound needs a reason in the commit message), commit.
 """
 
 from __future__ import annotations
@@ -40,11 +40,16 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from scape_core.errors import InputError
 from scape_core.validate import check_real, read_toml
+
+#: the quickstart scenario's thresholds (package data, so in the wheel too): the gate of
+#: tests/test_regression.py and the default of ``scape check --thresholds``
+QUICKSTART_THRESHOLDS = Path(str(resources.files("scape_sim") / "thresholds" / "quickstart.toml"))
 
 
 @dataclass(frozen=True)

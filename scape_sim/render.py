@@ -159,14 +159,11 @@ def _points_as_octahedra(P: np.ndarray, colors: np.ndarray, r: float):
 
 
 def _render_matplotlib(V, F, colors, view, size) -> np.ndarray:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the "3d" projection)
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     w, h = size
-    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    fig = agg_figure((w / 100, h / 100))
     ax = fig.add_axes([0, 0, 1, 1], projection="3d")
     d = VIEWS[view]
     ax.view_init(elev=5, azim=np.degrees(np.arctan2(d[1], d[0])))
@@ -188,8 +185,19 @@ def _render_matplotlib(V, F, colors, view, size) -> np.ndarray:
     ax.set_axis_off()
     fig.canvas.draw()
     img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
     return img
+
+
+def agg_figure(figsize: tuple[float, float], dpi: int = 100):
+    """A ``matplotlib.figure.Figure`` of ``figsize`` inches with its own Agg canvas: drawn and
+    saved without pyplot, so the caller's matplotlib backend (a notebook's, say) is untouched
+    and nothing is left in pyplot's figure registry."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def montage(images: list[np.ndarray], cols: int | None = None, pad: int = 4, bg: int = 255) -> np.ndarray:

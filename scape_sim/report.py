@@ -234,11 +234,6 @@ def _section_animation(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pat
 
 
 def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from scape_core.io.files import load_npz
     from scape_core.model.scape_model import ScapeModel
     from scape_sim import render
@@ -259,7 +254,8 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
            table(rows, ["method", "mean mm", "p95 mm", "max mm"], left=("method",))]
     # per-part bars
     parts = list(he["scape"]["per_part_mean_mm"])
-    fig, ax = plt.subplots(figsize=(10, 3.2), dpi=100)
+    fig = render.agg_figure((10, 3.2))
+    ax = fig.subplots()
     w = 0.27
     for j, k in enumerate(("scape", "lbs", "rigid")):
         if k in he:
@@ -271,7 +267,6 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
     ax.set_yscale("log")
     fig.tight_layout()
     fig.savefig(img_dir / "pose_model_parts.png")
-    plt.close(fig)
     out.append(figure(img_dir, "pose_model_parts.png", "Held-out mean error per GT part (log scale)"))
     # heat maps of one held-out pose
     ex = load_npz(sdir / "heldout_example.npz")
@@ -311,16 +306,14 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
 
 
 def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from scape_sim.render import agg_figure
 
     res = read_json(run_dir / "stages" / "sweep" / "results.json")
     cases = res["cases"]
     levels = list(dict.fromkeys(c["level"] for c in cases))
     completed = any("mean_error_mm" in c for c in cases)
-    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=100)
+    fig = agg_figure((7, 3.6))
+    ax = fig.subplots()
     for lv in levels:
         rows = [c for c in cases if c["level"] == lv]
         x = [100 * c["missing"] for c in rows]
@@ -333,7 +326,6 @@ def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -
     fig.tight_layout()
     name = "sweep.png"
     fig.savefig(img_dir / name)
-    plt.close(fig)
     cols = ["level", "subject", "pose", "missing", "points"] + (
         ["mean_error_mm", "p95_error_mm", "seen_mean_mm", "unseen_mean_mm"] if completed else [])
     caption = ("Completion error against the missing surface, one point per case" if completed else

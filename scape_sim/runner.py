@@ -51,11 +51,11 @@ def code_hash() -> str:
     not reused (the scanner rigs are hashed too, since stages read them)."""
     import scape_core
     import scape_sim
+    from scape_sim.scanner.rig import RIGS_DIR
 
     h = hashlib.sha256()
     roots = [Path(scape_core.__file__).parent, Path(scape_sim.__file__).parent]
-    rigs = Path(scape_sim.__file__).resolve().parents[1] / "scanner_rigs"
-    files = sorted(f for r in roots for f in r.rglob("*.py")) + (sorted(rigs.glob("*.toml")) if rigs.exists() else [])
+    files = sorted(f for r in roots for f in r.rglob("*.py")) + sorted(RIGS_DIR.glob("*.toml"))
     for f in files:
         h.update(f.name.encode())
         h.update(f.read_bytes())

@@ -31,7 +31,7 @@ class ScanConfig:
     """The virtual scanner (scape_sim.scanner): which rig scans which data sets."""
 
     rig: str = field(default="cyberware_wbx", metadata=spec(
-        doc="a rig name of scanner_rigs/ (cyberware_wbx, kinect_v1_front, wbx_single_head, front_back) "
+        doc="a rig name of scape_sim/rigs/ (cyberware_wbx, kinect_v1_front, wbx_single_head, front_back) "
             "or a .toml file relative to the scenario"))
     backend: str | None = field(default=None, metadata=spec(choices=("mitsuba", "open3d", "embreex"),
                                                             doc="ray caster; default: the fastest available"))

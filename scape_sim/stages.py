@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from scape_core.io.files import save_npz, write_json
+from scape_sim.progress import Progress, dataset_tasks, progress_task
 from scape_sim.stage import Stage, StageContext
 
 log = logging.getLogger(__name__)
@@ -27,8 +28,10 @@ def stage_subjects(ctx: StageContext) -> dict:
 
     cfg = ctx.scenario.subjects
     t0 = time.time()
-    manifest = generate_datasets(ctx.stage_dir, n_poses=cfg.poses, n_bodies=cfg.bodies, seed=ctx.seed,
-                                 tissue=cfg.tissue, stance_jitter=cfg.stance_jitter)
+    with Progress() as shown:
+        manifest = generate_datasets(ctx.stage_dir, n_poses=cfg.poses, n_bodies=cfg.bodies, seed=ctx.seed,
+                                     tissue=cfg.tissue, stance_jitter=cfg.stance_jitter,
+                                     progress=dataset_tasks(shown, "subjects"))
     seconds = time.time() - t0
     heights, watertight = {}, True
     for kind in ("pose", "body"):
@@ -66,9 +69,10 @@ def stage_scan(ctx: StageContext) -> dict:
         rig = rig.noise_free()
     src = ctx.input("subjects")
     covs, npts, secs, backend = [], [], [], None
-    i = 0
-    for kind in cfg.datasets:
-        for mesh in sorted((src / kind).glob("*.ply")):
+    meshes = [(kind, mesh) for kind in cfg.datasets for mesh in sorted((src / kind).glob("*.ply"))]
+    with progress_task(f"scan ({rig.name})", len(meshes), "scans") as bar:
+        for i, (kind, mesh) in enumerate(meshes):
+            bar.update(i, what=f"{kind}/{mesh.stem}")
             V, F = load_mesh(mesh)
             scan, truth = scan_mesh(V, F, rig, seed=(ctx.seed + i) % (2**32), backend=cfg.backend)
             ply = ctx.stage_dir / kind / mesh.name
@@ -78,8 +82,8 @@ def stage_scan(ctx: StageContext) -> dict:
             npts.append(scan.n_points)
             secs.append(scan.settings["timings_s"]["total_scan"])
             backend = scan.settings["backend"]
-            i += 1
-    return {"rig": rig.name, "noise": cfg.noise, "backend": backend, "n_scans": i,
+            bar.update(i + 1)
+    return {"rig": rig.name, "noise": cfg.noise, "backend": backend, "n_scans": len(meshes),
             "coverage_mean": round(float(np.mean(covs)), 4), "coverage_min": round(float(np.min(covs)), 4),
             "points_mean": int(np.mean(npts)), "seconds_per_scan": round(float(np.mean(secs)), 3)}
 
@@ -108,7 +112,9 @@ def stage_register(ctx: StageContext) -> dict:
     if cfg.template == "oracle":
         tres = template_from_mesh(gt0, gtF, n_vertices=cfg.template_vertices)
     else:
-        tres = template_from_scan(Scan.load(scans / "pose" / "pose_000.ply"), n_vertices=cfg.template_vertices)
+        with progress_task("register: template", unit="steps") as bar:
+            tres = template_from_scan(Scan.load(scans / "pose" / "pose_000.ply"), n_vertices=cfg.template_vertices,
+                                      progress=bar)
     TV, TF = tres.vertices, tres.faces
     t_template = time.time() - t0
     save_ply(ctx.stage_dir / "template.ply", TV, TF)
@@ -125,25 +131,32 @@ def stage_register(ctx: StageContext) -> dict:
     rows, heat = [], None
     files = [f for kind in cfg.datasets for f in sorted((scans / kind).glob("*.ply"))]
     files = files[: cfg.max_scans] if cfg.max_scans else files
-    for k, f in enumerate(files):
-        kind = f.parent.name
-        t = truth if kind == "pose" else DatasetTruth.load(subj / "truth" / f"{kind}.npz")
-        gtV, _ = load_mesh(subj / kind / f.name)
-        scan = Scan.load(f)
-        sm = markers_for_scan(scan.points, t, gtV, click_noise=cfg.click_noise, seed=(ctx.seed + k) % (2**32),
-                              transform=scan.transform)
-        write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
-        t1 = time.time()
-        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc, config=reg_cfg, template=prepared)
-        secs = time.time() - t1
-        save_ply(ctx.stage_dir / kind / f.name, V, TF)
-        ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
-                                   truth.face_parts, list(PARTS))
-        rows.append({"scan": f"{kind}/{f.stem}", "seconds": round(secs, 2), "converged": bool(diag.get("converged")),
-                     "message": diag.get("message", ""), "distortion": diag.get("distortion"),
-                     **{k2: v for k2, v in ev.items() if not isinstance(v, dict)}})
-        if heat is None:
-            heat = (V, per_vertex_error(V, face, bary, gtV, gtF), f"{kind}/{f.stem}")
+    with Progress() as shown:
+        bar = shown.task("register", len(files), "scans")
+        for k, f in enumerate(files):
+            bar.update(k, what=f"{f.parent.name}/{f.stem}")
+            kind = f.parent.name
+            t = truth if kind == "pose" else DatasetTruth.load(subj / "truth" / f"{kind}.npz")
+            gtV, _ = load_mesh(subj / kind / f.name)
+            scan = Scan.load(f)
+            sm = markers_for_scan(scan.points, t, gtV, click_noise=cfg.click_noise, seed=(ctx.seed + k) % (2**32),
+                                  transform=scan.transform)
+            write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
+            t1 = time.time()
+            with shown.task(f"  {f.parent.name}/{f.stem}", unit="steps", transient=True) as steps:
+                V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc, config=reg_cfg, template=prepared,
+                                            progress=steps)
+            secs = time.time() - t1
+            save_ply(ctx.stage_dir / kind / f.name, V, TF)
+            ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
+                                       truth.face_parts, list(PARTS))
+            rows.append({"scan": f"{kind}/{f.stem}", "seconds": round(secs, 2),
+                         "converged": bool(diag.get("converged")),
+                         "message": diag.get("message", ""), "distortion": diag.get("distortion"),
+                         **{k2: v for k2, v in ev.items() if not isinstance(v, dict)}})
+            if heat is None:
+                heat = (V, per_vertex_error(V, face, bary, gtV, gtF), f"{kind}/{f.stem}")
+            bar.update(k + 1)
     write_json(ctx.stage_dir / "registrations.json", {"template": tres.diagnostics, "template_error": tmpl_eval,
                                                       "scans": rows})
     if heat is not None:
@@ -175,7 +188,9 @@ def stage_pose_model(ctx: StageContext) -> dict:
     cfg = ctx.scenario.pose_model
     data_dir = ctx.input("subjects")
     settings = PoseLearningSettings(n_parts=cfg.parts)
-    rep = evaluate_pose_model(data_dir, n_heldout=cfg.heldout, seed=ctx.seed % (2**32), settings=settings)
+    with progress_task("pose_model", unit="steps") as bar:
+        rep = evaluate_pose_model(data_dir, n_heldout=cfg.heldout, seed=ctx.seed % (2**32), settings=settings,
+                                  progress=bar)
     model = rep.pop("model")
     model.save(ctx.stage_dir / "pose_model.npz")
     # per-vertex errors of the first held-out pose, for the report's heat maps
@@ -207,32 +222,26 @@ def stage_pose_model(ctx: StageContext) -> dict:
 def stage_sweep(ctx: StageContext) -> dict:
     """A grid of held-out scans (levels x subjects x poses) on dask; with a SCAPE model from
     the run, each scan is completed and its error measured (scape_sim.cases.scan_case)."""
-    from scape_sim.cases import scan_case
-    from scape_sim.config import to_dict
-    from scape_sim.scenario import resolve_rig
+    from scape_sim.cases import scan_case, sweep_cases
     from scape_sim.sweep import run_cases
 
     cfg = ctx.scenario.sweep
     model = ctx.run_dir / "stages" / "completion" / "model.npz"
-    cases = []
-    for lv in cfg.levels:
-        for subj in range(cfg.subjects):
-            for pose in cfg.poses:
-                cases.append({"level": lv.name, "rig": resolve_rig(ctx.scenario, lv.rig),
-                              "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
-                              "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
-                              "subject": subj, "pose": pose, "seed": ctx.seed % (2**31),
-                              "tissue": ctx.scenario.subjects.tissue,
-                              "model": str(model) if cfg.complete and model.exists() else None})
+    # the inputs travel with the tasks (custom rigs as text, the model as its bytes, scattered
+    # once): the workers of a cluster need not see this machine's files
+    cases, shared = sweep_cases(ctx.scenario, ctx.seed, model if cfg.complete and model.exists() else None)
     t0 = time.time()
-    def progress(done: int, total: int) -> None:
-        log.info("sweep: %d of %d cases done", done, total)
+    with progress_task("sweep", len(cases), "cases") as bar:
+        def progress(done: int, total: int) -> None:   # as the cases come back, in any order
+            log.debug("sweep: %d of %d cases done", done, total)
+            bar.update(done, total)
 
-    results = run_cases(scan_case, cases, scheduler=cfg.scheduler, workers=cfg.workers, progress=progress)
+        results = run_cases(scan_case, cases, scheduler=cfg.scheduler, workers=cfg.workers, progress=progress,
+                            shared=shared)
     write_json(ctx.stage_dir / "results.json", {"kind": cfg.kind, "cases": results})
     out = {"kind": cfg.kind, "n_cases": len(results), "scheduler": cfg.scheduler,
            "seconds_per_case": round((time.time() - t0) / max(1, len(results)), 2),
-           "completed": bool(cases and cases[0]["model"])}
+           "completed": bool(cases and shared.get("model"))}
     for lv in cfg.levels:
         rows = [r for r in results if r["level"] == lv.name]
         out[f"{lv.name}.missing_mean"] = round(float(np.mean([r["missing"] for r in rows])), 4)
@@ -259,7 +268,8 @@ def stage_completion(ctx: StageContext) -> dict:
     model = ScapeModel.load(ctx.input("pose_model") / "pose_model.npz")
     X, F, B, _ = load_registered_meshes(subj / "body", template=subj / "pose" / "pose_000.ply")
     t0 = time.time()
-    model, stats = learn_shape_model(model, X, F, B, min(cfg.components, len(B) - 1))
+    with progress_task("completion: shape model", unit="steps") as bar:
+        model, stats = learn_shape_model(model, X, F, B, min(cfg.components, len(B) - 1), progress=bar)
     t_shape = time.time() - t0
     mm = {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())}
     model = with_marker_map(model, mm)
@@ -271,28 +281,32 @@ def stage_completion(ctx: StageContext) -> dict:
     cases = make_heldout_cases(cfg.cases, seed=ctx.seed % (2**31), tissue=ctx.scenario.subjects.tissue)
     rigs = {"wbx": "cyberware_wbx", "kinect": "kinect_v1_front"}
     rows = []
-    for ci, case in enumerate(cases):
-        V = case["vertices"]
-        Z = noisy_markers(V, names, ids, cfg.marker_noise, np.random.default_rng(ctx.seed % (2**31) + ci))
-        for inp in cfg.inputs:
-            rig_key = inp.split("+")[0]
-            scan = truth = None
-            if rig_key in rigs:
-                scan, truth = scan_mesh(V, F, load_rig(rigs[rig_key]), seed=ci, compute_coverage=False)
-            use_markers = inp == "markers" or inp.endswith("+markers")
-            with_baselines = cfg.baselines and (cfg.baseline_cases is None or ci < cfg.baseline_cases)
-            res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm, scan=scan,
-                           truth=truth, part_names=list(PARTS), baselines=with_baselines,
-                           render_dir=ctx.stage_dir / "renders" if ctx.scenario.report.renders else None,
-                           tag=f"{case['name']}_{inp.replace('+', '_')}")
-            comp = res.pop("_completion")
-            for meth, r in res.items():
-                m = r["metrics"]
-                rows.append({"case": case["name"], "input": inp, "method": meth, "mean_mm": m.get("mean_mm"),
-                             "p95_mm": m.get("p95_mm"), "seen_mean_mm": m.get("seen", {}).get("mean_mm"),
-                             "unseen_mean_mm": m.get("unseen", {}).get("mean_mm"),
-                             "surface_mean_mm": m.get("surface", {}).get("mean_mm"), "seconds": round(r["seconds"], 2),
-                             "low_confidence": bool(comp.low_confidence) if meth == "scape" else None})
+    with progress_task("completion", len(cases) * len(cfg.inputs), "fits") as bar:
+        for ci, case in enumerate(cases):
+            V = case["vertices"]
+            Z = noisy_markers(V, names, ids, cfg.marker_noise, np.random.default_rng(ctx.seed % (2**31) + ci))
+            for inp in cfg.inputs:
+                bar.update(bar.done, what=f"{case['name']} from {inp}")
+                rig_key = inp.split("+")[0]
+                scan = truth = None
+                if rig_key in rigs:
+                    scan, truth = scan_mesh(V, F, load_rig(rigs[rig_key]), seed=ci, compute_coverage=False)
+                use_markers = inp == "markers" or inp.endswith("+markers")
+                with_baselines = cfg.baselines and (cfg.baseline_cases is None or ci < cfg.baseline_cases)
+                res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm, scan=scan,
+                               truth=truth, part_names=list(PARTS), baselines=with_baselines,
+                               render_dir=ctx.stage_dir / "renders" if ctx.scenario.report.renders else None,
+                               tag=f"{case['name']}_{inp.replace('+', '_')}")
+                comp = res.pop("_completion")
+                for meth, r in res.items():
+                    m = r["metrics"]
+                    rows.append({"case": case["name"], "input": inp, "method": meth, "mean_mm": m.get("mean_mm"),
+                                 "p95_mm": m.get("p95_mm"), "seen_mean_mm": m.get("seen", {}).get("mean_mm"),
+                                 "unseen_mean_mm": m.get("unseen", {}).get("mean_mm"),
+                                 "surface_mean_mm": m.get("surface", {}).get("mean_mm"),
+                                 "seconds": round(r["seconds"], 2),
+                                 "low_confidence": bool(comp.low_confidence) if meth == "scape" else None})
+                bar.advance()
     write_json(ctx.stage_dir / "completions.json", {"rows": rows, "marker_noise": cfg.marker_noise})
     out = {"shape_components": int(stats.n_components),
            "shape_variance_explained": round(float(stats.cumulative_explained[-1]), 4),
@@ -344,12 +358,15 @@ def stage_animation(ctx: StageContext) -> dict:
     per_motion = {}
     for k, motion in enumerate(cfg.motions):
         mdir = ctx.stage_dir / motion
-        cap = capture_motion(motion, mdir, seed=(ctx.seed + k) % (2**31), fps=cfg.fps,
-                             tissue=ctx.scenario.subjects.tissue,
-                             settings=MocapSettings(noise_sigma=cfg.noise_sigma, slide_sigma=cfg.slide_sigma,
-                                                    dropout_rate=cfg.dropout_rate))
+        with progress_task(f"animation: {motion} capture", unit="frames") as bar:
+            cap = capture_motion(motion, mdir, seed=(ctx.seed + k) % (2**31), fps=cfg.fps,
+                                 tissue=ctx.scenario.subjects.tissue,
+                                 settings=MocapSettings(noise_sigma=cfg.noise_sigma, slide_sigma=cfg.slide_sigma,
+                                                        dropout_rate=cfg.dropout_rate), progress=bar)
         Z, names, fps = load_mocap(mdir / "markers.npz")
-        anim = animate(model, Z, list(names), fps, AnimationSettings(shape_frames=cfg.shape_frames), marker_map=mm)
+        with progress_task(f"animation: {motion}", unit="frames") as bar:
+            anim = animate(model, Z, list(names), fps, AnimationSettings(shape_frames=cfg.shape_frames), marker_map=mm,
+                           progress=bar)
         anim.save(mdir / "animation.npz")
         truth = CaptureTruth.load(mdir / "truth.npz")
         met = evaluate_animation(anim.vertices, truth, lbs_baseline(model, Z, list(names), mm), markers=Z)

@@ -35,16 +35,28 @@ def clip():
     from scape_sim.mocap import MARKER_NAMES, CaptureTruth, MocapSettings, capture_motion, load_mocap, marker_vertices
 
     out = Path(tempfile.mkdtemp(prefix="scape_anim_test_"))
-    capture_motion("walk", out, seed=3, fps=5, settings=MocapSettings(dropout_rate=0.0))
+    capture_steps, steps = [], []
+    capture_motion("walk", out, seed=3, fps=5, settings=MocapSettings(dropout_rate=0.0),
+                   progress=lambda *a: capture_steps.append(a))
     Z, names, fps = load_mocap(out / "markers.npz")
     Zd = Z.copy()
     Zd[DROP_FRAMES, DROP_MARKER] = np.nan
     truth = CaptureTruth.load(out / "truth.npz")
     mm = {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())}
     model = with_marker_map(small_models()["model"], mm)
-    anim = animate(model, Zd, list(names), fps, SETTINGS)
+    anim = animate(model, Zd, list(names), fps, SETTINGS, progress=lambda *a: steps.append(a))
     return {"dir": out, "Z": Z, "Zd": Zd, "names": list(names), "fps": fps, "truth": truth, "model": model,
-            "mm": mm, "anim": anim}
+            "mm": mm, "anim": anim, "progress": steps, "capture_progress": capture_steps}
+
+
+def test_capture_and_animation_report_progress_frame_by_frame(clip):
+    """capture_motion: done 0..frames; animate: done 0..total over the shape frame, then every frame."""
+    n = clip["anim"].n_frames
+    assert [(d, t) for d, t, _ in clip["capture_progress"]] == [(f, n) for f in range(n + 1)]
+    steps = clip["progress"]
+    total = SETTINGS.shape_frames + n
+    assert [(d, t) for d, t, _ in steps] == [(i, total) for i in range(total + 1)]
+    assert steps[0][2].startswith("shape from frame") and steps[1][2] == f"frame 1 of {n}" and steps[-1][2] == "done"
 
 
 def test_animation_follows_the_markers_and_beats_a_static_template(clip):

@@ -58,7 +58,10 @@ def _front_scan(V, F, noise=0.001, seed=0):
 
 
 def test_markers_only_completion_recovers_a_representable_mesh(setup):
-    res = complete(setup["model"], _markers(setup["V"], setup["mm"]), marker_map=setup["mm"])
+    steps = []
+    res = complete(setup["model"], _markers(setup["V"], setup["mm"]), marker_map=setup["mm"],
+                   progress=lambda *a: steps.append(a))
+    assert steps == [(0, 2, "initialisation"), (1, 2, "fit"), (2, 2, "done")]
     assert isinstance(res, Completion)
     err = np.linalg.norm(res.vertices - setup["V"], axis=1)
     assert err.mean() < 6e-3, err.mean()
@@ -304,7 +307,11 @@ def test_a_scan_fit_stopped_at_its_round_cap_is_continued_from_where_it_stopped(
     Z = _markers(V, mm, sigma=0.01, seed=3)
     short = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 2, "marker_scan_rounds": None}, "continuation": {"rounds": 0}}))
     assert not short.diagnostics["converged"] and "rounds_continued" not in short.diagnostics
-    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 2, "marker_scan_rounds": None}, "continuation": {"rounds": 10}}))
+    steps = []
+    more = complete(m, Z, P, N, marker_map=mm, settings=CompletionSettings.from_dict({"alternation": {"correspondence_rounds": 2, "marker_scan_rounds": None}, "continuation": {"rounds": 10}}),
+                    progress=lambda *a: steps.append(a))
+    # markers + scan: no retries, no part hop; one continuation chunk (10 rounds, chunks of 10)
+    assert steps == [(0, 3, "initialisation"), (1, 3, "fit"), (2, 3, "continuation"), (3, 3, "done")]
     d = more.diagnostics
     assert d["rounds_continued"] > 0 and d["iterations"] == len(more.log)
     def no_time(log):

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -180,8 +181,61 @@ def test_package_exports_load_on_first_use_and_all_resolve():
         "    mod = importlib.import_module(pkg)\n"
         "    missing = [n for n in mod.__all__ if getattr(mod, n, None) is None]\n"
         "    assert not missing, (pkg, missing)\n"
+        "import scape_sim\n"
+        "assert 'scape_sim.subjects' not in sys.modules\n"
+        "missing = [n for n in scape_sim.__all__ if getattr(scape_sim, n, None) is None]\n"
+        "assert not missing and len(scape_sim.__all__) > 20, missing\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def library_misuses(root: Path) -> list[str]:
+    """Lines of the package that change the caller's matplotlib state (``matplotlib.use``, pyplot)
+    or use a private name of trimesh or open3d (``trimesh.exchange.ply._parse_header``)."""
+    bad = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            where = f"{path.relative_to(root.parent)}:{getattr(node, 'lineno', 0)}"
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "use" \
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id == "matplotlib":
+                bad.append(f"{where} matplotlib.use")
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+                bad += [f"{where} imports {n}" for n in names if n == "matplotlib.pyplot"]
+                if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] in ("trimesh", "open3d"):
+                    bad += [f"{where} imports {a.name} from {node.module}" for a in node.names
+                            if a.name.startswith("_")]
+            elif isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+                base = node.value
+                while isinstance(base, ast.Attribute):
+                    base = base.value
+                if isinstance(base, ast.Name) and base.id in ("trimesh", "open3d", "o3d"):
+                    bad.append(f"{where} uses {node.attr} of {base.id}")
+    return bad
+
+
+@pytest.mark.parametrize("root", [CORE, SIM], ids=["scape_core", "scape_sim"])
+def test_library_code_leaves_matplotlib_alone_and_uses_public_apis_only(root):
+    """Figures are drawn on their own ``Figure`` and canvas (a notebook's backend stays), and
+    trimesh/open3d are used through their public APIs only."""
+    bad = library_misuses(root)
+    assert not bad, bad
+
+
+def test_the_matplotlib_renderer_keeps_the_callers_backend():
+    code = ("import sys, numpy as np, trimesh, matplotlib\n"
+            "matplotlib.use('svg')\n"
+            "from scape_sim import render\n"
+            "m = trimesh.creation.icosphere(1)\n"
+            "img = render.render_mesh(m.vertices, m.faces, view='front', size=(60, 80))\n"
+            "assert img.shape == (80, 60, 3) and img.std() > 0, img.shape\n"
+            "assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()\n"
+            "assert 'matplotlib.pyplot' not in sys.modules\n")
+    env = {**os.environ, "SCAPE_NO_MITSUBA": "1"}     # the matplotlib renderer
+    env.pop("MPLBACKEND", None)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert res.returncode == 0, res.stdout + res.stderr
 
 
@@ -195,5 +249,8 @@ def test_the_checks_themselves_can_fail(tmp_path):
     assert cycles(module_graph(pkg)) == [["pkg.a", "pkg.sub.b"]]
     private = [n for _, imps in import_edges(pkg).items() for _, _, names in imps for n in names if n.startswith("_")]
     assert private == ["_helper"]
+    (pkg / "c.py").write_text("import matplotlib\nimport trimesh\nmatplotlib.use('Agg')\n"
+                              "import matplotlib.pyplot as plt\nh = trimesh.exchange.ply._parse_header\n")
+    assert len(library_misuses(pkg)) == 3, library_misuses(pkg)
     tree = ast.parse((pkg / "sub" / "b.py").read_text())
     assert [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module.startswith("scape_sim")]

@@ -401,6 +401,8 @@ class Seeds:
     markers_wrapped: bytes
     mocap_npz: dict
     mocap_csv: bytes
+    mocap_c3d: bytes
+    mocap_trc: bytes
     marker_map: bytes
     json_doc: bytes
     npz: dict
@@ -429,6 +431,8 @@ def make_seeds(d: Path) -> Seeds:
     from scape_core.registration.config import RegistrationConfig
     from scape_sim.config import to_dict
     from scape_sim.mocap import save_mocap
+    from scape_sim.regression import QUICKSTART_THRESHOLDS
+    from scape_sim.scanner.rig import RIGS_DIR
 
     V, F = _tetra()
     save_ply(d / "m.ply", V, F, vertex_attributes={"quality": np.arange(4, dtype=np.float32)})
@@ -448,6 +452,8 @@ def make_seeds(d: Path) -> Seeds:
     m[1, 0] = np.nan
     save_mocap(d / "seq.npz", m, ("LFHD", "Left toe"), 30.0)
     save_mocap(d / "seq.csv", m, ("LFHD", "Left toe"), 30.0)
+    save_mocap(d / "seq.c3d", m, ("LFHD", "Left toe"), 30.0)
+    save_mocap(d / "seq.trc", m, ("LFHD", "Left toe"), 30.0)
     _model().save(d / "model.npz")
     return Seeds(
         ply_binary=(d / "m.ply").read_bytes(), ply_ascii=ascii_ply, ply_big=big + vd.tobytes(),
@@ -456,13 +462,14 @@ def make_seeds(d: Path) -> Seeds:
         scan_ply=(d / "s.ply").read_bytes(), scan_json=(d / "s.json").read_bytes(),
         markers_plain=json.dumps(mk).encode(), markers_wrapped=(d / "mk.json").read_bytes(),
         mocap_npz=load_npz(d / "seq.npz"), mocap_csv=(d / "seq.csv").read_bytes(),
+        mocap_c3d=(d / "seq.c3d").read_bytes(), mocap_trc=(d / "seq.trc").read_bytes(),
         marker_map=json.dumps({"LFHD": 0, "Left toe": 3, "navel": 2}).encode(),
         json_doc=json.dumps({"stages": {"scan": {"metrics": {"coverage": 0.9}}}, "list": [1, 2.5, None, "x"],
                              "nested": [[{"a": True}]]}).encode(),
         npz={"a": np.arange(6.0).reshape(2, 3), "names": np.array(["x", "y"]), "k": np.array(3)},
-        rig=(REPO / "scanner_rigs" / "kinect_v1_front.toml").read_bytes(),
+        rig=(RIGS_DIR / "kinect_v1_front.toml").read_bytes(),
         scenario=(REPO / "scenarios" / "quickstart.toml").read_bytes(),
-        thresholds=(REPO / "tests" / "regression" / "quickstart.toml").read_bytes(),
+        thresholds=QUICKSTART_THRESHOLDS.read_bytes(),
         model=load_npz(d / "model.npz"),
         reg_toml=dump_toml(to_dict(RegistrationConfig())),
     )
@@ -573,7 +580,7 @@ def _load_npz(p):
 
 
 def _load_scan_file(p):
-    from scape_core.registration.scan_input import load_scan_file
+    from scape_core.io.scan_file import load_scan_file
     return load_scan_file(p)
 
 
@@ -611,6 +618,22 @@ def _csv_structured() -> st.SearchStrategy[bytes]:
     return gen()
 
 
+def _c3d_words(seed: bytes) -> st.SearchStrategy[bytes]:
+    """A C3D file with 1-4 of the 16-bit words of its header and parameter section (counts,
+    dimensions, offsets, block numbers) set to edge values: ezc3d trusts them, so the reader
+    checks every one before ezc3d sees the file."""
+    word = st.one_of(st.sampled_from([0, 1, 2, 0x7F, 0x80, 0xFF, 0x7FFF, 0x8000, 0xFFFF]), st.integers(0, 0xFFFF))
+    at = st.integers(0, min(len(seed), 2048) - 2)
+
+    def apply(edits):
+        b = bytearray(seed)
+        for i, v in edits:
+            b[i:i + 2] = v.to_bytes(2, "little")
+        return bytes(b)
+
+    return st.lists(st.tuples(at, word), min_size=1, max_size=4).map(apply)
+
+
 MINE = [
     Target("load_mesh.ply", "m.ply", lambda s: one("m.ply", _ply_targets(s)), _load_mesh, valid_mesh),
     Target("load_mesh.obj", "m.obj", lambda s: one("m.obj", st.one_of(byte_mutations(s.obj), token_mutations(s.obj))),
@@ -637,6 +660,10 @@ MINE = [
         _load_mocap, valid_mocap),
     Target("load_mocap.csv", "seq.csv", lambda s: one("seq.csv", all_mutations(
         s.mocap_csv, token_mutations(s.mocap_csv), _csv_structured())), _load_mocap, valid_mocap),
+    Target("load_mocap.c3d", "seq.c3d", lambda s: one("seq.c3d", all_mutations(
+        s.mocap_c3d, _c3d_words(s.mocap_c3d))), _load_mocap, valid_mocap),
+    Target("load_mocap.trc", "seq.trc", lambda s: one("seq.trc", all_mutations(
+        s.mocap_trc, token_mutations(s.mocap_trc))), _load_mocap, valid_mocap),
     Target("read_marker_map", "map.json", lambda s: one("map.json", all_mutations(
         s.marker_map, token_mutations(s.marker_map), structure_mutations(json.loads(s.marker_map), dump_json))),
         _read_marker_map, valid_marker_map),

@@ -21,7 +21,7 @@ from scape_core.io.files import save_npz, write_json
 from scape_core.io.markers import read_markers, write_markers
 from scape_core.io.mesh import load_mesh, read_ply, read_ply_vertex_attributes, save_ply
 from scape_core.io.scan import Scan, sidecar_path
-from scape_core.registration.scan_input import load_scan_file
+from scape_core.io.scan_file import load_scan_file
 from scape_sim.mocap import load_mocap, save_mocap
 
 
@@ -469,8 +469,8 @@ def test_marker_names_with_spaces_are_accepted_and_round_trip(tmp_path):
     (b'{" toe": [1, 2, 3]}', "starts or ends with a space"),
     (b'{"toe\\n": [1, 2, 3]}', "control characters"),
     (b'{"to\\te": [1, 2, 3]}', "control characters"),
-    (b'{"bad name!": [1, 2, 3]}', "has the character\\(s\\) !"),
-    (b'{"' + b"x" * 65 + b'": [1, 2, 3]}', "65 characters, at most 64"),
+    (b'{"bad\\u0007name": [1, 2, 3]}', "has control characters"),
+    (b'{"' + b"x" * 129 + b'": [1, 2, 3]}', "129 characters, at most 128"),
     (b'{"a": [1, 2, 3], "a": [4, 5, 6]}', "'a' given twice"),
     (b'{"format": "scape-markers/1", "markers": [1, 2, 3]}', "field markers: expected an object"),
     (b'{"format": "scape-markers/2", "markers": {"a": [1, 2, 3]}}', "unknown format"),
@@ -602,8 +602,8 @@ def test_mocap_missing_folder_and_suffix(tmp_path):
         fails(load_mocap, tmp_path / f"none{s}", match="not found")
         (tmp_path / f"d{s}").mkdir()
         fails(load_mocap, tmp_path / f"d{s}")
-    (tmp_path / "m.c3d").write_bytes(b"x")
-    fails(load_mocap, tmp_path / "m.c3d", match="unsupported marker file type")
+    (tmp_path / "m.xyz").write_bytes(b"x")
+    fails(load_mocap, tmp_path / "m.xyz", match="unsupported marker file type")
 
 
 @pytest.mark.parametrize("fields,needle", [

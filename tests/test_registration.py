@@ -384,7 +384,11 @@ def test_register_scan_stage_with_named_markers(body):
     assert np.linalg.norm(r2.vertices - X, axis=1).mean() <= np.linalg.norm(r.vertices - X, axis=1).mean() * 1.10
     # stiff passes: one level each at the stiff settings, before the refining passes
     cfg = RegistrationConfig(passes=PassSchedule(stiff_passes=2, refine_passes=1))
-    r3, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=cfg)
+    steps = []
+    r3, _ = register_scan(V, F, P, N, tm, sm, use_cc=False, config=cfg, progress=lambda *a: steps.append(a))
+    # progress: done 0..4 over the first pass and the three that follow, each named as it starts
+    assert steps == [(0, 4, "first pass"), (1, 4, "stiff pass 1 of 2"), (2, 4, "stiff pass 2 of 2"),
+                     (3, 4, "refine pass 1 of 1"), (4, 4, "done")]
     lv3 = [lv for lv in r3.levels if "level" in lv]
     assert r3.converged and len(lv3) == 2 * n_levels + 2
     assert [lv["stiffness"] for lv in lv3[n_levels:n_levels + 2]] == [cfg.passes.stiff_stiffness] * 2

@@ -1,4 +1,4 @@
-"""Accuracy regression: the quickstart's metrics against the thresholds in tests/regression/.
+"""Accuracy regression: the quickstart's metrics against its thresholds (scape_sim/thresholds/).
 
 The quickstart scenario runs end to end here (as `make demo` runs it); a figure that moved
 past its threshold fails the build with its name, value and bound. To update the
@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 
 from scape_core.errors import InputError
+from scape_sim.regression import QUICKSTART_THRESHOLDS as THRESHOLDS
 from scape_sim.regression import check, load_thresholds, suggest
 
 REPO = Path(__file__).resolve().parents[1]
-THRESHOLDS = REPO / "tests" / "regression" / "quickstart.toml"
 
 
 def _metrics(**figs):

@@ -20,6 +20,7 @@ from scape_sim.scanner import (Occluder, RigError, ScanTruth, available_backends
                                make_backend, place_mesh, rig_from_dict, scan_mesh, truth_path)
 from scape_sim.scanner import noise as noise_mod
 from scape_sim.scanner.truth import FLAG_MIXED, FLAG_OCCLUDER, FLAG_ONE_WITNESS, FLAG_OUTLIER
+from scape_sim.scanner.rig import RIGS_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -103,7 +104,7 @@ def test_shipped_rigs_load_and_match_the_issue():
 def _rig_data():
     import tomllib
 
-    return tomllib.loads((REPO / "scanner_rigs" / "cyberware_wbx.toml").read_text())
+    return tomllib.loads((RIGS_DIR / "cyberware_wbx.toml").read_text())
 
 
 @pytest.mark.parametrize("edit, needle", [

@@ -27,12 +27,14 @@ def small_models():
     out = Path(tempfile.mkdtemp(prefix="scape_shape_test_"))
     generate_datasets(out, n_poses=N_POSES, n_bodies=N_BODIES, seed=5)
     X, F, Ys, _ = load_registered_meshes(out / "pose")
-    pose_model = learn_pose_model(X, F, Ys)
+    pose_steps, shape_steps = [], []
+    pose_model = learn_pose_model(X, F, Ys, progress=lambda *a: pose_steps.append(a))
     _, _, B, _ = load_registered_meshes(out / "body", template=out / "pose" / "pose_000.ply")
     bodies = B[1:]
-    model, stats = learn_shape_model(pose_model, X, F, bodies[:4], n_components=3)
+    model, stats = learn_shape_model(pose_model, X, F, bodies[:4], n_components=3,
+                                     progress=lambda *a: shape_steps.append(a))
     return {"dir": out, "pose_model": pose_model, "model": model, "stats": stats, "bodies": bodies,
-            "poses": Ys, "X": X, "F": F}
+            "poses": Ys, "X": X, "F": F, "progress": {"pose": pose_steps, "shape": shape_steps}}
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +54,15 @@ def test_shape_model_reproduces_a_training_body_from_its_own_coefficients(sm):
         assert err.mean() < 2e-3, err.mean()
         assert err.mean() < 0.3 * err0.mean()
     assert np.all(stats.pca_error_mm < 2.0) and np.all(stats.fit_error_mm < 1.0)
+
+
+def test_learning_reports_progress_step_by_step(sm):
+    """learn_pose_model: done 0..3 (skeleton, Q, regression); learn_shape_model: 0..N + 2 (each
+    person's S, the PCA, the diagnostics); the last call says "done"."""
+    for kind, total in (("pose", 3), ("shape", 4 + 2)):
+        steps = sm["progress"][kind]
+        assert [(d, t) for d, t, _ in steps] == [(i, total) for i in range(total + 1)], (kind, steps)
+        assert steps[-1][2] == "done"
 
 
 def test_variance_explained_is_reported_and_ordered(sm):

@@ -88,3 +88,315 @@ def test_a_scenario_cannot_make_the_tool_open_a_network_connection(tmp_path):
         assert not (tmp_path / "r" / "stages").exists()
     finally:
         srv.close()
+
+
+# ------------------------------------------------------------------ a cluster of separate processes
+#: a custom rig only this test has: a small depth camera behind the subject (160 x 120 pixels)
+BACK_CAMERA = """\
+name = "test_back_camera"
+description = "a small depth camera 2.4 m behind the subject (test rig)"
+
+[volume]
+radius = 1.0
+z_max = 2.2
+
+[noise]
+model = "nguyen2012"
+
+[[head]]
+kind = "camera"
+name = "back"
+position = [0.0, 2.4, 0.95]
+look_at = [0.0, 0.0, 0.95]
+width = 160
+height = 120
+fx = 145.0
+fy = 145.0
+cx = 80.0
+cy = 60.0
+"""
+
+
+def _start(procs: list, args: list[str], cwd, log_name: str):
+    """Start the venv's ``dask`` CLI with ``args`` in ``cwd`` (its output to a log there), in a
+    session of its own (so a worker's nanny and worker process can be ended together)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    dask_cli = Path(sys.executable).parent / "dask"
+    log = cwd / log_name
+    with open(log, "wb") as out:            # the child keeps its own copy of the descriptor
+        proc = subprocess.Popen([str(dask_cli), *args], cwd=cwd, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    procs.append((proc, log))
+    return proc
+
+
+def _logs(procs: list) -> str:
+    return "\n".join(f"--- {' '.join(proc.args[1:3])} (exit {proc.poll()}):\n"
+                     + log.read_text(errors="replace")[-2000:] for proc, log in procs)
+
+
+@pytest.fixture(scope="module")
+def dask_processes(tmp_path_factory):
+    """A dask cluster as a user starts one: ``dask scheduler`` and two ``dask worker`` processes,
+    each in a folder of its own (cwd and --local-directory), none of them the test's run folder.
+    Yields the scheduler's address; the processes are ended whatever happens."""
+    import json
+    import time
+
+    from dask.distributed import Client
+
+    base = tmp_path_factory.mktemp("dask_cluster")
+    procs: list = []
+    try:
+        sdir = base / "scheduler"
+        sdir.mkdir()
+        sfile = sdir / "scheduler.json"
+        # the timeouts end them by themselves should this test process be killed outright
+        sched = _start(procs, ["scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sfile), "--idle-timeout", "600s"], sdir, "scheduler.log")
+        deadline = time.monotonic() + 60
+        address = None
+        while address is None:
+            if sched.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"dask scheduler did not start:\n{_logs(procs)}")
+            try:
+                address = json.loads(sfile.read_text())["address"]
+            except (FileNotFoundError, ValueError, KeyError):
+                time.sleep(0.1)
+        for i in range(2):
+            wdir = base / f"worker{i}"
+            (wdir / "scratch").mkdir(parents=True)
+            _start(procs, ["worker", address, "--host", "127.0.0.1", "--nworkers", "1", "--nthreads", "1",
+                           "--no-dashboard", "--local-directory", str(wdir / "scratch"), "--name", f"w{i}",
+                           "--death-timeout", "60s"],
+                   wdir, "worker.log")
+        with Client(address, timeout=60) as client:
+            try:
+                client.wait_for_workers(2, timeout=90)
+            except TimeoutError:
+                pytest.fail(f"the dask workers did not join:\n{_logs(procs)}")
+        yield address
+    finally:
+        _stop([p for p in procs[1:]])          # the workers first, then the scheduler
+        _stop(procs[:1])
+
+
+def _stop(procs: list, grace: float = 2.0) -> None:
+    """End processes this test started: SIGTERM, then SIGKILL to the process group each leads
+    (start_new_session: a worker's nanny and its worker process) when it has not exited within
+    ``grace`` seconds (a worker that has closed can take seconds more to unload torch)."""
+    import os
+    import signal
+    import subprocess
+
+    for proc, _ in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc, _ in procs:
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=grace)
+
+
+def _paths_in(value, base) -> list[str]:
+    """Every string in ``value`` (nested dicts and lists) that names something under ``base``."""
+    if isinstance(value, dict):
+        return [p for v in value.values() for p in _paths_in(v, base)]
+    if isinstance(value, (list, tuple)):
+        return [p for v in value for p in _paths_in(v, base)]
+    return [value] if isinstance(value, str) and value.startswith(str(base)) else []
+
+
+#: the levels of the test sweep: a named rig, and a custom rig file without and with an occluder
+LEVELS = {
+    "wbx_narrow": 'rig = "cyberware_wbx"\nfov = 0.2\nheads = ["left_front"]\n',
+    "custom": 'rig = "rigs/back_camera.toml"\n',
+    "custom_pole": 'rig = "rigs/back_camera.toml"\n'
+                   'occluders = [{ kind = "pole", center = [0.1, 0.4, 1.0], radius = 0.05 }]\n',
+}
+
+
+def _cluster_sweep(tmp_path, monkeypatch, address, levels=tuple(LEVELS), model: bytes | None = None):
+    """Run the sweep stage (scape_sim.stages.stage_sweep) of a small scenario (``levels`` of
+    :data:`LEVELS`, one person in one pose) on the cluster at ``address``. Just before the cases
+    go to the cluster the custom rig file and the model file are deleted, and the same cases run
+    serially here: returns (the stage's results, the serial results, the stage's metrics)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import dask
+
+    import scape_sim.sweep as sweep_mod
+    from scape_sim.scenario import load_scenario
+    from scape_sim.stage import StageContext
+    from scape_sim.stages import stage_sweep
+
+    run = tmp_path / "run"
+    (run / "rigs").mkdir(parents=True)
+    rig_file = run / "rigs" / "back_camera.toml"
+    rig_file.write_text(BACK_CAMERA)
+    scn_file = run / "sweep.toml"
+    scn_file.write_text(
+        'name = "cluster_sweep"\nseed = 5\n'
+        + ("[pose_model]\n[completion]\n" if model is not None else "")
+        + '[sweep]\nsubjects = 1\nposes = ["squat"]\nscheduler = "cluster"\n'
+        + f"complete = {'true' if model is not None else 'false'}\n"
+        + "".join(f'[[sweep.levels]]\nname = "{name}"\n{LEVELS[name]}' for name in levels))
+    scn = load_scenario(scn_file)
+    model_file = run / "stages" / "completion" / "model.npz"
+    if model is not None:
+        model_file.parent.mkdir(parents=True)
+        model_file.write_bytes(model)
+    stage_dir = run / "stages" / "sweep"
+    stage_dir.mkdir(parents=True)
+    seen: dict = {}
+    real_run_cases = sweep_mod.run_cases
+
+    def submit_without_the_files(fn, cases, **kw):
+        rig_file.unlink()                      # what the cases need must travel with them
+        if model is not None:
+            model_file.unlink()
+        assert not rig_file.exists() and not model_file.exists()
+        # no path of this machine in the cases, but the custom rig's name for messages (never opened)
+        assert {c["rig"]["source"] for c in cases if isinstance(c["rig"], dict)} == {str(rig_file)}
+        assert _paths_in([{k: v for k, v in c.items() if k != "rig"} for c in cases], tmp_path) == []
+        assert (kw.get("shared") or {}).get("model") == model
+        assert kw["scheduler"] == "cluster"
+        # the cluster's run in a thread; meanwhile the same cases run serially here
+        with ThreadPoolExecutor(1) as pool:
+            on_cluster = pool.submit(real_run_cases, fn, cases, **kw)
+            seen["serial"] = real_run_cases(fn, cases, scheduler="serial", shared=kw.get("shared"))
+            return on_cluster.result()
+
+    monkeypatch.setattr(sweep_mod, "run_cases", submit_without_the_files)
+    ctx = StageContext(scenario=scn, run_dir=run, stage_dir=stage_dir, inputs={}, seed=11)
+    with dask.config.set({"scheduler-address": address}):
+        metrics = stage_sweep(ctx)
+    import json
+
+    results = json.loads((stage_dir / "results.json").read_text())["cases"]
+    return results, seen["serial"], metrics
+
+
+def test_a_sweep_runs_on_dask_processes_that_cannot_read_the_submitters_files(dask_processes, tmp_path,
+                                                                             monkeypatch):
+    """The sweep stage on a cluster of separate ``dask scheduler`` / ``dask worker`` processes (own
+    folders): the custom rig file is deleted before the cases are submitted, and the results are
+    the serial run's, in case order; the custom rig was used (its scans differ from the WBX's)."""
+    results, serial, metrics = _cluster_sweep(tmp_path, monkeypatch, dask_processes)
+    assert results == serial
+    assert [r["level"] for r in results] == ["wbx_narrow", "custom", "custom_pole"]
+    by = {r["level"]: r for r in results}
+    assert by["custom"]["points"] != by["wbx_narrow"]["points"]
+    assert 0 < by["custom_pole"]["coverage"] < by["custom"]["coverage"]     # the pole hides some of the back
+    assert metrics["n_cases"] == 3 and metrics["completed"] is False
+
+
+def test_shared_inputs_are_scattered_to_the_workers_not_copied_into_each_task(dask_processes):
+    """run_cases(shared=...) hands every case the shared value, which the worker holds as data of
+    its own (it was scattered), not as a copy inside each task."""
+    import os
+
+    def blob_case(case, blob):
+        from distributed import get_worker
+
+        try:
+            data = get_worker().data
+        except ValueError:          # not on a dask worker (the serial run)
+            data = {}
+        held = any(v is blob for v in data.values())
+        return {"i": case["i"], "n": len(blob), "sum": sum(blob[:64]), "held_by_the_worker": held}
+
+    blob = os.urandom(1 << 20)
+    cases = [{"i": i} for i in range(4)]
+    got = run_cases(blob_case, cases, scheduler="cluster", address=dask_processes, shared={"blob": blob})
+    assert got == [{"i": i, "n": len(blob), "sum": sum(blob[:64]), "held_by_the_worker": True} for i in range(4)]
+    assert run_cases(blob_case, cases, scheduler="serial", shared={"blob": blob}) == [
+        {**g, "held_by_the_worker": False} for g in got]
+
+
+def test_a_custom_rig_travels_as_content_and_paths_are_refused(tmp_path):
+    """What a case carries for a rig: a name as it is, a .toml file's text (parsed on the worker
+    with load_rig's checks); a path in a case is refused, naming the field."""
+    from scape_sim.cases import case_rig, rig_for_case, scan_case
+    from scape_sim.scanner.rig import RigError
+
+    p = tmp_path / "back.toml"
+    p.write_text(BACK_CAMERA)
+    assert rig_for_case("cyberware_wbx") == "cyberware_wbx"
+    sent = rig_for_case("back.toml", p)
+    assert sent == {"toml": BACK_CAMERA, "source": str(p)}
+    p.unlink()
+    assert case_rig(sent).name == "test_back_camera"
+    with pytest.raises(RigError, match=r"back.toml: head\[0\].width: -1 must be a positive integer"):
+        case_rig({"toml": BACK_CAMERA.replace("width = 160", "width = -1"), "source": "back.toml"})
+    with pytest.raises(RigError, match="back.toml: not valid TOML"):
+        case_rig({"toml": "name = ", "source": "back.toml"})
+    with pytest.raises(InputError, match="case rig: .* is a file path"):
+        case_rig(str(p))
+    with pytest.raises(InputError, match="case rig: a custom rig is"):
+        case_rig({"text": BACK_CAMERA})
+    with pytest.raises(InputError, match="case model: a case does not carry the model"):
+        scan_case({"rig": "cyberware_wbx", "model": "/somewhere/model.npz"})
+    with pytest.raises(InputError, match="shared: 'case' cannot be a keyword argument"):
+        run_cases(scan_case, [{}], scheduler="serial", shared={"case": 1})
+
+
+def test_a_model_loads_from_its_bytes(tmp_path):
+    """ScapeModel.load takes a model file's content as well as its path; errors name the source."""
+    import numpy as np
+
+    from scape_core.io.files import load_npz, save_npz
+    from scape_core.model.scape_model import ScapeModel
+
+    save_npz(tmp_path / "a.npz", x=np.arange(3))
+    data = (tmp_path / "a.npz").read_bytes()
+    assert load_npz(data, required=("x",))["x"].tolist() == [0, 1, 2]
+    with pytest.raises(InputError, match="<NPZ bytes>: missing field"):
+        load_npz(data, required=("y",))
+    with pytest.raises(InputError, match="the sweep's model: not a readable NPZ file"):
+        ScapeModel.load(b"not a zip", name="the sweep's model")
+    with pytest.raises(InputError, match="<model bytes>: missing field"):
+        ScapeModel.load(data)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> bytes:
+    """A SCAPE model file's bytes as the completion stage makes one (pose model, shape space,
+    marker map), from a small data set (8 poses, 3 people; about 25 s)."""
+    from scape_core.completion.marker_map import with_marker_map
+    from scape_core.model.scape_model import learn_pose_model, load_registered_meshes
+    from scape_core.model.shape_model import learn_shape_model
+    from scape_sim.mocap import MARKER_NAMES, marker_vertices
+    from scape_sim.subjects import generate_datasets
+
+    out = tmp_path_factory.mktemp("tiny_model")
+    generate_datasets(out, n_poses=8, n_bodies=3, seed=5)
+    X, F, Ys, _ = load_registered_meshes(out / "pose")
+    _, _, B, _ = load_registered_meshes(out / "body", template=out / "pose" / "pose_000.ply")
+    model, _ = learn_shape_model(learn_pose_model(X, F, Ys), X, F, B, 2)
+    model = with_marker_map(model, {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())})
+    model.save(out / "model.npz")
+    return (out / "model.npz").read_bytes()
+
+
+@pytest.mark.slow
+def test_a_sweep_completes_on_dask_processes_with_the_model_sent_as_bytes(dask_processes, tiny_model, tmp_path,
+                                                                         monkeypatch):
+    """With the run's model, the sweep stage sends the model file's bytes (scattered once) and a
+    custom rig's text: the model file and the rig file are deleted before the cases are
+    submitted, and the completion figures are the serial run's (about 90 s)."""
+    results, serial, metrics = _cluster_sweep(tmp_path, monkeypatch, dask_processes, levels=("wbx_narrow", "custom"),
+                                              model=tiny_model)
+
+    def untimed(rows):
+        return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]
+
+    assert untimed(results) == untimed(serial)
+    assert [r["level"] for r in results] == ["wbx_narrow", "custom"]
+    assert all(r["mean_error_mm"] > 0 and "unseen_mean_mm" in r for r in results)
+    assert metrics["completed"] is True and "custom.completion_mean_mm" in metrics

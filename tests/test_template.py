@@ -20,7 +20,9 @@ def test_template_from_holey_scan_is_closed_and_close():
     top = P[:, 2] > np.percentile(P[:, 2], 97)         # a hole at the top of the head
     soles = N[:, 2] < -0.8                              # and under the feet
     keep = ~(top | soles)
-    r = build_template(P[keep], N[keep], n_vertices=1500, depth=7)
+    steps = []
+    r = build_template(P[keep], N[keep], n_vertices=1500, depth=7, progress=lambda *a: steps.append(a))
+    assert [(d, t) for d, t, _ in steps] == [(i, 4) for i in range(5)] and steps[-1][2] == "done"
     chk = mesh_checks(r.vertices, r.faces)
     assert chk["watertight"] and chk["edge_manifold"] and chk["components"] == 1
     assert abs(len(r.vertices) - 1500) < 0.05 * 1500
@@ -60,7 +62,7 @@ def test_marker_json_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("obj,msg", [
-    ({"bad name!": [0, 0, 0]}, "bad marker name"),
+    ({"bad\x07name": [0, 0, 0]}, "bad marker name"),
     ({"a": [0, 0]}, r"\[x, y, z\]"),
     ({"a": ["x", 0, 0]}, r"\[x, y, z\]"),
     ({"a": [float("nan"), 0, 0]}, "NaN"),

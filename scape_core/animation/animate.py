@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -237,13 +237,15 @@ def _frame_markers(Z: np.ndarray, names: list[str], use: np.ndarray) -> dict[str
 
 def animate(model: Any, markers: Any, names: Sequence[str], fps: float,
             settings: AnimationSettings = AnimationSettings(), *, marker_map: dict[str, int] | None = None,
-            progress: Any = None) -> Animation:
+            progress: Callable[[int, int, str], None] | None = None) -> Animation:
     """Animate ``model`` from a marker sequence.
 
     model: a ScapeModel (ideally with a shape space; without one the template's shape is used);
     markers (F, M, 3) m, NaN = missing; names (M,) marker names (must be in the marker map:
-    ``marker_map`` or the model's stored one); fps > 0. ``progress``: optional callable
-    ``progress(frame, n_frames)``. Returns an :class:`Animation`. Raises InputError on bad input
+    ``marker_map`` or the model's stored one); fps > 0. ``progress``: optional
+    ``progress(done, total, what)``, done = 0, 1, ..., total over the shape frames' completions and
+    then every frame (total = shape frames + frames; ``what`` names the one then running, "done"
+    at the end). Returns an :class:`Animation`. Raises InputError on bad input
     (shape, names, too few markers in frame 0). See the module docstring for the method."""
     t_start = time.perf_counter()
     settings.validate()
@@ -266,13 +268,23 @@ def animate(model: Any, markers: Any, names: Sequence[str], fps: float,
     shape_results: dict[int, Completion] = {}
     if model.has_shape_model and settings.shape_frames > 0:
         shape_ids = choose_shape_frames(n_obs, settings.shape_frames, settings.min_markers)
+    n_steps = len(shape_ids) + nF
+
+    def step(done: int) -> None:
+        if progress:
+            progress(done, n_steps, f"shape from frame {int(shape_ids[done])}" if done < len(shape_ids) else
+                     f"frame {done - len(shape_ids) + 1} of {nF}" if done < n_steps else "done")
+
+    step(0)
+    if model.has_shape_model and settings.shape_frames > 0:
         betas, wts = [], []
-        for f in shape_ids:
+        for i, f in enumerate(shape_ids):
             c = complete(model, _frame_markers(Z[f], names, observed[f]), marker_map=local_map,
                          settings=settings.shape_settings)
             shape_results[int(f)] = c
             betas.append(c.shape)
             wts.append(float(n_obs[f]))
+            step(i + 1)
         beta = np.average(np.stack(betas), axis=0, weights=np.asarray(wts))
     elif model.has_shape_model:
         beta = np.zeros(len(model.shape_basis))
@@ -319,8 +331,7 @@ def animate(model: Any, markers: Any, names: Sequence[str], fps: float,
         resid[f] = float(r.mean() * 1e3) if len(r) else np.nan
         iters[f] = int(c.diagnostics.get("iterations", 0))
         secs[f] = time.perf_counter() - tf
-        if progress is not None:
-            progress(f + 1, nF)
+        step(len(shape_ids) + f + 1)
     total = time.perf_counter() - t_start
     if np.nanmax(resid) > 30.0:
         warnings.append(f"markers poorly explained in some frames (max mean residual {np.nanmax(resid):.0f} mm)")

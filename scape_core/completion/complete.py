@@ -68,7 +68,7 @@ import logging
 import time
 from dataclasses import replace
 from functools import partial
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -103,6 +103,7 @@ def complete(
     pose_candidates: np.ndarray | None = None,
     sensor_position: np.ndarray | None = None,
     settings: CompletionSettings = CompletionSettings(),
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> Completion:
     """Complete a full mesh from ``markers`` (name -> (3,) m) and/or a scan (``scan_points``
     (k, 3) m, ``scan_normals`` (k, 3) unit, pointing out of the body, towards the sensor).
@@ -120,6 +121,14 @@ def complete(
     scan too small to use; weak data gives a completed mesh with ``low_confidence`` set and
     ``warnings`` saying why (see the module docstring for the method); the final result's
     warnings are logged once (not those of the retried or continued fits inside it).
+
+    ``progress``: optional ``progress(done, total, what)``, called with done increasing from 0 to
+    total over the fit's steps, ``what`` naming the step then running ("done" at the end): for one
+    fit "initialisation", "fit", then on a scan fitted without markers the retries, the
+    continuation's chunks and the part hop where they may run (a step the fit turns out not to
+    need is passed over); for a marker-free scan fitted several times (``restarts``), the fits
+    (they run at once in worker processes, so they count together when they have all finished),
+    then the choice and its part hop.
     """
     source = None
     if scan_points is not None:
@@ -137,11 +146,12 @@ def complete(
             except ValueError as exc:
                 raise InputError(f"sensor position {np.asarray(sensor_position).tolist()}: {exc}") from None
     if scan is not None and init is None and not markers and restarts_for(settings, scan[1]) > 1:
-        result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space)
+        result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space,
+                                   progress)
     else:
         result = fit_once(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
                       init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
-                      free_space=free_space)
+                      free_space=free_space, progress=progress)
     if source is not None:
         result.diagnostics["scan_normals"] = source
     for w_ in result.warnings:
@@ -150,16 +160,21 @@ def complete(
 
 
 def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
-                      s: CompletionSettings, free_space: Any) -> Completion:
+                      s: CompletionSettings, free_space: Any,
+                      progress: Callable[[int, int, str], None] | None = None) -> Completion:
     """``s.restarts.count`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
     the lowest :func:`completion_objective` wins. The fits run in forked worker processes
     (``restart_workers``) where the platform forks, else one after the other; a fit that finishes
     first leaves its CPU to the others (``fork_map(share=True)``). The part hop
     (:func:`part_hop`) runs once, on the winner, its refits on the CPUs the fits used. The
     winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
-    distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all."""
+    distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all.
+    ``progress(done, total, what)``: 0 of k + 1 while the k fits run, k once they are back, k + 1
+    after the choice and its part hop."""
     t0 = time.perf_counter()
     seeds = [s.seed + k for k in range(restarts_for(s, scan[1]))]
+    if progress:
+        progress(0, len(seeds) + 1, f"{len(seeds)} whole fits (seeds {seeds[0]}-{seeds[-1]})")
     P, N = scan
     s_fit = s.merged({"hop": {"parts": 0}})                        # the hop comes after the choice
 
@@ -175,6 +190,9 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     diag = dict(best.diagnostics)
     log = best.log
     n_hop = hop_parts_for(s, N)
+    if progress:
+        progress(len(seeds), len(seeds) + 1, f"part hop of the best fit (seed {seeds[k]})" if n_hop > 0
+                 else "choosing the best fit")
     if n_hop > 0 and s.continuation.gauss_newton_iterations > 0 and s.continuation.rounds > 0 and not diag.get("stopped_at_a_tail"):
         tree = cKDTree(P)
         s_hop = hop_settings(s, best)
@@ -198,4 +216,6 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
                          "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k}
                         for i, (sd, o, c) in enumerate(zip(seeds, objs, fits))]
     diag["seconds"] = time.perf_counter() - t0
+    if progress:
+        progress(len(seeds) + 1, len(seeds) + 1, "done")
     return replace(best, diagnostics=diag, log=log)

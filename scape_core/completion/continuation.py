@@ -36,12 +36,16 @@ class Continuation:
 
     ``refit(state, settings) -> Completion``: the fit of the scan (points P (k, 3) m, unit
     normals N (k, 3)) from ``state``; ``markers_given``: the fits have markers (no part hop);
-    ``t_start``: the :func:`time.perf_counter` the result's ``seconds`` count from."""
+    ``t_start``: the :func:`time.perf_counter` the result's ``seconds`` count from; ``on_step``:
+    optional, told the name of each step as it begins (:func:`continuation_steps`)."""
 
     def __init__(self, refit: Callable[[CompletionState, CompletionSettings], Completion], model: Any,
-                 markers_given: bool, P: np.ndarray, N: np.ndarray, s: CompletionSettings, t_start: float):
+                 markers_given: bool, P: np.ndarray, N: np.ndarray, s: CompletionSettings, t_start: float,
+                 on_step: Callable[[str], None] | None = None):
         self.refit, self.model, self.markers_given = refit, model, markers_given
         self.P, self.N, self.s, self.t_start = P, N, s, t_start
+        self.on_step = on_step
+        self.step_names = continuation_steps(s, markers_given, N)
         self.logs: list[dict] = []              # the continued fits' log records, renumbered
         self.extrapolated = self.rejected = 0   # jumps kept and undone
         self.gn_record = None                   # the last Gauss-Newton stage's record
@@ -91,7 +95,11 @@ class Continuation:
         s = self.s
         c, prev = first, None
         done = 0
+        k = 0
         while done < s.continuation.rounds:
+            if self.on_step:
+                self.on_step(self.step_names[k])
+            k += 1
             s_more = self.chunk_settings(c, done)
             nxt, prev = self.next_chunk(c, prev, s_more)
             if is_misfit(nxt.diagnostics) and not is_misfit(c.diagnostics):
@@ -112,6 +120,8 @@ class Continuation:
         n_hop = hop_parts_for(s, self.N)
         if not (n_hop > 0 and s.continuation.gauss_newton_iterations > 0 and not self.markers_given and not stopped):
             return c, None
+        if self.on_step:
+            self.on_step(HOP_STEP)
         s_hop = hop_settings(s, c)
         c, hop = part_hop(c, self.model, self.P, self.N, n_hop, s, partial(self.refit, settings=s_hop))
         if hop["accepted"]:
@@ -138,6 +148,24 @@ class Continuation:
         diag["warnings"] = list(c.diagnostics["warnings"]) + kept
         diag["low_confidence"] = bool(c.diagnostics["low_confidence"] or kept)
         return replace(c, diagnostics=diag, log=first.log + tuple(self.logs))
+
+
+#: the name of the part hop's step (:func:`continuation_steps`)
+HOP_STEP = "part hop"
+
+
+def continuation_steps(s: CompletionSettings, markers_given: bool, N: np.ndarray) -> list[str]:
+    """The steps a :class:`Continuation` with settings ``s`` may take, in order: its chunks
+    ("continuation 1 of 3", ...; "continuation" for one), then the part hop where it may run (no
+    markers, a scan with unit normals N (k, 3) that asks for one, the Gauss-Newton stage on). A
+    chunk that converges ends the chunks early."""
+    rounds = s.continuation.rounds
+    chunk = s.continuation.chunk if s.continuation.chunk > 0 else rounds
+    n = -(-rounds // chunk) if rounds > 0 else 0
+    names = ["continuation"] if n == 1 else [f"continuation {k + 1} of {n}" for k in range(n)]
+    if hop_parts_for(s, N) > 0 and s.continuation.gauss_newton_iterations > 0 and not markers_given:
+        names.append(HOP_STEP)
+    return names
 
 
 def extrapolate_state(a: CompletionState, b: CompletionState, factor: float) -> CompletionState:

@@ -11,7 +11,7 @@ import logging
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -23,7 +23,7 @@ from scape_core.completion.alternation import (
     part_tree_order,
     vertex_part_labels,
 )
-from scape_core.completion.continuation import Continuation
+from scape_core.completion.continuation import Continuation, continuation_steps
 from scape_core.completion.gauss_newton import gauss_newton_fit
 from scape_core.completion.init import (
     init_from_markers,
@@ -68,7 +68,8 @@ log = logging.getLogger(__name__)
 def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
          scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
          fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings,
-         scan_tree: cKDTree | None = None, free_space: Any = None) -> Completion:
+         scan_tree: cKDTree | None = None, free_space: Any = None,
+         progress: Callable[[int, int, str], None] | None = None) -> Completion:
     """:func:`complete` without logging its warnings (the retry and the continuation call it);
     ``free_space``: the scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` (a single view with a
     known sensor position), or None.
@@ -77,20 +78,36 @@ def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndar
 
     One :class:`CompletionFit`; a marker-free self-initialised fit that leaves the scan
     unexplained is then retried from other starts (:func:`retry_from_other_starts`), and a
-    self-initialised scan fit is continued (:func:`continue_fit`, see :meth:`CompletionFit.continues`)."""
+    self-initialised scan fit is continued (:func:`continue_fit`, see :meth:`CompletionFit.continues`).
+    ``progress``: optional ``progress(done, total, what)`` over :meth:`CompletionFit.planned_steps`
+    (done = 0 at the start, total at the end; a step the fit turns out not to need is passed over)."""
     fit = CompletionFit(model, markers, scan_points, scan_normals, marker_map=marker_map, init=init,
                         fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
                         scan_tree=scan_tree, free_space=free_space)
-    result = fit.run()
+    steps = fit.planned_steps()
+
+    def step(name: str) -> None:
+        if progress:
+            progress(steps.index(name) if name in steps else len(steps), len(steps), name)
+
+    step(steps[0])
+    result = fit.run(started=lambda: step(steps[1]))
     starts, search_again = fit.retry_starts(result)
     if starts or search_again is not None:
+        step(RETRY_STEP)
         result = retry_from_other_starts(result, starts, model, fit.scan, marker_map, fixed_shape, pose_candidates,
                                          fit.settings, fit.t_start, search_from=search_again, scan_tree=fit.tree,
                                          free_space=free_space)
     if fit.continues(result):
         result = continue_fit(result, model, markers, fit.scan, marker_map, fixed_shape, pose_candidates,
-                              fit.settings, fit.t_start, scan_tree=fit.tree, free_space=free_space)
+                              fit.settings, fit.t_start, scan_tree=fit.tree, free_space=free_space,
+                              on_step=step if progress else None)
+    step("done")
     return result
+
+
+#: the name of the retries' step (:meth:`CompletionFit.planned_steps`)
+RETRY_STEP = "retries from other starts"
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,13 +134,14 @@ class Refit:
 
 def continue_fit(first: Completion, model: Any, markers, scan, marker_map, fixed_shape, pose_candidates,
                  s: CompletionSettings, t_start: float, scan_tree: cKDTree | None = None,
-                 free_space: Any = None) -> Completion:
+                 free_space: Any = None, on_step: Callable[[str], None] | None = None) -> Completion:
     """The :class:`~scape_core.completion.continuation.Continuation` of the scan fit ``first``
     (``scan``: (points (k, 3) m, unit normals (k, 3))), its chunks and part hop refitted by
-    :func:`fit_once`; ``t_start``: the :func:`time.perf_counter` its ``seconds`` count from."""
+    :func:`fit_once`; ``t_start``: the :func:`time.perf_counter` its ``seconds`` count from;
+    ``on_step``: told each step's name as it begins."""
     P, N = scan
     refit = Refit(model, markers, P, N, marker_map, fixed_shape, pose_candidates, scan_tree, free_space)
-    return Continuation(refit, model, bool(markers), P, N, s, t_start).run(first)
+    return Continuation(refit, model, bool(markers), P, N, s, t_start, on_step=on_step).run(first)
 
 
 def retry_from_other_starts(first: Completion, starts: list, model: Any, scan, marker_map,
@@ -207,10 +225,13 @@ class CompletionFit:
         self.tree_order = part_tree_order(model)
 
     # ---- the fit -------------------------------------------------------------------------
-    def run(self) -> Completion:
+    def run(self, started: Callable[[], None] | None = None) -> Completion:
         """Initialise, fit (markers alone; with a scan, first the markers alone where they made
-        the start, then the scan's rounds) and return the completion with its diagnostics."""
+        the start, then the scan's rounds) and return the completion with its diagnostics;
+        ``started`` (optional) is called once the initialisation is done."""
         R, Y, beta = self.initialise()
+        if started:
+            started()
         if self.scan is None:
             Y, R, beta, converged = self.fit_markers(R, beta)
         else:
@@ -489,6 +510,20 @@ class CompletionFit:
         starts = [(f"runner-up {k}", partial(self.runner_up, k))
                   for k in range(min(s.retry.runners_up, d["init_info"]["runners_up"]))]
         return starts, (self.search_from if s.retry.search_from_fit else None)
+
+    def planned_steps(self) -> list[str]:
+        """The steps :func:`fit_once` may take for this fit, in order: "initialisation", "fit",
+        the retries (:data:`RETRY_STEP`) where :meth:`retry_starts` may ask for them, and the
+        continuation's (:func:`continuation_steps`) where :meth:`continues` may say so. Whether a
+        retry or the continuation runs is known only from the fit; a step not run is passed over."""
+        s = self.settings
+        steps = ["initialisation", "fit"]
+        if self.scan is not None and not len(self.m_ids) and self.init is None \
+                and (s.retry.runners_up > 0 or s.retry.search_from_fit):
+            steps.append(RETRY_STEP)
+        if self.scan is not None and self.init is None and s.continuation.rounds > 0:
+            steps += continuation_steps(s, bool(len(self.m_ids)), self.scan[1])
+        return steps
 
     def continues(self, result: Completion) -> bool:
         """Whether ``result`` (this fit's, perhaps retried) is continued (:func:`continue_fit`).

@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 
 from scape_core.errors import InputError
 from scape_core.geometry.normals import estimate_oriented_normals, face_towards
+from scape_core.io.adapters import point_arrays
 from scape_core.parallel import fork_slots
 
 
@@ -61,7 +62,8 @@ def plane_targets(Y: np.ndarray, ids: np.ndarray, P: np.ndarray, N: np.ndarray, 
 
 
 def check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(points, unit normals) checked; normals estimated (outward, :mod:`scape_core.geometry.normals`) when
+    """(points, unit normals) checked (``points``: any source :func:`~scape_core.io.adapters.point_arrays`
+    takes: an array, a Scan, a trimesh or open3d cloud or mesh, a file); normals estimated (outward, :mod:`scape_core.geometry.normals`) when
     None; with ``sensor`` (3,) m every normal is turned to face it."""
     if points is None:
         if normals is not None:
@@ -69,7 +71,7 @@ def check_scan(points: Any, normals: Any, sensor: Any = None) -> tuple[np.ndarra
         if sensor is not None:
             raise InputError("a sensor position given without scan points")
         return None
-    P = np.asarray(points, np.float64)
+    P, normals = point_arrays(points, normals, "scan")
     if P.ndim != 2 or P.shape[1] != 3:
         raise InputError(f"scan points must be (k, 3), got {P.shape}")
     if not np.isfinite(P).all():

@@ -13,7 +13,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, BinaryIO, Iterator
 
 import numpy as np
 
@@ -121,11 +121,24 @@ def save_npz(path: str | os.PathLike, **arrays: Any) -> None:
                 zf.writestr(info, buf.getvalue())
 
 
-def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
-    """Load every array of an ``.npz``; :class:`InputError` names the file and missing keys."""
-    path = Path(path)
+def load_npz(path: str | os.PathLike | bytes | bytearray | memoryview | BinaryIO, required: tuple[str, ...] = (),
+             name: str | None = None) -> dict[str, np.ndarray]:
+    """Load every array of an ``.npz``; :class:`InputError` names the file and missing keys.
+
+    ``path`` may also be the file's content (bytes) or a binary file object, e.g. an NPZ sent
+    to another machine; ``name`` is what error messages call it then (default ``<NPZ bytes>``)."""
+    import io
+
+    if isinstance(path, (bytes, bytearray, memoryview)):
+        source: Any = io.BytesIO(path)
+        path = name or "<NPZ bytes>"
+    elif hasattr(path, "read"):
+        source = path
+        path = name or getattr(path, "name", None) or "<NPZ stream>"
+    else:
+        source = path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with np.load(source, allow_pickle=False) as data:
             out = {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None

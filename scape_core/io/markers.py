@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from pathlib import Path
 from typing import Any
 
@@ -34,16 +33,17 @@ MARKERS_FORMAT = "scape-markers/1"
 
 
 #: the longest marker name
-MAX_NAME_LENGTH = 64
-#: the characters of a marker name (``\w``: letters of any script, digits, ``_``)
-_NAME_CHARS = re.compile(r"[\w .,\-/()'+#]+")
+MAX_NAME_LENGTH = 128
 #: the rule, for messages
-NAME_RULE = f"1-{MAX_NAME_LENGTH} letters, digits, spaces or _ . , - / ( ) ' + #"
+NAME_RULE = (f"1-{MAX_NAME_LENGTH} characters of printable text (any script, spaces and punctuation such as "
+             f"'Left toe', 'Subject:LASI' or '*12'), no tabs, newlines or spaces at either end")
 
 
 def marker_name_problem(name: Any) -> str | None:
     """Why ``name`` is not a valid marker name (None when it is): a non-empty string of at most
-    :data:`MAX_NAME_LENGTH` characters of :data:`NAME_RULE`, no spaces at either end."""
+    :data:`MAX_NAME_LENGTH` printable characters (as users' files write names: ``Left toe``,
+    ``Small of the Back``, Vicon's ``Subject:LASI`` and unlabelled ``*12``), no spaces at either
+    end. Every file format the tool writes quotes or delimits such names so they read back."""
     if not isinstance(name, str):
         return f"expected a string, got {type(name).__name__}"
     if not name.strip():
@@ -52,9 +52,6 @@ def marker_name_problem(name: Any) -> str | None:
         return f"{len(name)} characters, at most {MAX_NAME_LENGTH} allowed"
     if not name.isprintable():
         return "has control characters (tab, newline, ...)"
-    if not _NAME_CHARS.fullmatch(name):
-        bad = sorted({ch for ch in name if not _NAME_CHARS.fullmatch(ch)})
-        return f"has the character(s) {' '.join(bad[:5])}"
     if name != name.strip():
         return "starts or ends with a space"
     return None

@@ -26,7 +26,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -34,6 +34,7 @@ from scape_core.errors import InputError
 from scape_core.geometry.mesh import check_triangles
 from scape_core.settings_groups import check_int, check_number
 from scape_core.validate import check_learned, check_output_file
+from scape_core.io.adapters import vertex_array
 from scape_core.io.files import json_default, load_npz, save_npz
 from scape_core.io.mesh import MESH_SUFFIXES, load_mesh
 from scape_core.model.deformation import DeformationSolver
@@ -263,12 +264,21 @@ class ScapeModel:
         save_npz(path, **arrays)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "ScapeModel":
-        """Read and validate a model file; InputError naming the file on any problem."""
-        path = Path(path)
+    def load(cls, path: str | os.PathLike | bytes, name: str | None = None) -> "ScapeModel":
+        """Read and validate a model file; InputError naming the file on any problem.
+
+        ``path`` may also be the model file's content (bytes, or a binary file object), as a
+        sweep sends it to the machines of a dask cluster; errors then name it ``name`` (default
+        ``<model bytes>``)."""
         req = ("format", "version", "template_vertices", "faces", "face_parts", "root", "part_parent",
                "joint_parent", "joint_child", "joint_centres", "triangle_joints", "regression")
-        d = load_npz(path, required=req)
+        if isinstance(path, (bytes, bytearray, memoryview)) or hasattr(path, "read"):
+            label = name or "<model bytes>"
+            d = load_npz(path, required=req, name=label)
+            path = label  # only named in messages from here on
+        else:
+            path = Path(path)
+            d = load_npz(path, required=req)
         try:
             fmt = str(d["format"])
             ver = int(d["version"])
@@ -385,7 +395,7 @@ class ScapeModel:
         return replace(self, shape_mean=np.asarray(shape_mean, np.float64), shape_basis=np.asarray(shape_basis, np.float64))
 
 
-def _json_field(d: dict, name: str, path: Path, default: Any) -> Any:
+def _json_field(d: dict, name: str, path: Path | str, default: Any) -> Any:
     """The JSON text stored in NPZ field ``name``, parsed (``default`` when absent)."""
     if name not in d:
         return default
@@ -441,7 +451,8 @@ class PoseLearningSettings:
 
 def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
                      settings: PoseLearningSettings = PoseLearningSettings(),
-                     where: str = "pose data set") -> ScapeModel:
+                     where: str = "pose data set",
+                     progress: Callable[[int, int, str], None] | None = None) -> ScapeModel:
     """Learn skeleton, Q and the regression from registered meshes in correspondence.
 
     X (n, 3) m template; F (m, 3); Ys (N, n, 3) m instances (the template itself may be one of
@@ -449,7 +460,9 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     ``where``) with fewer than MIN_POSES instances, degenerate template triangles, meshes that
     do not move (:func:`~scape_core.model.skeleton.recover_skeleton`) or a learned array that is
     not finite. Joints that barely move and tiny parts are logged as warnings and listed in
-    ``settings["skeleton"]["warnings"]``.
+    ``settings["skeleton"]["warnings"]``. ``progress``: optional ``progress(done, total, what)``
+    over the 3 steps (the skeleton, the pose deformations Q, the regression and the pose prior),
+    done = 0, 1, 2, 3, ``what`` naming the step then running ("done" at the end).
     """
     t0 = time.perf_counter()
     if not isinstance(settings, PoseLearningSettings):
@@ -465,12 +478,17 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     if len(Ys) < MIN_POSES:
         raise InputError(f"{where}: {len(Ys)} poses, the pose regression needs at least {MIN_POSES}")
     s = settings
+    steps = ("skeleton", f"pose deformations Q of {len(Ys)} meshes", "regression and pose prior", "done")
+    if progress:
+        progress(0, 3, steps[0])
     skel, sdiag = recover_skeleton(X, Ys, F, s.n_parts, n_patches=s.n_patches, potts=s.potts,
                                    em_iterations=s.em_iterations, joint_ridge=s.joint_ridge, seed=s.seed,
                                    where=where)
     check_learned(where, "joint centres", skel.joint_centres,
                    f"joint_ridge={s.joint_ridge:g} too small for joints that barely move, or extreme coordinates")
     t1 = time.perf_counter()
+    if progress:
+        progress(1, 3, steps[1])
     R, _ = part_motions(X, Ys, F, skel.face_parts, skel.n_parts)
     Q = estimate_deformations(X, F, Ys, skel.face_parts, R, smoothness=s.smoothness,
                               identity_weight=s.identity_weight)
@@ -478,6 +496,8 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
                    f"smoothness={s.smoothness:g} / identity_weight={s.identity_weight:g} make the Q solve "
                    f"singular or overflow, or extreme coordinates")
     t2 = time.perf_counter()
+    if progress:
+        progress(2, 3, steps[2])
     tj = triangle_joints(skel, X, F)
     A = fit_regression(Q, skel.joint_twists(R), tj, s.ridge)
     check_learned(where, "regression coefficients", A,
@@ -486,6 +506,8 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     check_learned(where, "pose prior", np.concatenate([prior.mean_twist.ravel(), prior.precision.ravel()]),
                    f"prior_min_sd_deg={s.prior_min_sd_deg:g}")
     t3 = time.perf_counter()
+    if progress:
+        progress(3, 3, steps[3])
     info = {
         "learning": {k: getattr(s, k) for k in s.__dataclass_fields__},
         "n_instances": int(len(Ys)),
@@ -525,10 +547,11 @@ class PoseFit:
 
 def fit_pose(model: ScapeModel, Y: np.ndarray, *, pose_deformation: bool = True, shape: Any = None,
              where: str = "mesh") -> PoseFit:
-    """Fit the model's pose to ``Y`` (n, 3) m (same topology as the template): part rotations by
+    """Fit the model's pose to ``Y`` (n, 3) m (same topology as the template; or a mesh object,
+    :func:`~scape_core.io.adapters.vertex_array`): part rotations by
     Procrustes on each part's vertices, synthesis, then the translation that best aligns the
     result (the anchor "mean" placed on Y's mean; for anchor "vertex", on Y's anchor vertex)."""
-    Y = np.asarray(Y, np.float64)
+    Y = vertex_array(Y, where)
     if Y.shape != model.template_vertices.shape:
         raise InputError(f"{where}: {len(Y)} vertices, the model's template has {model.n_vertices}")
     R, _ = part_motions(model.template_vertices, Y, model.faces, model.face_parts, model.n_parts)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -118,13 +118,15 @@ def estimate_shape_deformations(
     smoothness: float = 0.1,
     identity_weight: float = 1e-4,
     backend: str = "auto",
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-triangle shape deformations S (N, m, 3, 3) of every instance (module docstring).
 
     ``model``: a :class:`~scape_core.model.scape_model.ScapeModel` (template, parts, pose regression);
     ``Ys`` (N, n, 3) m instances in the template's topology; ``R`` (N, L, 3, 3) part rotations
     (default: per-part Procrustes against the template); ``smoothness`` >= 0 and
-    ``identity_weight`` > 0 (InputError otherwise). Returns (S, R).
+    ``identity_weight`` > 0 (InputError otherwise). ``progress``: optional
+    ``progress(done, total, what)`` after each instance (done = 1, ..., N; total N). Returns (S, R).
     """
     check_number("shape deformations: smoothness", smoothness, 0.0)
     check_number("shape deformations: identity_weight", identity_weight, 0.0, low_open=True)
@@ -158,19 +160,24 @@ def estimate_shape_deformations(
         B = np.einsum("kjc,kjr->kcr", u, t) + eps * np.eye(3)                # [k, c, r]
         sol = np.asarray(solve(B.reshape(3 * m, 3))).reshape(m, 3, 3)        # [k, c, r] = S[r, c]
         S[i] = sol.transpose(0, 2, 1)
+        if progress:
+            progress(i + 1, N, f"S of mesh {i + 2} of {N}" if i + 1 < N else "done")
     return S, R
 
 
 def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys: np.ndarray,
                       n_components: int = 10, settings: ShapeLearningSettings | None = None,
-                      where: str = "body data set") -> tuple[Any, ShapeStats]:
+                      where: str = "body data set",
+                      progress: Callable[[int, int, str], None] | None = None) -> tuple[Any, ShapeStats]:
     """Learn the body-shape PCA from registered body meshes and attach it to ``model``.
 
     ``model``: a ScapeModel with a pose model; ``X`` (n, 3), ``F`` (m, 3): the meshes' template
     (checked against the model's; None skips the check); ``Ys`` (N, n, 3) m: N >= 2 people (the
     same person twice adds nothing). Returns (model with ``shape_mean``/``shape_basis`` and
     ``settings["shape"]``, :class:`ShapeStats`). Raises InputError naming ``where`` (also when a
-    learned array is not finite: nothing is attached then).
+    learned array is not finite: nothing is attached then). ``progress``: optional
+    ``progress(done, total, what)``, done = 0, 1, ..., N + 2: the N meshes' S, the PCA, the
+    re-synthesis diagnostics (``what`` names the step then running, "done" at the end).
     """
     t0 = time.perf_counter()
     if settings is not None and not isinstance(settings, ShapeLearningSettings):
@@ -195,7 +202,11 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     s = replace(s, n_components=n_components)
     check_triangles(model.template_vertices, model.faces, where + " (template)")
     N, m = len(Ys), model.n_faces
-    S, R = estimate_shape_deformations(model, Ys, smoothness=s.smoothness, identity_weight=s.identity_weight)
+    if progress:
+        progress(0, N + 2, f"S of mesh 1 of {N}")
+    S, R = estimate_shape_deformations(model, Ys, smoothness=s.smoothness, identity_weight=s.identity_weight,
+                                       progress=None if progress is None else
+                                       (lambda i, n, what: progress(i, N + 2, what if i < n else "PCA")))
     check_learned(where, "shape deformations S", S,
                    f"smoothness={s.smoothness:g} / identity_weight={s.identity_weight:g} make the S solve singular "
                    f"or overflow, the pose model's deformations are extreme, or the meshes have extreme coordinates")
@@ -222,6 +233,8 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
     check_learned(where, "shape PCA (mean and basis)", np.concatenate([mu, basis.ravel()]),
                    "the shape deformations overflow in the PCA")
     t2 = time.perf_counter()
+    if progress:
+        progress(N + 1, N + 2, "re-synthesis diagnostics")
     # diagnostics: re-synthesis from the estimated S and from its projection
     Sd = (mu + coeffs @ basis).reshape(N, m, 3, 3)
     fit_err = np.empty(N)
@@ -232,6 +245,8 @@ def learn_shape_model(model: Any, X: np.ndarray | None, F: np.ndarray | None, Ys
                                  else Ys[i][model.anchor_vertex])
             arr[i] = np.linalg.norm(V - Ys[i], axis=1).mean() * 1e3
     t3 = time.perf_counter()
+    if progress:
+        progress(N + 2, N + 2, "done")
     stats = ShapeStats(N, d, var, frac, np.cumsum(frac), coeffs, fit_err, pca_err,
                        {"estimate_S": t1 - t0, "pca": t2 - t1, "diagnostics": t3 - t2, "total": t3 - t0})
     info = dict(model.settings)

@@ -30,7 +30,7 @@ __getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
     "prepared": ["PreparedTemplate", "bind_markers", "template_proxy"],
     "correspondence": ["CCResult", "correlated_correspondence"],
     "markers": ["MarkerPairs"],
-    "scan_input": ["PreparedScan", "prepare_scan", "load_scan_file"],
+    "scan_input": ["PreparedScan", "prepare_scan"],
     "nonrigid": ["register"],
     "pipeline": ["register_scan", "register_one_scan", "refine"],
 })

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -17,6 +17,7 @@ from scape_core.errors import InputError
 from scape_core.geometry.pointcloud import remove_outliers
 from scape_core.registration.config import CCConfig, RegistrationConfig, RegistrationResult
 from scape_core.registration.correspondence import CCResult, correlated_correspondence
+from scape_core.io.adapters import point_arrays
 from scape_core.registration.markers import MarkerPairs
 from scape_core.registration.nonrigid import ArapSolver, assess_fit, register
 from scape_core.registration.prepared import PreparedTemplate, bind_markers, prepared_template
@@ -24,7 +25,6 @@ from scape_core.registration.proxy import TemplateProxy
 from scape_core.registration.scan_input import (
     PreparedScan,
     prepare_scan,
-    scan_arrays,
     validate_scan,
 )
 
@@ -42,6 +42,7 @@ def register_scan(
     config: RegistrationConfig = RegistrationConfig(),
     cc_config: CCConfig | None = None,
     template: PreparedTemplate | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[RegistrationResult, CCResult | None]:
     """Scenario stage "register one scan": hand markers -> Correlated Correspondence markers ->
     non-rigid registration. Returns (RegistrationResult, CCResult or None).
@@ -50,7 +51,11 @@ def register_scan(
     ``config.passes.cc_weight`` scales the CC markers' confidences relative to the hand markers
     (weight 1). ``template``: a :class:`PreparedTemplate` of ``(template_V, template_F)`` to keep
     the per-template work for the next scan (else one is built for this call).
+    ``progress``: optional ``progress(done, total, what)``, called with done = 0, 1, ..., total
+    over the steps (Correlated Correspondence when ``use_cc``, the first pass, each pass of
+    :func:`refine_schedule`), ``what`` naming the step then running ("done" at the end).
     """
+    n_steps = int(use_cc) + 1 + len(refine_schedule(config))
     points, normals = validate_scan(points, normals)
     pt = prepared_template(template_V, template_F, template)
     n_raw = len(points)
@@ -63,6 +68,8 @@ def register_scan(
     if len(hand) < 3:
         raise InputError(f"scan markers: {len(hand)} usable markers, need at least 3")
     cc = None
+    if progress:
+        progress(0, n_steps, "Correlated Correspondence" if use_cc else "first pass")
     if use_cc:
 
         cc = correlated_correspondence(template_V, template_F, points, normals, hand,
@@ -70,13 +77,20 @@ def register_scan(
                                        template=pt)
         ccm = cc.markers
         ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * config.passes.cc_weight, ccm.names)
+        if progress:
+            progress(1, n_steps, "first pass")
     # every pass fits the same voxel-averaged scan with one search tree (CC above used the raw points)
     t0 = time.perf_counter()
     scan = replace(prepare_scan(points, normals, config.updated("scan", remove_outliers=False)), n_removed=n_removed)
     t_prep = time.perf_counter() - t0
     res = register(template_V, template_F, scan, None, hand, config, coarse_markers=None if cc is None else ccm,
                    template=pt)
-    res = refine(template_V, template_F, scan, None, hand, config, res, template_checked=True, template=pt)
+    first = n_steps - len(refine_schedule(config))       # the steps done once the first pass is
+    if progress:
+        progress(first, n_steps, pass_name(config, 0))
+    res = refine(template_V, template_F, scan, None, hand, config, res, template_checked=True, template=pt,
+                 progress=None if progress is None else
+                 (lambda done, total, what: progress(first + done, first + total, what)))
     res = replace(res, times={**res.times, "scan_prep": res.times.get("scan_prep", 0.0) + t_prep})
     return res, cc
 
@@ -157,7 +171,8 @@ class ProxyPasses:
 def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray | PreparedScan",
            normals: np.ndarray | None,
            hand: MarkerPairs, config: RegistrationConfig, first: RegistrationResult,
-           template_checked: bool = False, template: PreparedTemplate | None = None) -> RegistrationResult:
+           template_checked: bool = False, template: PreparedTemplate | None = None,
+           progress: Callable[[int, int, str], None] | None = None) -> RegistrationResult:
     """Run :func:`refine_schedule`'s passes from the fit ``first`` with the hand markers ``hand``
     only (the CC markers are off: the fit now says more than they do). With the template as the
     ARAP rest shape each pass pulls out more of the slide the CC-driven start left, and each
@@ -168,7 +183,9 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     the iterations, times and levels of all of them (a proxy pass's levels carry
     ``proxy_vertices``). ``template_checked``: the caller has run :func:`check_template` on this
     template already; ``template``: a :class:`PreparedTemplate` of ``(template_V, template_F)``
-    that keeps the proxy for the next scan (else one is built for this call)."""
+    that keeps the proxy for the next scan (else one is built for this call). ``progress``:
+    optional ``progress(done, total, what)`` after each pass (done = 1, ..., the number of passes;
+    not called when there are none)."""
     res = first
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
     X0 = np.asarray(template_V, dtype=np.float64)
@@ -185,7 +202,8 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     arap = ArapSolver(X0, F, B, config.arap.rotation_smoothing) if config.arap.rest_shape == "template" else None
     n_proxy = config.passes.stiff_passes - config.passes.fine_stiff_passes if proxy is not None else 0
     on_proxy = ProxyPasses(proxy, X0, hand, res.vertices, config) if n_proxy else None
-    for p, cfg in enumerate(refine_schedule(config)):
+    schedule = refine_schedule(config)
+    for p, cfg in enumerate(schedule):
         if p < n_proxy:
             nxt = on_proxy.run(scan, cfg)
             if p == n_proxy - 1:
@@ -198,23 +216,38 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
         times[f"refine_pass_{p + 1}"] = nxt.times.get("total", 0.0)
         res = replace(nxt, iterations=res.iterations + nxt.iterations, times=times,
                       levels=tuple(lv for lv in res.levels if "level" in lv) + nxt.levels)
+        if progress:
+            progress(p + 1, len(schedule), pass_name(config, p + 1))
     return res
+
+
+def pass_name(config: RegistrationConfig, p: int) -> str:
+    """What :func:`refine` runs as its pass ``p`` (from 0): "stiff pass 1 of 3", "refine pass 2 of
+    2"; "done" past the last."""
+    ps = config.passes
+    n = ps.stiff_passes + ps.refine_passes
+    if p >= n:
+        return "done"
+    return f"stiff pass {p + 1} of {ps.stiff_passes}" if p < ps.stiff_passes else \
+        f"refine pass {p - ps.stiff_passes + 1} of {ps.refine_passes}"
 
 
 def register_one_scan(template_V: np.ndarray, template_F: np.ndarray, scan: Any, template_markers: dict[str, Any],
                       scan_markers: dict[str, Any], use_cc: bool = True,
                       config: RegistrationConfig = RegistrationConfig(),
-                      template: PreparedTemplate | None = None) -> tuple[np.ndarray, dict]:
+                      template: PreparedTemplate | None = None,
+                      progress: Callable[[int, int, str], None] | None = None) -> tuple[np.ndarray, dict]:
     """Scenario-runner stage: register one scan (a ``Scan``, a (points, normals) pair or points).
     ``template``: a :class:`PreparedTemplate` of ``(template_V, template_F)`` shared by the
-    scans of one template (else one is built for this call).
+    scans of one template (else one is built for this call); ``progress``: as for
+    :func:`register_scan`.
 
     Returns (V (n, 3) in the template's topology, diagnostics dict for metrics.json; its
     ``converged`` says whether V may be used, its ``correlated_correspondence`` entry holds
     the CC summary)."""
-    P, N = scan_arrays(scan)
+    P, N = point_arrays(scan)
     res, cc = register_scan(template_V, template_F, P, N, template_markers, scan_markers, use_cc=use_cc,
-                            config=config, template=template)
+                            config=config, template=template, progress=progress)
     diag = res.diagnostics
     if cc is not None:
         diag["correlated_correspondence"] = cc.diagnostics

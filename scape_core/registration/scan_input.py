@@ -3,20 +3,17 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from scape_core.errors import InputError
-from scape_core.geometry.mesh import vertex_normals
 from scape_core.geometry.pointcloud import (
     estimate_normals,
     remove_outliers,
     voxel_downsample,
 )
-from scape_core.io.mesh import MESH_SUFFIXES, load_mesh, read_ply
-from scape_core.io.scan import SCAN_FORMAT, Scan, sidecar_path
+from scape_core.io.adapters import point_arrays
 from scape_core.registration.config import RegistrationConfig
 
 MIN_SCAN_POINTS = 100
@@ -64,7 +61,11 @@ def prepare_scan(points: np.ndarray, normals: np.ndarray | None,
 
 def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "scan",
                   min_points: int = MIN_SCAN_POINTS) -> tuple[np.ndarray, np.ndarray | None]:
-    P = np.asarray(points, dtype=np.float64)
+    """(P, N): the scan's points (p, 3) float64 and unit normals (p, 3) or None, from any point
+    source :func:`~scape_core.io.adapters.point_arrays` takes (arrays, a Scan, a trimesh or open3d
+    cloud or mesh, a file); InputError naming ``where`` for bad shapes, NaN/inf, too few points,
+    zero-length normals."""
+    P, normals = point_arrays(points, normals, where)
     if P.ndim != 2 or P.shape[1] != 3:
         raise InputError(f"{where}: expected (p, 3) points, got shape {P.shape}")
     if not np.isfinite(P).all():
@@ -83,87 +84,3 @@ def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "
             raise InputError(f"{where}: {int((nrm < 1e-9).sum())} zero-length normals")
         N = N / nrm
     return P, N
-
-
-def scan_arrays(scan: Any) -> tuple[np.ndarray, np.ndarray | None]:
-    """(points, normals or None) from a ``scape_core.io.scan.Scan``, a (points, normals) pair or an array."""
-    if hasattr(scan, "points") and hasattr(scan, "normals"):
-        return np.asarray(scan.points, float), np.asarray(scan.normals, float)
-    if isinstance(scan, tuple) and len(scan) == 2:
-        return np.asarray(scan[0], float), (None if scan[1] is None else np.asarray(scan[1], float))
-    return np.asarray(scan, float), None
-
-
-def load_scan_file(path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Points and normals (or None) from any scan file.
-
-    A ``scape-scan/1`` PLY (with its JSON sidecar) loads as a :class:`~scape_core.io.scan.Scan`;
-    any other PLY/OBJ/OFF/STL point cloud or mesh gives its vertices, with ``nx ny nz``
-    properties (PLY) or the mesh's vertex normals where present. A ``NAME.json`` beside the PLY
-    that is not a scan sidecar (no ``"format": "scape-scan/1"``) is ignored.
-
-    InputError naming the file for a missing, unreadable or malformed file (see
-    :func:`~scape_core.io.mesh.read_ply`, :meth:`Scan.load <scape_core.io.scan.Scan.load>`,
-    :func:`~scape_core.io.mesh.load_mesh`), no points, or NaN/inf/zero-length normals.
-    """
-    from pathlib import Path
-
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder, expected a scan file ({', '.join(MESH_SUFFIXES)})")
-    is_ply = path.suffix.lower() == ".ply"
-    if is_ply and _is_scan_sidecar(sidecar_path(path)):
-        scan = Scan.load(path)
-        P, Nrm = scan_arrays(scan)
-        where = f"{path} (scan)"
-    elif is_ply:
-        ply = read_ply(path)
-        if ply.vertex is None:
-            raise InputError(f"{path}: no vertex element, expected a point cloud or mesh")
-        P, F = ply.points(), ply.faces
-        a = ply.vertex
-        Nrm = None
-        if all(k in a for k in ("nx", "ny", "nz")):
-            Nrm = np.column_stack([a["nx"], a["ny"], a["nz"]]).astype(np.float64).reshape(-1, 3)
-        elif len(F):
-            Nrm = _mesh_normals(P, F)
-        where = str(path)
-    else:
-        P, F = load_mesh(path, require_faces=False)
-        Nrm = _mesh_normals(P, F) if len(F) else None
-        where = str(path)
-    if len(P) == 0:
-        raise InputError(f"{where}: no points")
-    if Nrm is not None:
-        bad = ~np.isfinite(Nrm).all(axis=1)
-        if bad.any():
-            raise InputError(f"{where}: normals (nx, ny, nz) of {int(bad.sum())} of {len(P)} points are NaN or "
-                             f"infinite")
-        zero = np.linalg.norm(Nrm, axis=1) < 1e-9
-        if zero.any():
-            raise InputError(f"{where}: normals (nx, ny, nz) of {int(zero.sum())} of {len(P)} points have zero "
-                             f"length")
-    return P, Nrm
-
-
-def _mesh_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray | None:
-    """The mesh's vertex normals, or None when some vertex has none (unreferenced vertices:
-    the normals are estimated instead)."""
-    with np.errstate(all="ignore"):
-        Nrm = vertex_normals(V, F)
-    if not np.isfinite(Nrm).all() or (np.linalg.norm(Nrm, axis=1) < 0.5).any():
-        return None
-    return Nrm
-
-
-def _is_scan_sidecar(side) -> bool:
-    """True when ``side`` names the ``scape-scan/1`` format in its first MiB (a scan's sidecar,
-    possibly damaged: :meth:`Scan.load` then says what is wrong); False when it is missing, a
-    folder or another file (e.g. a registration's diagnostics beside its mesh)."""
-    try:
-        with open(side, "rb") as fh:
-            return SCAN_FORMAT.encode("ascii") in fh.read(1 << 20)
-    except OSError:
-        return False

@@ -16,6 +16,7 @@ scanner head), result V (n, 3), F (m, 3) int64. Never imports scape_sim.
 from __future__ import annotations
 
 import logging
+from typing import Any, Callable
 import time
 from dataclasses import dataclass, field
 
@@ -24,7 +25,8 @@ import numpy as np
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import check_template
 from scape_core.geometry.pointcloud import remove_outliers
-from scape_core.registration.scan_input import scan_arrays, validate_scan
+from scape_core.io.adapters import mesh_arrays, point_arrays
+from scape_core.registration.scan_input import validate_scan
 
 log = logging.getLogger(__name__)
 
@@ -169,6 +171,7 @@ def build_template(
     point_weight: float = 4.0,
     remove_outlier_points: bool = True,
     where: str = "template scan",
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> TemplateResult:
     """Closed, manifold, hole-filled template from a scan of the template pose.
 
@@ -177,7 +180,9 @@ def build_template(
     depth: Poisson octree depth (1-12; 9 -> ~4 mm cells over a 2 m body); point_weight: the
     screening weight (interpolation of the samples). Raises InputError naming ``where`` on bad
     input (too few or degenerate points: :func:`check_point_spread`), when a solver fails on the
-    points (qhull, Poisson) or when no closed manifold mesh results.
+    points (qhull, Poisson) or when no closed manifold mesh results. ``progress``: optional
+    ``progress(done, total, what)`` over the 4 steps (outlier test and normals, screened Poisson,
+    clean-up and decimation, checks), done = 0, ..., 4, ``what`` naming the step then running.
     """
     from scipy.spatial import QhullError
 
@@ -191,6 +196,8 @@ def build_template(
             and point_weight >= 0):
         raise InputError(f"template: point_weight must be a finite number >= 0, got {point_weight!r}")
     check_point_spread(P, where)
+    if progress:
+        progress(0, TEMPLATE_STEPS, "outlier test and normals" if N is None else "outlier test")
     if remove_outlier_points:
         keep = remove_outliers(P)
         P = P[keep]
@@ -200,17 +207,26 @@ def build_template(
                              f"least {MIN_TEMPLATE_POINTS}; {_NEEDS}")
         check_point_spread(P, where + " (after the outlier test)")
     try:
-        return _build_template(P, N, n_vertices, depth, point_weight, t0, where)
+        return _build_template(P, N, n_vertices, depth, point_weight, t0, where, progress)
     except (QhullError, RuntimeError, np.linalg.LinAlgError) as exc:
         # open3d reports qhull's and its own failures as RuntimeError: one line, naming the scan
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{where}: building the template failed ({first}); {_NEEDS}") from None
 
 
+#: the steps :func:`build_template` reports
+TEMPLATE_STEPS = 4
+
+
 def _build_template(P: np.ndarray, N: np.ndarray | None, n_vertices: int, depth: int, point_weight: float,
-                    t0: float, where: str) -> TemplateResult:
+                    t0: float, where: str, progress: Callable[[int, int, str], None] | None = None
+                    ) -> TemplateResult:
     """:func:`build_template` once the points are checked: normals, Poisson, decimation."""
     import open3d as o3d
+
+    def step(done: int, what: str) -> None:
+        if progress:
+            progress(done, TEMPLATE_STEPS, what)
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     if N is None:
@@ -222,6 +238,7 @@ def _build_template(P: np.ndarray, N: np.ndarray | None, n_vertices: int, depth:
             pc.normals = o3d.utility.Vector3dVector(-Nn)
     else:
         pc.normals = o3d.utility.Vector3dVector(N)
+    step(1, f"screened Poisson (depth {depth})")
     # one thread: open3d's multi-threaded Poisson is not deterministic (the template, and so every
     # registration figure, changed from run to run); on 2 cores one thread is also faster (5.0 vs 6.2 s)
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
@@ -231,11 +248,13 @@ def _build_template(P: np.ndarray, N: np.ndarray | None, n_vertices: int, depth:
     F = np.asarray(mesh.triangles, dtype=np.int64).copy()
     if len(F) == 0:
         raise InputError(f"{where}: Poisson reconstruction (depth {depth}) gave no surface; {_NEEDS}")
+    step(2, f"clean-up and decimation to {n_vertices} vertices")
     V, F = _largest_component(*_clean(V, F))
     if len(F) == 0:
         raise InputError(f"{where}: Poisson reconstruction (depth {depth}) gave only degenerate triangles; {_NEEDS}")
     chk0 = mesh_checks(V, F)   # marching cubes may leave a few stray boundary edges; decimate() repairs
     Vd, Fd = decimate(V, F, n_vertices, where)
+    step(3, "checks")
     check_template(Vd, Fd, where + " (the built template)")
     # distance of the template to the scan points it was built from (how faithful the fill is where data exist)
     from scipy.spatial import cKDTree
@@ -250,6 +269,7 @@ def _build_template(P: np.ndarray, N: np.ndarray | None, n_vertices: int, depth:
     }
     log.info("template: %d vertices, %d faces, watertight=%s in %.1f s", len(Vd), len(Fd), diag["watertight"],
              diag["times_s"]["total"])
+    step(TEMPLATE_STEPS, "done")
     return TemplateResult(Vd, Fd, diag)
 
 
@@ -267,24 +287,28 @@ def check_usable_template(V: np.ndarray, F: np.ndarray, where: str = "template")
         raise
 
 
-def template_from_mesh(V: np.ndarray, F: np.ndarray, n_vertices: int | None = None,
+def template_from_mesh(V: Any, F: np.ndarray | None = None, n_vertices: int | None = None,
                        where: str = "template") -> TemplateResult:
     """Use an existing closed mesh as the template (the ``oracle`` ablation uses the GT mesh).
 
+    ``V`` (n, 3) and ``F`` (m, 3) arrays, or with ``F`` None any mesh
+    :func:`~scape_core.io.adapters.mesh_arrays` takes (a ``trimesh.Trimesh``, an open3d
+    ``TriangleMesh``, a mesh file).
     With ``n_vertices`` it is decimated to that size; otherwise kept as is. Checked manifold:
     InputError naming ``where`` otherwise, saying that ``scape template`` on the mesh (it reads
     the vertices and normals as a scan and rebuilds the surface) makes a usable template.
     """
-    V = np.asarray(V, dtype=np.float64)
-    F = np.asarray(F, dtype=np.int64)
+    V, F = mesh_arrays(V, F, where)
     check_usable_template(V, F, where)
     if n_vertices is not None and n_vertices < len(V):
         V, F = decimate(V, F, n_vertices, where)
     return TemplateResult(V, F, {"method": "mesh", **mesh_checks(V, F)})
 
 
-def template_from_scan(scan, n_vertices: int = DEFAULT_VERTICES, depth: int = 9) -> TemplateResult:
-    """Scenario-runner stage: the template from a ``Scan`` (or a (points, normals) pair)."""
+def template_from_scan(scan, n_vertices: int = DEFAULT_VERTICES, depth: int = 9,
+                       progress: Callable[[int, int, str], None] | None = None) -> TemplateResult:
+    """Scenario-runner stage: the template from a ``Scan`` (or a (points, normals) pair);
+    ``progress`` as for :func:`build_template`."""
 
-    P, N = scan_arrays(scan)
-    return build_template(P, N, n_vertices=n_vertices, depth=depth)
+    P, N = point_arrays(scan)
+    return build_template(P, N, n_vertices=n_vertices, depth=depth, progress=progress)

@@ -51,7 +51,8 @@ def render_gif(V: np.ndarray, G: np.ndarray | None, F: np.ndarray, path: Path, f
 
 @command("animate")
 def animate_cmd(
-    markers: Path = typer.Argument(..., help="Marker sequence (.npz or .csv from `scape mocap`; NaN = missing)."),
+    markers: Path = typer.Argument(..., help="Marker sequence: .c3d, .trc, .npz or .csv (`scape mocap` writes "
+                                             "markers.npz/.csv/.c3d); gaps = missing markers."),
     model: Path = typer.Option(..., "--model", help="Model file with a shape model and a marker map."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
     marker_map: Path = typer.Option(None, "--marker-map", help="JSON name -> template vertex id (default: the model's)."),
@@ -85,11 +86,10 @@ def animate_cmd(
     Z, names, fps = load_mocap(markers)
     settings = AnimationSettings(shape_frames=shape_frames, fill_missing=fill)
 
-    def progress(i, n):
-        if i == n or i % 10 == 0:
-            typer.echo(f"  frame {i}/{n}", err=True)
+    from scape_sim.progress import progress_task
 
-    anim = animate(m, Z, list(names), fps, settings, marker_map=mm or None, progress=progress)
+    with progress_task("animate", unit="frames") as bar:
+        anim = animate(m, Z, list(names), fps, settings, marker_map=mm or None, progress=bar)
     anim.save(out / "animation.npz")
     d = anim.diagnostics
     report = {"frames": anim.n_frames, "fps": anim.fps, "seconds": anim.seconds,

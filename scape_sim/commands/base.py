@@ -12,7 +12,6 @@ from __future__ import annotations
 import functools
 import logging
 import signal
-import sys
 from typing import Callable
 
 import typer
@@ -86,10 +85,22 @@ def command(name: str, on_interrupt: str = RESTARTS, **kwargs) -> Callable:
 
 
 @app.callback()
-def main_options(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages.")) -> None:
+def main_options(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or progress lines, and only "
+                               "warnings from the log (results and errors are still printed)."),
+) -> None:
+    """Progress of long commands goes to stderr: a bar on a terminal, else a plain line every few
+    seconds and one at the end of each task (scape_sim.progress); ``--quiet`` switches it off."""
+    from scape_sim.progress import SETTINGS, StderrHandler
+
+    SETTINGS.quiet = quiet
+    handler = StderrHandler()         # sys.stderr at each record: above a live progress bar
+    if quiet and not verbose:
+        handler.setLevel(logging.WARNING)   # also when `scape run` raises the log to INFO for run.log
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
-        stream=sys.stderr,
+        handlers=[handler],
     )

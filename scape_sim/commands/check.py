@@ -1,4 +1,5 @@
-"""``scape check``: a run's metrics against the accuracy thresholds stored in the repository.
+"""``scape check``: a run's metrics against accuracy thresholds (by default the quickstart
+scenario's, shipped in the package as ``scape_sim/thresholds/quickstart.toml``).
 
 Exit 0 when every figure is within its bounds, 1 naming every figure that moved (or is
 missing, or not a number), 2 with a one-line error for unreadable or malformed input.
@@ -15,8 +16,7 @@ import typer
 
 from scape_core.errors import InputError
 from scape_sim.commands.base import command
-
-DEFAULT = Path(__file__).resolve().parents[2] / "tests" / "regression" / "quickstart.toml"
+from scape_sim.regression import QUICKSTART_THRESHOLDS as DEFAULT
 
 
 def metrics_file(path: Path) -> Path:
@@ -47,7 +47,8 @@ def writes_onto(path: Path, stream: IO | None = None) -> bool:
 def check(
     metrics: list[Path] = typer.Argument(..., help="A run's metrics.json (or the run directory holding it); with "
                                          "--suggest, one or more runs (their spread widens the bounds)."),
-    thresholds: Path = typer.Option(DEFAULT, "--thresholds", help="Thresholds TOML (STAGE.FIGURE -> min/max)."),
+    thresholds: Path = typer.Option(DEFAULT, "--thresholds", help="Thresholds TOML (STAGE.FIGURE -> min/max); default: the "
+                                    "quickstart scenario's, shipped as scape_sim/thresholds/quickstart.toml."),
     suggest: bool = typer.Option(False, "--suggest", help="Print a thresholds file with every bound re-derived "
                                                           "from these runs by the documented rule."),
 ) -> None:

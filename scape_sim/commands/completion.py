@@ -44,6 +44,7 @@ def learn_shape(
 
     from scape_core.completion.marker_map import read_marker_map
     from scape_core.validate import check_output_file
+    from scape_sim.progress import progress_task
 
     check_output_file(out)
     t0 = time.time()
@@ -58,8 +59,10 @@ def learn_shape(
         raise InputError(f"{mesh_dir / names[0]}: faces differ from the model's template "
                          f"(meshes must share its topology)")
     typer.echo(f"read {len(Ys)} body meshes", err=True)
-    m2, stats = learn_shape_model(m, None, None, Ys, components,
-                                  ShapeLearningSettings(n_components=components, smoothness=smoothness), where=str(mesh_dir))
+    with progress_task("learn-shape", unit="steps") as bar:
+        m2, stats = learn_shape_model(m, None, None, Ys, components,
+                                      ShapeLearningSettings(n_components=components, smoothness=smoothness),
+                                      where=str(mesh_dir), progress=bar)
     if mm is not None:
         m2 = with_marker_map(m2, mm)
     if pose_dir is not None:
@@ -109,10 +112,11 @@ def complete_cmd(
     from scape_core.io.markers import read_markers
     from scape_core.io.mesh import save_ply
     from scape_core.model.scape_model import ScapeModel
-    from scape_core.registration.scan_input import load_scan_file
+    from scape_core.io.scan_file import load_scan_file
 
     from scape_core.completion.marker_map import read_marker_map
     from scape_core.validate import check_output_file
+    from scape_sim.progress import progress_task
 
     if scan is None and markers is None:
         raise InputError("give a SCAN and/or --markers")
@@ -149,7 +153,9 @@ def complete_cmd(
     from scape_core.completion.settings import CompletionSettings
 
     st = CompletionSettings() if restarts is None else CompletionSettings.from_dict({"restarts": {"count": restarts}})
-    res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, settings=st)
+    with progress_task("complete", unit="steps") as bar:
+        res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, settings=st,
+                       progress=bar)
     save_ply(out, res.vertices, m.faces)
     rep = {"pose": {"part_rotations": res.part_rotations, "joint_twists": res.joint_twists},
            "shape": None if res.shape is None else res.shape, "translation": res.translation,

@@ -33,6 +33,7 @@ def learn_pose(
     """Learn the articulated skeleton and the SCAPE pose deformation model from registered meshes."""
     from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model, load_registered_meshes
     from scape_core.validate import check_output_file
+    from scape_sim.progress import progress_task
 
     t0 = time.time()
     # refused before any work: a --out that is a folder or lies under a file, a bad setting
@@ -40,7 +41,8 @@ def learn_pose(
     settings = PoseLearningSettings(n_parts=parts, seed=seed, smoothness=smoothness, ridge=ridge)
     X, F, Ys, names = load_registered_meshes(mesh_dir, template)
     typer.echo(f"read {len(Ys)} meshes ({len(X)} vertices, {len(F)} triangles), template {names[0]}", err=True)
-    model = learn_pose_model(X, F, Ys, settings, where=str(mesh_dir))
+    with progress_task("learn-pose", unit="steps") as bar:
+        model = learn_pose_model(X, F, Ys, settings, where=str(mesh_dir), progress=bar)
     model = dataclasses.replace(model, settings={**model.settings, "template": names[0], "meshes": names})
     model.save(out)
     s = model.settings["seconds"]
@@ -96,8 +98,10 @@ def evaluate_pose(
     from scape_core.io.files import write_json
     from scape_core.model.scape_model import PoseLearningSettings
     from scape_sim.evaluate.pose_model import evaluate_pose_model, format_report
+    from scape_sim.progress import progress_task
 
-    rep = evaluate_pose_model(data_dir, heldout, seed, PoseLearningSettings(n_parts=parts))
+    with progress_task("evaluate-pose", unit="steps") as bar:
+        rep = evaluate_pose_model(data_dir, heldout, seed, PoseLearningSettings(n_parts=parts), progress=bar)
     model = rep.pop("model")
     if model_out is not None:
         model.save(model_out)

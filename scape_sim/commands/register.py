@@ -101,11 +101,12 @@ def register_cmd(
     from scape_core.io.markers import read_markers, write_markers
     from scape_core.io.mesh import MESH_SUFFIXES, load_mesh, save_ply
     from scape_core.registration.template import check_usable_template
-    from scape_core.registration.scan_input import load_scan_file
+    from scape_core.io.scan_file import load_scan_file
     from scape_core.registration.pipeline import register_scan
     from scape_core.registration.prepared import PreparedTemplate
 
     from scape_sim.config import to_dict
+    from scape_sim.progress import Progress
 
     from scape_core.validate import check_output_dir
 
@@ -128,42 +129,48 @@ def register_cmd(
     failed = []
     settings = json.loads(json.dumps({"registration": to_dict(reg_cfg), "cc": to_dict(cc_cfg) if cc else None}))
     t_digest = {"template": _digest(template), "template_markers": _digest(template_markers)}
-    for f in files:
-        mk_path = (scan_markers / f"{f.stem}.json") if scan_markers else f.with_name(f"{f.stem}.markers.json")
-        smk = read_markers(mk_path)
-        inputs = {**t_digest, "scan": _digest(f), "scan_markers": _digest(mk_path)}
-        done = None if force else _finished(out, f.stem, inputs, settings)
-        if done is not None:
-            typer.echo(f"{f.name}: already registered with these inputs and settings -> {done} (--force to redo)")
-            if done.name.endswith(".unconverged.ply"):
+    with Progress() as display:
+        scans = display.task("register", total=len(files), unit="scans")
+        for i, f in enumerate(files):
+            scans.update(i, what=f.name)
+            mk_path = (scan_markers / f"{f.stem}.json") if scan_markers else f.with_name(f"{f.stem}.markers.json")
+            smk = read_markers(mk_path)
+            inputs = {**t_digest, "scan": _digest(f), "scan_markers": _digest(mk_path)}
+            done = None if force else _finished(out, f.stem, inputs, settings)
+            if done is not None:
+                display.echo(f"{f.name}: already registered with these inputs and settings -> {done} (--force to redo)")
+                if done.name.endswith(".unconverged.ply"):
+                    failed.append(f.name)
+                scans.update(i + 1)
+                continue
+            P, N = load_scan_file(f)
+            with display.task(f"  {f.stem}", unit="steps", transient=True) as steps:
+                res, ccr = register_scan(TV, TF, P, N, tmk, smk, use_cc=cc, config=reg_cfg, cc_config=cc_cfg,
+                                         template=prepared, progress=steps)
+            diag = res.diagnostics
+            diag["scan"] = str(f)
+            diag["inputs"] = inputs
+            diag["settings"] = settings
+            cc_file = out / f"{f.stem}.cc.json"
+            cc_file.unlink(missing_ok=True)                # a stale file of an earlier run
+            if ccr is not None:
+                diag["correlated_correspondence"] = ccr.diagnostics
+                if len(ccr.markers.names):
+                    write_markers(cc_file, {n: t for n, t in zip(ccr.markers.names, ccr.markers.targets)},
+                                  comment="Correlated Correspondence markers: cc_<template vertex> -> scan position")
+                else:
+                    display.echo(f"warning: {f}: Correlated Correspondence accepted no markers: the scan matches "
+                                 "no part of the template (is it in metres, and the same kind of body?); registered "
+                                 "with the hand markers alone", err=True)
+            target = out / (f"{f.stem}.ply" if res.converged else f"{f.stem}.unconverged.ply")
+            other = out / (f"{f.stem}.unconverged.ply" if res.converged else f"{f.stem}.ply")
+            save_ply(target, res.vertices, TF)
+            other.unlink(missing_ok=True)                  # a stale mesh of an earlier run
+            write_json(out / f"{f.stem}.json", diag)       # last: it marks the scan done
+            display.echo(f"{f.name}: {res.message} in {res.times['total']:.1f} s -> {target}")
+            if not res.converged:
                 failed.append(f.name)
-            continue
-        P, N = load_scan_file(f)
-        res, ccr = register_scan(TV, TF, P, N, tmk, smk, use_cc=cc, config=reg_cfg, cc_config=cc_cfg,
-                                 template=prepared)
-        diag = res.diagnostics
-        diag["scan"] = str(f)
-        diag["inputs"] = inputs
-        diag["settings"] = settings
-        cc_file = out / f"{f.stem}.cc.json"
-        cc_file.unlink(missing_ok=True)                # a stale file of an earlier run
-        if ccr is not None:
-            diag["correlated_correspondence"] = ccr.diagnostics
-            if len(ccr.markers.names):
-                write_markers(cc_file, {n: t for n, t in zip(ccr.markers.names, ccr.markers.targets)},
-                              comment="Correlated Correspondence markers: cc_<template vertex> -> scan position")
-            else:
-                typer.echo(f"warning: {f}: Correlated Correspondence accepted no markers: the scan matches no part "
-                           "of the template (is it in metres, and the same kind of body?); registered with the "
-                           "hand markers alone", err=True)
-        target = out / (f"{f.stem}.ply" if res.converged else f"{f.stem}.unconverged.ply")
-        other = out / (f"{f.stem}.unconverged.ply" if res.converged else f"{f.stem}.ply")
-        save_ply(target, res.vertices, TF)
-        other.unlink(missing_ok=True)                  # a stale mesh of an earlier run
-        write_json(out / f"{f.stem}.json", diag)       # last: it marks the scan done
-        typer.echo(f"{f.name}: {res.message} in {res.times['total']:.1f} s -> {target}")
-        if not res.converged:
-            failed.append(f.name)
+            scans.update(i + 1)
     if failed:
         typer.echo(f"error: {len(failed)} registration(s) did not converge: {', '.join(failed)}", err=True)
         raise typer.Exit(code=1)

@@ -22,6 +22,7 @@ def run(
     """Run a scenario's stages in order; finished stages are reused, an interrupted run resumes."""
     from scape_core.validate import check_output_dir
     from scape_sim.runner import run_scenario
+    from scape_sim.progress import SETTINGS
     from scape_sim.scenario import load_scenario
 
     scn = load_scenario(scenario)  # validated before any work starts
@@ -39,7 +40,8 @@ def run(
     t0 = time.time()
 
     def show(name: str, state: str) -> None:
-        typer.echo(f"[{time.time() - t0:7.1f}s] {name}: {state}", err=True)
+        if not SETTINGS.quiet:          # the stages' own progress follows each "running" line
+            typer.echo(f"[{time.time() - t0:7.1f}s] {name}: {state}", err=True)
 
     metrics = run_scenario(scn, out, force=force, on_stage=show)
     typer.echo(f"done in {time.time() - t0:.1f} s: {out / 'report.html'} and {out / 'metrics.json'}")

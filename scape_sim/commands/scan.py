@@ -42,7 +42,8 @@ def collect_inputs(inputs: list[Path]) -> list[Path]:
 @command("scan")
 def scan(
     inputs: list[Path] = typer.Argument(..., help="Mesh files (PLY, OBJ, OFF, STL) or folders of meshes."),
-    rig: str = typer.Option("cyberware_wbx", "--rig", help="Rig name in scanner_rigs/ or a .toml file."),
+    rig: str = typer.Option("cyberware_wbx", "--rig", help="Rig name (cyberware_wbx, kinect_v1_front, wbx_single_head, "
+                                                     "front_back: shipped in scape_sim/rigs/) or a .toml file."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
     backend: str = typer.Option(None, "--backend", help="mitsuba | open3d | embreex (default: fastest available)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the noise (same seed, same scan)."),
@@ -55,7 +56,7 @@ def scan(
 ) -> None:
     """Scan meshes with a virtual range scanner (Cyberware WBX, Kinect v1, ...)."""
     from scape_core.io.mesh import load_mesh
-    from scape_sim.progress import progress_bar
+    from scape_sim.progress import progress_task
     from scape_sim.scanner import load_rig, place_mesh, scan_mesh, truth_path
 
     from scape_core.validate import check_output_dir, check_real
@@ -77,9 +78,9 @@ def scan(
     meshes = [(f, *load_mesh(f)) for f in files]
     t0 = time.time()
     lines = []
-    with progress_bar() as bar:
-        task = bar.add_task(f"scanning ({r.name})", total=len(meshes))
-        for f, V, F in meshes:
+    with progress_task(f"scan ({r.name})", len(meshes), "scans") as bar:
+        for i, (f, V, F) in enumerate(meshes):
+            bar.update(i, what=f.name)
             Vw, T = place_mesh(V, up=up, place=place)
             height = float(Vw[:, 2].max() - Vw[:, 2].min())
             if height > 5.0 or height < 0.05:
@@ -92,7 +93,7 @@ def scan(
             cov = f", coverage {truth.coverage:.3f}" if coverage else ""
             lines.append(f"{f.name}: {s.n_points} points{cov}, backend {s.settings['backend']}, "
                          f"{s.settings['timings_s']['total_scan']:.2f} s")
-            bar.advance(task)
+            bar.advance()
     for line in lines:
         typer.echo(line)
     typer.echo(f"wrote {len(meshes)} scan(s) to {out} in {time.time() - t0:.1f} s")

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from scape_sim.commands.base import check_seed, command
-from scape_sim.progress import progress_bar
+from scape_sim.progress import Progress, dataset_tasks
 
 
 @command("subjects")
@@ -26,15 +26,9 @@ def subjects(
     check_seed("--seed", seed)
     check_output_dir(out)
     t0 = time.time()
-    with progress_bar() as bar:
-        tasks: dict[str, int] = {}
-
-        def report(kind: str, done: int, total: int) -> None:
-            if kind not in tasks:
-                tasks[kind] = bar.add_task(f"{kind} meshes", total=total)
-            bar.update(tasks[kind], completed=done)
-
-        manifest = generate_datasets(out, n_poses=poses, n_bodies=bodies, seed=seed, tissue=tissue, progress=report)
+    with Progress() as p:
+        manifest = generate_datasets(out, n_poses=poses, n_bodies=bodies, seed=seed, tissue=tissue,
+                                     progress=dataset_tasks(p, "subjects"))
     typer.echo(
         f"wrote {len(manifest['pose']['meshes'])} pose + {len(manifest['body']['meshes'])} body meshes "
         f"({manifest['n_vertices']} vertices each) to {out} in {time.time() - t0:.1f} s"

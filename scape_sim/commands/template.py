@@ -23,10 +23,11 @@ def template(
 
     from scape_core.io.files import write_json
     from scape_core.io.mesh import load_mesh, save_ply
-    from scape_core.registration.scan_input import load_scan_file
+    from scape_core.io.scan_file import load_scan_file
     from scape_core.registration.template import build_template, template_from_mesh
 
     from scape_core.validate import check_output_file
+    from scape_sim.progress import progress_task
 
     if out.suffix.lower() != ".ply":
         raise InputError(f"{out}: the template is written as .ply")
@@ -37,12 +38,15 @@ def template(
         raise InputError(f"--vertices must be >= 100, got {vertices}")
     if not 1 <= depth <= 12:
         raise InputError(f"--depth must be from 1 to 12 (the Poisson octree depth), got {depth}")
-    if oracle is not None:
-        V, F = load_mesh(oracle)
-        res = template_from_mesh(V, F, vertices if vertices < len(V) else None, where=str(oracle))
-    else:
-        P, N = load_scan_file(scan)
-        res = build_template(P, N, n_vertices=vertices, depth=depth, where=str(scan))
+    with progress_task("template", unit="steps") as bar:
+        if oracle is not None:
+            bar.update(0, 1, f"from the mesh {oracle.name}")
+            V, F = load_mesh(oracle)
+            res = template_from_mesh(V, F, vertices if vertices < len(V) else None, where=str(oracle))
+            bar.update(1, 1, "done")
+        else:
+            P, N = load_scan_file(scan)
+            res = build_template(P, N, n_vertices=vertices, depth=depth, where=str(scan), progress=bar)
     diag = dict(res.diagnostics)
     if gt is not None:
         from scape_sim.evaluate.registration import evaluate_template

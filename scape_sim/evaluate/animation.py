@@ -177,14 +177,12 @@ def lbs_baseline(model: Any, markers: np.ndarray, names: list[str], marker_map: 
 def plot_errors(metrics: dict, path: str | Path, fps: float = 30.0, title: str = "") -> None:
     """PNG: per-frame mean and p95 error (mm) of SCAPE (and LBS) over time, and the per-frame
     max vertex jump vs the GT's; dropout frames as vertical lines."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from scape_sim.render import agg_figure
 
     s, b = metrics["scape"], metrics["lbs"]
     t = np.arange(metrics["n_frames"]) / fps
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    fig = agg_figure((7, 5))
+    ax = fig.subplots(2, 1, sharex=True)
     ax[0].plot(t, s["per_frame_mean_mm"], "C0-", label="SCAPE mean")
     ax[0].plot(t, s["per_frame_p95_mm"], "C0--", label="SCAPE p95")
     if b is not None:
@@ -205,4 +203,3 @@ def plot_errors(metrics: dict, path: str | Path, fps: float = 30.0, title: str =
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
-    plt.close(fig)

@@ -347,22 +347,33 @@ def noisy_markers(V: np.ndarray, names, vertex_ids, sigma: float, rng: np.random
 
 
 _MODEL_CACHE: dict[str, Any] = {}
+_MODEL_CACHE_SIZE = 2
 
 
-def complete_and_evaluate(model_path: str, scan: Any, truth: Any, V_gt: np.ndarray, F: np.ndarray,
+def complete_and_evaluate(model: Any, scan: Any, truth: Any, V_gt: np.ndarray, F: np.ndarray,
                           marker_sigma: float = 0.01, seed: int = 0) -> dict:
     """Sweep case helper: complete one scan (plus noisy markers from the model's marker map)
-    with the SCAPE model at ``model_path`` and return flat error figures (mm, seconds).
+    with a SCAPE model and return flat error figures (mm, seconds).
 
-    The markers are what a person or a mocap system gives: the GT marker vertices plus
-    ``marker_sigma`` m Gaussian noise. The model is loaded once per process."""
+    model: a :class:`ScapeModel`, a model file's content (bytes, as a sweep sends it to dask
+    workers) or a model file's path. The markers are what a person or a mocap system gives: the
+    GT marker vertices plus ``marker_sigma`` m Gaussian noise. A model given as bytes or a path
+    is loaded once per process (bytes are known by their SHA-256)."""
+    import hashlib
+
     from scape_core.completion.marker_map import marker_map_from_model
     from scape_core.model.scape_model import ScapeModel
     from scape_sim.subjects import PARTS, body_model
 
-    model = _MODEL_CACHE.get(model_path)
-    if model is None:
-        model = _MODEL_CACHE.setdefault(model_path, ScapeModel.load(model_path))
+    if not isinstance(model, ScapeModel):
+        is_bytes = isinstance(model, (bytes, bytearray, memoryview))
+        key = "sha256:" + hashlib.sha256(model).hexdigest() if is_bytes else "path:" + str(model)
+        if key not in _MODEL_CACHE:
+            _MODEL_CACHE[key] = (ScapeModel.load(model, name="the sweep's model (bytes)") if is_bytes
+                                 else ScapeModel.load(model))
+            while len(_MODEL_CACHE) > _MODEL_CACHE_SIZE:  # a long-lived worker runs many sweeps
+                _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+        model = _MODEL_CACHE[key]
     mm = marker_map_from_model(model)
     names = list(mm)
     ids = np.array([mm[n] for n in names])

@@ -18,6 +18,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -175,19 +176,29 @@ def heldout_split(n_poses: int, n_heldout: int, seed: int = 0) -> tuple[np.ndarr
 
 
 def evaluate_pose_model(data_dir: str | Path, n_heldout: int = 10, seed: int = 0,
-                        settings: PoseLearningSettings = PoseLearningSettings()) -> dict:
+                        settings: PoseLearningSettings = PoseLearningSettings(),
+                        progress: Callable[[int, int, str], None] | None = None) -> dict:
     """Learn on ``data_dir``/pose minus ``n_heldout`` poses and evaluate (module docstring).
 
     Returns a JSON-able report: split, skeleton agreement (overall, per part), errors of
-    scape / rigid / lbs on the held-out poses (and scape on the training poses), timings (s)."""
+    scape / rigid / lbs on the held-out poses (and scape on the training poses), timings (s).
+    ``progress``: optional ``progress(done, total, what)`` over the learning's 3 steps, the LBS
+    baselines and each held-out pose."""
     from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
 
     data_dir = Path(data_dir)
     truth = DatasetTruth.load(data_dir / "truth" / "pose.npz")
     X, F, Ys, names = load_registered_meshes(data_dir / "pose", data_dir / "pose" / "pose_000.ply")
     train, held = heldout_split(len(Ys), n_heldout, seed)
+    n_steps = 3 + 1 + len(held)
+
+    def step(done: int, what: str) -> None:
+        if progress:
+            progress(done, n_steps, what)
+
     t0 = time.perf_counter()
-    model = learn_pose_model(X, F, Ys[train], settings)
+    model = learn_pose_model(X, F, Ys[train], settings,
+                             progress=lambda done, _, what: step(done, what if done < 3 else "LBS baselines"))
     t_learn = time.perf_counter() - t0
     agree = skeleton_agreement(model.face_parts, truth.face_parts)
     vparts = vertex_parts(F, truth.face_parts, len(X))
@@ -206,7 +217,8 @@ def evaluate_pose_model(data_dir: str | Path, n_heldout: int = 10, seed: int = 0
     model.solver  # factor once (timed apart from synthesis)
     errs = {"scape": [], "rigid": [], "lbs": [], "lbs_oracle_t": []}
     t_syn = 0.0
-    for i in held:
+    for k, i in enumerate(held):
+        step(4 + k, f"held-out pose {names[i]}")
         Y = Ys[i]
         t1 = time.perf_counter()
         fs = fit_pose(model, Y)
@@ -218,6 +230,7 @@ def evaluate_pose_model(data_dir: str | Path, n_heldout: int = 10, seed: int = 0
             V = lbs_vertices(X, R, tt, cand, ww)
             V += Y.mean(axis=0) - V.mean(axis=0)
             errs[key].append(np.linalg.norm(V - Y, axis=1))
+    step(n_steps, "done")
     train_err = np.stack([fit_pose(model, Ys[i]).errors for i in train])
     # part rotations (Procrustes, from the template) vs GT: R_gt^i (R_gt^0)^T, matched parts
     from scape_core.geometry.rotations import rotation_angle

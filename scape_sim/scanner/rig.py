@@ -1,10 +1,10 @@
-"""Scanner rigs as data: ``scanner_rigs/*.toml`` validated into frozen dataclasses.
+"""Scanner rigs as data: ``scape_sim/rigs/*.toml`` (package data) validated into frozen dataclasses.
 
 A rig is a scan volume, a set of heads (laser-stripe heads that sweep down the body
 together, or pinhole depth cameras), the physics switches and the noise model, plus
 optional occluder objects. Every key is checked: unknown keys, wrong types and values
 out of range raise :class:`RigError` naming the file, the key and what is allowed.
-See ``docs/scanner.md`` for the meaning of every key and ``scanner_rigs/`` for the rigs.
+See ``docs/scanner.md`` for the meaning of every key and ``scape_sim/rigs/`` for the rigs.
 
 World frame: metres, z up, the floor is z = 0, the subject stands centred at x = y = 0
 facing -y (the subject's left is +x).
@@ -15,12 +15,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field, replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from scape_core.errors import InputError
 
-RIGS_DIR = Path(__file__).resolve().parents[2] / "scanner_rigs"
+#: the rigs shipped with the package (``scape_sim/rigs/*.toml``, package data: in the wheel too)
+RIGS_DIR = Path(str(resources.files("scape_sim") / "rigs"))
 
 
 #: peak memory of one scan per primary ray (bytes; measured about 256 on a four-head WBX scan)
@@ -418,15 +420,34 @@ def rig_from_dict(data: dict[str, Any], source: str = "<rig>") -> Rig:
     return rig
 
 
+def rig_from_toml(text: str, source: str = "<rig>") -> Rig:
+    """A rig from the text of a rig TOML file, with the validation :func:`load_rig` applies
+    (RigError naming ``source`` and the key). A sweep sends a custom rig this way, as content,
+    to machines that cannot read the file."""
+    import tomllib
+
+    if not isinstance(text, str):
+        raise RigError(f"{source}: rig TOML must be text, got {type(text).__name__}")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigError(f"{source}: not valid TOML ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # an integer of more digits than Python converts
+        raise RigError(f"{source}: not valid TOML ({str(exc)[:80] or 'nested too deeply'})") from None
+    return rig_from_dict(data, source=source)
+
+
 def list_rigs() -> list[str]:
-    """Names of the rigs shipped in ``scanner_rigs/``."""
+    """Names of the rigs shipped with the package (``scape_sim/rigs/``)."""
     return sorted(p.stem for p in RIGS_DIR.glob("*.toml"))
 
 
 def load_rig(name_or_path: str | Path) -> Rig:
-    """A rig by name (``scanner_rigs/NAME.toml``) or by path to a TOML file."""
+    """A rig by name (``scape_sim/rigs/NAME.toml``, see :func:`list_rigs`) or by path to a TOML file."""
     p = Path(name_or_path)
-    if not p.suffix and not p.exists():
+    if not p.suffix and str(name_or_path) in list_rigs():      # a name means the shipped rig, whatever lies in cwd
+        p = RIGS_DIR / f"{name_or_path}.toml"
+    elif not p.suffix and not p.exists():
         p = RIGS_DIR / f"{name_or_path}.toml"
         if not p.exists():
             raise RigError(f"unknown rig {str(name_or_path)!r} (allowed: {', '.join(list_rigs())} or a .toml path)")
