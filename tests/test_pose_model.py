@@ -246,10 +246,9 @@ def test_bad_mesh_folders_raise_input_error_naming_the_file(learned, tmp_path):
     with pytest.raises(InputError, match="m3_fewer.ply.*vertices"):
         load_registered_meshes(d)
     (d / "m3_fewer.ply").unlink()
-    Fo = F.copy()
-    Fo[[0, 1]] = Fo[[1, 0]]
-    save_ply(d / "m4_faces.ply", learned["Ys"][4], Fo)
-    with pytest.raises(InputError, match="m4_faces.ply.*faces differ"):
+    perm = np.random.default_rng(0).permutation(len(X))     # the same surface, vertices in another order
+    save_ply(d / "m4_faces.ply", learned["Ys"][4][perm], np.argsort(perm)[F])
+    with pytest.raises(InputError, match="m4_faces.ply.*faces differ.*vertex order"):
         load_registered_meshes(d)
     (d / "m4_faces.ply").unlink()
     # too few poses for the regression

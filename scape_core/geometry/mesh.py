@@ -56,6 +56,31 @@ def check_triangles(V: np.ndarray, F: np.ndarray, where: str = "mesh") -> None:
         )
 
 
+def unique_edges(F: np.ndarray) -> np.ndarray:
+    """(e, 2) int64 sorted vertex pairs of the mesh's edges, each once."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]).astype(np.int64), axis=1)
+    return np.unique(E, axis=0)
+
+
+#: a mesh lists the template's vertices in the template's order when the template's edges, measured
+#: on it, are at most this many times its own median edge length (median) and (95th percentile):
+#: registrations stretch skin edges by 0.75-1.45 (5th/95th percentiles, real data); a permuted
+#: vertex order turns edges into chords across the body, tens of edge lengths long
+SHARED_ORDER_MEDIAN, SHARED_ORDER_P95 = 2.0, 5.0
+
+
+def edge_ratio_spread(X: np.ndarray, F: np.ndarray, V: np.ndarray, FV: np.ndarray) -> tuple[float, float]:
+    """(median, 95th percentile) of the lengths of ``X``'s edges (faces F) measured between the same
+    vertex ids of ``V``, in units of ``V``'s own median edge length (faces FV). About 1 when V lists
+    the same surface points as X in the same order (whatever V's triangulation, pose or scale)."""
+    own = np.linalg.norm(np.diff(V[unique_edges(FV)], axis=1)[:, 0], axis=1)
+    scale = float(np.median(own)) if len(own) else 0.0
+    if not scale > 0:
+        return float("inf"), float("inf")
+    r = np.linalg.norm(np.diff(V[unique_edges(F)], axis=1)[:, 0], axis=1) / scale
+    return float(np.median(r)), float(np.percentile(r, 95))
+
+
 def triangle_stretch(V: np.ndarray, V0: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(m, 2) principal stretches s1 >= s2 >= 0 of every triangle from rest V0 (n, 3) to V (n, 3).
 

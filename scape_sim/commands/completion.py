@@ -37,7 +37,7 @@ def learn_shape(
     from scape_core.completion.init import select_pose_candidates
     from scape_core.completion.marker_map import with_marker_map
     from scape_core.errors import InputError
-    from scape_core.model.scape_model import ScapeModel, load_registered_meshes
+    from scape_core.model.scape_model import ScapeModel, load_registered_meshes, same_topology
     from scape_core.model.pose_prior import learn_pose_prior
     from scape_core.model.shape_model import ShapeLearningSettings, learn_shape_model
     from scape_core.model.skeleton import part_motions
@@ -55,9 +55,7 @@ def learn_shape(
     X, F, Ys, names = load_registered_meshes(mesh_dir)
     if X.shape != m.template_vertices.shape:
         raise InputError(f"{mesh_dir / names[0]}: {len(X)} vertices, the model's template has {m.n_vertices}")
-    if F.shape != m.faces.shape or not np.array_equal(F, m.faces):
-        raise InputError(f"{mesh_dir / names[0]}: faces differ from the model's template "
-                         f"(meshes must share its topology)")
+    same_topology(m.template_vertices, m.faces, X, F, str(mesh_dir / names[0]), "the model's template")
     typer.echo(f"read {len(Ys)} body meshes", err=True)
     with progress_task("learn-shape", unit="steps") as bar:
         m2, stats = learn_shape_model(m, None, None, Ys, components,

@@ -67,14 +67,13 @@ def fit(
     """Fit the model's pose to a mesh and write its reconstruction and per-vertex error."""
     from scape_core.errors import InputError
     from scape_core.io.mesh import load_mesh, save_ply
-    from scape_core.model.scape_model import ScapeModel, fit_pose
+    from scape_core.model.scape_model import ScapeModel, fit_pose, same_topology
 
     m = ScapeModel.load(model)
     Y, F = load_mesh(mesh)
     if len(Y) != m.n_vertices:
         raise InputError(f"{mesh}: {len(Y)} vertices, the model's template has {m.n_vertices}")
-    if F.shape != m.faces.shape or not np.array_equal(F, m.faces):
-        raise InputError(f"{mesh}: faces differ from the model's template (it must share its topology)")
+    same_topology(m.template_vertices, m.faces, Y, F, str(mesh), "the model's template")
     t0 = time.perf_counter()
     res = fit_pose(m, Y, pose_deformation=not rigid, where=str(mesh))
     dt = time.perf_counter() - t0
