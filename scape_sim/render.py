@@ -2,8 +2,10 @@
 
 The renderer is mitsuba 3 (``llvm_ad_rgb``, path-traced, a few samples per pixel) when its
 LLVM back-end works on this machine; that is probed once in a subprocess, since a wrong
-libLLVM aborts the whole process on the first ray cast. Otherwise a matplotlib
-z-sorted polygon renderer is used (slower, flat-shaded, always available).
+libLLVM aborts the whole process on the first ray cast. Mitsuba's variant is process-wide: a
+``cuda_ad_rgb`` or ``llvm_ad_rgb`` the scanner already set is kept, never switched
+(:func:`mitsuba_render_variant`). Otherwise a matplotlib z-sorted polygon renderer is used
+(slower, flat-shaded, always available).
 
 World convention: metres, z up, the subject faces -y. Views are named: ``front`` (camera
 on -y), ``back``, ``left`` (camera on +x, the subject's left), ``right``, ``three_quarter``.
@@ -40,6 +42,33 @@ def mitsuba_llvm_available() -> bool:
     if not ok:
         log.warning("mitsuba llvm_ad_rgb unavailable; using the matplotlib renderer")
     return ok
+
+
+RENDER_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
+"""The Mitsuba variants the renderer draws with."""
+
+
+def mitsuba_render_variant() -> str | None:
+    """The Mitsuba variant :func:`render_mesh` renders with, or None for the matplotlib renderer.
+
+    Mitsuba's variant is process-wide (``mi.set_variant``), so the renderer never switches it
+    under the scanner: a variant already set in this process is used when it renders
+    (:data:`RENDER_VARIANTS`), any other (``scalar_rgb``) sends renders to matplotlib, and only
+    with none set is ``llvm_ad_rgb`` used (when its probe passes; it is set on first render).
+    """
+    import os
+    import sys
+
+    if os.environ.get("SCAPE_NO_MITSUBA"):
+        return None
+    mi = sys.modules.get("mitsuba")  # not imported: no variant can be set yet
+    current = mi.variant() if mi is not None else None
+    if current in RENDER_VARIANTS:
+        return current
+    if current is not None:
+        log.info("mitsuba variant %s is set in this process; using the matplotlib renderer", current)
+        return None
+    return "llvm_ad_rgb" if mitsuba_llvm_available() else None
 
 
 def error_colors(err: np.ndarray, vmax: float, cmap: str = "turbo") -> np.ndarray:
@@ -92,7 +121,7 @@ def render_mesh(
     if view not in VIEWS:
         raise ValueError(f"unknown view {view!r}; allowed: {', '.join(VIEWS)}")
     frame = np.asarray(bounds if bounds is not None else (V.min(0), V.max(0)), dtype=np.float64)
-    if mitsuba_llvm_available():
+    if mitsuba_render_variant() is not None:
         img = _render_mitsuba(V, F, colors, view, size, spp, point_radius, frame)
     else:
         img = _render_matplotlib(V, F, colors, view, size)
@@ -111,7 +140,7 @@ def _render_mitsuba(V, F, colors, view, size, spp, point_radius, frame) -> np.nd
 
     from scape_core.io.mesh import save_ply
 
-    if mi.variant() != "llvm_ad_rgb":
+    if mi.variant() not in RENDER_VARIANTS:  # none set (mitsuba_render_variant): never switch the scanner's
         mi.set_variant("llvm_ad_rgb")
     w, h = size
     origin, target, dist = _camera(frame, view, 28.0, w / h)

@@ -4,18 +4,29 @@ Made headless (mitsuba or matplotlib renders, matplotlib plots). Every name and 
 shown comes from data and is HTML-escaped. Each stage contributes a section through
 :data:`SECTIONS` (stage name -> function returning HTML); stages without one get a
 metrics table.
+
+Every image is cached like a stage (:class:`ImageCache`, ``DIR/report/images.json``): it is
+keyed by the cache keys of the stages it is drawn from (which hash their configuration, seed,
+upstream stages and the code) and by the render settings that decide it (size, samples per
+pixel, number of meshes, renderer); a rerun whose keys match reuses the file, anything
+changed re-renders exactly the images it decides. The page itself is rebuilt from the small
+JSON outputs every time and is identical for identical inputs.
 """
 
 from __future__ import annotations
 
+import contextvars
+import hashlib
 import html
+import json
 import logging
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
-from scape_core.io.files import atomic_write_text, read_json
+from scape_core.errors import InputError
+from scape_core.io.files import atomic_write_text, read_json, write_json
 from scape_sim.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -70,15 +81,127 @@ def figure(img_dir: Path, name: str, caption: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------
+# The image cache
+# ------------------------------------------------------------------------------------------------
+
+
+def _sha256_file(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+class ImageCache:
+    """The report's images, cached like the stages: ``DIR/report/images.json`` maps each
+    image's name to ``{"key", "sha256", "meta"}``.
+
+    ``key`` hashes everything that decides the image (see :func:`image`); ``sha256`` is the
+    file's, so an image edited or half-written by something else is made again; ``meta`` is
+    what the section needs from the image's inputs for its page (a caption's name, a table),
+    so that a reused image needs none of its (large) inputs read. ``made`` and ``reused``
+    list the names of this report's images.
+    """
+
+    INDEX = "images.json"
+
+    def __init__(self, img_dir: Path, run_dir: Path):
+        self.img_dir = Path(img_dir)
+        self.run_dir = Path(run_dir)
+        self.index = self.img_dir / self.INDEX
+        try:
+            old = read_json(self.index, expect=dict) if self.index.exists() else {}
+        except InputError:  # a broken index only costs a re-render
+            old = {}
+        images = old.get("images") if old.get("format") == 1 else None
+        self.old: dict[str, dict] = ({k: v for k, v in images.items() if isinstance(v, dict)}
+                                     if isinstance(images, dict) else {})
+        self.entries: dict[str, dict] = {}
+        self.made: list[str] = []
+        self.reused: list[str] = []
+        self._stage_keys: dict[str, str | None] = {}
+        self._renderer: str | None = None
+
+    def stage_key(self, name: str) -> str | None:
+        """The cache key of a finished stage of this run (from its ``stage.json``), or None."""
+        if name not in self._stage_keys:
+            try:
+                self._stage_keys[name] = str(read_json(self.run_dir / "stages" / name / "stage.json", expect=dict)["key"])
+            except (InputError, KeyError):
+                self._stage_keys[name] = None
+        return self._stage_keys[name]
+
+    def get(self, name: str, stages: tuple[str, ...], settings: dict, make: Callable[[Path], dict | None],
+            renders: bool = False) -> dict:
+        """Reuse ``img_dir/name`` when its key matches, else ``make(path)`` (which writes the
+        file and returns its meta dict, or None). Returns the meta dict."""
+        keys = {s: self.stage_key(s) for s in stages}
+        if renders and self._renderer is None:
+            self._renderer = renderer_id()
+        payload = {"image": name, "stages": keys, "settings": settings,
+                   "renderer": self._renderer if renders else None, "format": 1}
+        key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        path = self.img_dir / name
+        rec = self.old.get(name)
+        if (rec is not None and None not in keys.values() and rec.get("key") == key and path.is_file()
+                and rec.get("sha256") == _sha256_file(path)):
+            self.entries[name] = rec
+            self.reused.append(name)
+            return rec.get("meta") or {}
+        meta = make(path) or {}
+        self.entries[name] = {"key": key, "sha256": _sha256_file(path), "meta": meta}
+        self.made.append(name)
+        return meta
+
+    def save(self) -> None:
+        if self.entries != self.old:
+            write_json(self.index, {"format": 1, "images": self.entries})
+
+
+_CACHE: contextvars.ContextVar[ImageCache | None] = contextvars.ContextVar("scape_report_images", default=None)
+
+
+def image(img_dir: Path, name: str, stages: tuple[str, ...], settings: dict, make: Callable[[Path], dict | None],
+          renders: bool = False) -> dict:
+    """Make ``img_dir/name`` with ``make(path) -> meta`` unless the report's cache holds it.
+
+    ``stages``: the stages whose outputs the image is drawn from (their cache keys go into
+    its key); ``settings``: every other setting that decides it (size, spp, counts, ...);
+    ``renders``: it is a 3-D render, so the renderer in use is part of the key too.
+    Outside :func:`write_report` (no cache) the image is always made."""
+    cache = _CACHE.get()
+    if cache is None or cache.img_dir != Path(img_dir):
+        return make(Path(img_dir) / name) or {}
+    return cache.get(name, stages, settings, make, renders=renders)
+
+
+def renderer_id() -> str:
+    """Which renderer (with its version and Mitsuba variant) makes the 3-D renders now: part of
+    a render's key, so a render made by another renderer is made again."""
+    import importlib.metadata as md
+
+    from scape_sim import render
+
+    def version(pkg: str) -> str:
+        try:
+            return md.version(pkg)
+        except md.PackageNotFoundError:
+            return "?"
+
+    variant = render.mitsuba_render_variant()
+    if variant is not None:
+        return f"mitsuba {version('mitsuba')} {variant}"
+    return f"matplotlib {version('matplotlib')}"
+
+
+def _render_settings(scn: Scenario, **extra: Any) -> dict:
+    r = scn.report
+    return {"size": [r.image_width, r.image_height], "spp": r.spp, **extra}
+
+
+# ------------------------------------------------------------------------------------------------
 # Sections
 # ------------------------------------------------------------------------------------------------
 
 
 def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.io.mesh import load_mesh
-    from scape_sim import render
-    from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
-
     sdir = run_dir / "stages" / "subjects"
     manifest = read_json(sdir / "manifest.json")
     cfg = scn.report
@@ -89,25 +212,43 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
         meshes = manifest[kind]["meshes"][: cfg.renders]
         if not meshes:
             continue
-        loaded = [load_mesh(sdir / rel) for rel in meshes]
-        lo = np.min([V.min(0) for V, _ in loaded], axis=0)
-        hi = np.max([V.max(0) for V, _ in loaded], axis=0)
-        imgs = [render.render_mesh(V, F, view="front", size=size, spp=cfg.spp, bounds=(lo, hi)) for V, F in loaded]
+
+        def make(path: Path, meshes=meshes) -> None:
+            from scape_core.io.mesh import load_mesh
+            from scape_sim import render
+
+            loaded = [load_mesh(sdir / rel) for rel in meshes]
+            lo = np.min([V.min(0) for V, _ in loaded], axis=0)
+            hi = np.max([V.max(0) for V, _ in loaded], axis=0)
+            imgs = [render.render_mesh(V, F, view="front", size=size, spp=cfg.spp, bounds=(lo, hi))
+                    for V, F in loaded]
+            _save_png(path, render.montage(imgs))
+
         name = f"subjects_{kind}.png"
-        _save_png(img_dir / name, render.montage(imgs))
+        image(img_dir, name, ("subjects",), _render_settings(scn, meshes=meshes), make, renders=True)
         label = "pose data set (one person)" if kind == "pose" else "body data set (different people)"
         out.append(figure(img_dir, name, f"GT {label}: the first {len(meshes)} meshes, front view, one scale"))
     truth_path = sdir / "truth" / "pose.npz"
     if truth_path.exists() and cfg.renders:
-        truth = DatasetTruth.load(truth_path)
-        V, F = load_mesh(sdir / manifest["template"])
-        colors = render.part_colors(vertex_parts(F, truth.face_parts, len(V)))
-        imgs = [render.render_mesh(V, F, colors, view=v, size=size, spp=cfg.spp) for v in ("front", "back", "left")]
-        _save_png(img_dir / "subjects_parts.png", render.montage(imgs))
-        counts = np.bincount(truth.face_parts, minlength=len(PARTS))
+
+        def make_parts(path: Path) -> dict:
+            from scape_core.io.mesh import load_mesh
+            from scape_sim import render
+            from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
+
+            truth = DatasetTruth.load(truth_path)
+            V, F = load_mesh(sdir / manifest["template"])
+            colors = render.part_colors(vertex_parts(F, truth.face_parts, len(V)))
+            imgs = [render.render_mesh(V, F, colors, view=v, size=size, spp=cfg.spp) for v in ("front", "back", "left")]
+            _save_png(path, render.montage(imgs))
+            return {"parts": list(PARTS), "triangles": np.bincount(truth.face_parts, minlength=len(PARTS)).tolist()}
+
+        # the part table comes with the image (the GT file is read only to render it)
+        meta = image(img_dir, "subjects_parts.png", ("subjects",), _render_settings(scn), make_parts, renders=True)
         parts_html = figure(img_dir, "subjects_parts.png",
                             "GT 16-part segmentation of the template (front, back, left); evaluation only") + table(
-            [{"part": p, "triangles": int(c)} for p, c in zip(PARTS, counts)], ["part", "triangles"], left=("part",))
+            [{"part": p, "triangles": int(c)} for p, c in zip(meta["parts"], meta["triangles"])], ["part", "triangles"],
+            left=("part",))
     rows = []
     for i, ph in enumerate(manifest["body"]["phenotypes"]):
         rows.append({"body": f"body_{i:03d}", **{k: round(v, 3) if isinstance(v, float) else v for k, v in ph.items()}})
@@ -123,52 +264,64 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
 
 
 def _section_scan(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.io.scan import Scan
-    from scape_sim import render
-
     sdir = run_dir / "stages" / "scan"
     cfg = scn.report
     size = (cfg.image_width, cfg.image_height)
-    rng = np.random.default_rng(0)
     figs = []
-    for kind in ("pose", "body"):
+    for j, kind in enumerate(("pose", "body")):
         files = sorted((sdir / kind).glob("*.ply"))[: cfg.renders]
         if not files:
             continue
-        imgs = []
-        for f in files:
-            scan = Scan.load(f)
-            keep = rng.permutation(scan.n_points)[: min(scan.n_points, 60000)]
-            colors = render.part_colors(scan.head_id[keep].astype(int) * 2)
-            imgs.append(render.render_mesh(scan.points[keep], None, colors, view="three_quarter", size=size,
-                                           spp=max(4, cfg.spp // 4), point_radius=0.005))
+
+        def make(path: Path, files=files, j=j) -> None:
+            from scape_core.io.scan import Scan
+            from scape_sim import render
+
+            rng = np.random.default_rng([0, j])  # each data set's own stream: one image is made without the other
+            imgs = []
+            for f in files:
+                scan = Scan.load(f)
+                keep = rng.permutation(scan.n_points)[: min(scan.n_points, 60000)]
+                colors = render.part_colors(scan.head_id[keep].astype(int) * 2)
+                imgs.append(render.render_mesh(scan.points[keep], None, colors, view="three_quarter", size=size,
+                                               spp=max(4, cfg.spp // 4), point_radius=0.005))
+            _save_png(path, render.montage(imgs))
+
         name = f"scan_{kind}.png"
-        _save_png(img_dir / name, render.montage(imgs))
+        image(img_dir, name, ("scan",), _render_settings(scn, files=[f.name for f in files]), make, renders=True)
         figs.append(figure(img_dir, name, f"Scans of the {kind} data set, coloured by scanner head (a 60k-point sample of each)"))
     return kv_table(metrics["stages"]["scan"]["metrics"]) + "".join(figs)
 
 
 def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.io.files import load_npz
-    from scape_core.io.mesh import load_mesh
-    from scape_sim import render
-
     sdir = run_dir / "stages" / "register"
     rep = read_json(sdir / "registrations.json")
     size = (scn.report.image_width, scn.report.image_height)
     out = [kv_table(metrics["stages"]["register"]["metrics"])]
-    TV, TF = load_mesh(sdir / "template.ply")
-    imgs = [render.render_mesh(TV, TF, view="front", size=size, spp=scn.report.spp)]
+    vmax = 0.03
+
+    def make(path: Path) -> dict:
+        from scape_core.io.files import load_npz
+        from scape_core.io.mesh import load_mesh
+        from scape_sim import render
+
+        TV, TF = load_mesh(sdir / "template.ply")
+        imgs = [render.render_mesh(TV, TF, view="front", size=size, spp=scn.report.spp)]
+        meta = {"heat_example": None}
+        if (sdir / "heat_example.npz").exists():
+            ex = load_npz(sdir / "heat_example.npz")
+            for view in ("front", "back"):
+                imgs.append(render.render_mesh(ex["vertices"], ex["faces"], render.error_colors(ex["errors"], vmax),
+                                               view=view, size=size, spp=scn.report.spp))
+            meta["heat_example"] = str(ex["name"])
+        _save_png(path, render.montage(imgs))
+        return meta
+
+    ex_name = image(img_dir, "register.png", ("register",), _render_settings(scn, vmax=vmax), make,
+                    renders=True)["heat_example"]
     cap = "The template (from the template-pose scan, hole-filled and remeshed)"
-    if (sdir / "heat_example.npz").exists():
-        ex = load_npz(sdir / "heat_example.npz")
-        vmax = 0.03
-        imgs.append(render.render_mesh(ex["vertices"], ex["faces"], render.error_colors(ex["errors"], vmax),
-                                       view="front", size=size, spp=scn.report.spp))
-        imgs.append(render.render_mesh(ex["vertices"], ex["faces"], render.error_colors(ex["errors"], vmax),
-                                       view="back", size=size, spp=scn.report.spp))
-        cap += f"; the registration of {ex['name']} coloured by correspondence error (0 to {vmax * 1000:.0f} mm), front and back"
-    _save_png(img_dir / "register.png", render.montage(imgs))
+    if ex_name is not None:
+        cap += f"; the registration of {ex_name} coloured by correspondence error (0 to {vmax * 1000:.0f} mm), front and back"
     out.append(figure(img_dir, "register.png", cap))
     cols = ["scan", "converged", "distortion", "seconds", "corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_10mm",
             "mesh_to_scan_mean_mm", "mesh_to_gt_mean_mm"]
@@ -177,10 +330,6 @@ def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
 
 
 def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    import imageio.v3 as iio
-
-    from scape_sim import render
-
     sdir = run_dir / "stages" / "completion"
     rep = read_json(sdir / "completions.json")
     rows = rep["rows"]
@@ -197,15 +346,21 @@ def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
                         "surface_mean_mm", "seconds", "low_confidence"], left=("case", "input", "method"))]
     rd = sdir / "renders"
     if rd.exists():
-        imgs, caps = [], []
-        for f in sorted(rd.glob("*.png"))[:12]:
-            im = iio.imread(f)[..., :3]
-            imgs.append(im)
-            caps.append(f.stem)
-        if imgs:
-            h = min(i.shape[0] for i in imgs)
-            w = min(i.shape[1] for i in imgs)
-            _save_png(img_dir / "completion.png", render.montage([i[:h, :w] for i in imgs], cols=6))
+        files = sorted(rd.glob("*.png"))[:12]
+        caps = [f.stem for f in files]
+        if files:
+
+            def make(path: Path) -> None:
+                import imageio.v3 as iio
+
+                from scape_sim import render
+
+                imgs = [iio.imread(f)[..., :3] for f in files]
+                h = min(i.shape[0] for i in imgs)
+                w = min(i.shape[1] for i in imgs)
+                _save_png(path, render.montage([i[:h, :w] for i in imgs], cols=6))
+
+            image(img_dir, "completion.png", ("completion",), {"files": caps}, make)
             out.append(figure(img_dir, "completion.png", "Completions and baselines coloured by error (0-30 mm): "
                               + ", ".join(caps)))
     return "".join(out)
@@ -228,16 +383,14 @@ def _section_animation(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pat
     for mo in motions:
         png = sdir / mo / "errors.png"
         if png.exists():
-            shutil.copyfile(png, img_dir / f"animation_{mo}.png")
+            image(img_dir, f"animation_{mo}.png", ("animation",), {"file": f"{mo}/errors.png"},
+                  lambda path, png=png: shutil.copyfile(png, path) and None)
             out.append(figure(img_dir, f"animation_{mo}.png", f"{mo}: per-frame error over time, SCAPE and LBS"))
     return "".join(out)
 
 
 def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
-    from scape_core.io.files import load_npz
-    from scape_core.model.scape_model import ScapeModel
     from scape_sim import render
-    from scape_sim.subjects import DatasetTruth, vertex_parts
 
     sdir = run_dir / "stages" / "pose_model"
     rep = read_json(sdir / "evaluation.json")
@@ -254,50 +407,65 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
            table(rows, ["method", "mean mm", "p95 mm", "max mm"], left=("method",))]
     # per-part bars
     parts = list(he["scape"]["per_part_mean_mm"])
-    fig = render.agg_figure((10, 3.2))
-    ax = fig.subplots()
-    w = 0.27
-    for j, k in enumerate(("scape", "lbs", "rigid")):
-        if k in he:
-            ax.bar(np.arange(len(parts)) + (j - 1) * w, [he[k]["per_part_mean_mm"][p] for p in parts], w,
-                   label=labels[k].split(",")[0])
-    ax.set_xticks(np.arange(len(parts)), parts, rotation=45, ha="right", fontsize=8)
-    ax.set_ylabel("mean error (mm)")
-    ax.legend(fontsize=8)
-    ax.set_yscale("log")
-    fig.tight_layout()
-    fig.savefig(img_dir / "pose_model_parts.png")
+
+    def make_bars(path: Path) -> None:
+        fig = render.agg_figure((10, 3.2))
+        ax = fig.subplots()
+        w = 0.27
+        for j, k in enumerate(("scape", "lbs", "rigid")):
+            if k in he:
+                ax.bar(np.arange(len(parts)) + (j - 1) * w, [he[k]["per_part_mean_mm"][p] for p in parts], w,
+                       label=labels[k].split(",")[0])
+        ax.set_xticks(np.arange(len(parts)), parts, rotation=45, ha="right", fontsize=8)
+        ax.set_ylabel("mean error (mm)")
+        ax.legend(fontsize=8)
+        ax.set_yscale("log")
+        fig.tight_layout()
+        fig.savefig(path)
+
+    image(img_dir, "pose_model_parts.png", ("pose_model",), {}, make_bars)
     out.append(figure(img_dir, "pose_model_parts.png", "Held-out mean error per GT part (log scale)"))
     # heat maps of one held-out pose
-    ex = load_npz(sdir / "heldout_example.npz")
-    model = ScapeModel.load(sdir / "pose_model.npz")
-    F = model.faces
     size = (scn.report.image_width, scn.report.image_height)
     vmax = 0.03
-    imgs = [render.render_mesh(ex["target"], F, view="front", size=size, spp=scn.report.spp)]
-    for k in ("scape", "rigid"):
-        imgs.append(render.render_mesh(ex[f"{k}_vertices"], F, render.error_colors(ex[f"{k}_errors"], vmax),
-                                       view="front", size=size, spp=scn.report.spp))
-    # recovered parts vs GT parts on the template
-    truth_path = run_dir / "stages" / "subjects" / "truth" / "pose.npz"
-    X = model.template_vertices
-    imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, model.face_parts, len(X))), view="front",
-                                   size=size, spp=scn.report.spp))
-    if truth_path.exists():
-        gt = DatasetTruth.load(truth_path)
-        if len(gt.face_parts) == len(F):
-            mapping = rep["skeleton"]["mapping"]
-            from scape_sim.subjects import PARTS
 
-            inv = {v: PARTS.index(k) for k, v in mapping.items() if v >= 0 and k in PARTS}
-            recolored = np.array([inv.get(int(p), 99) for p in model.face_parts])
-            imgs[-1] = render.render_mesh(X, F, render.part_colors(vertex_parts(F, recolored, len(X))), view="front",
-                                          size=size, spp=scn.report.spp)
-            imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, gt.face_parts, len(X))),
+    def make_heat(path: Path) -> dict:
+        from scape_core.io.files import load_npz
+        from scape_core.model.scape_model import ScapeModel
+        from scape_sim.subjects import DatasetTruth, vertex_parts
+
+        ex = load_npz(sdir / "heldout_example.npz")
+        model = ScapeModel.load(sdir / "pose_model.npz")
+        F = model.faces
+        imgs = [render.render_mesh(ex["target"], F, view="front", size=size, spp=scn.report.spp)]
+        for k in ("scape", "rigid"):
+            imgs.append(render.render_mesh(ex[f"{k}_vertices"], F, render.error_colors(ex[f"{k}_errors"], vmax),
                                            view="front", size=size, spp=scn.report.spp))
-    _save_png(img_dir / "pose_model_heatmaps.png", render.montage(imgs))
+        # recovered parts vs GT parts on the template
+        truth_path = run_dir / "stages" / "subjects" / "truth" / "pose.npz"
+        X = model.template_vertices
+        imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, model.face_parts, len(X))),
+                                       view="front", size=size, spp=scn.report.spp))
+        if truth_path.exists():
+            gt = DatasetTruth.load(truth_path)
+            if len(gt.face_parts) == len(F):
+                mapping = rep["skeleton"]["mapping"]
+                from scape_sim.subjects import PARTS
+
+                inv = {v: PARTS.index(k) for k, v in mapping.items() if v >= 0 and k in PARTS}
+                recolored = np.array([inv.get(int(p), 99) for p in model.face_parts])
+                imgs[-1] = render.render_mesh(X, F, render.part_colors(vertex_parts(F, recolored, len(X))),
+                                              view="front", size=size, spp=scn.report.spp)
+                imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, gt.face_parts, len(X))),
+                                               view="front", size=size, spp=scn.report.spp))
+        _save_png(path, render.montage(imgs))
+        return {"example": str(ex["name"])}
+
+    # the GT parts come from the subjects stage (when it ran in this folder)
+    ex_name = image(img_dir, "pose_model_heatmaps.png", ("pose_model", "subjects"), _render_settings(scn, vmax=vmax),
+                    make_heat, renders=True)["example"]
     out.append(figure(img_dir, "pose_model_heatmaps.png",
-                      f"Held-out pose {ex['name']}: target; SCAPE and rigid-parts fits coloured by error "
+                      f"Held-out pose {ex_name}: target; SCAPE and rigid-parts fits coloured by error "
                       f"(0 to {vmax * 1000:.0f} mm, turbo); recovered skeleton parts and the GT parts"))
     sk = rep["skeleton"]
     out.append("<h3>Skeleton agreement with the GT parts, per part</h3>" + table(
@@ -312,20 +480,24 @@ def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -
     cases = res["cases"]
     levels = list(dict.fromkeys(c["level"] for c in cases))
     completed = any("mean_error_mm" in c for c in cases)
-    fig = agg_figure((7, 3.6))
-    ax = fig.subplots()
-    for lv in levels:
-        rows = [c for c in cases if c["level"] == lv]
-        x = [100 * c["missing"] for c in rows]
-        y = [c["mean_error_mm"] for c in rows] if completed else [c["points"] / 1000 for c in rows]
-        ax.scatter(x, y, label=lv, s=28)
-    ax.set_xlabel("GT surface missing from the scan (%)")
-    ax.set_ylabel("completion mean error (mm)" if completed else "scan points (thousands)")
-    ax.legend(fontsize=7, ncol=2)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+
+    def make(path: Path) -> None:
+        fig = agg_figure((7, 3.6))
+        ax = fig.subplots()
+        for lv in levels:
+            rows = [c for c in cases if c["level"] == lv]
+            x = [100 * c["missing"] for c in rows]
+            y = [c["mean_error_mm"] for c in rows] if completed else [c["points"] / 1000 for c in rows]
+            ax.scatter(x, y, label=lv, s=28)
+        ax.set_xlabel("GT surface missing from the scan (%)")
+        ax.set_ylabel("completion mean error (mm)" if completed else "scan points (thousands)")
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(path)
+
     name = "sweep.png"
-    fig.savefig(img_dir / name)
+    image(img_dir, name, ("sweep",), {}, make)
     cols = ["level", "subject", "pose", "missing", "points"] + (
         ["mean_error_mm", "p95_error_mm", "seen_mean_mm", "unseen_mean_mm"] if completed else [])
     caption = ("Completion error against the missing surface, one point per case" if completed else
@@ -390,15 +562,23 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
     img_dir.mkdir(parents=True, exist_ok=True)
     sections = []
     timing_rows = []
-    for name, st in metrics["stages"].items():
-        timing_rows.append({"stage": name, "seconds": st["seconds"], "peak memory MiB": st.get("peak_rss_mb", "")})
-        fn = SECTIONS.get(name)
-        try:
-            body = fn(scn, run_dir, metrics, img_dir) if fn else kv_table(st["metrics"])
-        except Exception as exc:  # a broken section must not lose the rest of the report
-            log.exception("report section %s failed", name)
-            body = f"<p class='muted'>section failed: {esc(type(exc).__name__)}: {esc(exc)}</p>" + kv_table(st["metrics"])
-        sections.append(f"<section id='{esc(name)}'><h2>{esc(TITLES.get(name, name))}</h2>{body}</section>")
+    cache = ImageCache(img_dir, run_dir)
+    token = _CACHE.set(cache)
+    try:
+        for name, st in metrics["stages"].items():
+            timing_rows.append({"stage": name, "seconds": st["seconds"], "peak memory MiB": st.get("peak_rss_mb", "")})
+            fn = SECTIONS.get(name)
+            try:
+                body = fn(scn, run_dir, metrics, img_dir) if fn else kv_table(st["metrics"])
+            except Exception as exc:  # a broken section must not lose the rest of the report
+                log.exception("report section %s failed", name)
+                body = (f"<p class='muted'>section failed: {esc(type(exc).__name__)}: {esc(exc)}</p>"
+                        + kv_table(st["metrics"]))
+            sections.append(f"<section id='{esc(name)}'><h2>{esc(TITLES.get(name, name))}</h2>{body}</section>")
+    finally:
+        _CACHE.reset(token)
+        cache.save()
+    log.info("report: %d images made, %d reused", len(cache.made), len(cache.reused))
     versions = metrics.get("versions", {})
     cards = "".join(
         f"<div class='card'><div class='v'>{esc(fmt(v))}</div><div class='k'>{esc(k)}</div></div>"
@@ -421,5 +601,6 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
         + "<p class='muted'>Generated by scape-testbed. Figures: metrics.json beside this page.</p></main></body></html>\n"
     )
     path = run_dir / "report.html"
-    atomic_write_text(path, page)
+    if not path.is_file() or path.read_text(encoding="utf-8") != page:  # an unchanged page keeps its file
+        atomic_write_text(path, page)
     return path

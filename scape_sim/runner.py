@@ -6,7 +6,8 @@ Layout of a run folder ``DIR``::
     DIR/stages/NAME/...             each stage's outputs
     DIR/stages/NAME/stage.json      written last (atomically): the stage's key, metrics, time
     DIR/metrics.json                every figure, software versions, seeds
-    DIR/report.html, DIR/report/    the static report and its images
+    DIR/report.html, DIR/report/    the static report and its images (cached like the stages:
+                                    DIR/report/images.json, scape_sim.report.ImageCache)
 
 A stage is *done* when its ``stage.json`` exists and its key matches: the key hashes the
 stage's configuration, the master seed, the keys of the stages it reads from and the
@@ -140,6 +141,7 @@ def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
                         "peak_rss_mb": _peak_rss_mb(),
                         "metrics": metrics, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
                 write_json(marker, done)
+                done = read_json(marker)  # as a rerun reads it (key order, JSON types): one report for both
                 log.info("stage %s: done in %.1f s", stage.name, done["seconds"])
                 if on_stage:
                     on_stage(stage.name, "done")

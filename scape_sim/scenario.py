@@ -35,6 +35,10 @@ class ScanConfig:
             "or a .toml file relative to the scenario"))
     backend: str | None = field(default=None, metadata=spec(choices=("mitsuba", "open3d", "embreex"),
                                                             doc="ray caster; default: the fastest available"))
+    variant: str = field(default="auto", metadata=spec(
+        choices=("auto", "llvm_ad_rgb", "cuda_ad_rgb", "scalar_rgb"),
+        doc="Mitsuba variant; auto: $SCAPE_MITSUBA_VARIANT, else cuda_ad_rgb on a GPU, else llvm_ad_rgb "
+            "(one that fails its probe is an error)"))
     noise: bool = field(default=True, metadata=spec(doc="false switches dropout, noise, mixed pixels, outliers off"))
     datasets: tuple[str, ...] = field(default=("pose", "body"), metadata=spec(choices=("pose", "body"),
                                                                              doc="which data sets to scan"))

@@ -74,7 +74,8 @@ def stage_scan(ctx: StageContext) -> dict:
         for i, (kind, mesh) in enumerate(meshes):
             bar.update(i, what=f"{kind}/{mesh.stem}")
             V, F = load_mesh(mesh)
-            scan, truth = scan_mesh(V, F, rig, seed=(ctx.seed + i) % (2**32), backend=cfg.backend)
+            scan, truth = scan_mesh(V, F, rig, seed=(ctx.seed + i) % (2**32), backend=cfg.backend,
+                                    variant=cfg.variant)
             ply = ctx.stage_dir / kind / mesh.name
             scan.save(ply)
             truth.save(truth_path(ply))

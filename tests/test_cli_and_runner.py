@@ -91,10 +91,25 @@ def test_runner_caches_resumes_and_writes_metrics_and_report(tmp_path):
     assert "subjects_pose.png" in html and (out / "report" / "subjects_pose.png").stat().st_size > 1000
     mesh = out / "stages" / "subjects" / "pose" / "pose_000.ply"
     stamp = mesh.stat().st_mtime_ns
-    # a second run reuses the finished stage
+    images = sorted((out / "report").glob("*.png"))
+    assert [p.name for p in images] == ["subjects_body.png", "subjects_parts.png", "subjects_pose.png"]
+    image_stamps = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in images}
+    # a second run reuses the finished stage, and the report's images: nothing is rendered
     states.clear()
     run_scenario(load_scenario(scn_path), out, on_stage=lambda n, s: states.append((n, s)))
     assert states == [("subjects", "cached")] and mesh.stat().st_mtime_ns == stamp
+    assert {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in images} == image_stamps
+    assert _last_report_line(out) == "report: 0 images made, 3 reused"
+    assert (out / "report.html").read_text() == html
+    # a changed render setting re-renders exactly the images it decides (the stage stays cached): two
+    # meshes a data set renders the second pose, the body data set has one and the part render none
+    scn_path.write_text(scn_path.read_text().replace("renders = 1", "renders = 2"))
+    states.clear()
+    run_scenario(load_scenario(scn_path), out, on_stage=lambda n, s: states.append((n, s)))
+    assert states == [("subjects", "cached")]
+    assert _last_report_line(out) == "report: 1 images made, 2 reused"
+    changed = {p.name for p in images if (p.stat().st_ino, p.stat().st_mtime_ns) != image_stamps[p.name]}
+    assert changed == {"subjects_pose.png"} and "the first 2 meshes" in (out / "report.html").read_text()
     # an interrupted stage (no stage.json) is redone from scratch
     (out / "stages" / "subjects" / "stage.json").unlink()
     (out / "stages" / "subjects" / "half-written.part").write_text("x")
@@ -106,6 +121,12 @@ def test_runner_caches_resumes_and_writes_metrics_and_report(tmp_path):
     scn_path.write_text(scn_path.read_text().replace("bodies = 1", "bodies = 2"))
     m2 = run_scenario(load_scenario(scn_path), out)
     assert m2["stages"]["subjects"]["metrics"]["n_bodies"] == 2
+
+
+def _last_report_line(run_dir: Path) -> str:
+    """The image counts of the last report written into ``run_dir`` (from its run.log)."""
+    lines = [ln for ln in (run_dir / "run.log").read_text().splitlines() if "scape_sim.report: report: " in ln]
+    return lines[-1].split("scape_sim.report: ", 1)[1]
 
 
 def test_report_escapes_names_from_data(tmp_path):

@@ -320,7 +320,177 @@ def test_backend_fallback_chain_and_safe_probe(monkeypatch):
     be = make_backend(first, box.vertices, box.faces, strict=False)
     assert be.name != first
     # a variant that cannot work is reported unavailable by the subprocess probe, not a crash here
+    monkeypatch.setenv(B.NO_PROBE_CACHE_ENV, "1")  # really run it
+    B.probe_mitsuba_variant.cache_clear()
     assert B.probe_mitsuba_variant("no_such_variant_rgb", timeout=60) is False
+    assert "exited with" in B.probe_reason("no_such_variant_rgb")
+
+
+@pytest.fixture
+def fake_probe(monkeypatch):
+    """probe_mitsuba_variant answering from a dict (variant -> passes), with a reason on failure."""
+    from scape_sim.scanner import backends as B
+
+    verdicts = {"cuda_ad_rgb": False, "llvm_ad_rgb": True, "scalar_rgb": True}
+    monkeypatch.setattr(B, "probe_mitsuba_variant", lambda v, timeout=120.0: verdicts[v])
+    monkeypatch.setattr(B, "probe_reason", lambda v: f"{v} says no")
+    monkeypatch.setattr(B, "_mitsuba_installed", lambda: True)
+    monkeypatch.delenv(B.VARIANT_ENV, raising=False)
+    monkeypatch.delenv("SCAPE_NO_MITSUBA", raising=False)
+    return verdicts
+
+
+def test_mitsuba_variant_choice_option_env_auto(fake_probe, monkeypatch):
+    from scape_sim.scanner import backends as B
+
+    monkeypatch.setattr(B, "_has_gpu", lambda: False)
+    assert B.mitsuba_variant() == B.mitsuba_variant("auto") == "llvm_ad_rgb"
+    monkeypatch.setattr(B, "_has_gpu", lambda: True)
+    assert B.mitsuba_variant() == "llvm_ad_rgb"  # a GPU whose probe fails: the CPU variant
+    fake_probe["cuda_ad_rgb"] = True
+    assert B.mitsuba_variant() == "cuda_ad_rgb"
+    # the environment variable decides when the option / scenario key says auto; an explicit one wins
+    monkeypatch.setenv(B.VARIANT_ENV, "scalar_rgb")
+    assert B.mitsuba_variant() == B.mitsuba_variant("auto") == "scalar_rgb"
+    assert B.mitsuba_variant("llvm_ad_rgb") == "llvm_ad_rgb"
+    assert B.default_backend_name() == "mitsuba"
+    # an explicit variant that fails its probe is an InputError with the reason, never a fallback
+    fake_probe["scalar_rgb"] = False
+    for call in (lambda: B.mitsuba_variant(), lambda: B.default_backend_name(),
+                 lambda: make_backend(None, *_tri(), strict=False)):
+        with pytest.raises(InputError, match="variant 'scalar_rgb' does not work here: scalar_rgb says no"):
+            call()
+    assert make_backend("embreex", *_tri(), variant="scalar_rgb").name == "embreex"  # only Mitsuba's
+    monkeypatch.setenv(B.VARIANT_ENV, "rgb_on_paper")
+    with pytest.raises(InputError, match="SCAPE_MITSUBA_VARIANT 'rgb_on_paper'.*allowed: auto, cuda_ad_rgb"):
+        B.mitsuba_variant()
+    with pytest.raises(InputError, match="variant 'scalar_spectral' is not one"):
+        B.mitsuba_variant("scalar_spectral")
+
+
+def _tri():
+    return np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]), np.array([[0, 1, 2]])
+
+
+def test_scan_variant_option_and_scenario_key(tmp_path, fake_probe, monkeypatch):
+    from scape_sim.config import ConfigError
+    from scape_sim.scenario import load_scenario
+
+    good = tmp_path / "tri.ply"
+    trimesh.Trimesh(*_tri()).export(good)
+    fake_probe["cuda_ad_rgb"] = False
+    res = _run_cli(["scan", str(good), "--out", str(tmp_path / "o"), "--variant", "cuda_ad_rgb"])
+    assert res.exit_code == 2 and "variant 'cuda_ad_rgb' does not work here: cuda_ad_rgb says no" in res.output
+    res = _run_cli(["scan", str(good), "--out", str(tmp_path / "o"), "--variant", "gpu"])
+    assert res.exit_code == 2 and "variant 'gpu' is not one" in res.output, res.output
+    scn = tmp_path / "s.toml"
+    scn.write_text('[scan]\nvariant = "scalar_rgb"\n')
+    assert load_scenario(scn).scan.variant == "scalar_rgb"
+    scn.write_text("[scan]\n")
+    assert load_scenario(scn).scan.variant == "auto"
+    scn.write_text('[scan]\nvariant = "cuda"\n')
+    with pytest.raises(ConfigError, match="variant"):
+        load_scenario(scn)
+
+
+def test_scalar_variant_scans_a_tiny_rig_like_llvm():
+    from scape_sim.scanner import backends as B
+
+    if not (B.probe_mitsuba_variant("scalar_rgb") and B.probe_mitsuba_variant("llvm_ad_rgb")):
+        pytest.skip("mitsuba scalar_rgb / llvm_ad_rgb unavailable here")
+    box = trimesh.creation.box(extents=[0.3, 0.3, 0.6]).apply_translation([0, 0, 1.0])
+    rig = load_rig("kinect_v1_front").with_fov(0.1).noise_free()  # about 3,000 rays
+    scans = {v: scan_mesh(box.vertices, box.faces, rig, compute_coverage=False, variant=v)[0]
+             for v in ("scalar_rgb", "llvm_ad_rgb")}
+    for v, s in scans.items():
+        assert s.settings["backend"] == "mitsuba" and s.settings["backend_variant"] == v
+    assert scans["scalar_rgb"].n_points == scans["llvm_ad_rgb"].n_points > 1000
+    assert np.abs(scans["scalar_rgb"].points - scans["llvm_ad_rgb"].points).max() < 1e-6
+
+
+def test_probe_result_is_cached_on_disk_under_its_key(tmp_path, monkeypatch):
+    import json
+
+    from scape_sim.scanner import backends as B
+
+    calls = []
+    verdict = {"v": True}
+
+    def run_probe(variant, timeout):
+        calls.append(variant)
+        return verdict["v"], "ok" if verdict["v"] else "exited with -6"
+
+    monkeypatch.setattr(B, "_run_probe", run_probe)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.delenv("SCAPE_NO_MITSUBA", raising=False)
+    monkeypatch.delenv(B.NO_PROBE_CACHE_ENV, raising=False)
+    lib = tmp_path / "libLLVM.so"
+    lib.write_bytes(b"x" * 10)
+    monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(lib))
+    path = B.probe_cache_path()
+    assert path == tmp_path / "cache" / "scape-testbed" / "mitsuba_probe.json"
+    v = "test_only_rgb"  # a name of its own: the in-process cache never answers another test
+
+    def probe():
+        B.probe_mitsuba_variant.cache_clear()  # as in a fresh process
+        return B.probe_mitsuba_variant(v)
+
+    try:
+        assert probe() is True and calls == [v] and path.exists()
+        assert probe() is True and calls == [v]  # from the disk cache
+        assert "cached" in B.probe_reason(v)
+        lib.write_bytes(b"x" * 11)  # another libLLVM: probe again
+        assert probe() is True and calls == [v] * 2
+        verdict["v"] = False
+        monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(tmp_path / "other.so"))
+        assert probe() is False and calls == [v] * 3
+        assert probe() is False and calls == [v] * 3  # a failure is reused too (it is keyed the same)
+        entries = json.loads(path.read_text())["entries"]
+        assert len(entries) == 1 and entries[0]["key"]["variant"] == v and entries[0]["ok"] is False
+        path.write_text("{not json")  # corrupt: probe again and rewrite it
+        verdict["v"] = True
+        assert probe() is True and calls == [v] * 4 and json.loads(path.read_text())["entries"][0]["ok"]
+        monkeypatch.setenv(B.NO_PROBE_CACHE_ENV, "1")
+        assert probe() is True and calls == [v] * 5
+        monkeypatch.delenv(B.NO_PROBE_CACHE_ENV)
+        verdict["v"] = None  # a timeout says nothing about the variant: never cached
+        monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(lib) + ".gone")
+        assert probe() is False and probe() is False and calls == [v] * 7
+    finally:
+        B.probe_mitsuba_variant.cache_clear()
+
+
+def test_default_backend_stops_at_the_first_that_works_and_the_cli_imports_light():
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import scape_sim.cli\n"
+            "assert 'trimesh' not in sys.modules and 'open3d' not in sys.modules, 'heavy CLI import'\n"
+            "from scape_sim.scanner.backends import default_backend_name, mitsuba_variant\n"
+            "name = default_backend_name()\n"
+            "assert name != 'mitsuba' or 'open3d' not in sys.modules, 'open3d imported'\n"
+            "print(name)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_renderer_keeps_the_variant_the_scanner_set(monkeypatch):
+    import sys
+    import types
+
+    from scape_sim import render
+
+    monkeypatch.delenv("SCAPE_NO_MITSUBA", raising=False)
+    monkeypatch.setattr(render, "mitsuba_llvm_available", lambda: True)
+    fake = types.SimpleNamespace(variant=lambda: current)
+    monkeypatch.setitem(sys.modules, "mitsuba", fake)
+    for current, expected in (("cuda_ad_rgb", "cuda_ad_rgb"), ("llvm_ad_rgb", "llvm_ad_rgb"),
+                              ("scalar_rgb", None), (None, "llvm_ad_rgb")):
+        assert render.mitsuba_render_variant() == expected, current
+    monkeypatch.setattr(render, "mitsuba_llvm_available", lambda: False)
+    current = None
+    assert render.mitsuba_render_variant() is None
 
 
 # ------------------------------------------------------------------------ physics

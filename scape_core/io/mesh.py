@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import trimesh
 
 from scape_core.errors import InputError
 from scape_core.io.files import atomic_path
@@ -64,6 +63,8 @@ def load_mesh(path: str | os.PathLike, require_faces: bool = True) -> tuple[np.n
 
 def _load_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(V, F) of an OBJ/OFF/STL file read by trimesh's public loader; InputError naming the file."""
+    import trimesh  # here, not at module level: it costs ~0.7 s of start-up that PLY readers never need
+
     check_memory(str(path), 8.0 * path.stat().st_size, f"reading a {path.stat().st_size}-byte mesh file")
     log = logging.getLogger("trimesh")
     level = log.level

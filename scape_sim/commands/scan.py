@@ -46,6 +46,8 @@ def scan(
                                                      "front_back: shipped in scape_sim/rigs/) or a .toml file."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
     backend: str = typer.Option(None, "--backend", help="mitsuba | open3d | embreex (default: fastest available)."),
+    variant: str = typer.Option("auto", "--variant", help="Mitsuba variant: auto | llvm_ad_rgb | cuda_ad_rgb | "
+                                "scalar_rgb (default: $SCAPE_MITSUBA_VARIANT, else cuda_ad_rgb on a GPU, else llvm_ad_rgb)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the noise (same seed, same scan)."),
     up: str = typer.Option("z", "--up", help="Up axis of the input: x, y or z (see docs/scanner.md)."),
     place: bool = typer.Option(True, "--place/--no-place", help="Put the lowest point on the floor and centre x, y."),
@@ -58,6 +60,7 @@ def scan(
     from scape_core.io.mesh import load_mesh
     from scape_sim.progress import progress_task
     from scape_sim.scanner import load_rig, place_mesh, scan_mesh, truth_path
+    from scape_sim.scanner.backends import requested_variant
 
     from scape_core.validate import check_output_dir, check_real
 
@@ -66,6 +69,7 @@ def scan(
     check_real("--fov", fov, 0.0, 1.0, low_open=True)
     check_seed("--seed", seed)
     check_output_dir(out)
+    requested_variant(variant)  # an unknown name fails before any work
     r = load_rig(rig)
     if heads:
         r = r.with_heads([h.strip() for h in heads.split(",") if h.strip()])
@@ -86,12 +90,14 @@ def scan(
             if height > 5.0 or height < 0.05:
                 typer.echo(f"warning: {f.name} is {height:.3g} m tall after placement; the scanner works in "
                            "metres (is the mesh in millimetres, or is --up wrong?)", err=True)
-            s, truth = scan_mesh(Vw, F, r, seed=seed, backend=backend, transform=T, compute_coverage=coverage)
+            s, truth = scan_mesh(Vw, F, r, seed=seed, backend=backend, transform=T, compute_coverage=coverage,
+                                 variant=variant)
             ply = out / f"{f.stem}.ply"
             s.save(ply)
             truth.save(truth_path(ply))
             cov = f", coverage {truth.coverage:.3f}" if coverage else ""
-            lines.append(f"{f.name}: {s.n_points} points{cov}, backend {s.settings['backend']}, "
+            lines.append(f"{f.name}: {s.n_points} points{cov}, backend {s.settings['backend']}"
+                         f"{' (' + s.settings['backend_variant'] + ')' if s.settings.get('backend_variant') else ''}, "
                          f"{s.settings['timings_s']['total_scan']:.2f} s")
             bar.advance()
     for line in lines:

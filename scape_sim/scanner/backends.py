@@ -12,21 +12,23 @@ and the same barycentric coordinates whenever it finds the same face.
 
 Backends, fastest first on a 2-core CPU (see ``benchmarks/bench_scanner.py``):
 
-``mitsuba``  Mitsuba 3 ``cuda_ad_rgb`` on a GPU, else ``llvm_ad_rgb`` on the CPU. The LLVM
+``mitsuba``  Mitsuba 3 ``cuda_ad_rgb`` on a GPU, else ``llvm_ad_rgb`` on the CPU (or the
+             variant chosen: :func:`mitsuba_variant`, ``SCAPE_MITSUBA_VARIANT``). The LLVM
              variant needs libLLVM (19 here); a wrong libLLVM aborts the whole process at
-             the first ray cast, uncatchably, so it is probed once in a *subprocess*
-             before it is used in this one.
+             the first ray cast, uncatchably, so it is probed in a *subprocess* before it
+             is used in this one (the result cached on disk: :func:`probe_mitsuba_variant`).
 ``open3d``   ``open3d.t.geometry.RaycastingScene`` (Embree inside).
 ``embreex``  Embree through ``trimesh.ray.ray_pyembree.RayMeshIntersector.intersects_first``.
 
 :func:`available_backends` lists those that work here, :func:`default_backend_name`
-picks the fastest, :func:`make_backend` builds one (``name=None`` -> default, with a
+picks the fastest (stopping at the first that works), :func:`make_backend` builds one (``name=None`` -> default, with a
 fallback chain when a named one is unavailable only if ``strict=False``).
 """
 
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import os
 import shutil
@@ -70,54 +72,225 @@ import mitsuba as mi
 mi.set_variant(sys.argv[1])
 m = mi.Mesh("probe", 3, 1, has_vertex_normals=False, has_vertex_texcoords=False)
 p = mi.traverse(m)
-p["vertex_positions"] = mi.Float(np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], np.float32))
-p["faces"] = mi.UInt32(np.array([0, 1, 2], np.uint32))
+p["vertex_positions"] = type(p["vertex_positions"])(np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], np.float32))
+p["faces"] = type(p["faces"])(np.array([0, 1, 2], np.uint32))
 p.update()
 s = mi.load_dict({"type": "scene", "m": m})
-r = mi.Ray3f(mi.Point3f([0.2], [0.2], [1.0]), mi.Vector3f([0.0], [0.0], [-1.0]))
+r = mi.Ray3f(mi.Point3f(0.2, 0.2, 1.0), mi.Vector3f(0.0, 0.0, -1.0))
 pi = s.ray_intersect_preliminary(r)
 dr.eval(pi.t)
-t = float(pi.t.numpy()[0])
+t = float(np.asarray(pi.t).ravel()[0])
 assert abs(t - 1.0) < 1e-5, t
 print("ok", t)
 """
 
+VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
+"""The Mitsuba variants the scanner can cast rays with (``scalar_rgb``: one ray per call, slow)."""
 
-@functools.lru_cache(maxsize=None)
-def probe_mitsuba_variant(variant: str, timeout: float = 120.0) -> bool:
-    """True when Mitsuba ``variant`` can cast a ray; probed once, in a subprocess.
+VARIANT_ENV = "SCAPE_MITSUBA_VARIANT"
+"""Environment variable choosing the variant when the option / scenario key says ``auto``."""
 
-    Set ``SCAPE_NO_MITSUBA=1`` to skip Mitsuba entirely.
-    """
-    if os.environ.get("SCAPE_NO_MITSUBA"):
-        return False
-    _set_llvm_path()
+NO_PROBE_CACHE_ENV = "SCAPE_NO_PROBE_CACHE"
+"""Set to 1 to probe in a subprocess every time (no on-disk cache of the probe's result)."""
+
+_PROBE_REASONS: dict[str, str] = {}
+
+
+def _has_gpu() -> bool:
+    return shutil.which("nvidia-smi") is not None or Path("/dev/nvidia0").exists()
+
+
+def probe_cache_path() -> Path:
+    """Where probe results are cached: ``$XDG_CACHE_HOME/scape-testbed/mitsuba_probe.json``
+    (``~/.cache/...`` without XDG_CACHE_HOME)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "scape-testbed" / "mitsuba_probe.json"
+
+
+def _stamp(path: str | os.PathLike | None) -> list | None:
+    """[resolved path, size, mtime_ns] of a file, or None when there is none."""
+    if not path:
+        return None
+    try:
+        real = os.path.realpath(path)
+        st = os.stat(real)
+    except OSError:
+        return None
+    return [real, st.st_size, st.st_mtime_ns]
+
+
+def _probe_key(variant: str) -> dict:
+    """Everything that decides whether ``variant`` casts a ray in a fresh process here: a
+    cached result is reused only when every field is the same."""
+    import hashlib
+    import importlib.util
+    import platform
+    from importlib import metadata
+
+    def dist(name: str) -> list:
+        try:
+            version = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            version = None
+        try:
+            spec = importlib.util.find_spec(name)
+            origin = spec.origin if spec else None
+        except (ImportError, ValueError):
+            origin = None
+        return [version, _stamp(origin)]
+
+    try:
+        with open("/proc/driver/nvidia/version") as fh:
+            driver = fh.readline().strip()
+    except OSError:
+        driver = None
+    llvm = os.environ.get("DRJIT_LIBLLVM_PATH")
+    return {
+        "variant": variant,
+        "probe": hashlib.sha256(_PROBE_SCRIPT.encode()).hexdigest()[:16],
+        "mitsuba": dist("mitsuba"),
+        "drjit": dist("drjit"),
+        "python": [sys.executable, sys.version],
+        "libllvm": [llvm, _stamp(llvm)],
+        "ld_library_path": os.environ.get("LD_LIBRARY_PATH"),
+        "gpu": [_has_gpu(), driver, os.environ.get("CUDA_VISIBLE_DEVICES")],
+        "host": [platform.node(), platform.machine()],
+    }
+
+
+def _read_probe_cache(path: Path) -> list:
+    try:
+        data = json.loads(path.read_text())
+        entries = data["entries"] if data.get("format") == 1 else []
+        return [e for e in entries if isinstance(e, dict) and isinstance(e.get("key"), dict)
+                and isinstance(e.get("ok"), bool)]
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return []  # missing or corrupt: probe again (and rewrite it)
+
+
+def _write_probe_cache(path: Path, key: dict, ok: bool, reason: str) -> None:
+    import tempfile
+
+    same = (key["variant"], key["python"], key["host"])
+    entries = [e for e in _read_probe_cache(path)
+               if (e["key"].get("variant"), e["key"].get("python"), e["key"].get("host")) != same]
+    entries = entries[-31:] + [{"key": key, "ok": ok, "reason": reason}]
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".mitsuba_probe.", suffix=".part", dir=path.parent)
+        with os.fdopen(fd, "w") as fh:
+            json.dump({"format": 1, "entries": entries}, fh, indent=1)
+        os.replace(tmp, path)
+    except OSError as exc:  # a read-only home: the probe simply is not cached
+        log.info("mitsuba probe cache %s not written: %s", path, exc)
+        try:
+            os.unlink(tmp)
+        except (OSError, NameError):
+            pass
+
+
+def _run_probe(variant: str, timeout: float) -> tuple[bool | None, str]:
+    """(ok, reason) of the subprocess probe; ok None when it timed out or could not start
+    (not a verdict on the variant: never cached)."""
     try:
         res = subprocess.run([sys.executable, "-c", _PROBE_SCRIPT, variant], capture_output=True,
                              text=True, timeout=timeout, env=dict(os.environ))
     except (subprocess.TimeoutExpired, OSError) as exc:
-        log.info("mitsuba %s probe failed: %s", variant, exc)
-        return False
-    ok = res.returncode == 0 and res.stdout.startswith("ok")
-    if not ok:
-        log.info("mitsuba %s probe failed (rc=%s): %s", variant, res.returncode, res.stderr.strip()[-300:])
-    return ok
+        return None, f"{type(exc).__name__}: {exc}"
+    if res.returncode == 0 and res.stdout.startswith("ok"):
+        return True, "ok"
+    tail = res.stderr.strip().splitlines()
+    return False, f"probe subprocess exited with {res.returncode}" + (f": {tail[-1][-300:]}" if tail else "")
 
 
 @functools.lru_cache(maxsize=None)
-def mitsuba_variant() -> str | None:
-    """The Mitsuba variant to use here (``cuda_ad_rgb`` on a GPU, else ``llvm_ad_rgb``), or None."""
+def probe_mitsuba_variant(variant: str, timeout: float = 120.0) -> bool:
+    """True when Mitsuba ``variant`` can cast a ray; probed in a subprocess (a wrong libLLVM
+    aborts the process that casts), once per process, its result cached on disk
+    (:func:`probe_cache_path`) under a key of everything that decides it (:func:`_probe_key`).
+    :func:`probe_reason` says why a probe failed.
+
+    Set ``SCAPE_NO_MITSUBA=1`` to skip Mitsuba entirely, ``SCAPE_NO_PROBE_CACHE=1`` to probe
+    without the disk cache.
+    """
+    if os.environ.get("SCAPE_NO_MITSUBA"):
+        _PROBE_REASONS[variant] = "SCAPE_NO_MITSUBA is set"
+        return False
+    _set_llvm_path()
+    use_cache = not os.environ.get(NO_PROBE_CACHE_ENV)
+    key = _probe_key(variant)
+    path = probe_cache_path()
+    if use_cache:
+        for e in _read_probe_cache(path):
+            if e["key"] == key:
+                _PROBE_REASONS[variant] = str(e.get("reason", "")) + " (cached result; see docs/scanner.md)"
+                log.debug("mitsuba %s probe: cached %s", variant, e["ok"])
+                return e["ok"]
+    ok, reason = _run_probe(variant, timeout)
+    _PROBE_REASONS[variant] = reason
+    if not ok:
+        log.info("mitsuba %s probe failed: %s", variant, reason)
+    if use_cache and ok is not None:
+        _write_probe_cache(path, key, ok, reason)
+    return bool(ok)
+
+
+def probe_reason(variant: str) -> str:
+    """Why the last probe of ``variant`` in this process passed or failed (``"ok"`` on a pass)."""
+    return _PROBE_REASONS.get(variant, "probe failed")
+
+
+def requested_variant(variant: str | None = None) -> str:
+    """The variant asked for: ``variant`` (the ``--variant`` option or the scenario's
+    ``[scan] variant``) unless it is None or ``auto``, else ``$SCAPE_MITSUBA_VARIANT``, else
+    ``auto``. InputError for a name outside ``auto`` + :data:`VARIANTS`."""
+    for source, v in (("mitsuba variant", variant), (VARIANT_ENV, os.environ.get(VARIANT_ENV))):
+        v = (v or "").strip()
+        if not v:
+            continue
+        if v != "auto" and v not in VARIANTS:
+            raise InputError(f"{source} {v!r} is not one the scanner supports (allowed: auto, {', '.join(VARIANTS)})")
+        if v != "auto":
+            return v
+    return "auto"
+
+
+def _mitsuba_installed() -> bool:
     try:
         import importlib.util
 
-        if importlib.util.find_spec("mitsuba") is None:
-            return None
+        return importlib.util.find_spec("mitsuba") is not None
     except Exception:
+        return False
+
+
+def mitsuba_variant(variant: str | None = None) -> str | None:
+    """The Mitsuba variant the scanner uses here, or None when Mitsuba is unusable.
+
+    ``variant`` None or ``auto`` (and no ``$SCAPE_MITSUBA_VARIANT``): ``cuda_ad_rgb`` when a
+    GPU is present and its probe passes, else ``llvm_ad_rgb`` when its probe passes, else
+    None. An explicitly chosen variant (see :func:`requested_variant`) is returned when its
+    probe passes; otherwise InputError naming the variant and the probe's reason.
+    """
+    req = requested_variant(variant)
+    if req != "auto":
+        if not _mitsuba_installed():
+            raise InputError(f"mitsuba variant {req!r} requested, but mitsuba is not installed")
+        if not probe_mitsuba_variant(req):
+            raise InputError(f"mitsuba variant {req!r} does not work here: {probe_reason(req)} "
+                             "(see docs/scanner.md, 'Backends')")
+        return req
+    return _auto_mitsuba_variant()
+
+
+def _auto_mitsuba_variant() -> str | None:
+    """``auto``: cuda_ad_rgb when a GPU is present and its probe passes, else llvm_ad_rgb when
+    its probe passes, else None."""
+    if not _mitsuba_installed():
         return None
-    has_gpu = shutil.which("nvidia-smi") is not None or Path("/dev/nvidia0").exists()
-    for variant in (("cuda_ad_rgb",) if has_gpu else ()) + ("llvm_ad_rgb",):
-        if probe_mitsuba_variant(variant):
-            return variant
+    for v in (("cuda_ad_rgb",) if _has_gpu() else ()) + ("llvm_ad_rgb",):
+        if probe_mitsuba_variant(v):
+            return v
     return None
 
 
@@ -131,23 +304,32 @@ def _module_ok(name: str) -> bool:
 
 @functools.lru_cache(maxsize=None)
 def available_backends() -> tuple[str, ...]:
-    """Names of the backends that work in this environment, fastest first."""
-    out = []
-    if mitsuba_variant() is not None:
-        out.append("mitsuba")
-    if _module_ok("open3d"):
-        out.append("open3d")
-    if _module_ok("embreex"):
-        out.append("embreex")
-    return tuple(out)
+    """Names of the backends that work in this environment, fastest first (imports each one;
+    Mitsuba counts when its automatic variant works)."""
+    return tuple(b for b in BACKEND_ORDER if _backend_works(b, None, listing=True))
 
 
-def default_backend_name() -> str:
-    """The fastest available backend (``BACKEND_ORDER``); InputError if none works."""
-    avail = available_backends()
-    if not avail:
-        raise InputError("no ray-casting backend available (install mitsuba, open3d or embreex)")
-    return avail[0]
+def _backend_works(name: str, variant: str | None = None, listing: bool = False) -> bool:
+    """Whether backend ``name`` works here; for ``mitsuba``, with ``variant`` (InputError when an
+    explicitly chosen variant fails its probe), or when ``listing``, with the automatic rule
+    whatever was chosen."""
+    if name == "mitsuba":
+        return (_auto_mitsuba_variant() if listing else mitsuba_variant(variant)) is not None
+    return _module_ok(name)
+
+
+def default_backend_name(variant: str | None = None) -> str:
+    """The fastest backend that works (``BACKEND_ORDER``, checked in order, stopping at the first:
+    open3d and embreex are not even imported when Mitsuba works); InputError if none works.
+    An explicitly chosen Mitsuba ``variant`` (:func:`requested_variant`) means Mitsuba, and
+    InputError when that variant fails its probe."""
+    if requested_variant(variant) != "auto":
+        mitsuba_variant(variant)  # raises with the probe's reason
+        return "mitsuba"
+    for name in BACKEND_ORDER:
+        if _backend_works(name):
+            return name
+    raise InputError("no ray-casting backend available (install mitsuba, open3d or embreex)")
 
 
 def refine_hits(V: np.ndarray, F: np.ndarray, origins: np.ndarray, dirs: np.ndarray,
@@ -320,28 +502,30 @@ class Open3DBackend(Backend):
 
 
 class MitsubaBackend(Backend):
-    """Mitsuba 3 (``cuda_ad_rgb`` / ``llvm_ad_rgb``), after a subprocess probe."""
+    """Mitsuba 3 (``cuda_ad_rgb`` / ``llvm_ad_rgb``, or ``scalar_rgb`` one ray per call), after a
+    subprocess probe; ``variant`` as in :func:`mitsuba_variant` (None: automatic)."""
 
     name = "mitsuba"
 
-    def __init__(self, V, F):
+    def __init__(self, V, F, variant: str | None = None):
         super().__init__(V, F)
-        variant = mitsuba_variant()
-        if variant is None:
+        chosen = mitsuba_variant(variant)
+        if chosen is None:
             raise InputError("mitsuba backend unavailable here (probe failed; see docs/scanner.md)")
         _set_llvm_path()
         import drjit as dr
         import mitsuba as mi
 
-        if mi.variant() != variant:
-            mi.set_variant(variant)
-        self.variant = variant
+        if mi.variant() != chosen:
+            mi.set_variant(chosen)
+        self.variant = chosen
+        self._scalar = chosen.startswith("scalar")
         self._dr, self._mi = dr, mi
         mesh = mi.Mesh("scene", self.V.shape[0], self.F.shape[0], has_vertex_normals=False,
                        has_vertex_texcoords=False)
         p = mi.traverse(mesh)
-        p["vertex_positions"] = mi.Float(self.V.astype(np.float32).ravel())
-        p["faces"] = mi.UInt32(self.F.astype(np.uint32).ravel())
+        p["vertex_positions"] = type(p["vertex_positions"])(self.V.astype(np.float32).ravel())
+        p["faces"] = type(p["faces"])(self.F.astype(np.uint32).ravel())
         p.update()
         self._scene = mi.load_dict({"type": "scene", "m": mesh})
 
@@ -355,6 +539,8 @@ class MitsubaBackend(Backend):
         return mi.Ray3f(o, d, mi.Float(maxt), mi.Float(0.0), [])
 
     def _first_faces(self, rays):
+        if self._scalar:
+            return self._first_faces_scalar(rays)
         pi = self._scene.ray_intersect_preliminary(self._ray(rays), coherent=True)
         t, f = pi.t, pi.prim_index
         self._dr.eval(t, f)
@@ -363,7 +549,22 @@ class MitsubaBackend(Backend):
         f[~np.isfinite(t)] = -1
         return f
 
+    def _first_faces_scalar(self, rays):
+        mi, scene = self._mi, self._scene
+        out = np.full(len(rays), -1, np.int64)
+        for i, r in enumerate(rays.tolist()):
+            pi = scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(r[0], r[1], r[2]),
+                                                          mi.Vector3f(r[3], r[4], r[5])))
+            if pi.t < float("inf"):
+                out[i] = pi.prim_index
+        return out
+
     def _occluded_rays(self, rays):
+        if self._scalar:
+            mi, scene = self._mi, self._scene
+            maxt = float(np.float32(1.0 - 1e-6))
+            return np.array([scene.ray_test(mi.Ray3f(mi.Point3f(r[0], r[1], r[2]), mi.Vector3f(r[3], r[4], r[5]),
+                                                     maxt, 0.0, [])) for r in rays.tolist()], dtype=bool)
         # Mitsuba's maxt is in units of |d|: pass the segment as the direction, maxt < 1
         hit = self._scene.ray_test(self._ray(rays, np.full(len(rays), 1.0 - 1e-6, np.float32)))
         self._dr.eval(hit)
@@ -373,28 +574,39 @@ class MitsubaBackend(Backend):
 _CLASSES = {"mitsuba": MitsubaBackend, "open3d": Open3DBackend, "embreex": EmbreexBackend}
 
 
-def make_backend(name: str | None, V: np.ndarray, F: np.ndarray, strict: bool = True) -> Backend:
+def make_backend(name: str | None, V: np.ndarray, F: np.ndarray, strict: bool = True,
+                 variant: str | None = None) -> Backend:
     """Build backend ``name`` (None = :func:`default_backend_name`) on the scene (V, F).
 
     A named backend that is unavailable raises InputError when ``strict``, else the
     next available one in ``BACKEND_ORDER`` is used (the returned object's ``name``
-    says which one runs).
+    says which one runs). ``variant`` is Mitsuba's (:func:`mitsuba_variant`; ignored by the
+    other backends); one chosen explicitly that fails its probe is an InputError, never a
+    fallback. The other backends are only imported when the first choice fails.
     """
     if name is not None and name not in _CLASSES:
         raise InputError(f"unknown backend {name!r} (allowed: {', '.join(BACKEND_ORDER)})")
-    avail = available_backends()
     if name is None:
-        chain = list(avail)
-    elif name in avail:
-        chain = [name] + ([] if strict else [b for b in avail if b != name])
+        chain, more = [default_backend_name(variant)], True
+    elif _backend_works(name, variant):
+        chain, more = [name], not strict
     elif strict:
+        avail = available_backends()
         raise InputError(f"backend {name!r} is not available here (available: {', '.join(avail) or 'none'})")
     else:
-        chain = list(avail)
+        chain, more = [], True
     errors = []
-    for b in chain:
+    i = 0
+    while True:
+        if i == len(chain) and more:  # the first choice failed: now look at the others
+            chain += [b for b in available_backends() if b not in chain]
+            more = False
+        if i == len(chain):
+            break
+        b = chain[i]
+        i += 1
         try:
-            return _CLASSES[b](V, F)
+            return _CLASSES[b](V, F, variant=variant) if b == "mitsuba" else _CLASSES[b](V, F)
         except InputError:
             raise
         except Exception as exc:  # a backend that imports but fails: try the next one

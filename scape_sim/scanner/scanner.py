@@ -325,7 +325,7 @@ def build_truth(hits: Hits, kept: np.ndarray, V: np.ndarray, F: np.ndarray, comp
 def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: str | Backend | None = None,
               occluders: tuple[Occluder, ...] | list[Occluder] = (), transform: np.ndarray | None = None,
               compute_coverage: bool = True, coverage_radius: float | None = None,
-              coverage_samples: int = 200_000) -> tuple[Scan, ScanTruth]:
+              coverage_samples: int = 200_000, variant: str | None = None) -> tuple[Scan, ScanTruth]:
     """Scan the mesh (V, F) (world frame, metres) with ``rig``.
 
     V (n, 3) float, F (m, 3) int; ``seed`` for every random draw; ``backend`` a name
@@ -334,6 +334,9 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     ``occluders`` are added to the rig's own; ``transform`` (4, 4) is recorded in the
     scan (the placement that was applied to the input). With ``compute_coverage`` the
     truth carries the GT surface coverage (radius default: 2x the rig's nominal spacing).
+    ``variant`` is Mitsuba's (``auto``/None, ``llvm_ad_rgb``, ``cuda_ad_rgb``, ``scalar_rgb``;
+    see :func:`scape_sim.scanner.backends.mitsuba_variant`); ``settings["backend_variant"]``
+    records the one that ran.
     Returns the :class:`Scan` and its :class:`ScanTruth` (same sample order).
     """
     t_start = time.perf_counter()
@@ -345,7 +348,7 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     SV, SF = build_scene(V, F, occ_all)
-    be = backend if isinstance(backend, Backend) else make_backend(backend, SV, SF)
+    be = backend if isinstance(backend, Backend) else make_backend(backend, SV, SF, variant=variant)
     timings["build_scene"] = time.perf_counter() - t0
     key = noise_mod.sample_key(seed)
     ph, nz = rig.physics, rig.noise
