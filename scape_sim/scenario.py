@@ -81,10 +81,48 @@ class RegisterConfig:
 class PoseModelConfig:
     """Skeleton and SCAPE pose model (scape_core.model.skeleton, pose_model), evaluated on held-out poses."""
 
-    meshes: str = field(default="ground_truth", metadata=spec(
-        choices=("ground_truth",), doc="learn from the GT meshes (oracle registration)"))
+    meshes: str | tuple[str, ...] = field(default="ground_truth", metadata=spec(
+        choices=("ground_truth", "registered"),
+        doc="what the model learns from: ground_truth, the GT meshes (oracle registration); registered, the "
+            "register stage's meshes of the pose data set (needs [register] with every pose scan); or both, "
+            "[\"ground_truth\", \"registered\"] (the registered figures under pose_model.registered.*)"))
     parts: int = field(default=16, metadata=spec(min=2, max=40, doc="rigid parts of the skeleton"))
     heldout: int = field(default=4, metadata=spec(min=1, max=100, doc="poses held out for evaluation"))
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        """``meshes`` as a tuple (a single string is one source)."""
+        return (self.meshes,) if isinstance(self.meshes, str) else tuple(self.meshes)
+
+    def validate(self) -> None:
+        if not self.sources:
+            raise ConfigError("pose_model.meshes: needs ground_truth, registered or both")
+        if len(set(self.sources)) != len(self.sources):
+            raise ConfigError("pose_model.meshes: names a source twice")
+
+    def check_registered(self, scn: Scenario) -> None:
+        """With registered meshes: the register stage must register every pose scan the split needs
+        (all of them: the held-out split is drawn over every pose)."""
+        if "registered" not in self.sources:
+            return
+        if scn.completion is not None and "ground_truth" not in self.sources:
+            raise ConfigError("pose_model.meshes: [completion] uses the GT-topology pose model; use "
+                              "meshes = [\"ground_truth\", \"registered\"]")
+        reg = scn.register
+        if reg is None:
+            raise ConfigError("pose_model.meshes: registered needs the [register] stage (its pose registrations)")
+        if "pose" not in reg.datasets or (scn.scan is not None and "pose" not in scn.scan.datasets):
+            raise ConfigError("pose_model.meshes: registered needs scan.datasets and register.datasets to "
+                              "include \"pose\"")
+        n = scn.subjects.poses
+        # the register stage takes the first max_scans scans of its datasets, in their order
+        before = scn.subjects.bodies if reg.datasets[0] != "pose" else 0
+        n_reg = min(max(reg.max_scans - before, 0), n) if reg.max_scans else n
+        if n_reg < n:
+            raise ConfigError(f"pose_model.meshes: registered learns from the registrations of all "
+                              f"{n} pose scans ({n - self.heldout} training poses, at least 7, and "
+                              f"{self.heldout} held out) but register.max_scans = {reg.max_scans} registers "
+                              f"only {n_reg} of them; set register.max_scans = 0 (all) or >= {n + before}")
 
 
 @dataclass(frozen=True)
@@ -217,6 +255,8 @@ class Scenario:
             raise ConfigError(f"pose_model.heldout: {self.pose_model.heldout} leaves fewer than 7 training poses "
                               f"of subjects.poses = {self.subjects.poses}; the regression has 7 coefficients "
                               f"per entry and needs at least 7")
+        if self.pose_model is not None:
+            self.pose_model.check_registered(self)
         if not self.name.strip():
             raise ConfigError("name: must not be empty")
         if any(c in self.name for c in "/\\\0"):

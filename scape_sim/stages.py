@@ -182,7 +182,38 @@ def stage_register(ctx: StageContext) -> dict:
 
 def stage_pose_model(ctx: StageContext) -> dict:
     """Skeleton + SCAPE pose model learned on the pose data set minus held-out poses, with
-    rigid-parts and fitted-LBS baselines on the held-out poses (scape_sim.evaluate.pose_model)."""
+    rigid-parts and fitted-LBS baselines on the held-out poses (scape_sim.evaluate.pose_model).
+
+    ``meshes`` picks what it learns from: the GT meshes (the oracle; ``pose_model.npz``,
+    ``evaluation.json``), the register stage's pose registrations (``pose_model_registered.npz``,
+    ``evaluation_registered.json``, figures under ``registered.*``), or both side by side. With
+    registered meshes only, the registered model and report are also the stage's main files."""
+    cfg = ctx.scenario.pose_model
+    out: dict = {"meshes": cfg.meshes if isinstance(cfg.meshes, str) else list(cfg.meshes)}
+    if "ground_truth" in cfg.sources:
+        out.update(_pose_model_ground_truth(ctx))
+    if "registered" in cfg.sources:
+        out.update(_pose_model_registered(ctx, main="ground_truth" not in cfg.sources))
+        if "ground_truth" in cfg.sources:
+            out.update(_oracle_on_registered_heldout(ctx))
+    return out
+
+
+def _oracle_on_registered_heldout(ctx: StageContext) -> dict:
+    """The oracle's held-out error on the held-out poses the registered model was scored on (the
+    same split less the poses whose registration did not converge), for a like-for-like figure."""
+    from scape_core.io.files import read_json
+    from scape_core.io.mesh import load_mesh
+    from scape_core.model.scape_model import ScapeModel, fit_pose
+
+    held = read_json(ctx.stage_dir / "evaluation_registered.json")["heldout"]
+    model = ScapeModel.load(ctx.stage_dir / "pose_model.npz")
+    err = [fit_pose(model, load_mesh(ctx.input("subjects") / "pose" / f"{n}.ply")[0]).errors for n in held]
+    return {"registered.oracle_heldout_scape_mean_mm": round(float(np.mean(err)) * 1e3, 3)}
+
+
+def _pose_model_ground_truth(ctx: StageContext) -> dict:
+    """The oracle: the pose model learned from the GT meshes of the pose data set."""
     from scape_core.model.scape_model import PoseLearningSettings, fit_pose
     from scape_sim.evaluate.pose_model import evaluate_pose_model
 
@@ -207,7 +238,7 @@ def stage_pose_model(ctx: StageContext) -> dict:
     write_json(ctx.stage_dir / "evaluation.json", rep)
     he = rep["heldout_error"]
     return {
-        "meshes": cfg.meshes, "n_train": len(rep["train"]), "n_heldout": len(rep["heldout"]),
+        "n_train": len(rep["train"]), "n_heldout": len(rep["heldout"]),
         "skeleton_agreement": round(rep["skeleton"]["agreement"], 4),
         **{f"heldout_{k}_mean_mm": round(v["mean_mm"], 3) for k, v in he.items()},
         **{f"heldout_{k}_p95_mm": round(v["p95_mm"], 3) for k, v in he.items()},
@@ -217,6 +248,78 @@ def stage_pose_model(ctx: StageContext) -> dict:
         "learn_seconds": round(rep["seconds"]["learn"], 2),
         "fit_ms_per_mesh": round(rep["seconds"]["fit_per_mesh"] * 1e3, 1),
         "solver": rep["solver_backend"],
+    }
+
+
+def _pose_model_registered(ctx: StageContext, main: bool = False) -> dict:
+    """The pose model learned from the register stage's pose registrations (template topology),
+    leaving out the unconverged ones, scored against the GT carried through the dense
+    correspondence (scape_sim.evaluate.pose_model.evaluate_registered_pose_model). ``main``: also
+    write the stage's main files (pose_model.npz, evaluation.json, heldout_example.npz)."""
+    from scape_core.io.files import read_json
+    from scape_core.io.mesh import load_mesh
+    from scape_core.model.scape_model import PoseLearningSettings, fit_pose
+    from scape_sim.evaluate.pose_model import evaluate_registered_pose_model
+    from scape_sim.evaluate.registration import carry, dense_correspondence
+
+    cfg = ctx.scenario.pose_model
+    data_dir, reg_dir = ctx.input("subjects"), ctx.input("register")
+    TV, TF = load_mesh(reg_dir / "template.ply")
+    rows = read_json(reg_dir / "registrations.json")["scans"]
+    regs, unconverged = {}, []
+    for r in rows:
+        kind, name = r["scan"].split("/", 1)
+        if kind != "pose":
+            continue
+        if not r.get("converged"):
+            unconverged.append(name)
+            log.warning("pose model from registrations: %s left out: its registration did not converge (%s)",
+                        name, r.get("message", ""))
+            continue
+        regs[name] = load_mesh(reg_dir / "pose" / f"{name}.ply")[0]
+    settings = PoseLearningSettings(n_parts=cfg.parts)
+    with progress_task("pose_model (registered)", unit="steps") as bar:
+        rep = evaluate_registered_pose_model(data_dir, TV, TF, regs, n_heldout=cfg.heldout,
+                                             seed=ctx.seed % (2**32), settings=settings, progress=bar)
+    rep["unconverged"] = unconverged
+    model = rep.pop("model")
+    model.save(ctx.stage_dir / "pose_model_registered.npz")
+    write_json(ctx.stage_dir / "evaluation_registered.json", rep)
+    if main:
+        model.save(ctx.stage_dir / "pose_model.npz")
+        write_json(ctx.stage_dir / "evaluation.json", rep)
+        # the first held-out pose: fitted to its registration, errors against the carried GT
+        name = rep["heldout"][0]
+        Y = regs[name]
+        gt0, gtF = load_mesh(data_dir / "pose" / "pose_000.ply")
+        face, bary, _ = dense_correspondence(TV, gt0, gtF)
+        T = carry(face, bary, load_mesh(data_dir / "pose" / f"{name}.ply")[0], gtF)
+        fits = {"scape": fit_pose(model, Y), "rigid": fit_pose(model, Y, pose_deformation=False)}
+        save_npz(ctx.stage_dir / "heldout_example.npz", name=np.array(name), target=Y,
+                 **{f"{k}_vertices": f.vertices for k, f in fits.items()},
+                 **{f"{k}_errors": np.linalg.norm(f.vertices - T, axis=1) for k, f in fits.items()})
+    he, hr, tp = rep["heldout_error"], rep["heldout_vs_registration"], rep["template_pose"]
+    p = "registered."
+    return {
+        f"{p}n_learned": rep["n_learned"], f"{p}n_left_out": rep["n_left_out"],
+        f"{p}n_unconverged": len(unconverged), f"{p}n_heldout": len(rep["heldout"]),
+        f"{p}skeleton_agreement": round(rep["skeleton"]["agreement"], 4),
+        # vs the GT carried through the dense correspondence (what the model should give)
+        **{f"{p}heldout_{k}_mean_mm": round(v["mean_mm"], 3) for k, v in he.items()},
+        **{f"{p}heldout_{k}_p95_mm": round(v["p95_mm"], 3) for k, v in he.items()},
+        f"{p}gain_vs_rigid_mm": round(he["rigid"]["mean_mm"] - he["scape"]["mean_mm"], 3),
+        # the same fits vs the registration they were fitted to (what a user can measure)
+        **{f"{p}heldout_{k}_vs_registration_mean_mm": round(v["mean_mm"], 3) for k, v in hr.items()},
+        # the held-out registrations themselves vs the carried GT (the registration's share)
+        f"{p}heldout_registration_mean_mm": round(rep["registration_error"]["mean_mm"], 3),
+        f"{p}heldout_registration_p95_mm": round(rep["registration_error"]["p95_mm"], 3),
+        # pose_000 (the template's scan) fitted to its registration
+        f"{p}template_pose_mean_mm": round(tp["vs_gt"]["mean_mm"], 3),
+        f"{p}template_pose_vs_registration_mean_mm": round(tp["vs_registration"]["mean_mm"], 3),
+        f"{p}template_registration_mean_mm": round(tp["registration_vs_gt"]["mean_mm"], 3),
+        f"{p}train_scape_mean_mm": round(rep["train_error"]["scape"]["mean_mm"], 3),
+        f"{p}train_registration_mean_mm": round(rep["train_error"]["registration"]["mean_mm"], 3),
+        f"{p}learn_seconds": round(rep["seconds"]["learn"], 2),
     }
 
 
@@ -394,8 +497,11 @@ STAGES: list[Stage] = [
     Stage("scan", stage_scan, lambda s: s.scan, lambda s: s.scan is not None, needs=("subjects",)),
     Stage("register", stage_register, lambda s: s.register, lambda s: s.register is not None,
           needs=("subjects", "scan")),
-    Stage("pose_model", stage_pose_model, lambda s: s.pose_model, lambda s: s.pose_model is not None,
-          needs=("subjects",)),
+    # learning from registrations reads the register stage (Scenario.validate requires it); its
+    # configuration joins the key then, so the GT-only key is unchanged
+    Stage("pose_model", stage_pose_model,
+          lambda s: (s.pose_model, s.register) if "registered" in s.pose_model.sources else s.pose_model,
+          lambda s: s.pose_model is not None, needs=("subjects",)),
     # the error renders are the report's: made only when the report renders (report.renders > 0)
     Stage("completion", stage_completion, lambda s: (s.completion, s.report.renders > 0),
           lambda s: s.completion is not None,

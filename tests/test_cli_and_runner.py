@@ -138,3 +138,41 @@ def test_report_escapes_names_from_data(tmp_path):
 
 def test_input_error_is_a_value_error():
     assert issubclass(ConfigError, InputError) and issubclass(InputError, ValueError)
+
+
+_RPM = ("[subjects]\nposes = 12\nbodies = 0\n[scan]\ndatasets = ['pose']\n"
+        "[register]\ndatasets = ['pose']\nmax_scans = {max_scans}\n[pose_model]\nmeshes = {meshes}\nheldout = 4\n")
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (_RPM.format(max_scans=4, meshes="'registered'"),
+         (r"pose_model.meshes: registered learns from the registrations of all 12 pose scans .* "
+          r"register.max_scans = 4 registers only 4 of them")),
+        (_RPM.format(max_scans=11, meshes="['ground_truth', 'registered']"), r"registers only 11 of them"),
+        ("[subjects]\nposes = 12\n[pose_model]\nmeshes = 'registered'\n",
+         r"pose_model.meshes: registered needs the \[register\] stage"),
+        ("[pose_model]\nmeshes = ['registered', 'registered']\n", r"pose_model.meshes: names a source twice"),
+        ("[pose_model]\nmeshes = []\n", r"pose_model.meshes: needs ground_truth, registered or both"),
+        ("[pose_model]\nmeshes = 'scans'\n", r"pose_model.meshes"),
+    ],
+)
+def test_pose_model_from_registrations_needs_every_pose_scan_registered(tmp_path, text, message):
+    with pytest.raises(ConfigError, match=message):
+        load_scenario(_write(tmp_path, text))
+
+
+def test_pose_model_from_registrations_config_accepts_all_scans():
+    for max_scans in (0, 12, 40):
+        scn = load_scenario(_write_tmp(_RPM.format(max_scans=max_scans, meshes="['ground_truth', 'registered']")))
+        assert scn.pose_model.sources == ("ground_truth", "registered")
+    assert load_scenario(REPO / "scenarios" / "quickstart.toml").pose_model.sources == ("ground_truth",)
+
+
+def _write_tmp(text: str) -> Path:
+    import tempfile
+
+    p = Path(tempfile.mkdtemp()) / "s.toml"
+    p.write_text(text)
+    return p

@@ -345,3 +345,116 @@ def test_learning_is_deterministic(learned, tmp_path):
     res = CliRunner().invoke(app, ["learn-pose", str(learned["dir"] / "pose"), "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert out.read_bytes() == learned["model_path"].read_bytes()
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning from registrations, evaluated through the dense correspondence (issue 42)
+# ---------------------------------------------------------------------------------------------
+
+
+def _gt_as_registrations(d):
+    """The GT meshes as 'registrations' of a template equal to GT pose_000: the carried truth is
+    then the GT itself."""
+    from pathlib import Path
+
+    X, F, Ys, names = load_registered_meshes(d / "pose", d / "pose" / "pose_000.ply")
+    return X, F, Ys, {Path(n).stem: Y for n, Y in zip(names, Ys)}
+
+
+def _learn_is(monkeypatch, model):
+    """Replace the learning (seconds) by the fixture's model; returns the list of training sets seen."""
+    import scape_sim.evaluate.pose_model as pm
+
+    seen = []
+    monkeypatch.setattr(pm, "learn_pose_model", lambda X, F, Ys, *a, **k: seen.append(np.array(Ys)) or model)
+    return seen
+
+
+def test_registered_evaluation_of_gt_meshes_equals_the_gt_path(learned, monkeypatch):
+    from scape_sim.evaluate.pose_model import evaluate_registered_pose_model, heldout_split, skeleton_agreement
+    from scape_sim.subjects import DatasetTruth
+
+    model = learned["model"]
+    seen = _learn_is(monkeypatch, model)
+    X, F, Ys, regs = _gt_as_registrations(learned["dir"])
+    rep = evaluate_registered_pose_model(learned["dir"], X, F, regs, n_heldout=4, seed=0)
+    train, held = heldout_split(len(Ys), 4, 0)                     # the GT path's split
+    assert rep["train"] == [f"pose_{i:03d}" for i in train] and rep["heldout"] == [f"pose_{i:03d}" for i in held]
+    assert np.array_equal(seen[0], Ys[train]) and rep["n_learned"] == len(train) and rep["n_left_out"] == 0
+    for key, pd in (("scape", True), ("rigid", False)):
+        want = np.mean([fit_pose(model, Ys[i], pose_deformation=pd).errors for i in held]) * 1e3
+        assert rep["heldout_error"][key]["mean_mm"] == pytest.approx(want, rel=1e-6, abs=1e-6)
+        assert rep["heldout_vs_registration"][key]["mean_mm"] == pytest.approx(want, rel=1e-6, abs=1e-6)
+    assert rep["registration_error"]["max_mm"] < 1e-6
+    assert rep["template_pose"]["vs_gt"]["mean_mm"] == pytest.approx(fit_pose(model, Ys[0]).errors.mean() * 1e3,
+                                                                    rel=1e-6)
+    gt_parts = DatasetTruth.load(learned["dir"] / "truth" / "pose.npz").face_parts
+    assert rep["skeleton"]["agreement"] == pytest.approx(skeleton_agreement(model.face_parts, gt_parts).overall)
+
+
+def test_pose_model_stage_leaves_out_unconverged_registrations(learned, monkeypatch, tmp_path):
+    from scape_core.io.files import read_json, write_json
+    from scape_sim.evaluate.pose_model import heldout_split
+    from scape_sim.scenario import PoseModelConfig, RegisterConfig, ScanConfig, Scenario
+    from scape_sim.stage import StageContext
+    from scape_sim.stages import stage_pose_model
+
+    seen = _learn_is(monkeypatch, learned["model"])
+    X, F, Ys, regs = _gt_as_registrations(learned["dir"])
+    train, held = heldout_split(len(Ys), 4, 0)
+    bad = {f"pose_{train[3]:03d}", f"pose_{held[1]:03d}"}        # one training pose, one held-out pose
+    reg = tmp_path / "register"
+    save_ply(reg / "template.ply", X, F)
+    for name, Y in regs.items():
+        save_ply(reg / "pose" / f"{name}.ply", Y, F)
+    write_json(reg / "registrations.json", {"scans": [{"scan": f"pose/{n}", "converged": n not in bad,
+                                                       "message": "test"} for n in regs]})
+    scn = Scenario(scan=ScanConfig(), register=RegisterConfig(), pose_model=PoseModelConfig(meshes="registered"))
+    sdir = tmp_path / "pose_model"
+    sdir.mkdir()
+    m = stage_pose_model(StageContext(scn, tmp_path, sdir, {"subjects": learned["dir"], "register": reg}, seed=0))
+    assert m["registered.n_learned"] == len(train) - 1 and m["registered.n_left_out"] == 2
+    assert m["registered.n_unconverged"] == 2 and m["registered.n_heldout"] == 3
+    assert len(seen[0]) == len(train) - 1
+    rep = read_json(sdir / "evaluation_registered.json")
+    assert set(rep["left_out"] + rep["heldout_left_out"]) == bad and not bad & set(rep["train"] + rep["heldout"])
+    assert m["registered.heldout_registration_mean_mm"] < 1e-6
+    # registered only: its model and report are the stage's main files too (the report reads them)
+    for f in ("pose_model.npz", "evaluation.json", "heldout_example.npz", "pose_model_registered.npz"):
+        assert (sdir / f).exists()
+
+
+@pytest.mark.slow
+def test_registered_learning_from_gt_meshes_equals_the_gt_path(learned):
+    """The real learning (no stand-in): GT meshes as registrations give the GT path's figures."""
+    from scape_sim.evaluate.pose_model import evaluate_pose_model, evaluate_registered_pose_model
+
+    X, F, _, regs = _gt_as_registrations(learned["dir"])
+    gt = evaluate_pose_model(learned["dir"], n_heldout=4, seed=0)
+    rep = evaluate_registered_pose_model(learned["dir"], X, F, regs, n_heldout=4, seed=0)
+    for key in ("scape", "rigid"):
+        assert rep["heldout_error"][key]["mean_mm"] == pytest.approx(gt["heldout_error"][key]["mean_mm"], rel=1e-6)
+    assert rep["skeleton"]["agreement"] == pytest.approx(gt["skeleton"]["agreement"])
+
+
+@pytest.mark.slow
+def test_registered_pose_model_scenario_end_to_end(tmp_path):
+    """scenarios/registered_pose_model.toml (about 4-5 minutes on 2 cores; renders off)."""
+    import dataclasses
+    from pathlib import Path
+
+    from scape_sim.runner import run_scenario
+    from scape_sim.scenario import ReportConfig, load_scenario
+
+    scn = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "registered_pose_model.toml")
+    scn = dataclasses.replace(scn, report=ReportConfig(renders=0))
+    m = run_scenario(scn, tmp_path / "run")["stages"]["pose_model"]["metrics"]
+    assert m["registered.n_learned"] >= 7
+    assert m["registered.n_learned"] + m["registered.n_heldout"] + m["registered.n_left_out"] == 12
+    assert m["registered.n_left_out"] == m["registered.n_unconverged"]
+    for k in ("heldout_scape_mean_mm", "heldout_rigid_mean_mm", "heldout_registration_mean_mm",
+              "template_pose_mean_mm", "oracle_heldout_scape_mean_mm"):
+        assert 0 < m[f"registered.{k}"] < 100, k
+    assert m["registered.template_pose_mean_mm"] < 3.0                       # 1.6 mm at seed 0
+    assert m["registered.heldout_scape_mean_mm"] < m["registered.heldout_rigid_mean_mm"]
+    assert m["heldout_scape_mean_mm"] > 0                                    # the oracle, unchanged names

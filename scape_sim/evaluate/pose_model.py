@@ -279,3 +279,129 @@ def format_report(rep: dict) -> str:
     lines.append(f"learning {s['learn']:.1f} s from {len(rep['train'])} meshes; fit {s['fit_per_mesh'] * 1e3:.0f} ms/mesh; "
                  f"solver {rep['solver_backend']}")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning from the testbed's own registrations, evaluated through the dense correspondence
+# ---------------------------------------------------------------------------------------------
+
+
+def carried_face_parts(template_V: np.ndarray, template_F: np.ndarray, gt_template_V: np.ndarray,
+                       gt_F: np.ndarray, gt_face_parts: np.ndarray) -> np.ndarray:
+    """(m_t,) GT part of every template face (evaluation only): the part of the GT face on which
+    the closest point of the template face's centroid lands (GT template pose)."""
+    from scape_sim.evaluate.registration import dense_correspondence
+
+    centroids = np.asarray(template_V, float)[np.asarray(template_F)].mean(axis=1)
+    face, _, _ = dense_correspondence(centroids, gt_template_V, gt_F)
+    return np.asarray(gt_face_parts)[face]
+
+
+def evaluate_registered_pose_model(data_dir: str | Path, template_V: np.ndarray, template_F: np.ndarray,
+                                   registrations: dict[str, np.ndarray], n_heldout: int = 10, seed: int = 0,
+                                   settings: PoseLearningSettings = PoseLearningSettings(),
+                                   progress: Callable[[int, int, str], None] | None = None) -> dict:
+    """Learn the pose model from registrations and evaluate it against the carried GT.
+
+    ``data_dir``: the subjects folder (GT pose meshes ``pose/*.ply``, ``truth/pose.npz``);
+    ``template_V`` (n, 3) m, ``template_F``: the register stage's template (made from the scan of
+    pose_000); ``registrations``: pose name (``pose_007``) -> (n, 3) m registered vertices in the
+    template's topology, only the ones to learn from (the caller leaves unconverged ones out).
+    The split is :func:`heldout_split` on the pose indices (the same as the GT path's); the
+    training poses without a registration are left out (``left_out``); pose_000 is always in
+    training (its registration, or the template itself when it has none).
+
+    The truth of a template-topology mesh of pose i is ``carry(face, bary, GT_i)`` with
+    ``dense_correspondence(template, GT_0)``. Each held-out pose is fitted (:func:`fit_pose`) to
+    its *registration*; reported (mm, per-vertex): ``heldout_error`` {scape, rigid} vs the carried
+    GT, ``heldout_vs_registration`` {scape, rigid} vs the registration itself, ``registration_error``
+    the held-out registrations vs the carried GT, ``template_pose`` pose_000's fit to its
+    registration vs its carried GT, ``train_error`` {scape} vs the carried GT. Skeleton agreement
+    against the GT parts carried to the template faces (:func:`carried_face_parts`)."""
+    from scape_sim.evaluate.registration import carry, dense_correspondence
+    from scape_sim.subjects import PARTS, DatasetTruth
+
+    data_dir = Path(data_dir)
+    truth = DatasetTruth.load(data_dir / "truth" / "pose.npz")
+    _, gtF, GT, names = load_registered_meshes(data_dir / "pose", data_dir / "pose" / "pose_000.ply")
+    names = [Path(n).stem for n in names]
+    X = np.asarray(template_V, np.float64)
+    F = np.asarray(template_F, np.int64)
+    train_all, held_all = heldout_split(len(GT), n_heldout, seed)
+    have = {n: np.asarray(v, np.float64) for n, v in registrations.items()}
+    bad = [n for n, v in have.items() if v.shape != X.shape]
+    if bad:
+        raise InputError(f"registrations {', '.join(bad)}: not in the template's topology ({len(X)} vertices)")
+    Y = {}
+    for i in train_all:
+        if names[i] in have:
+            Y[i] = have[names[i]]
+        elif i == 0:
+            log.info("pose model from registrations: %s has no registration to learn from; the template "
+                     "itself stands for it", names[0])
+            Y[i] = X
+    train = np.array([i for i in train_all if i in Y])
+    left_out = [names[i] for i in train_all if i not in Y]
+    held = np.array([i for i in held_all if names[i] in have])
+    held_left_out = [names[i] for i in held_all if names[i] not in have]
+    for n in left_out + held_left_out:
+        log.info("pose model from registrations: %s left out (no converged registration)", n)
+    if len(held) == 0:
+        raise InputError("pose model from registrations: no held-out pose has a converged registration")
+    n_steps = 3 + len(held) + 1
+
+    def step(done: int, what: str) -> None:
+        if progress:
+            progress(done, n_steps, what)
+
+    face, bary, _ = dense_correspondence(X, GT[0], gtF)
+    T = np.stack([carry(face, bary, G, gtF) for G in GT])                  # (N, n, 3) truth per pose
+    vparts = np.asarray(truth.face_parts)[face]                             # GT part of each template vertex
+    t0 = time.perf_counter()
+    model = learn_pose_model(X, F, np.stack([Y[i] for i in train]), settings, where="registered pose meshes",
+                             progress=lambda done, _, what: step(done, what))
+    t_learn = time.perf_counter() - t0
+    tparts = carried_face_parts(X, F, GT[0], gtF, truth.face_parts)
+    agree = skeleton_agreement(model.face_parts, tparts)
+    model.solver  # factor once
+    vs_gt = {"scape": [], "rigid": []}
+    vs_reg = {"scape": [], "rigid": []}
+    reg_err = []
+    t_syn = 0.0
+    for k, i in enumerate(held):
+        step(3 + k, f"held-out pose {names[i]}")
+        R = have[names[i]]
+        t1 = time.perf_counter()
+        fs = fit_pose(model, R)
+        t_syn += time.perf_counter() - t1
+        fr = fit_pose(model, R, pose_deformation=False)
+        for key, f in (("scape", fs), ("rigid", fr)):
+            vs_gt[key].append(np.linalg.norm(f.vertices - T[i], axis=1))
+            vs_reg[key].append(f.errors)
+        reg_err.append(np.linalg.norm(R - T[i], axis=1))
+    step(n_steps, "done")
+    f0 = fit_pose(model, Y[0])
+    train_err = np.stack([np.linalg.norm(fit_pose(model, Y[i]).vertices - T[i], axis=1) for i in train])
+    train_reg_err = np.stack([np.linalg.norm(Y[i] - T[i], axis=1) for i in train])
+
+    def st(e) -> dict:
+        return _stats(np.atleast_2d(np.stack(e) if isinstance(e, list) else e), vparts, PARTS)
+    return {
+        "data": str(data_dir), "meshes": "registered", "n_poses": len(GT),
+        "train": [names[i] for i in train], "heldout": [names[i] for i in held], "seed": seed,
+        "left_out": left_out, "heldout_left_out": held_left_out,
+        "n_learned": len(train), "n_left_out": len(left_out) + len(held_left_out),
+        "skeleton": {"agreement": agree.overall, "per_part": agree.per_part, "n_parts": model.n_parts,
+                     "mapping": agree.mapping, "vs": "GT parts carried to the template faces"},
+        "heldout_error": {k: st(v) for k, v in vs_gt.items()},
+        "heldout_vs_registration": {k: st(v) for k, v in vs_reg.items()},
+        "registration_error": st(reg_err),
+        "template_pose": {"vs_gt": st(np.linalg.norm(f0.vertices - T[0], axis=1)),
+                          "vs_registration": st(f0.errors),
+                          "registration_vs_gt": st(np.linalg.norm(Y[0] - T[0], axis=1))},
+        "train_error": {"scape": st(train_err), "registration": st(train_reg_err)},
+        "seconds": {"learn": t_learn, "fit_per_mesh": t_syn / len(held),
+                    **{f"learn_{k}": v for k, v in model.settings.get("seconds", {}).items()}},
+        "solver_backend": model.solver.backend,
+        "model": model,
+    }
