@@ -51,9 +51,10 @@ def held_out_pose(name: str, seed: int):
     return named_pose(name)
 
 
-def held_out_person(seed: int, subject: int, pose_name: str, tissue: float = 1.0):
+def held_out_person(seed: int, subject: int, pose_name: str, tissue: float = 1.0, heading_deg: float = 0.0):
     """A person who is in neither training set (own random stream) in a held-out pose
-    (:func:`held_out_pose`): (vertices (n, 3), faces (m, 3), part rotations (16, 3, 3))."""
+    (:func:`held_out_pose`), turned by ``heading_deg`` about the vertical axis (0: facing -y,
+    the sensor): (vertices (n, 3), faces (m, 3), part rotations (16, 3, 3))."""
     import numpy as np
 
     from scape_sim.subjects import body_model, sample_body_phenotypes
@@ -61,7 +62,7 @@ def held_out_person(seed: int, subject: int, pose_name: str, tissue: float = 1.0
     model = body_model()
     ph = sample_body_phenotypes(subject + 1, np.random.default_rng([seed, 104729]), model.local_change_labels)[subject]
     rest = model.rest_shape(ph)
-    inst = model.pose(rest, held_out_pose(pose_name, seed), tissue)
+    inst = model.pose(rest, held_out_pose(pose_name, seed), tissue, heading_deg=float(heading_deg))
     return inst.vertices, model.faces, inst.part_rotations
 
 
@@ -106,10 +107,11 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
     case keys: level (name), rig (a rig name, or ``{"toml": TEXT, "source": NAME}`` for a custom
     rig: :func:`case_rig`), heads (list or None), fov (0..1], occluders (list of dicts for
     :class:`scape_sim.scanner.rig.Occluder`), noise_sigma (m or None for the rig's), subject
-    (int), pose (library name), seed (int), tissue (float).
+    (int), pose (library name), seed (int), tissue (float), heading_deg (the person's heading
+    relative to the rig, deg; default 0: facing -y).
     model: the bytes of a SCAPE model file with a shape space (the sweep's shared input): with
     it, the scan is completed and the completion error measured (scape_sim.evaluate.completion).
-    Returns the case's identity plus coverage (GT surface share sampled), missing
+    Returns the case's identity (with heading_deg) plus coverage (GT surface share sampled), missing
     (1 - coverage), points, and completion figures when a model was given.
     """
     import dataclasses
@@ -124,7 +126,9 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
     if model is not None and not isinstance(model, (bytes, bytearray, memoryview)):
         raise InputError(f"model: expected the bytes of a SCAPE model file, got {type(model).__name__}")
     rig = case_rig(case["rig"])
-    V, F, _ = held_out_person(int(case["seed"]), int(case["subject"]), case["pose"], float(case.get("tissue", 1.0)))
+    heading = float(case.get("heading_deg", 0.0))
+    V, F, _ = held_out_person(int(case["seed"]), int(case["subject"]), case["pose"], float(case.get("tissue", 1.0)),
+                              heading_deg=heading)
     if case.get("heads"):
         rig = rig.with_heads(list(case["heads"]))
     if float(case.get("fov", 1.0)) != 1.0:
@@ -135,7 +139,7 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
     if case.get("noise_sigma") is not None:
         rig = dataclasses.replace(rig, noise=dataclasses.replace(rig.noise, range_sigma=float(case["noise_sigma"])))
     scan, truth = scan_mesh(V, F, rig, seed=int(case["seed"]) + 17 * int(case["subject"]))
-    out = {"level": case["level"], "subject": int(case["subject"]), "pose": case["pose"],
+    out = {"level": case["level"], "subject": int(case["subject"]), "pose": case["pose"], "heading_deg": heading,
            "coverage": float(truth.coverage), "missing": float(1.0 - truth.coverage), "points": int(scan.n_points)}
     if model is not None:
         from scape_sim.evaluate.completion import complete_and_evaluate  # issue 6
@@ -146,7 +150,8 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
 
 
 def sweep_cases(scenario: Any, seed: int, model: str | Path | None = None) -> tuple[list[dict], dict[str, Any]]:
-    """The cases of a scenario's ``[sweep]`` for :func:`scan_case` (levels x subjects x poses;
+    """The cases of a scenario's ``[sweep]`` for :func:`scan_case` (levels x subjects x poses x
+    headings, in that order; the headings of ``SweepConfig.heading_list(seed)``;
     ``seed``: the sweep stage's seed) and the sweep's shared inputs, read here, on the
     submitting machine: custom rig files go into
     the cases as their text, the SCAPE model file at ``model`` (None: no completion) into
@@ -156,15 +161,17 @@ def sweep_cases(scenario: Any, seed: int, model: str | Path | None = None) -> tu
 
     cfg = scenario.sweep
     rigs = {lv.rig: rig_for_case(lv.rig, resolve_rig(scenario, lv.rig)) for lv in cfg.levels}
+    headings = cfg.heading_list(seed)
     cases = []
     for lv in cfg.levels:
         for subj in range(cfg.subjects):
             for pose in cfg.poses:
-                cases.append({"level": lv.name, "rig": rigs[lv.rig],
-                              "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
-                              "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
-                              "subject": subj, "pose": pose, "seed": seed % (2**31),
-                              "tissue": scenario.subjects.tissue})
+                for heading in headings:
+                    cases.append({"level": lv.name, "rig": rigs[lv.rig],
+                                  "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
+                                  "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
+                                  "subject": subj, "pose": pose, "heading_deg": heading, "seed": seed % (2**31),
+                                  "tissue": scenario.subjects.tissue})
     shared: dict[str, Any] = {}
     if model is not None:
         from scape_core.validate import read_bytes

@@ -498,7 +498,8 @@ def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -
 
     name = "sweep.png"
     image(img_dir, name, ("sweep",), {}, make)
-    cols = ["level", "subject", "pose", "missing", "points"] + (
+    turned = len({c.get("heading_deg", 0.0) for c in cases}) > 1
+    cols = ["level", "subject", "pose"] + (["heading_deg"] if turned else []) + ["missing", "points"] + (
         ["mean_error_mm", "p95_error_mm", "seen_mean_mm", "unseen_mean_mm"] if completed else [])
     caption = ("Completion error against the missing surface, one point per case" if completed else
                "Scan size against the missing surface, one point per case (no SCAPE model in this run: "

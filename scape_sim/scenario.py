@@ -184,7 +184,7 @@ class SweepLevel:
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """A grid of independent cases (levels x subjects x poses), run in parallel on dask."""
+    """A grid of independent cases (levels x subjects x poses x headings), run in parallel on dask."""
 
     kind: str = field(default="occlusion", metadata=spec(choices=("occlusion", "noise")))
     levels: tuple[SweepLevel, ...] = field(default=(SweepLevel(),), metadata=spec(doc="the sweep's levels"))
@@ -196,8 +196,36 @@ class SweepConfig:
     workers: int = field(default=2, metadata=spec(min=1, max=256, doc="local dask worker processes"))
     complete: bool = field(default=True, metadata=spec(
         doc="complete every scan with the run's SCAPE model (needs the shape_model stage)"))
+    headings: tuple[float, ...] | str = field(default=(0.0,), metadata=spec(
+        min=-360.0, max=360.0,
+        doc="the person's heading relative to the rig (deg about the vertical axis; 0 = facing -y): a list "
+            "of numbers in [-360, 360], or \"full_circle\": n_headings evenly spaced over 360 deg from a "
+            "seeded random offset"))
+    n_headings: int = field(default=4, metadata=spec(min=1, max=72, doc="headings of \"full_circle\""))
+
+    def heading_list(self, seed: int) -> list[float]:
+        """The sweep's headings (deg): the list as given, or for ``"full_circle"`` ``n_headings``
+        evenly spaced over 360 deg from an offset in [0, 360 / n_headings) drawn from ``seed``
+        (the sweep stage's), so the cases do not sit on a lattice of the rig's symmetry."""
+        if isinstance(self.headings, str):
+            import numpy as np
+
+            step = 360.0 / self.n_headings
+            offset = float(np.random.default_rng([int(seed) % (2**31), 36011]).uniform(0.0, step))
+            return [round(offset + i * step, 3) for i in range(self.n_headings)]
+        return [float(h) for h in self.headings]
 
     def validate(self) -> None:
+        if isinstance(self.headings, str):
+            if self.headings != "full_circle":
+                raise ConfigError(f"sweep.headings: {self.headings!r} is not allowed; allowed: a list of numbers "
+                                  f"(deg, in [-360, 360]) or \"full_circle\"")
+        else:
+            if not self.headings:
+                raise ConfigError("sweep.headings: needs at least one heading (default: [0.0])")
+            turns = [h % 360.0 for h in self.headings]
+            if len(set(turns)) != len(turns):
+                raise ConfigError(f"sweep.headings: {list(self.headings)} names a heading twice (modulo 360 deg)")
         if self.scheduler not in ("serial", "local", "cluster"):
             hint = (" (a scenario file may not name a network address: use scheduler = \"cluster\" and give "
                     "the address to scape run --scheduler, or set DASK_SCHEDULER_ADDRESS)"

@@ -324,8 +324,9 @@ def _pose_model_registered(ctx: StageContext, main: bool = False) -> dict:
 
 
 def stage_sweep(ctx: StageContext) -> dict:
-    """A grid of held-out scans (levels x subjects x poses) on dask; with a SCAPE model from
-    the run, each scan is completed and its error measured (scape_sim.cases.scan_case)."""
+    """A grid of held-out scans (levels x subjects x poses x headings) on dask; with a SCAPE model
+    from the run, each scan is completed and its error measured (scape_sim.cases.scan_case).
+    With several headings the metrics add ``LEVEL.hI.*`` (heading I of ``headings_deg``)."""
     from scape_sim.cases import scan_case, sweep_cases
     from scape_sim.sweep import run_cases
 
@@ -346,12 +347,22 @@ def stage_sweep(ctx: StageContext) -> dict:
     out = {"kind": cfg.kind, "n_cases": len(results), "scheduler": cfg.scheduler,
            "seconds_per_case": round((time.time() - t0) / max(1, len(results)), 2),
            "completed": bool(cases and shared.get("model"))}
-    for lv in cfg.levels:
-        rows = [r for r in results if r["level"] == lv.name]
-        out[f"{lv.name}.missing_mean"] = round(float(np.mean([r["missing"] for r in rows])), 4)
+    headings = cfg.heading_list(ctx.seed)
+    if len(headings) > 1:
+        out["headings_deg"] = headings
+
+    def figures(prefix: str, rows: list[dict]) -> None:
+        out[f"{prefix}.missing_mean"] = round(float(np.mean([r["missing"] for r in rows])), 4)
         errs = [r["mean_error_mm"] for r in rows if "mean_error_mm" in r]
         if errs:
-            out[f"{lv.name}.completion_mean_mm"] = round(float(np.mean(errs)), 3)
+            out[f"{prefix}.completion_mean_mm"] = round(float(np.mean(errs)), 3)
+
+    for lv in cfg.levels:
+        rows = [r for r in results if r["level"] == lv.name]
+        figures(lv.name, rows)                 # over every heading
+        if len(headings) > 1:                  # and per heading, by its index (names stable across seeds)
+            for i, h in enumerate(headings):
+                figures(f"{lv.name}.h{i}", [r for r in rows if r["heading_deg"] == h])
     return out
 
 

@@ -770,3 +770,34 @@ def test_wbx_scan_of_the_template_body():
         for a, b in zip(scans[0].range_grids, s.range_grids):
             both = np.isfinite(a) & np.isfinite(b)
             assert np.abs(a[both].astype(float) - b[both]).max() < 1e-5
+
+
+def test_cli_heading_turns_the_mesh_and_the_truth_follows(tmp_path, person):
+    """``scape scan --heading 90`` turns the person a quarter about z before placement: the scan's
+    transform (GT frame -> scan frame) holds the turn, the scan differs from heading 0, and the GT
+    vertices mapped by the transform, at the truth's faces and barycentrics, lie on the scan points."""
+    from scape_sim.markers import apply_transform
+    from scape_sim.scanner.placement import heading_rotation
+
+    src = tmp_path / "p.ply"
+    person.export(src)
+    V = np.asarray(person.vertices, float)
+    F = np.asarray(person.faces)
+    scans = {}
+    for deg in (0, 90):
+        out = tmp_path / f"h{deg}"
+        res = _run_cli(["scan", str(src), "--rig", "kinect_v1_front", "--out", str(out), "--heading", str(deg),
+                        "--noise-free", "--no-coverage"])
+        assert res.exit_code == 0, res.output
+        s, t = Scan.load(out / "p.ply"), ScanTruth.load(out / "p.truth.npz")
+        assert np.allclose(s.transform[:3, :3], heading_rotation(deg), atol=1e-12)
+        on = t.face_id >= 0
+        Vs = apply_transform(V, s.transform)
+        P = np.einsum("nk,nkd->nd", t.bary[on], Vs[F[t.face_id[on]]])
+        assert np.abs(P - t.gt_points[on]).max() < 1e-5
+        assert np.median(np.linalg.norm(P - s.points[on], axis=1)) < 2e-3      # noise-free: quantization only
+        scans[deg] = s
+    assert np.allclose(heading_rotation(90) @ [0, -1, 0], [1, 0, 0])             # facing -y turns to face +x
+    assert scans[0].n_points != scans[90].n_points
+    res = _run_cli(["scan", str(src), "--out", str(tmp_path / "bad"), "--heading", "400"])
+    assert res.exit_code == 2 and "--heading: expected a finite number >= -360 and <= 360" in res.output

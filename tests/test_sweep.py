@@ -400,3 +400,65 @@ def test_a_sweep_completes_on_dask_processes_with_the_model_sent_as_bytes(dask_p
     assert [r["level"] for r in results] == ["wbx_narrow", "custom"]
     assert all(r["mean_error_mm"] > 0 and "unseen_mean_mm" in r for r in results)
     assert metrics["completed"] is True and "custom.completion_mean_mm" in metrics
+
+
+# ------------------------------------------------------------------ the person's heading relative to the rig
+def _sweep_scenario(tmp_path, sweep: str):
+    from scape_sim.scenario import load_scenario
+
+    p = tmp_path / "s.toml"
+    p.write_text('name = "h"\nseed = 3\n[sweep]\ncomplete = false\nsubjects = 2\nposes = ["squat"]\n' + sweep
+                 + '[[sweep.levels]]\nname = "a"\n[[sweep.levels]]\nname = "b"\nfov = 0.5\n')
+    return load_scenario(p)
+
+
+@pytest.mark.parametrize("value, message", [
+    ("[400.0]", r"sweep.headings: 400.0 is out of range; must be <= 360"),
+    ("[-361]", r"sweep.headings: -361.0 is out of range"),
+    ('"half_circle"', r"sweep.headings: 'half_circle' is not allowed; allowed: a list of numbers"),
+    ("[]", r"sweep.headings: needs at least one heading"),
+    ("[0, 90, 360]", r"sweep.headings: .* names a heading twice"),
+    ('["north"]', r"sweep.headings: expected list of number or string"),
+    ("true", r"sweep.headings: expected list of number or string"),
+])
+def test_sweep_headings_are_validated(tmp_path, value, message):
+    from scape_sim.config import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        _sweep_scenario(tmp_path, f"headings = {value}\n")
+
+
+def test_the_sweep_grid_has_a_heading_axis(tmp_path):
+    """levels x subjects x poses x headings, every case with its heading_deg; the default is one
+    heading, 0 (facing the sensor); "full_circle" spaces n_headings over 360 deg from a seeded
+    offset that is off the 90-degree lattice."""
+    import itertools
+
+    from scape_sim.cases import sweep_cases
+
+    cases, _ = sweep_cases(_sweep_scenario(tmp_path, ""), seed=7)
+    assert len(cases) == 2 * 2 * 1 and {c["heading_deg"] for c in cases} == {0.0}
+    cases, _ = sweep_cases(_sweep_scenario(tmp_path, "headings = [0, 90.5, -45]\n"), seed=7)
+    assert len(cases) == 2 * 2 * 1 * 3
+    assert [c["heading_deg"] for c in cases[:3]] == [0.0, 90.5, -45.0]
+    assert [(c["level"], c["subject"]) for c in cases[:4]] == [("a", 0)] * 3 + [("a", 1)]
+    scn = _sweep_scenario(tmp_path, 'headings = "full_circle"\nn_headings = 6\n')
+    cases, _ = sweep_cases(scn, seed=7)
+    hs = [c["heading_deg"] for c in cases[:6]]
+    assert len(cases) == 2 * 2 * 6 and hs == scn.sweep.heading_list(7)
+    assert 0.0 < hs[0] < 60.0 and hs[0] % 90 != 0
+    assert [round(b - a, 6) for a, b in itertools.pairwise(hs)] == [60.0] * 5
+    assert scn.sweep.heading_list(8) != hs and scn.sweep.heading_list(7) == hs      # seeded
+
+
+def test_a_turned_person_gives_another_scan_and_the_result_says_its_heading():
+    """scan_case with heading_deg 90 scans the same person turned a quarter: another scan, the
+    heading in the result; without the key, the person faces the sensor (heading 0)."""
+    from scape_sim.cases import scan_case
+
+    case = {"level": "front", "rig": "kinect_v1_front", "subject": 0, "pose": "squat", "seed": 4, "tissue": 0.0}
+    r0 = scan_case(case)
+    r90 = scan_case({**case, "heading_deg": 90.0})
+    assert r0["heading_deg"] == 0.0 and r90["heading_deg"] == 90.0
+    assert r90["points"] != r0["points"] and r90["coverage"] != r0["coverage"]
+    assert {k: v for k, v in r90.items() if k != "heading_deg"}.keys() == {k for k in r0 if k != "heading_deg"}

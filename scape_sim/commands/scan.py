@@ -3,7 +3,8 @@
 For every input mesh ``NAME`` it writes, in ``--out``:
 
 * ``NAME.ply``       the scan (points, normals, head id, confidence, grid row/col, range),
-* ``NAME.json``      its sidecar (rig, settings, backend that ran, the 4x4 placement transform),
+* ``NAME.json``      its sidecar (rig, settings, backend that ran, the 4x4 placement transform:
+  input frame -> scan frame, ``--up``, ``--heading`` and the placement),
 * ``NAME.truth.npz`` the ground truth of every sample (evaluation only).
 """
 
@@ -50,6 +51,8 @@ def scan(
                                 "scalar_rgb (default: $SCAPE_MITSUBA_VARIANT, else cuda_ad_rgb on a GPU, else llvm_ad_rgb)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the noise (same seed, same scan)."),
     up: str = typer.Option("z", "--up", help="Up axis of the input: x, y or z (see docs/scanner.md)."),
+    heading: float = typer.Option(0.0, "--heading", help="Turn the mesh by DEG about the vertical axis (after --up, "
+                                  "before placement; 90: a person facing -y faces +x); kept in the scan's transform."),
     place: bool = typer.Option(True, "--place/--no-place", help="Put the lowest point on the floor and centre x, y."),
     heads: str = typer.Option(None, "--heads", help="Comma-separated head names to keep on (others off)."),
     fov: float = typer.Option(1.0, "--fov", help="Field of view fraction (0, 1] of every head."),
@@ -67,6 +70,7 @@ def scan(
     if up not in ("x", "y", "z"):
         raise InputError(f"--up {up!r}: allowed x, y, z")
     check_real("--fov", fov, 0.0, 1.0, low_open=True)
+    check_real("--heading", heading, -360.0, 360.0)
     check_seed("--seed", seed)
     check_output_dir(out)
     requested_variant(variant)  # an unknown name fails before any work
@@ -85,7 +89,7 @@ def scan(
     with progress_task(f"scan ({r.name})", len(meshes), "scans") as bar:
         for i, (f, V, F) in enumerate(meshes):
             bar.update(i, what=f.name)
-            Vw, T = place_mesh(V, up=up, place=place)
+            Vw, T = place_mesh(V, up=up, place=place, heading_deg=heading)
             height = float(Vw[:, 2].max() - Vw[:, 2].min())
             if height > 5.0 or height < 0.05:
                 typer.echo(f"warning: {f.name} is {height:.3g} m tall after placement; the scanner works in "

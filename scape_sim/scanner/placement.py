@@ -8,7 +8,9 @@ subject's left is +x). ``--up`` says which input axis is up:
   -> rotation ``(x, y, z) -> (x, -z, y)``: facing +z becomes facing -y, y up becomes z up.
 * ``x``: x up -> the cyclic rotation ``(x, y, z) -> (y, z, x)``.
 
-Then (``place=True``) the mesh is translated so that its lowest point is on the floor and
+Then ``heading_deg`` turns it about the vertical axis (z, counter-clockwise seen from above:
+90 turns a person facing -y to face +x), as :meth:`scape_sim.subjects.BodyModel.pose` does;
+then (``place=True``) the mesh is translated so that its lowest point is on the floor and
 its bounding-box centre is over x = y = 0. The 4x4 transform applied is returned and
 written into the scan's sidecar.
 """
@@ -26,11 +28,21 @@ _ROT = {
 }
 
 
-def placement_transform(V: np.ndarray, up: str = "z", place: bool = True) -> np.ndarray:
-    """4x4 float64 transform taking V (n, 3) (input frame) into the scanner frame."""
+def heading_rotation(heading_deg: float) -> np.ndarray:
+    """3x3 rotation by ``heading_deg`` about z (counter-clockwise seen from above)."""
+    a = np.radians(float(heading_deg))
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def placement_transform(V: np.ndarray, up: str = "z", place: bool = True, heading_deg: float = 0.0) -> np.ndarray:
+    """4x4 float64 transform taking V (n, 3) (input frame) into the scanner frame: the ``up``
+    rotation, then the ``heading_deg`` turn about z, then (``place``) floor and centring."""
     if up not in _ROT:
         raise InputError(f"--up {up!r}: allowed x, y, z")
-    R = _ROT[up]
+    if not np.isfinite(heading_deg):
+        raise InputError(f"--heading {heading_deg!r}: must be a finite number of degrees")
+    R = _ROT[up] if not heading_deg else heading_rotation(heading_deg) @ _ROT[up]
     T = np.eye(4)
     T[:3, :3] = R
     if place:
@@ -45,7 +57,8 @@ def apply_transform(V: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.asarray(V, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
-def place_mesh(V: np.ndarray, up: str = "z", place: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def place_mesh(V: np.ndarray, up: str = "z", place: bool = True,
+               heading_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(V in the scanner frame, the 4x4 transform applied)."""
-    T = placement_transform(V, up, place)
+    T = placement_transform(V, up, place, heading_deg)
     return apply_transform(V, T), T
