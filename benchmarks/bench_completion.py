@@ -147,7 +147,8 @@ def learn_models(data: Path, components: int):
     """Pose model (all poses), shape model (all bodies), the mocap marker map and pose candidates."""
     from scape_core.completion.init import select_pose_candidates
     from scape_core.completion.marker_map import with_marker_map
-    from scape_core.model.scape_model import learn_pose_model, load_registered_meshes
+    from scape_core.model.scape_model import learn_pose_model
+    from scape_core.model.registered_meshes import load_registered_meshes
     from scape_core.model.shape_model import learn_shape_model
     from scape_core.model.skeleton import part_motions
     from scape_sim.mocap import MARKER_NAMES, marker_vertices

@@ -51,11 +51,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = ap.parse_args(argv)
 
     from scape_core.io.mesh import save_ply
-    from scape_core.model.scape_model import (
-        fit_pose,
-        learn_pose_model,
-        load_registered_meshes,
-    )
+    from scape_core.model.registered_meshes import load_registered_meshes
+    from scape_core.model.scape_model import fit_pose, learn_pose_model
     from scape_sim.perturb import (
         NONE,
         RIGID_ONLY,

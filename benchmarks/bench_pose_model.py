@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     from scape_core.geometry.sparse import HAVE_CHOLMOD
     from scape_core.model.deformation import DeformationSolver, edges_from_transforms
-    from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model, load_registered_meshes
+    from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model
+    from scape_core.model.registered_meshes import load_registered_meshes
     from scape_core.model.skeleton import part_motions
     from scape_sim.evaluate.pose_model import evaluate_pose_model, format_report
 

@@ -80,10 +80,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
         env = {k: v for k, v in os.environ.items() if k not in ("SCAPE_NO_PROBE_CACHE", "PYTHONPATH")}
         env["XDG_CACHE_HOME"] = str(tmp / "warm")
         if not env.get("DRJIT_LIBLLVM_PATH"):  # the libLLVM the scanner points Dr.Jit at
-            from scape_sim.scanner import backends
+            from scape_sim.scanner import variants
 
             before = os.environ.get("DRJIT_LIBLLVM_PATH")
-            backends._set_llvm_path()
+            variants.set_llvm_path()
             if os.environ.get("DRJIT_LIBLLVM_PATH") != before:
                 env["DRJIT_LIBLLVM_PATH"] = os.environ["DRJIT_LIBLLVM_PATH"]
         py = sys.executable

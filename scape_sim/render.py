@@ -36,7 +36,7 @@ SKIN = np.array([0.80, 0.66, 0.58])
 def mitsuba_llvm_available() -> bool:
     """True if mitsuba's llvm_ad_rgb variant ray-casts here (the scanner's subprocess probe,
     which also points Dr.Jit at libLLVM 19; ``SCAPE_NO_MITSUBA=1`` disables it)."""
-    from scape_sim.scanner.backends import probe_mitsuba_variant
+    from scape_sim.scanner.variants import probe_mitsuba_variant
 
     ok = probe_mitsuba_variant("llvm_ad_rgb")
     if not ok:

@@ -371,7 +371,8 @@ def stage_completion(ctx: StageContext) -> dict:
     completion of held-out people in held-out poses from markers and/or scans, against GT and
     the baselines (scape_core.model.shape_model/completion, scape_sim.evaluate.completion)."""
     from scape_core.completion.marker_map import with_marker_map
-    from scape_core.model.scape_model import ScapeModel, load_registered_meshes
+    from scape_core.model.scape_model import ScapeModel
+    from scape_core.model.registered_meshes import load_registered_meshes
     from scape_core.model.shape_model import learn_shape_model
     from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
     from scape_sim.mocap import MARKER_NAMES, marker_vertices

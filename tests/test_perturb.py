@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from scape_core.io.mesh import save_ply
-from scape_core.model.scape_model import load_registered_meshes
+from scape_core.model.registered_meshes import load_registered_meshes
 from scape_sim.perturb import (
     NONE,
     RIGID_ONLY,

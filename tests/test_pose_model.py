@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from scape_core.errors import InputError
 from scape_core.io.files import load_npz, save_npz
 from scape_core.io.mesh import load_mesh, read_ply_vertex_attributes, save_ply
-from scape_core.model.scape_model import ScapeModel, fit_pose, learn_pose_model, load_registered_meshes
+from scape_core.model.scape_model import ScapeModel, fit_pose, learn_pose_model
+from scape_core.model.registered_meshes import load_registered_meshes
 from scape_core.model.pose_model import MIN_POSES, fit_regression, predict_deformations
 from scape_core.geometry.rotations import nearest_rotation, rotation_from_twist, twist
 from scape_core.geometry.rigid import procrustes

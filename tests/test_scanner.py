@@ -16,7 +16,7 @@ import trimesh
 
 from scape_core.errors import InputError
 from scape_core.io.scan import Scan
-from scape_sim.scanner import (Occluder, RigError, ScanTruth, available_backends, build_scene, load_rig,
+from scape_sim.scanner import (Occluder, RigError, ScanTruth, available_backends, load_rig,
                                make_backend, place_mesh, rig_from_dict, scan_mesh, truth_path)
 from scape_sim.scanner import noise as noise_mod
 from scape_sim.scanner.truth import FLAG_MIXED, FLAG_OCCLUDER, FLAG_ONE_WITNESS, FLAG_OUTLIER
@@ -304,6 +304,7 @@ def test_scan_that_hits_nothing_is_an_empty_scan_on_every_backend(tmp_path):
 
 def test_backend_fallback_chain_and_safe_probe(monkeypatch):
     from scape_sim.scanner import backends as B
+    from scape_sim.scanner import variants as V
 
     box = trimesh.creation.box(extents=[1, 1, 1])
     first = available_backends()[0]
@@ -320,52 +321,53 @@ def test_backend_fallback_chain_and_safe_probe(monkeypatch):
     be = make_backend(first, box.vertices, box.faces, strict=False)
     assert be.name != first
     # a variant that cannot work is reported unavailable by the subprocess probe, not a crash here
-    monkeypatch.setenv(B.NO_PROBE_CACHE_ENV, "1")  # really run it
-    B.probe_mitsuba_variant.cache_clear()
-    assert B.probe_mitsuba_variant("no_such_variant_rgb", timeout=60) is False
-    assert "exited with" in B.probe_reason("no_such_variant_rgb")
+    monkeypatch.setenv(V.NO_PROBE_CACHE_ENV, "1")  # really run it
+    V.probe_mitsuba_variant.cache_clear()
+    assert V.probe_mitsuba_variant("no_such_variant_rgb", timeout=60) is False
+    assert "exited with" in V.probe_reason("no_such_variant_rgb")
 
 
 @pytest.fixture
 def fake_probe(monkeypatch):
     """probe_mitsuba_variant answering from a dict (variant -> passes), with a reason on failure."""
-    from scape_sim.scanner import backends as B
+    from scape_sim.scanner import variants as V
 
     verdicts = {"cuda_ad_rgb": False, "llvm_ad_rgb": True, "scalar_rgb": True}
-    monkeypatch.setattr(B, "probe_mitsuba_variant", lambda v, timeout=120.0: verdicts[v])
-    monkeypatch.setattr(B, "probe_reason", lambda v: f"{v} says no")
-    monkeypatch.setattr(B, "_mitsuba_installed", lambda: True)
-    monkeypatch.delenv(B.VARIANT_ENV, raising=False)
+    monkeypatch.setattr(V, "probe_mitsuba_variant", lambda v, timeout=120.0: verdicts[v])
+    monkeypatch.setattr(V, "probe_reason", lambda v: f"{v} says no")
+    monkeypatch.setattr(V, "_mitsuba_installed", lambda: True)
+    monkeypatch.delenv(V.VARIANT_ENV, raising=False)
     monkeypatch.delenv("SCAPE_NO_MITSUBA", raising=False)
     return verdicts
 
 
 def test_mitsuba_variant_choice_option_env_auto(fake_probe, monkeypatch):
     from scape_sim.scanner import backends as B
+    from scape_sim.scanner import variants as V
 
-    monkeypatch.setattr(B, "_has_gpu", lambda: False)
-    assert B.mitsuba_variant() == B.mitsuba_variant("auto") == "llvm_ad_rgb"
-    monkeypatch.setattr(B, "_has_gpu", lambda: True)
-    assert B.mitsuba_variant() == "llvm_ad_rgb"  # a GPU whose probe fails: the CPU variant
+    monkeypatch.setattr(V, "_has_gpu", lambda: False)
+    assert V.mitsuba_variant() == V.mitsuba_variant("auto") == "llvm_ad_rgb"
+    monkeypatch.setattr(V, "_has_gpu", lambda: True)
+    assert V.mitsuba_variant() == "llvm_ad_rgb"  # a GPU whose probe fails: the CPU variant
     fake_probe["cuda_ad_rgb"] = True
-    assert B.mitsuba_variant() == "cuda_ad_rgb"
+    assert V.mitsuba_variant() == "cuda_ad_rgb"
     # the environment variable decides when the option / scenario key says auto; an explicit one wins
-    monkeypatch.setenv(B.VARIANT_ENV, "scalar_rgb")
-    assert B.mitsuba_variant() == B.mitsuba_variant("auto") == "scalar_rgb"
-    assert B.mitsuba_variant("llvm_ad_rgb") == "llvm_ad_rgb"
+    monkeypatch.setenv(V.VARIANT_ENV, "scalar_rgb")
+    assert V.mitsuba_variant() == V.mitsuba_variant("auto") == "scalar_rgb"
+    assert V.mitsuba_variant("llvm_ad_rgb") == "llvm_ad_rgb"
     assert B.default_backend_name() == "mitsuba"
     # an explicit variant that fails its probe is an InputError with the reason, never a fallback
     fake_probe["scalar_rgb"] = False
-    for call in (lambda: B.mitsuba_variant(), lambda: B.default_backend_name(),
+    for call in (lambda: V.mitsuba_variant(), lambda: B.default_backend_name(),
                  lambda: make_backend(None, *_tri(), strict=False)):
         with pytest.raises(InputError, match="variant 'scalar_rgb' does not work here: scalar_rgb says no"):
             call()
     assert make_backend("embreex", *_tri(), variant="scalar_rgb").name == "embreex"  # only Mitsuba's
-    monkeypatch.setenv(B.VARIANT_ENV, "rgb_on_paper")
+    monkeypatch.setenv(V.VARIANT_ENV, "rgb_on_paper")
     with pytest.raises(InputError, match="SCAPE_MITSUBA_VARIANT 'rgb_on_paper'.*allowed: auto, cuda_ad_rgb"):
-        B.mitsuba_variant()
+        V.mitsuba_variant()
     with pytest.raises(InputError, match="variant 'scalar_spectral' is not one"):
-        B.mitsuba_variant("scalar_spectral")
+        V.mitsuba_variant("scalar_spectral")
 
 
 def _tri():
@@ -394,9 +396,9 @@ def test_scan_variant_option_and_scenario_key(tmp_path, fake_probe, monkeypatch)
 
 
 def test_scalar_variant_scans_a_tiny_rig_like_llvm():
-    from scape_sim.scanner import backends as B
+    from scape_sim.scanner import variants as V
 
-    if not (B.probe_mitsuba_variant("scalar_rgb") and B.probe_mitsuba_variant("llvm_ad_rgb")):
+    if not (V.probe_mitsuba_variant("scalar_rgb") and V.probe_mitsuba_variant("llvm_ad_rgb")):
         pytest.skip("mitsuba scalar_rgb / llvm_ad_rgb unavailable here")
     box = trimesh.creation.box(extents=[0.3, 0.3, 0.6]).apply_translation([0, 0, 1.0])
     rig = load_rig("kinect_v1_front").with_fov(0.1).noise_free()  # about 3,000 rays
@@ -411,7 +413,7 @@ def test_scalar_variant_scans_a_tiny_rig_like_llvm():
 def test_probe_result_is_cached_on_disk_under_its_key(tmp_path, monkeypatch):
     import json
 
-    from scape_sim.scanner import backends as B
+    from scape_sim.scanner import variants as V
 
     calls = []
     verdict = {"v": True}
@@ -420,25 +422,25 @@ def test_probe_result_is_cached_on_disk_under_its_key(tmp_path, monkeypatch):
         calls.append(variant)
         return verdict["v"], "ok" if verdict["v"] else "exited with -6"
 
-    monkeypatch.setattr(B, "_run_probe", run_probe)
+    monkeypatch.setattr(V, "_run_probe", run_probe)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     monkeypatch.delenv("SCAPE_NO_MITSUBA", raising=False)
-    monkeypatch.delenv(B.NO_PROBE_CACHE_ENV, raising=False)
+    monkeypatch.delenv(V.NO_PROBE_CACHE_ENV, raising=False)
     lib = tmp_path / "libLLVM.so"
     lib.write_bytes(b"x" * 10)
     monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(lib))
-    path = B.probe_cache_path()
+    path = V.probe_cache_path()
     assert path == tmp_path / "cache" / "scape-testbed" / "mitsuba_probe.json"
     v = "test_only_rgb"  # a name of its own: the in-process cache never answers another test
 
     def probe():
-        B.probe_mitsuba_variant.cache_clear()  # as in a fresh process
-        return B.probe_mitsuba_variant(v)
+        V.probe_mitsuba_variant.cache_clear()  # as in a fresh process
+        return V.probe_mitsuba_variant(v)
 
     try:
         assert probe() is True and calls == [v] and path.exists()
         assert probe() is True and calls == [v]  # from the disk cache
-        assert "cached" in B.probe_reason(v)
+        assert "cached" in V.probe_reason(v)
         lib.write_bytes(b"x" * 11)  # another libLLVM: probe again
         assert probe() is True and calls == [v] * 2
         verdict["v"] = False
@@ -450,14 +452,14 @@ def test_probe_result_is_cached_on_disk_under_its_key(tmp_path, monkeypatch):
         path.write_text("{not json")  # corrupt: probe again and rewrite it
         verdict["v"] = True
         assert probe() is True and calls == [v] * 4 and json.loads(path.read_text())["entries"][0]["ok"]
-        monkeypatch.setenv(B.NO_PROBE_CACHE_ENV, "1")
+        monkeypatch.setenv(V.NO_PROBE_CACHE_ENV, "1")
         assert probe() is True and calls == [v] * 5
-        monkeypatch.delenv(B.NO_PROBE_CACHE_ENV)
+        monkeypatch.delenv(V.NO_PROBE_CACHE_ENV)
         verdict["v"] = None  # a timeout says nothing about the variant: never cached
         monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(lib) + ".gone")
         assert probe() is False and probe() is False and calls == [v] * 7
     finally:
-        B.probe_mitsuba_variant.cache_clear()
+        V.probe_mitsuba_variant.cache_clear()
 
 
 def test_default_backend_stops_at_the_first_that_works_and_the_cli_imports_light():

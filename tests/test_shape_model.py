@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from scape_core.errors import InputError
-from scape_core.model.scape_model import ScapeModel, learn_pose_model, load_registered_meshes
+from scape_core.model.scape_model import ScapeModel, learn_pose_model
+from scape_core.model.registered_meshes import load_registered_meshes
 from scape_core.model.shape_model import estimate_shape_deformations, learn_shape_model, project_shape
 from scape_core.model.skeleton import part_motions
 

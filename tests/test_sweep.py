@@ -369,7 +369,8 @@ def tiny_model(tmp_path_factory) -> bytes:
     """A SCAPE model file's bytes as the completion stage makes one (pose model, shape space,
     marker map), from a small data set (8 poses, 3 people; about 25 s)."""
     from scape_core.completion.marker_map import with_marker_map
-    from scape_core.model.scape_model import learn_pose_model, load_registered_meshes
+    from scape_core.model.scape_model import learn_pose_model
+    from scape_core.model.registered_meshes import load_registered_meshes
     from scape_core.model.shape_model import learn_shape_model
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
     from scape_sim.subjects import generate_datasets

@@ -13,7 +13,7 @@ import trimesh
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import edge_ratio_spread
 from scape_core.io.mesh import save_ply
-from scape_core.model.scape_model import load_registered_meshes, same_topology
+from scape_core.model.registered_meshes import load_registered_meshes, same_topology
 
 
 def _sphere():
@@ -47,7 +47,7 @@ def test_retriangulated_meshes_with_the_template_vertex_order_are_learned_with_i
         Fi = F if i == 0 else _flip_edges(V, F, 0.35, i)
         assert i == 0 or (Fi != F).any(axis=1).mean() > 0.2
         save_ply(tmp_path / f"pose_{i:03d}.ply", V, Fi)
-    with caplog.at_level(logging.INFO, logger="scape_core.model.scape_model"):
+    with caplog.at_level(logging.INFO, logger="scape_core.model.registered_meshes"):
         X2, F2, Ys, names = load_registered_meshes(tmp_path)
     assert np.array_equal(F2, F) and Ys.shape == (3, len(X), 3)
     assert "2 of 2 meshes are triangulated differently" in caplog.text

@@ -18,6 +18,6 @@ __getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
         "learn_pose_model",
         "PoseFit",
         "fit_pose",
-        "load_registered_meshes",
     ],
+    "registered_meshes": ["load_registered_meshes", "same_topology"],
 })

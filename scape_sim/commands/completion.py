@@ -37,7 +37,8 @@ def learn_shape(
     from scape_core.completion.init import select_pose_candidates
     from scape_core.completion.marker_map import with_marker_map
     from scape_core.errors import InputError
-    from scape_core.model.scape_model import ScapeModel, load_registered_meshes, same_topology
+    from scape_core.model.scape_model import ScapeModel
+    from scape_core.model.registered_meshes import load_registered_meshes, same_topology
     from scape_core.model.pose_prior import learn_pose_prior
     from scape_core.model.shape_model import ShapeLearningSettings, learn_shape_model
     from scape_core.model.skeleton import part_motions

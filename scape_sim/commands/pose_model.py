@@ -31,7 +31,8 @@ def learn_pose(
     ridge: float = typer.Option(1e-4, "--ridge", help="Ridge of the twist regression (rad^2 per pose)."),
 ) -> None:
     """Learn the articulated skeleton and the SCAPE pose deformation model from registered meshes."""
-    from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model, load_registered_meshes
+    from scape_core.model.scape_model import PoseLearningSettings, learn_pose_model
+    from scape_core.model.registered_meshes import load_registered_meshes
     from scape_core.validate import check_output_file
     from scape_sim.progress import progress_task
 
@@ -67,7 +68,8 @@ def fit(
     """Fit the model's pose to a mesh and write its reconstruction and per-vertex error."""
     from scape_core.errors import InputError
     from scape_core.io.mesh import load_mesh, save_ply
-    from scape_core.model.scape_model import ScapeModel, fit_pose, same_topology
+    from scape_core.model.scape_model import ScapeModel, fit_pose
+    from scape_core.model.registered_meshes import same_topology
 
     m = ScapeModel.load(model)
     Y, F = load_mesh(mesh)

@@ -63,7 +63,7 @@ def scan(
     from scape_core.io.mesh import load_mesh
     from scape_sim.progress import progress_task
     from scape_sim.scanner import load_rig, place_mesh, scan_mesh, truth_path
-    from scape_sim.scanner.backends import requested_variant
+    from scape_sim.scanner.variants import requested_variant
 
     from scape_core.validate import check_output_dir, check_real
 

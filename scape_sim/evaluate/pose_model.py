@@ -29,8 +29,8 @@ from scape_core.model.scape_model import (
     ScapeModel,
     fit_pose,
     learn_pose_model,
-    load_registered_meshes,
 )
+from scape_core.model.registered_meshes import load_registered_meshes
 from scape_core.model.skeleton import part_motions
 from scape_core.geometry.mesh import vertex_labels
 

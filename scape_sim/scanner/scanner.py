@@ -335,7 +335,7 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     scan (the placement that was applied to the input). With ``compute_coverage`` the
     truth carries the GT surface coverage (radius default: 2x the rig's nominal spacing).
     ``variant`` is Mitsuba's (``auto``/None, ``llvm_ad_rgb``, ``cuda_ad_rgb``, ``scalar_rgb``;
-    see :func:`scape_sim.scanner.backends.mitsuba_variant`); ``settings["backend_variant"]``
+    see :func:`scape_sim.scanner.variants.mitsuba_variant`); ``settings["backend_variant"]``
     records the one that ran.
     Returns the :class:`Scan` and its :class:`ScanTruth` (same sample order).
     """
