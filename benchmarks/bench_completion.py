@@ -19,7 +19,9 @@ did not see, side by side with the baselines (screened Poisson, nricp_amberg tem
 with the mean shape; for markers the template deformed to the markers), with ratios to SCAPE,
 and the completion time. The ``surf`` column is every method's GT-vertex -> surface distance (the
 figure Poisson is measured by; for a mesh in correspondence at most its per-vertex error).
-``--oracle-start`` adds the ablation ``scape_from_truth``: the fit started from the model fitted to
+``--check-sets hard|population`` also completes the varied world's dev and sealed check sets
+(:mod:`scape_sim.checkset`, :mod:`benchmarks.bench_checkset`) marker-free with the same model and
+settings and prints them side by side (tune on dev, report check). ``--oracle-start`` adds the ablation ``scape_from_truth``: the fit started from the model fitted to
 the GT mesh (the error a perfect pose search would leave), and both fits' objective on one footing
 (:func:`scape_core.completion.completion_objective`): per case it says whether the objective scores
 the fit from the truth lower (the search missed a better optimum) or not (the objective itself
@@ -188,6 +190,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--settings", default="{}", help='JSON overrides of CompletionSettings groups, e.g. \'{"weights": {"scan": 0.3}}\'')
     ap.add_argument("--no-normals", action="store_true",
                     help="Drop the scanner's normals (a bare point cloud): every method estimates them from the points.")
+    ap.add_argument("--check-sets", default=None, choices=("hard", "population"),
+                    help="Also complete the varied world's dev and sealed check sets of this kind (marker-free, "
+                         "kinect and wbx; benchmarks.bench_checkset) with the same model and settings.")
     ap.add_argument("--oracle-start", action="store_true",
                     help="Also run the fit from the truth (the model fitted to the GT mesh): the fit's own floor.")
     cache.add_cache_arg(ap)
@@ -304,6 +309,22 @@ def main(argv: list[str] | None = None) -> dict:
     for sc, v in verdicts.items():
         print(f"{sc:>15}: the objective (every scan point, 2 cm cap) scores the fit from the truth lower in "
               f"{sum(v)} of {len(v)} cases (a search miss); in the rest it prefers the found fit")
+    if args.check_sets:
+        from benchmarks import bench_checkset as bc
+
+        with_poisson = args.check_sets == "population"
+        scanned = {sc.split("+")[0] for sc in scen}          # the rigs this run scans, else both
+        rigs = [r for r in bc.RIGS if r in scanned] or list(bc.RIGS)
+        crow = []
+        for split, n in (("dev", 3), ("check", 12)):
+            crow += bc.run_set(model, bc.check_set(args.check_sets, split, n, fresh=args.no_cache), rigs, settings,
+                               with_poisson)
+        report["check_sets"] = {"kind": args.check_sets, "rows": crow, "summary": bc.summarise(crow, with_poisson)}
+        print(f"\nvaried world ({args.check_sets}), marker-free: dev (tuning) beside check (sealed)")
+        for k, v in report["check_sets"]["summary"].items():
+            print(f"{k:>14}: mean {v['mean_of_means_mm']:.1f} median {v['median_case_mm']:.1f} mm over {v['cases']} cases; "
+                  f"over 50 mm unflagged {v['over_50_unflagged']} of {v['over_50']}; flagged under 20 mm "
+                  f"{v['flagged_under_20']} of {v['flagged']}")
     report["summary"] = summary
     report["objective_prefers_truth"] = {sc: [bool(x) for x in v] for sc, v in verdicts.items()}
     (out / "report.json").write_text(json.dumps(report, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))

@@ -144,7 +144,8 @@ def cached(kind: str, settings: dict, build: Callable[[Path], None], root: Path 
 
 
 def dataset(poses: int, bodies: int, *, seed: int = DATASET_SEED, tissue: float = DATASET_TISSUE,
-            stance_jitter: float = DATASET_STANCE_JITTER, fresh: bool = False, root: Path | None = None) -> Path:
+            stance_jitter: float = DATASET_STANCE_JITTER, population: str = "survey", fresh: bool = False,
+            root: Path | None = None) -> Path:
     """The generated pose and body data sets (:func:`scape_sim.subjects.generate_datasets`) of
     ``poses`` poses and ``bodies`` people, keyed on every argument of the generation and on the
     anny version and topology (``data-DIGEST``; the data set's files at the folder's top level)."""
@@ -153,11 +154,13 @@ def dataset(poses: int, bodies: int, *, seed: int = DATASET_SEED, tissue: float 
     from scape_sim.subjects import ANNY_TOPOLOGY, generate_datasets
 
     settings = {"generator": "scape_sim.subjects.generate_datasets", "poses": int(poses), "bodies": int(bodies),
-                "seed": int(seed), "tissue": float(tissue), "stance_jitter": float(stance_jitter)}
+                "seed": int(seed), "tissue": float(tissue), "stance_jitter": float(stance_jitter),
+                "population": str(population)}
 
     def build(folder: Path) -> None:
         generate_datasets(folder, n_poses=settings["poses"], n_bodies=settings["bodies"], seed=settings["seed"],
-                          tissue=settings["tissue"], stance_jitter=settings["stance_jitter"])
+                          tissue=settings["tissue"], stance_jitter=settings["stance_jitter"],
+                          population=settings["population"])
 
     return cached("data", settings, build, root, fresh=fresh,
                   versions={"anny": str(anny.__version__), "anny_topology": ANNY_TOPOLOGY})

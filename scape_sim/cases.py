@@ -36,11 +36,13 @@ def tissue_case(case: dict) -> dict:
 
 
 def held_out_pose(name: str, seed: int):
-    """A library pose by name, or ``heldout_K``: the K-th pose sampled from a random stream of
-    its own (library mixes plus jitter, within limits), so it is in no data set of the run."""
+    """A library or hard-library pose by name; ``heldout_K``: the K-th pose sampled from a random
+    stream of its own (library mixes plus jitter, within limits), so it is in no data set of the
+    run; ``hard_K``: the K-th jittered hard pose (:func:`~scape_sim.poses.sample_hard_poses`)
+    from another stream of its own."""
     import numpy as np
 
-    from scape_sim.poses import named_pose, sample_poses
+    from scape_sim.poses import named_pose, sample_hard_poses, sample_poses
 
     if name.startswith("heldout_") and name[8:].isdigit():
         k = int(name[8:])
@@ -48,6 +50,9 @@ def held_out_pose(name: str, seed: int):
 
         poses = sample_poses(len(POSE_LIBRARY) + k + 1, np.random.default_rng([seed, 7, 31337]))
         return poses[len(POSE_LIBRARY) + k][1]
+    if name.startswith("hard_") and name[5:].isdigit():
+        k = int(name[5:])
+        return sample_hard_poses(k + 1, np.random.default_rng([seed, 11, 4242]))[k][1]
     return named_pose(name)
 
 
@@ -107,24 +112,30 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
     case keys: level (name), rig (a rig name, or ``{"toml": TEXT, "source": NAME}`` for a custom
     rig: :func:`case_rig`), heads (list or None), fov (0..1], occluders (list of dicts for
     :class:`scape_sim.scanner.rig.Occluder`), noise_sigma (m or None for the rig's), subject
-    (int), pose (library name), seed (int), tissue (float), heading_deg (the person's heading
-    relative to the rig, deg; default 0: facing -y).
+    (int), pose (a name :func:`held_out_pose` resolves), seed (int), tissue (float), heading_deg
+    (the person's heading relative to the rig, deg; default 0: facing -y), difficulty (the pose's
+    label; default from the pose name, :meth:`~scape_sim.scenario.SweepConfig.pose_difficulty`),
+    markers (bool, default true: the completion also gets noisy markers; false: the scan alone).
     model: the bytes of a SCAPE model file with a shape space (the sweep's shared input): with
     it, the scan is completed and the completion error measured (scape_sim.evaluate.completion).
-    Returns the case's identity (with heading_deg) plus coverage (GT surface share sampled), missing
-    (1 - coverage), points, and completion figures when a model was given.
+    Returns the case's identity (with heading_deg, difficulty and markers) plus coverage (GT surface
+    share sampled), missing (1 - coverage), points, and completion figures when a model was given.
     """
     import dataclasses
 
     from scape_core.errors import InputError
     from scape_sim.scanner import scan_mesh
     from scape_sim.scanner.rig import Occluder
+    from scape_sim.scenario import SweepConfig
 
     if "model" in case:
         raise InputError("case model: a case does not carry the model; pass the model file's bytes as the "
                          "sweep's shared input (run_cases(..., shared={\"model\": data}))")
     if model is not None and not isinstance(model, (bytes, bytearray, memoryview)):
         raise InputError(f"model: expected the bytes of a SCAPE model file, got {type(model).__name__}")
+    markers = case.get("markers", True)
+    if not isinstance(markers, bool):
+        raise InputError(f"case markers: expected true or false, got {markers!r}")
     rig = case_rig(case["rig"])
     heading = float(case.get("heading_deg", 0.0))
     V, F, _ = held_out_person(int(case["seed"]), int(case["subject"]), case["pose"], float(case.get("tissue", 1.0)),
@@ -139,19 +150,22 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
     if case.get("noise_sigma") is not None:
         rig = dataclasses.replace(rig, noise=dataclasses.replace(rig.noise, range_sigma=float(case["noise_sigma"])))
     scan, truth = scan_mesh(V, F, rig, seed=int(case["seed"]) + 17 * int(case["subject"]))
-    out = {"level": case["level"], "subject": int(case["subject"]), "pose": case["pose"], "heading_deg": heading,
+    out = {"level": case["level"], "subject": int(case["subject"]), "pose": case["pose"],
+           "difficulty": case.get("difficulty") or SweepConfig.pose_difficulty(case["pose"]),
+           "heading_deg": heading, "markers": markers,
            "coverage": float(truth.coverage), "missing": float(1.0 - truth.coverage), "points": int(scan.n_points)}
     if model is not None:
         from scape_sim.evaluate.completion import complete_and_evaluate  # issue 6
 
         out.update(complete_and_evaluate(bytes(model), scan, truth, V, F,
-                                         seed=int(case["seed"]) + 101 * int(case["subject"])))
+                                         seed=int(case["seed"]) + 101 * int(case["subject"]), markers=markers))
     return out
 
 
 def sweep_cases(scenario: Any, seed: int, model: str | Path | None = None) -> tuple[list[dict], dict[str, Any]]:
     """The cases of a scenario's ``[sweep]`` for :func:`scan_case` (levels x subjects x poses x
-    headings, in that order; the headings of ``SweepConfig.heading_list(seed)``;
+    headings, in that order; the headings of ``SweepConfig.heading_list(seed)``; each case with
+    its pose's difficulty label and the sweep's ``markers``;
     ``seed``: the sweep stage's seed) and the sweep's shared inputs, read here, on the
     submitting machine: custom rig files go into
     the cases as their text, the SCAPE model file at ``model`` (None: no completion) into
@@ -170,7 +184,8 @@ def sweep_cases(scenario: Any, seed: int, model: str | Path | None = None) -> tu
                     cases.append({"level": lv.name, "rig": rigs[lv.rig],
                                   "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
                                   "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
-                                  "subject": subj, "pose": pose, "heading_deg": heading, "seed": seed % (2**31),
+                                  "subject": subj, "pose": pose, "difficulty": cfg.pose_difficulty(pose),
+                                  "heading_deg": heading, "markers": bool(cfg.markers), "seed": seed % (2**31),
                                   "tissue": scenario.subjects.tissue})
     shared: dict[str, Any] = {}
     if model is not None:

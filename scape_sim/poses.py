@@ -55,8 +55,10 @@ def _lr(name: str, bone: str, signs_l, lower, upper) -> list[Joint]:
     ]
 
 
-#: The posed joints, in kinematic order (parents before children).
-JOINTS: tuple[Joint, ...] = tuple(
+#: The joint limits of the pose data set (degrees), frozen: :func:`sample_poses`,
+#: :func:`perturb_pose` and :func:`clip_to_limits` clip to these, so the data sets stay the same
+#: arrays whatever the anatomical limits below are widened to.
+_DATASET_JOINTS: tuple[Joint, ...] = tuple(
     [
         Joint("spine_lower", "spine04", (1.0, 1.0, 1.0), (-25.0, -25.0, -30.0), (50.0, 25.0, 30.0)),
         Joint("spine_upper", "spine02", (1.0, 1.0, 1.0), (-20.0, -20.0, -30.0), (40.0, 20.0, 30.0)),
@@ -69,6 +71,26 @@ JOINTS: tuple[Joint, ...] = tuple(
         *_lr("ankle", "foot", (-1.0, 1.0, 1.0), (-45.0, 0.0, 0.0), (25.0, 0.0, 0.0)),
     ]
 )
+
+#: Where the anatomical limits reach beyond the data-set limits (joint kind -> lower, upper):
+#: the ranges real people reach at the ends of their motion (high kicks, deep squats and
+#: lunges, arms behind the back or fully bent), which the hard poses use.
+_WIDER: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "spine_upper": ((-20.0, -20.0, -35.0), (40.0, 20.0, 35.0)),
+    "shoulder": ((-60.0, -30.0, -60.0), (170.0, 135.0, 130.0)),
+    "hip": ((-25.0, -20.0, -40.0), (120.0, 60.0, 45.0)),
+    "ankle": ((-45.0, 0.0, 0.0), (35.0, 0.0, 0.0)),
+}
+
+
+def _widened(j: Joint) -> Joint:
+    lim = _WIDER.get(j.name) or _WIDER.get(j.name.rsplit("_", 1)[0])
+    return j if lim is None else Joint(j.name, j.bone, j.signs, lim[0], lim[1])
+
+
+#: The posed joints, in kinematic order (parents before children), with their anatomical limits
+#: (what :func:`validate_pose` accepts; wider than the data-set limits where ``_WIDER`` says).
+JOINTS: tuple[Joint, ...] = tuple(_widened(j) for j in _DATASET_JOINTS)
 JOINT_NAMES: tuple[str, ...] = tuple(j.name for j in JOINTS)
 JOINTS_BY_NAME: dict[str, Joint] = {j.name: j for j in JOINTS}
 DOF_NAMES = ("flex", "abduct", "rotate")
@@ -135,6 +157,62 @@ POSE_LIBRARY: dict[str, Pose] = {
 }
 
 
+def _mirror(pose: Pose) -> Pose:
+    """The left-right mirror image of a pose (sides swapped, side bends and twists negated)."""
+    out: Pose = {}
+    for name, (fx, ab, rz) in pose.items():
+        if name.endswith("_l") or name.endswith("_r"):
+            out[name[:-1] + ("r" if name.endswith("_l") else "l")] = (fx, ab, rz)
+        else:
+            out[name] = (fx, -ab, -rz)
+    return out
+
+
+_KICK_FRONT_LEFT = _with_stance(hip_l=(115, 4, 0), knee_l=(8, 0, 0), ankle_l=(-30, 0, 0), knee_r=(8, 0, 0),
+                                spine_lower=(-12, 0, 0), shoulder_l=(-20, 55, 0), shoulder_r=(30, 60, 0))
+_ONE_LEG_STAND = _with_stance(hip_r=(100, 5, 0), knee_r=(125, 0, 0), ankle_r=(-30, 0, 0),
+                              **_sym("shoulder", (0, 45, 0)), **_sym("elbow", (0, 0, 0)))
+_LUNGE_LEFT = _with_stance(hip_l=(90, 4, 0), knee_l=(95, 0, 0), ankle_l=(10, 0, 0), hip_r=(-15, 4, 0),
+                           knee_r=(80, 0, 0), ankle_r=(-45, 0, 0), **_sym("shoulder", (150, 15, 0)))
+_TWIST_LEFT = _with_stance(spine_lower=(0, 0, 30), spine_upper=(0, 0, 35), neck=(0, 0, 50),
+                           shoulder_l=(-30, 30, -40), shoulder_r=(70, 0, 70), elbow_l=(70, 0, 0), elbow_r=(30, 0, 0))
+_SIDE_BEND_LEFT = _with_stance(spine_lower=(0, 25, 0), spine_upper=(0, 20, 0), neck=(0, 20, 0),
+                               shoulder_r=(0, 135, 0), elbow_r=(20, 0, 0), shoulder_l=(0, -10, 0))
+
+#: Hard poses for occlusion-robustness check sets: poses beyond the comfort zone of
+#: :data:`POSE_LIBRARY`, at the joint limits real people reach (kicks and one-leg stands, deep
+#: squats and lunges, torso twists and side bends, arms crossed, overhead, behind the back,
+#: hands on the hips or behind the head). Not part of any data set; within the anatomical
+#: limits of :data:`JOINTS` (some beyond the data-set limits).
+HARD_POSE_LIBRARY: dict[str, Pose] = {
+    "kick_front_left": _KICK_FRONT_LEFT,
+    "kick_front_right": _mirror(_KICK_FRONT_LEFT),
+    "one_leg_stand": _ONE_LEG_STAND,
+    "kick_side_left": _with_stance(hip_l=(10, 60, 0), knee_l=(5, 0, 0), ankle_l=(-30, 0, 0), spine_lower=(0, -20, 0),
+                                   spine_upper=(0, -10, 0), shoulder_l=(0, 30, 0), shoulder_r=(0, 70, 0)),
+    "deep_squat": _with_stance(**_sym("hip", (120, 25, 20)), **_sym("knee", (140, 0, 0)), **_sym("ankle", (35, 0, 0)),
+                               spine_lower=(35, 0, 0), **_sym("shoulder", (85, 0, 40)), **_sym("elbow", (0, 0, 0))),
+    "deep_lunge_left": _LUNGE_LEFT,
+    "deep_lunge_right": _mirror(_LUNGE_LEFT),
+    "crouch_pick_up": _with_stance(**_sym("hip", (110, 15, 10)), **_sym("knee", (120, 0, 0)), **_sym("ankle", (30, 0, 0)),
+                                   spine_lower=(45, 0, 0), spine_upper=(30, 0, 0), neck=(-20, 0, 0),
+                                   shoulder_r=(70, 10, 0), elbow_r=(0, 0, 0)),
+    "twist_deep_left": _TWIST_LEFT,
+    "twist_deep_right": _mirror(_TWIST_LEFT),
+    "side_bend_deep_left": _SIDE_BEND_LEFT,
+    "side_bend_deep_right": _mirror(_SIDE_BEND_LEFT),
+    "arms_crossed_tight": _with_stance(shoulder_l=(0, -12, 130), elbow_l=(78, 0, 0), shoulder_r=(10, -10, 120),
+                                       elbow_r=(90, 0, 0)),
+    "arms_overhead_reach": _with_stance(**_sym("shoulder", (5, 135, 0)), **_sym("elbow", (15, 0, 0))),
+    "arms_behind_back": _with_stance(**_sym("shoulder", (-55, -30, -60)), **_sym("elbow", (-25, 0, 0))),
+    "hands_behind_head": _with_stance(**_sym("shoulder", (-30, 130, 20)), **_sym("elbow", (120, 0, 0)), neck=(10, 0, 0)),
+    "arm_across_chest": _with_stance(shoulder_r=(164, 135, -28), elbow_r=(13, 0, 0), shoulder_l=(60, 0, 40),
+                                     elbow_l=(100, 0, 0)),
+    "reach_back_right": _with_stance(shoulder_r=(-60, 20, -20), elbow_r=(0, 0, 0), spine_lower=(0, 0, -30),
+                                     spine_upper=(0, 0, -30), neck=(0, 0, -60), shoulder_l=(40, 20, 40)),
+}
+
+
 def validate_pose(pose: dict, where: str = "pose") -> Pose:
     """Check joint names, DOF count and limits; return the pose as float tuples.
 
@@ -159,10 +237,13 @@ def validate_pose(pose: dict, where: str = "pose") -> Pose:
 
 
 def named_pose(name: str) -> Pose:
-    """A pose from :data:`POSE_LIBRARY`; InputError lists the names on a miss."""
-    if name not in POSE_LIBRARY:
-        raise InputError(f"unknown pose {name!r}; allowed: {', '.join(sorted(POSE_LIBRARY))}")
-    return dict(POSE_LIBRARY[name])
+    """A pose from :data:`POSE_LIBRARY` or :data:`HARD_POSE_LIBRARY`; InputError lists the
+    names on a miss."""
+    if name in POSE_LIBRARY:
+        return dict(POSE_LIBRARY[name])
+    if name in HARD_POSE_LIBRARY:
+        return dict(HARD_POSE_LIBRARY[name])
+    raise InputError(f"unknown pose {name!r}; allowed: {', '.join(sorted(POSE_LIBRARY) + sorted(HARD_POSE_LIBRARY))}")
 
 
 def pose_to_array(pose: Pose) -> np.ndarray:
@@ -186,10 +267,17 @@ def joint_rotation(joint: Joint, angles_deg) -> np.ndarray:
     return Rotation.from_euler("ZYX", [sz * rz, sy * ab, sx * fx], degrees=True).as_matrix()
 
 
-def clip_to_limits(arr: np.ndarray) -> np.ndarray:
-    """Clip a (len(JOINTS), 3) angle array (degrees) to the joint limits."""
-    lo = np.array([j.lower for j in JOINTS])
-    hi = np.array([j.upper for j in JOINTS])
+def joint_limits(extended: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper), each (len(JOINTS), 3) degrees: the data-set limits, or with ``extended``
+    the anatomical limits of :data:`JOINTS` (what :func:`validate_pose` accepts)."""
+    joints = JOINTS if extended else _DATASET_JOINTS
+    return np.array([j.lower for j in joints]), np.array([j.upper for j in joints])
+
+
+def clip_to_limits(arr: np.ndarray, extended: bool = False) -> np.ndarray:
+    """Clip a (len(JOINTS), 3) angle array (degrees) to the data-set joint limits (the pose data
+    set's sampling range), or with ``extended`` to the anatomical limits of :data:`JOINTS`."""
+    lo, hi = joint_limits(extended)
     return np.clip(arr, lo, hi)
 
 
@@ -204,8 +292,7 @@ def sample_poses(n: int, rng: np.random.Generator, library: bool = True) -> list
         raise InputError(f"number of poses must be >= 1, got {n}")
     names = ["scan_stance"] + [k for k in POSE_LIBRARY if k != "scan_stance"] if library else ["scan_stance"]
     out: list[tuple[str, Pose]] = [(k, named_pose(k)) for k in names[:n]]
-    lo = np.array([j.lower for j in JOINTS])
-    hi = np.array([j.upper for j in JOINTS])
+    lo, hi = joint_limits()  # the frozen data-set limits
     lib = [pose_to_array(POSE_LIBRARY[k]) for k in POSE_LIBRARY]
     i = 0
     while len(out) < n:
@@ -227,8 +314,30 @@ def perturb_pose(pose: Pose, rng: np.random.Generator, degrees: float = 5.0) -> 
     Used for the body data set (every person in a similar stance); clipped to the limits.
     """
     arr = pose_to_array(pose)
-    lo = np.array([j.lower for j in JOINTS])
-    hi = np.array([j.upper for j in JOINTS])
+    lo, hi = joint_limits()  # the frozen data-set limits
     movable = (hi - lo) > 0
     arr = arr + rng.uniform(-degrees, degrees, size=arr.shape) * movable
     return array_to_pose(clip_to_limits(arr))
+
+
+def sample_hard_poses(n: int, rng: np.random.Generator, jitter_deg: float = 5.0) -> list[tuple[str, Pose]]:
+    """``n`` hard poses: :data:`HARD_POSE_LIBRARY` in a seeded shuffled order (reshuffled after
+    each pass), each angle of every movable joint moved by up to ``jitter_deg`` and clipped to
+    the anatomical limits, so repeated names differ. Returns ``(name~, pose)`` pairs."""
+    if n < 1:
+        raise InputError(f"number of poses must be >= 1, got {n}")
+    if not (np.isfinite(jitter_deg) and 0 <= jitter_deg <= 30):
+        raise InputError(f"jitter_deg must be in [0, 30], got {jitter_deg!r}")
+    lo, hi = joint_limits(extended=True)
+    movable = (hi - lo) > 0
+    names = list(HARD_POSE_LIBRARY)
+    out: list[tuple[str, Pose]] = []
+    order: list[int] = []
+    while len(out) < n:
+        if not order:
+            order = [int(k) for k in rng.permutation(len(names))]
+        name = names[order.pop(0)]
+        arr = pose_to_array(HARD_POSE_LIBRARY[name])
+        arr = arr + rng.uniform(-jitter_deg, jitter_deg, size=arr.shape) * movable
+        out.append((f"{name}~", array_to_pose(clip_to_limits(arr, extended=True))))
+    return out

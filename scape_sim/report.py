@@ -474,24 +474,44 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
 
 
 def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
+    from matplotlib.lines import Line2D
+
     from scape_sim.render import agg_figure
+    from scape_sim.scenario import SweepConfig
 
     res = read_json(run_dir / "stages" / "sweep" / "results.json")
-    cases = res["cases"]
+    cases = [{**c, "difficulty": c.get("difficulty") or SweepConfig.pose_difficulty(c["pose"])}
+             for c in res["cases"]]
     levels = list(dict.fromkeys(c["level"] for c in cases))
+    difficulties = list(dict.fromkeys(c["difficulty"] for c in cases))
     completed = any("mean_error_mm" in c for c in cases)
+    marker_free = completed and not any(c.get("markers", True) for c in cases)
+    #: a marker shape per pose difficulty (colour: the level)
+    shapes = {"library": "s", "library mix": "o", "hard": "^"}
 
     def make(path: Path) -> None:
-        fig = agg_figure((7, 3.6))
+        fig = agg_figure((7.5, 4.0))
         ax = fig.subplots()
+        colours = {lv: f"C{i % 10}" for i, lv in enumerate(levels)}
         for lv in levels:
-            rows = [c for c in cases if c["level"] == lv]
-            x = [100 * c["missing"] for c in rows]
-            y = [c["mean_error_mm"] for c in rows] if completed else [c["points"] / 1000 for c in rows]
-            ax.scatter(x, y, label=lv, s=28)
+            for d in difficulties:
+                rows = [c for c in cases if c["level"] == lv and c["difficulty"] == d]
+                if not rows:
+                    continue
+                x = [100 * c["missing"] for c in rows]
+                y = [c["mean_error_mm"] for c in rows] if completed else [c["points"] / 1000 for c in rows]
+                ax.scatter(x, y, s=30, c=colours[lv], marker=shapes.get(d, "D"), alpha=0.8,
+                           edgecolors="black", linewidths=0.4)
         ax.set_xlabel("GT surface missing from the scan (%)")
-        ax.set_ylabel("completion mean error (mm)" if completed else "scan points (thousands)")
-        ax.legend(fontsize=7, ncol=2)
+        ax.set_ylabel(("marker-free completion" if marker_free else "completion") + " mean error (mm)"
+                      if completed else "scan points (thousands)")
+        handles = [Line2D([], [], ls="", marker="o", color=colours[lv], label=lv) for lv in levels]
+        first = ax.legend(handles=handles, title="level", fontsize=7, title_fontsize=7, ncol=2, loc="upper left")
+        if len(difficulties) > 1:   # the shapes, in a legend of their own
+            ax.add_artist(first)
+            ax.legend(handles=[Line2D([], [], ls="", marker=shapes.get(d, "D"), color="0.4", label=d)
+                               for d in difficulties], title="pose", fontsize=7, title_fontsize=7,
+                      loc="lower right")
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(path)
@@ -499,13 +519,15 @@ def _section_sweep(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -
     name = "sweep.png"
     image(img_dir, name, ("sweep",), {}, make)
     turned = len({c.get("heading_deg", 0.0) for c in cases}) > 1
-    cols = ["level", "subject", "pose"] + (["heading_deg"] if turned else []) + ["missing", "points"] + (
+    cols = ["level", "subject", "pose", "difficulty"] + (["heading_deg"] if turned else []) + ["missing", "points"] + (
         ["mean_error_mm", "p95_error_mm", "seen_mean_mm", "unseen_mean_mm"] if completed else [])
-    caption = ("Completion error against the missing surface, one point per case" if completed else
+    how = " from the scan alone (no markers)" if marker_free else ""
+    caption = (f"Completion error{how} against the missing surface, one point per case (colour: level; "
+               f"shape: pose difficulty)" if completed else
                "Scan size against the missing surface, one point per case (no SCAPE model in this run: "
                "enable the shape_model stage to complete the scans)")
     return (kv_table(metrics["stages"]["sweep"]["metrics"]) + figure(img_dir, name, caption)
-            + table([{k: c.get(k, "") for k in cols} for c in cases], cols, left=("level", "pose")))
+            + table([{k: c.get(k, "") for k in cols} for c in cases], cols, left=("level", "pose", "difficulty")))
 
 
 #: stage name -> [(metric key, card label)] shown as headline cards at the top of the report.

@@ -24,6 +24,9 @@ class SubjectsConfig:
     tissue: float = field(default=1.0, metadata=spec(min=0.0, max=5.0, doc="soft-tissue amplitude; 0 = plain DQS"))
     stance_jitter: float = field(default=5.0, metadata=spec(min=0.0, max=30.0,
                                                             doc="body data set stance perturbation (deg)"))
+    population: str = field(default="survey", metadata=spec(
+        choices=("survey", "uniform"),
+        doc="how the body data set's adults are drawn: survey (a real population's stature and BMI) or uniform"))
 
 
 @dataclass(frozen=True)
@@ -190,18 +193,33 @@ class SweepConfig:
     levels: tuple[SweepLevel, ...] = field(default=(SweepLevel(),), metadata=spec(doc="the sweep's levels"))
     subjects: int = field(default=2, metadata=spec(min=1, max=100, doc="held-out people per level"))
     poses: tuple[str, ...] = field(default=("heldout_0", "heldout_1"), metadata=spec(
-        doc="heldout_K (a pose sampled apart from every data set) or a library pose name"))
+        doc="heldout_K (a pose sampled apart from every data set, difficulty \"library mix\"), hard_K (the "
+            "K-th pose of the hard-pose stream, \"hard\") or a library pose name (\"library\"); one sweep "
+            "may mix them"))
     scheduler: str = field(default="local", metadata=spec(
         doc="serial, local, or cluster (the address from scape run --scheduler or DASK_SCHEDULER_ADDRESS)"))
     workers: int = field(default=2, metadata=spec(min=1, max=256, doc="local dask worker processes"))
     complete: bool = field(default=True, metadata=spec(
         doc="complete every scan with the run's SCAPE model (needs the shape_model stage)"))
+    markers: bool = field(default=True, metadata=spec(
+        doc="complete each scan with noisy markers from the model's marker map as well (true); false: "
+            "from the scan alone (marker-free: the automatic initialisation finds the pose)"))
     headings: tuple[float, ...] | str = field(default=(0.0,), metadata=spec(
         min=-360.0, max=360.0,
         doc="the person's heading relative to the rig (deg about the vertical axis; 0 = facing -y): a list "
             "of numbers in [-360, 360], or \"full_circle\": n_headings evenly spaced over 360 deg from a "
             "seeded random offset"))
     n_headings: int = field(default=4, metadata=spec(min=1, max=72, doc="headings of \"full_circle\""))
+
+    @staticmethod
+    def pose_difficulty(pose: str) -> str:
+        """A sweep pose's difficulty label: ``heldout_K`` -> "library mix" (library mixes plus
+        jitter), ``hard_K`` -> "hard" (the hard-pose stream), a library pose name -> "library"."""
+        if pose.startswith("heldout_") and pose[8:].isdigit():
+            return "library mix"
+        if pose.startswith("hard_") and pose[5:].isdigit():
+            return "hard"
+        return "library"
 
     def heading_list(self, seed: int) -> list[float]:
         """The sweep's headings (deg): the list as given, or for ``"full_circle"`` ``n_headings``
@@ -236,10 +254,14 @@ class SweepConfig:
             raise ConfigError("levels: every level needs its own name")
         from scape_sim.poses import POSE_LIBRARY
 
-        bad = [p for p in self.poses if p not in POSE_LIBRARY and not (p.startswith("heldout_") and p[8:].isdigit())]
+        if not self.poses:
+            raise ConfigError("sweep.poses: needs at least one pose (default: [\"heldout_0\", \"heldout_1\"])")
+        bad = [p for p in self.poses if p not in POSE_LIBRARY and self.pose_difficulty(p) == "library"]
         if bad:
-            raise ConfigError(f"poses: unknown pose(s) {', '.join(bad)}; allowed: heldout_K or "
-                              f"{', '.join(sorted(POSE_LIBRARY))}")
+            raise ConfigError(f"sweep.poses: unknown pose(s) {', '.join(bad)}; allowed: heldout_K, hard_K "
+                              f"(K = 0, 1, ...) or {', '.join(sorted(POSE_LIBRARY))}")
+        if len(set(self.poses)) != len(self.poses):
+            raise ConfigError(f"sweep.poses: {list(self.poses)} names a pose twice")
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ def stage_subjects(ctx: StageContext) -> dict:
     t0 = time.time()
     with Progress() as shown:
         manifest = generate_datasets(ctx.stage_dir, n_poses=cfg.poses, n_bodies=cfg.bodies, seed=ctx.seed,
-                                     tissue=cfg.tissue, stance_jitter=cfg.stance_jitter,
+                                     tissue=cfg.tissue, stance_jitter=cfg.stance_jitter, population=cfg.population,
                                      progress=dataset_tasks(shown, "subjects"))
     seconds = time.time() - t0
     heights, watertight = {}, True
@@ -325,8 +325,11 @@ def _pose_model_registered(ctx: StageContext, main: bool = False) -> dict:
 
 def stage_sweep(ctx: StageContext) -> dict:
     """A grid of held-out scans (levels x subjects x poses x headings) on dask; with a SCAPE model
-    from the run, each scan is completed and its error measured (scape_sim.cases.scan_case).
-    With several headings the metrics add ``LEVEL.hI.*`` (heading I of ``headings_deg``)."""
+    from the run, each scan is completed and its error measured (scape_sim.cases.scan_case), with
+    noisy markers or, with ``markers = false``, from the scan alone (then ``markers: false`` is in
+    the metrics). With several headings the metrics add ``LEVEL.hI.*`` (heading I of
+    ``headings_deg``); with poses of several difficulties, ``LEVEL.DIFFICULTY.*`` (the label with
+    ``_`` for spaces: ``library_mix``, ``hard``, ``library``)."""
     from scape_sim.cases import scan_case, sweep_cases
     from scape_sim.sweep import run_cases
 
@@ -347,9 +350,12 @@ def stage_sweep(ctx: StageContext) -> dict:
     out = {"kind": cfg.kind, "n_cases": len(results), "scheduler": cfg.scheduler,
            "seconds_per_case": round((time.time() - t0) / max(1, len(results)), 2),
            "completed": bool(cases and shared.get("model"))}
+    if not cfg.markers:
+        out["markers"] = False
     headings = cfg.heading_list(ctx.seed)
     if len(headings) > 1:
         out["headings_deg"] = headings
+    difficulties = list(dict.fromkeys(cfg.pose_difficulty(p) for p in cfg.poses))
 
     def figures(prefix: str, rows: list[dict]) -> None:
         out[f"{prefix}.missing_mean"] = round(float(np.mean([r["missing"] for r in rows])), 4)
@@ -363,6 +369,9 @@ def stage_sweep(ctx: StageContext) -> dict:
         if len(headings) > 1:                  # and per heading, by its index (names stable across seeds)
             for i, h in enumerate(headings):
                 figures(f"{lv.name}.h{i}", [r for r in rows if r["heading_deg"] == h])
+        if len(difficulties) > 1:              # and per pose difficulty
+            for d in difficulties:
+                figures(f"{lv.name}.{d.replace(' ', '_')}", [r for r in rows if r["difficulty"] == d])
     return out
 
 

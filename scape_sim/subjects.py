@@ -522,10 +522,19 @@ def _generate(model: BodyModel, kind: str, items: list[tuple[str, Phenotype, str
 MAX_MESHES = 1000
 
 
+#: how the body data set's people are drawn: "survey" (stature and BMI of a real adult population,
+#: :mod:`scape_sim.population`) or "uniform" (anny's phenotype axes uniform in BODY_RANGES)
+POPULATIONS = ("survey", "uniform")
+
+
 def generate_datasets(out_dir: str | Path, n_poses: int = 70, n_bodies: int = 37, seed: int = 0,
-                      tissue: float = 1.0, stance_jitter: float = 5.0,
+                      tissue: float = 1.0, stance_jitter: float = 5.0, population: str = "survey",
                       progress: Progress | None = None) -> dict:
     """Write the pose and body data sets under ``out_dir``.
+
+    ``population``: "survey" draws the body data set's adults from a real population's stature
+    and BMI (:func:`scape_sim.population.sample_population`); "uniform" draws anny's phenotype
+    axes uniformly within :data:`BODY_RANGES` (:func:`sample_body_phenotypes`).
 
     Layout: ``pose/pose_###.ply`` (pose_000 is the template pose), ``body/body_###.ply``,
     ``truth/pose.npz`` and ``truth/body.npz`` (:class:`DatasetTruth`), ``manifest.json``.
@@ -538,6 +547,8 @@ def generate_datasets(out_dir: str | Path, n_poses: int = 70, n_bodies: int = 37
     check_count("--seed", seed, 0, 2**63 - 1)
     check_real("--tissue", tissue, 0.0, 5.0)
     check_real("stance_jitter", stance_jitter, 0.0, 30.0)
+    if population not in POPULATIONS:
+        raise InputError(f"population: expected one of {', '.join(POPULATIONS)}, got {population!r}")
     out_dir = Path(out_dir)
     t0 = time.time()
     model = body_model()
@@ -550,7 +561,16 @@ def generate_datasets(out_dir: str | Path, n_poses: int = 70, n_bodies: int = 37
     pose_items = [(f"pose_{i:03d}", pose_person, pname, pose)
                   for i, (pname, pose) in enumerate(P.sample_poses(n_poses, pose_rng))]
     stance = P.named_pose("scan_stance")
-    bodies = sample_body_phenotypes(n_bodies, body_rng, model.local_change_labels) if n_bodies else []
+    people = []
+    if not n_bodies:
+        bodies = []
+    elif population == "survey":
+        from scape_sim.population import sample_population
+
+        people = sample_population(n_bodies, body_rng, model)
+        bodies = [Phenotype(**p.phenotype) for p in people]
+    else:
+        bodies = sample_body_phenotypes(n_bodies, body_rng, model.local_change_labels)
     body_items = [(f"body_{i:03d}", ph, "scan_stance~", P.perturb_pose(stance, stance_rng, stance_jitter))
                   for i, ph in enumerate(bodies)]
     truths = {"pose": _generate(model, "pose", pose_items, tissue, out_dir, progress)}
@@ -562,14 +582,17 @@ def generate_datasets(out_dir: str | Path, n_poses: int = 70, n_bodies: int = 37
 
     manifest = {
         "generator": "scape_sim.subjects", "anny_version": anny.__version__, "topology": ANNY_TOPOLOGY,
-        "seed": seed, "tissue": tissue, "stance_jitter_deg": stance_jitter,
+        "seed": seed, "tissue": tissue, "stance_jitter_deg": stance_jitter, "population": population,
         "n_vertices": int(model.n_vertices), "n_faces": int(len(model.faces)),
         "parts": list(PARTS), "landmarks": list(LANDMARK_NAMES),
         "pose": {"meshes": [f"pose/{n}.ply" for n, *_ in pose_items], "pose_names": [p for _, _, p, _ in pose_items],
                  "phenotype": POSE_SUBJECT},
         "body": {"meshes": [f"body/{n}.ply" for n, *_ in body_items],
                  "phenotypes": [{k: getattr(ph, k) for k in PHENOTYPE_NAMES} | {"n_local_changes": len(ph.local_changes)}
-                                for _, ph, _, _ in body_items]},
+                                for _, ph, _, _ in body_items],
+                 **({"people": [{"sex": p.sex, "age_years": round(p.age_years, 1),
+                                 "stature_m": round(p.height_m, 4), "bmi": round(p.bmi, 2)} for p in people]}
+                    if people else {})},
         "template": "pose/pose_000.ply",
     }
     write_json(out_dir / "manifest.json", manifest)

@@ -450,6 +450,7 @@ def test_a_continuation_chunk_that_leaves_the_scan_unexplained_is_not_taken(setu
     assert not res.diagnostics["scan_unexplained"]
 
 
+@pytest.mark.slow   # about 25 s: an ablation of the shape step's schedule
 def test_fitting_the_shape_in_the_first_step_of_each_round_only_fits_as_well(setup):
     V, F, m, mm = setup["V"], setup["F"], setup["model"], setup["mm"]
     P, N, _ = _front_scan(V, F)

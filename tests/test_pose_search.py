@@ -77,6 +77,7 @@ def test_articulated_template_is_the_template_at_rest_and_keeps_joints_connected
     assert np.linalg.norm(X2[moved] - model.template_vertices[moved], axis=1).max() > 0.02
 
 
+@pytest.mark.slow   # about 35 s; the facing-away and front-scan tests keep the search in the default suite
 def test_search_recovers_a_pose_from_an_all_around_scan(setup):
     """The articulated template in a known pose, sampled all around: the search finds it."""
     model = setup["model"]

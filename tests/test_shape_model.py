@@ -26,7 +26,8 @@ def small_models():
     from scape_sim.subjects import generate_datasets
 
     out = Path(tempfile.mkdtemp(prefix="scape_shape_test_"))
-    generate_datasets(out, n_poses=N_POSES, n_bodies=N_BODIES, seed=5)
+    # the uniform population: these tests' shapes (beta in the PCA's units) and figures were set on it
+    generate_datasets(out, n_poses=N_POSES, n_bodies=N_BODIES, seed=5, population="uniform")
     X, F, Ys, _ = load_registered_meshes(out / "pose")
     pose_steps, shape_steps = [], []
     pose_model = learn_pose_model(X, F, Ys, progress=lambda *a: pose_steps.append(a))

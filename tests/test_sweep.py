@@ -463,3 +463,138 @@ def test_a_turned_person_gives_another_scan_and_the_result_says_its_heading():
     assert r0["heading_deg"] == 0.0 and r90["heading_deg"] == 90.0
     assert r90["points"] != r0["points"] and r90["coverage"] != r0["coverage"]
     assert {k: v for k, v in r90.items() if k != "heading_deg"}.keys() == {k for k in r0 if k != "heading_deg"}
+
+
+# ------------------------------------------------------------------ marker-free sweeps, pose difficulty (issue 43, item 5)
+def _sweep_with(tmp_path, sweep: str):
+    """:func:`_sweep_scenario` with the [sweep] keys ``sweep`` in place of its poses."""
+    from scape_sim.scenario import load_scenario
+
+    p = tmp_path / "s.toml"
+    p.write_text('name = "h"\nseed = 3\n[sweep]\ncomplete = false\nsubjects = 2\n' + sweep
+                 + '[[sweep.levels]]\nname = "a"\n[[sweep.levels]]\nname = "b"\nfov = 0.5\n')
+    return load_scenario(p)
+
+
+def test_sweep_cases_carry_markers_and_the_pose_difficulty(tmp_path):
+    """[sweep] markers goes into every case (default true); each case carries its pose's
+    difficulty label: heldout_K -> "library mix", hard_K -> "hard", a library name -> "library"."""
+    from scape_sim.cases import sweep_cases
+    from scape_sim.scenario import SweepConfig
+
+    cases, _ = sweep_cases(_sweep_scenario(tmp_path, ""), seed=7)
+    assert {c["markers"] for c in cases} == {True} and {c["difficulty"] for c in cases} == {"library"}
+    scn = _sweep_with(tmp_path, 'markers = false\nposes = ["heldout_0", "hard_1", "squat"]\n')
+    assert scn.sweep.markers is False
+    cases, _ = sweep_cases(scn, seed=7)
+    assert len(cases) == 2 * 2 * 3 and {c["markers"] for c in cases} == {False}
+    assert [(c["pose"], c["difficulty"]) for c in cases[:3]] == [
+        ("heldout_0", "library mix"), ("hard_1", "hard"), ("squat", "library")]
+    assert SweepConfig.pose_difficulty("hard_x") == "library"      # not hard_K: a (bad) library name
+
+
+def test_a_marker_free_case_reaches_complete_and_evaluate_without_markers(monkeypatch):
+    """scan_case with markers false hands complete_and_evaluate markers=False, and that completes
+    with no markers and no marker map (the model's map is never read); the result says so."""
+    import hashlib
+    from types import SimpleNamespace
+
+    import scape_sim.evaluate.completion as ce
+    from scape_sim.cases import scan_case
+
+    calls = []
+
+    def fake_run_case(model, V_gt, F, parts, **kw):
+        calls.append(kw)
+        return {"_completion": SimpleNamespace(low_confidence=True),
+                "scape": {"metrics": {"mean_mm": 12.0, "p95_mm": 30.0, "seen": {"mean_mm": 5.0},
+                                      "unseen": {"mean_mm": 20.0}}, "seconds": 0.5}}
+
+    def no_map(model):
+        raise AssertionError("a marker-free completion read the model's marker map")
+
+    import numpy as np
+
+    import scape_sim.cases as cases_mod
+
+    # the person and the scan are stand-ins (the plumbing is under test, not the scanner: fast)
+    monkeypatch.setattr(cases_mod, "held_out_person", lambda *a, **kw: (np.zeros((3, 3)), np.zeros((1, 3), int), None))
+    monkeypatch.setattr("scape_sim.scanner.scan_mesh", lambda V, F, rig, seed: (
+        SimpleNamespace(n_points=100), SimpleNamespace(coverage=0.4)))
+    monkeypatch.setattr("scape_sim.subjects.body_model", lambda: SimpleNamespace(face_parts=np.zeros(1, int)))
+    data = b"not really a model"
+    monkeypatch.setitem(ce._MODEL_CACHE, "sha256:" + hashlib.sha256(data).hexdigest(), object())
+    monkeypatch.setattr(ce, "run_case", fake_run_case)
+    monkeypatch.setattr("scape_core.completion.marker_map.marker_map_from_model", no_map)
+    case = {"level": "front", "rig": "kinect_v1_front", "subject": 0, "pose": "squat", "seed": 4, "tissue": 0.0,
+            "markers": False}
+    r = scan_case(case, model=data)
+    assert len(calls) == 1 and calls[0]["markers"] is None and calls[0]["marker_map"] is None
+    assert calls[0]["scan"] is not None and calls[0]["baselines"] is False
+    assert r["markers"] is False and r["difficulty"] == "library" and r["missing"] == pytest.approx(0.6)
+    assert r["mean_error_mm"] == 12.0 and r["unseen_mean_mm"] == 20.0 and r["low_confidence"] is True
+    with pytest.raises(InputError, match="case markers: expected true or false"):
+        scan_case({**case, "markers": "no"}, model=data)
+
+
+def test_the_robustness_sweep_scenario_loads_and_is_marker_free():
+    """scenarios/robustness_sweep.toml: single Kinect, two views, the WBX with heads off; a mix of
+    held-out and hard poses over the full circle, marker-free, on a local dask cluster of 2."""
+    from pathlib import Path
+
+    from scape_sim.scenario import load_scenario
+
+    scn = load_scenario(Path(__file__).parent.parent / "scenarios" / "robustness_sweep.toml")
+    sw = scn.sweep
+    assert sw.markers is False and sw.complete and scn.completion is not None
+    assert sw.headings == "full_circle" and sw.scheduler == "local" and sw.workers == 2
+    rigs = {lv.rig for lv in sw.levels}
+    assert {"kinect_v1_front", "front_back", "cyberware_wbx"} <= rigs
+    assert any(lv.rig == "cyberware_wbx" and lv.heads and len(lv.heads) == 2 for lv in sw.levels)
+    assert any(lv.rig == "cyberware_wbx" and lv.heads and len(lv.heads) == 1 for lv in sw.levels)
+    assert {sw.pose_difficulty(p) for p in sw.poses} == {"library mix", "hard"}
+
+
+@pytest.mark.parametrize("value, message", [
+    ('markers = "no"\n', r"sweep.markers: expected true/false, got 'no'"),
+    ('poses = ["hard_x"]\n', r"sweep.poses: unknown pose\(s\) hard_x; allowed: heldout_K, hard_K"),
+    ('poses = ["heldout_two"]\n', r"sweep.poses: unknown pose\(s\) heldout_two"),
+    ("poses = []\n", r"sweep.poses: needs at least one pose"),
+    ('poses = ["hard_0", "hard_0"]\n', r"sweep.poses: .* names a pose twice"),
+])
+def test_bad_markers_and_poses_name_the_field(tmp_path, value, message):
+    from scape_sim.config import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        _sweep_with(tmp_path, value)
+
+
+def test_the_report_marks_difficulty_and_the_stage_splits_by_it(tmp_path, monkeypatch):
+    """The stage's metrics add LEVEL.DIFFICULTY.* when the poses mix difficulties (and markers:
+    false when marker-free); the report's sweep section draws the plot and lists the difficulty."""
+    import json
+
+    import scape_sim.sweep as sweep_mod
+    from scape_sim.report import _section_sweep
+    from scape_sim.stage import StageContext
+    from scape_sim.stages import stage_sweep
+
+    scn = _sweep_with(tmp_path, 'markers = false\nposes = ["heldout_0", "hard_1"]\n')
+
+    def fake_run_cases(fn, cases, **kw):
+        return [{"level": c["level"], "subject": c["subject"], "pose": c["pose"], "difficulty": c["difficulty"],
+                 "heading_deg": c["heading_deg"], "markers": c["markers"], "coverage": 0.6, "missing": 0.4,
+                 "points": 1000, "mean_error_mm": 10.0 + 5 * (c["difficulty"] == "hard"), "p95_error_mm": 30.0,
+                 "seen_mean_mm": 5.0, "unseen_mean_mm": 20.0} for c in cases]
+
+    monkeypatch.setattr(sweep_mod, "run_cases", fake_run_cases)
+    run = tmp_path / "run"
+    (run / "stages" / "sweep").mkdir(parents=True)
+    met = stage_sweep(StageContext(scenario=scn, run_dir=run, stage_dir=run / "stages" / "sweep", inputs={}, seed=1))
+    assert met["markers"] is False
+    assert met["a.library_mix.completion_mean_mm"] == 10.0 and met["a.hard.completion_mean_mm"] == 15.0
+    assert json.loads((run / "stages" / "sweep" / "results.json").read_text())["cases"][1]["difficulty"] == "hard"
+    (tmp_path / "img").mkdir()
+    html = _section_sweep(scn, run, {"stages": {"sweep": {"metrics": met}}}, tmp_path / "img")
+    assert (tmp_path / "img" / "sweep.png").stat().st_size > 0
+    assert "from the scan alone (no markers)" in html and "library mix" in html and "difficulty" in html

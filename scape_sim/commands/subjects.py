@@ -18,6 +18,9 @@ def subjects(
     bodies: int = typer.Option(37, "--bodies", help="People of the body data set (>= 0)."),
     seed: int = typer.Option(0, "--seed", help="Random seed (same seed, byte-identical files)."),
     tissue: float = typer.Option(1.0, "--tissue", help="Soft-tissue amplitude (0 = plain dual-quaternion skinning)."),
+    population: str = typer.Option("survey", "--population",
+                                   help="How the body data set's adults are drawn: 'survey' (stature and BMI of a "
+                                        "real adult population, docs/subjects.md) or 'uniform' (anny's axes uniform)."),
 ) -> None:
     """Generate GT people: one person in N poses and M people in a similar stance (anny body model)."""
     from scape_core.validate import check_output_dir
@@ -27,7 +30,7 @@ def subjects(
     check_output_dir(out)
     t0 = time.time()
     with Progress() as p:
-        manifest = generate_datasets(out, n_poses=poses, n_bodies=bodies, seed=seed, tissue=tissue,
+        manifest = generate_datasets(out, n_poses=poses, n_bodies=bodies, seed=seed, tissue=tissue, population=population,
                                      progress=dataset_tasks(p, "subjects"))
     typer.echo(
         f"wrote {len(manifest['pose']['meshes'])} pose + {len(manifest['body']['meshes'])} body meshes "

@@ -351,14 +351,16 @@ _MODEL_CACHE_SIZE = 2
 
 
 def complete_and_evaluate(model: Any, scan: Any, truth: Any, V_gt: np.ndarray, F: np.ndarray,
-                          marker_sigma: float = 0.01, seed: int = 0) -> dict:
+                          marker_sigma: float = 0.01, seed: int = 0, markers: bool = True) -> dict:
     """Sweep case helper: complete one scan (plus noisy markers from the model's marker map)
     with a SCAPE model and return flat error figures (mm, seconds).
 
     model: a :class:`ScapeModel`, a model file's content (bytes, as a sweep sends it to dask
     workers) or a model file's path. The markers are what a person or a mocap system gives: the
-    GT marker vertices plus ``marker_sigma`` m Gaussian noise. A model given as bytes or a path
-    is loaded once per process (bytes are known by their SHA-256)."""
+    GT marker vertices plus ``marker_sigma`` m Gaussian noise. ``markers=False``: no markers at
+    all, the scan alone (``complete`` without markers: its automatic initialisation finds the
+    pose; the model needs no marker map; ``marker_sigma`` and ``seed`` are unused). A model given
+    as bytes or a path is loaded once per process (bytes are known by their SHA-256)."""
     import hashlib
 
     from scape_core.completion.marker_map import marker_map_from_model
@@ -374,10 +376,13 @@ def complete_and_evaluate(model: Any, scan: Any, truth: Any, V_gt: np.ndarray, F
             while len(_MODEL_CACHE) > _MODEL_CACHE_SIZE:  # a long-lived worker runs many sweeps
                 _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
         model = _MODEL_CACHE[key]
-    mm = marker_map_from_model(model)
-    names = list(mm)
-    ids = np.array([mm[n] for n in names])
-    Z = noisy_markers(V_gt, names, ids, marker_sigma, np.random.default_rng(seed))
+    if markers:
+        mm = marker_map_from_model(model)
+        names = list(mm)
+        ids = np.array([mm[n] for n in names])
+        Z = noisy_markers(V_gt, names, ids, marker_sigma, np.random.default_rng(seed))
+    else:
+        mm = Z = None
     res = run_case(model, V_gt, F, body_model().face_parts, markers=Z, marker_map=mm, scan=scan, truth=truth,
                    part_names=list(PARTS), baselines=False)
     comp = res.pop("_completion")

@@ -234,6 +234,35 @@ class Rig:
                 heads.append(replace(h, width=w, height=hh, cx=h.cx - (h.width - w) / 2, cy=h.cy - (h.height - hh) / 2))
         return replace(self, heads=tuple(heads))
 
+    def with_camera_placement(self, distance: float, height: float, aim_height: float,
+                              lateral: float = 0.0) -> "Rig":
+        """Every camera head moved as a person sets a depth camera up: at ``distance`` m from the
+        vertical axis through the subject (horizontally, along the head's present direction from
+        that axis), ``height`` m above the floor, aimed at the point ``aim_height`` m up that axis,
+        the subject standing ``lateral`` m to the camera's right of the optical axis (the camera
+        slides left by that much, still looking straight ahead). Stripe heads are fixed in a
+        whole-body scanner and stay where they are."""
+        for name, value, lo, hi in (("distance", distance, 0.3, 10.0), ("height", height, 0.0, 4.0),
+                                    ("aim_height", aim_height, 0.0, 4.0), ("lateral", lateral, -2.0, 2.0)):
+            if not (isinstance(value, _NUM) and math.isfinite(value) and lo <= value <= hi):
+                raise RigError(f"rig {self.name}: camera placement {name} = {value!r}: expected metres in [{lo}, {hi}]")
+        if not any(isinstance(h, CameraHead) for h in self.heads):
+            raise RigError(f"rig {self.name}: camera placement needs a camera head; this rig has stripe heads only")
+        heads = []
+        for h in self.heads:
+            if not isinstance(h, CameraHead):
+                heads.append(h)
+                continue
+            dx, dy = h.position[0], h.position[1]
+            r = math.hypot(dx, dy)
+            ux, uy = (dx / r, dy / r) if r > 1e-9 else (0.0, -1.0)     # from the axis toward the camera
+            sx, sy = -uy, ux                                          # the camera's right (horizontal)
+            off = -lateral
+            pos = (ux * distance + sx * off, uy * distance + sy * off, float(height))
+            aim = (sx * off, sy * off, float(aim_height))
+            heads.append(replace(h, position=pos, look_at=aim))
+        return replace(self, heads=tuple(heads))
+
     def with_occluders(self, occluders: tuple[Occluder, ...] | list[Occluder]) -> "Rig":
         return replace(self, occluders=tuple(self.occluders) + tuple(occluders))
 
