@@ -159,10 +159,15 @@ def test_a_signal_stops_a_command_with_one_line_saying_what_a_rerun_does(tmp_pat
     out = tmp_path / "s"
     proc = subprocess.Popen([sys.executable, "-m", "scape_sim", "subjects", "--out", str(out), "--poses", "40",
                              "--bodies", "0"], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "pose").exists():   # wait until it is writing meshes
-        time.sleep(0.2)
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            # as from a terminal: a test run started in the background (`cmd &`)
+                            # ignores SIGINT, which the child would inherit, and Python then never
+                            # installs its Ctrl-C handler
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 300     # a loaded machine can take a while to import torch and load anny
+    while time.time() < deadline and not (out / "pose").exists() and proc.poll() is None:
+        time.sleep(0.2)              # wait until it is writing meshes
+    assert (out / "pose").exists() and proc.poll() is None, "the command never started writing meshes"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == code, err
