@@ -111,7 +111,9 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
 
     case keys: level (name), rig (a rig name, or ``{"toml": TEXT, "source": NAME}`` for a custom
     rig: :func:`case_rig`), heads (list or None), fov (0..1], occluders (list of dicts for
-    :class:`scape_sim.scanner.rig.Occluder`), noise_sigma (m or None for the rig's), subject
+    :class:`scape_sim.scanner.rig.Occluder`), noise_sigma (m or None for the rig's),
+    camera_distance / camera_height (m) / camera_aim (fraction of the person's stature): the depth
+    camera placed so (:meth:`~scape_sim.scanner.rig.Rig.with_camera_placement`; None: the rig's), subject
     (int), pose (a name :func:`held_out_pose` resolves), seed (int), tissue (float), heading_deg
     (the person's heading relative to the rig, deg; default 0: facing -y), difficulty (the pose's
     label; default from the pose name, :meth:`~scape_sim.scenario.SweepConfig.pose_difficulty`),
@@ -149,6 +151,10 @@ def scan_case(case: dict, model: bytes | None = None) -> dict:
                                   for o in case["occluders"]])
     if case.get("noise_sigma") is not None:
         rig = dataclasses.replace(rig, noise=dataclasses.replace(rig.noise, range_sigma=float(case["noise_sigma"])))
+    if case.get("camera_distance") is not None:
+        stature = float(V[:, 2].max() - V[:, 2].min())
+        rig = rig.with_camera_placement(float(case["camera_distance"]), float(case.get("camera_height", 1.2)),
+                                        stature * float(case.get("camera_aim", 0.52)))
     scan, truth = scan_mesh(V, F, rig, seed=int(case["seed"]) + 17 * int(case["subject"]))
     out = {"level": case["level"], "subject": int(case["subject"]), "pose": case["pose"],
            "difficulty": case.get("difficulty") or SweepConfig.pose_difficulty(case["pose"]),
@@ -184,6 +190,8 @@ def sweep_cases(scenario: Any, seed: int, model: str | Path | None = None) -> tu
                     cases.append({"level": lv.name, "rig": rigs[lv.rig],
                                   "heads": list(lv.heads) if lv.heads else None, "fov": lv.fov,
                                   "occluders": [to_dict(o) for o in lv.occluders], "noise_sigma": lv.noise_sigma,
+                                  "camera_distance": lv.camera_distance, "camera_height": lv.camera_height,
+                                  "camera_aim": lv.camera_aim,
                                   "subject": subj, "pose": pose, "difficulty": cfg.pose_difficulty(pose),
                                   "heading_deg": heading, "markers": bool(cfg.markers), "seed": seed % (2**31),
                                   "tissue": scenario.subjects.tissue})

@@ -10,6 +10,7 @@ from __future__ import annotations
 from scape_sim.commands import (  # noqa: F401  (each registers its commands on import)
     subjects,
     checkset,
+    heading,
     run,
     mocap,
     check,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from scape_sim.config import ConfigError, load_toml, spec, to_dict
 
@@ -183,6 +184,13 @@ class SweepLevel:
                                                    doc="central fraction of each head's field of view"))
     occluders: tuple[OccluderConfig, ...] = field(default=(), metadata=spec(doc="objects in the scene"))
     noise_sigma: float | None = field(default=None, metadata=spec(min=0.0, doc="range noise sigma (m); default rig's"))
+    camera_distance: float | None = field(default=None, metadata=spec(
+        min=0.3, max=10.0, doc="depth-camera rigs: the camera this far (m, horizontally) from the person, as a person "
+                               "sets it up (default: the rig's placement); with camera_height and camera_aim"))
+    camera_height: float = field(default=1.2, metadata=spec(min=0.0, max=4.0,
+                                                            doc="with camera_distance: the camera's height (m)"))
+    camera_aim: float = field(default=0.52, metadata=spec(
+        min=0.0, max=1.5, doc="with camera_distance: the aim point's height as a fraction of the person's stature"))
 
 
 @dataclass(frozen=True)
@@ -334,16 +342,18 @@ def check_rigs(scn: Scenario, where: str) -> None:
     a bad rig fails before any work starts; ConfigError names the scenario file and the key."""
     from scape_sim.scanner.rig import RigError, load_rig
 
-    items: list[tuple[str, str, tuple[str, ...] | None]] = []
+    items: list[tuple[str, str, tuple[str, ...] | None, Any]] = []
     if scn.scan is not None:
-        items.append(("scan.rig", scn.scan.rig, None))
+        items.append(("scan.rig", scn.scan.rig, None, None))
     if scn.sweep is not None:
-        items += [(f"sweep.levels[{i}].rig", lv.rig, lv.heads) for i, lv in enumerate(scn.sweep.levels)]
-    for key, value, heads in items:
+        items += [(f"sweep.levels[{i}].rig", lv.rig, lv.heads, lv) for i, lv in enumerate(scn.sweep.levels)]
+    for key, value, heads, lv in items:
         try:
             rig = load_rig(resolve_rig(scn, value))
             if heads:
-                rig.with_heads(list(heads))
+                rig = rig.with_heads(list(heads))
+            if lv is not None and lv.camera_distance is not None:   # a rig with a camera head, placeable
+                rig.with_camera_placement(lv.camera_distance, lv.camera_height, 1.0)
         except RigError as exc:
             raise ConfigError(f"{where}: {key}: {exc}") from None
 

@@ -81,6 +81,7 @@ def test_wheel_holds_the_package_data(installed):
     missing = [f"scape_sim/rigs/{r}" for r in rigs if f"scape_sim/rigs/{r}" not in names]
     assert not missing, f"rigs missing from the wheel: {missing}"
     assert "scape_sim/thresholds/quickstart.toml" in names
+    assert "scape_core/data/heading_net.npz" in names
     assert not [n for n in names if n.startswith(("tests/", "scenarios/", "benchmarks/", "scanner_rigs/"))]
 
 

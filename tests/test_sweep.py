@@ -598,3 +598,26 @@ def test_the_report_marks_difficulty_and_the_stage_splits_by_it(tmp_path, monkey
     html = _section_sweep(scn, run, {"stages": {"sweep": {"metrics": met}}}, tmp_path / "img")
     assert (tmp_path / "img" / "sweep.png").stat().st_size > 0
     assert "from the scan alone (no markers)" in html and "library mix" in html and "difficulty" in html
+
+
+def test_a_sweep_level_places_the_depth_camera_as_a_person_would(tmp_path):
+    """camera_distance / camera_height / camera_aim on a level go into its cases and move the
+    Kinect (another scan, fewer points from farther away); a stripe-head rig refuses them, naming
+    the level."""
+    from scape_sim.cases import scan_case, sweep_cases
+    from scape_sim.config import ConfigError
+    from scape_sim.scenario import load_scenario
+
+    p = tmp_path / "s.toml"
+    p.write_text('name = "h"\nseed = 3\n[sweep]\ncomplete = false\nsubjects = 1\nposes = ["squat"]\n'
+                 '[[sweep.levels]]\nname = "near"\nrig = "kinect_v1_front"\ncamera_distance = 2.0\ncamera_height = 0.8\n'
+                 '[[sweep.levels]]\nname = "far"\nrig = "kinect_v1_front"\ncamera_distance = 3.4\n')
+    cases, _ = sweep_cases(load_scenario(p), seed=3)
+    assert [(c["camera_distance"], c["camera_height"], c["camera_aim"]) for c in cases] == [(2.0, 0.8, 0.52),
+                                                                                           (3.4, 1.2, 0.52)]
+    near, far = (scan_case({**c, "tissue": 0.0}) for c in cases)
+    assert near["points"] > far["points"] > 0
+    p.write_text(p.read_text().replace('rig = "kinect_v1_front"\ncamera_distance = 2.0', 'rig = "cyberware_wbx"\n'
+                                                                                         'camera_distance = 2.0'))
+    with pytest.raises(ConfigError, match=r"sweep.levels\[0\].rig: .*camera placement needs a camera head"):
+        load_scenario(p)

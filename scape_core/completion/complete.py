@@ -75,10 +75,12 @@ from scipy.spatial import cKDTree
 
 from scape_core.completion.fit import Refit, fit_once
 from scape_core.completion.free_space import FreeSpaceMap
+from scape_core.completion.heading_net import estimate_heading, heading_support
 from scape_core.completion.hops import hop_settings, part_hop
 from scape_core.completion.objective import completion_objective, standing_warnings
 from scape_core.completion.scan_terms import check_scan
 from scape_core.completion.settings import (
+    HEADING_SUPPORT_WARN,
     CompletionSettings,
     hop_parts_for,
     restarts_for,
@@ -145,23 +147,48 @@ def complete(
                 free_space = FreeSpaceMap(scan[0], np.asarray(sensor_position, np.float64))
             except ValueError as exc:
                 raise InputError(f"sensor position {np.asarray(sensor_position).tolist()}: {exc}") from None
+    heading = None
+    s_init = settings.init
+    if (scan is not None and init is None and not markers and s_init.heading_net != "off"
+            and s_init.method == "articulated" and is_single_view(scan[1])):
+        # here, before any fork: torch's thread pool does not survive one
+        heading = estimate_heading(scan[0], scan[1], sensor_position,
+                                   None if s_init.heading_net == "auto" else s_init.heading_net)
     if scan is not None and init is None and not markers and restarts_for(settings, scan[1]) > 1:
         result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space,
-                                   progress)
+                                   progress, heading)
     else:
         result = fit_once(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
                       init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
-                      free_space=free_space, progress=progress)
+                      free_space=free_space, heading=heading, progress=progress)
     if source is not None:
         result.diagnostics["scan_normals"] = source
+    result = _check_heading(model, result)
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
 
 
+def _check_heading(model: Any, result: Completion) -> Completion:
+    """A marker-free single view started from the learned heading estimate: the final body's
+    heading against the estimate (``diagnostics["heading_net_support"]``); a body facing where the
+    estimate puts under ``HEADING_SUPPORT_WARN`` of its probability is warned of (low confidence)."""
+    he = (result.diagnostics.get("init_info") or {}).get("heading_net")
+    if he is None:
+        return result
+    rel, support = heading_support(he, result.part_rotations[model.root])
+    diag = {**result.diagnostics, "heading_net_support": {"fitted_relative_deg": rel, "probability": support}}
+    if support < HEADING_SUPPORT_WARN:
+        diag["warnings"] = list(diag.get("warnings", [])) + [
+            f"the completed body faces {rel:.0f} degrees from the sensor direction, where the learned heading "
+            f"estimate puts {100 * support:.1f} % of its probability: it may be built turned round"]
+        diag["low_confidence"] = True
+    return replace(result, diagnostics=diag)
+
+
 def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
                       s: CompletionSettings, free_space: Any,
-                      progress: Callable[[int, int, str], None] | None = None) -> Completion:
+                      progress: Callable[[int, int, str], None] | None = None, heading: Any = None) -> Completion:
     """``s.restarts.count`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
     the lowest :func:`completion_objective` wins. The fits run in forked worker processes
     (``restart_workers``) where the platform forks, else one after the other; a fit that finishes
@@ -180,7 +207,8 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
 
     def fit(seed: int) -> Completion:
         return fit_once(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
-                    pose_candidates=pose_candidates, settings=s_fit.merged({"seed": seed}), free_space=free_space)
+                    pose_candidates=pose_candidates, settings=s_fit.merged({"seed": seed}), free_space=free_space,
+                    heading=heading)
 
     # share: a fit that finishes first leaves its CPU to the others (their retries, their searches)
     fits = fork_map(fit, [(k,) for k in seeds], s.restarts.workers, share=True)

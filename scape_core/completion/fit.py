@@ -68,11 +68,13 @@ log = logging.getLogger(__name__)
 def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
          scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
          fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings,
-         scan_tree: cKDTree | None = None, free_space: Any = None,
+         scan_tree: cKDTree | None = None, free_space: Any = None, heading: Any = None,
          progress: Callable[[int, int, str], None] | None = None) -> Completion:
     """:func:`complete` without logging its warnings (the retry and the continuation call it);
     ``free_space``: the scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` (a single view with a
-    known sensor position), or None.
+    known sensor position), or None. ``heading``: the scan's learned
+    :class:`~scape_core.completion.heading_net.HeadingEstimate` (``complete`` makes it once, before
+    any worker process forks: torch's thread pool does not survive a fork), or None.
     ``scan_tree``: a k-d tree of ``scan_points`` already built (the retry and the continuation
     refit the same scan many times; an all-around scan's tree takes about 0.15 s to build).
 
@@ -83,7 +85,7 @@ def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndar
     (done = 0 at the start, total at the end; a step the fit turns out not to need is passed over)."""
     fit = CompletionFit(model, markers, scan_points, scan_normals, marker_map=marker_map, init=init,
                         fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
-                        scan_tree=scan_tree, free_space=free_space)
+                        scan_tree=scan_tree, free_space=free_space, heading=heading)
     steps = fit.planned_steps()
 
     def step(name: str) -> None:
@@ -169,11 +171,13 @@ class CompletionFit:
     def __init__(self, model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndarray | None,
                  scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None,
                  init: CompletionState | None, fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None,
-                 settings: CompletionSettings, scan_tree: cKDTree | None = None, free_space: Any = None):
+                 settings: CompletionSettings, scan_tree: cKDTree | None = None, free_space: Any = None,
+                 heading: Any = None):
         self.t_start = time.perf_counter()
         s = settings
         n = model.n_vertices
         self.model, self.init, self.pose_candidates, self.free_space = model, init, pose_candidates, free_space
+        self.heading = heading
         self.warnings: list[str] = []
         mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
         if marker_map is not None:
@@ -278,7 +282,8 @@ class CompletionFit:
                                     size_shape=INIT_SHAPE_FROM_SIZE and self.prob.free,
                                     learned_prior=self.pose_prior is not None,
                                     fallback_above_mm=s.init.fallback_above * 1e3,
-                                    free_space=self.free_space, free_space_weight=s.free_space.weight)
+                                    free_space=self.free_space, free_space_weight=s.free_space.weight,
+                                    heading_estimate=self.heading)
         self.runner_up = info.pop("_runner_up", None)
         self.search_from = info.pop("_search_from", None)
         if info.get("init_shape") is not None:

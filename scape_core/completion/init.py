@@ -9,8 +9,9 @@ from scipy.spatial import cKDTree
 
 from scape_core.completion.alternation import part_tree_order, vertex_part_labels
 from scape_core.completion.articulated import ArticulatedTemplate
+from scape_core.completion.heading_net import start_yaws
 from scape_core.completion.pose_search import articulated_search
-from scape_core.completion.search_settings import PoseSearchSettings
+from scape_core.completion.search_settings import PoseSearchSettings, TrunkSettings
 from scape_core.completion.state import CompletionState
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import vertex_normals
@@ -74,7 +75,8 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
                    method: str = "articulated", size_shape: bool = False,
                    learned_prior: bool = True,
                    fallback_above_mm: float = 100.0, free_space: Any = None,
-                   free_space_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
+                   free_space_weight: float = 0.0,
+                   heading_estimate: Any = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Global alignment and coarse pose of the model for a scan without markers.
 
     ``method="articulated"`` (default): the hierarchical articulated search of
@@ -100,7 +102,11 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     ``info["_search_from"](state)`` the search run again from a state's trunk placement;
     ``complete`` pops both before it stores ``info``. ``free_space`` / ``free_space_weight``: the
     scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` for the articulated search (its
-    ``free_space_weight``); None: none."""
+    ``free_space_weight``); None: none. ``heading_estimate``: a single view's learned
+    :class:`~scape_core.completion.heading_net.HeadingEstimate`; the articulated search then starts
+    its trunk from the estimate's likely headings (:func:`~scape_core.completion.heading_net.start_yaws`)
+    instead of ``headings`` evenly spaced ones, each also tilted by the all-around scan's tilts
+    (``info["heading_net"]`` records the estimate)."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
@@ -113,11 +119,12 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     start = ArticulatedStart(model, points, normals, tree, view, pts_sub, headings=headings, seed=seed,
                              pose_candidates=pose_candidates, beta=beta, size_shape=size_shape,
                              learned_prior=learned_prior, free_space=free_space,
-                             free_space_weight=free_space_weight)
+                             free_space_weight=free_space_weight, heading_estimate=heading_estimate)
     r, Y, score = start.result, start.Y, start.score
     info = {**r.info, "rigid_score_mm": score * 1e3, "hypotheses": r.info["part_searches"],
             "init_shape": None if start.b_size is None else start.b_size.tolist(),
-            "runners_up": r.n_alternatives, "_runner_up": start.runner_up, "_search_from": start.search_from}
+            "runners_up": r.n_alternatives, "_runner_up": start.runner_up, "_search_from": start.search_from,
+            "heading_net": start.heading_info}
     info["candidates_score_mm"] = None
     if score * 1e3 <= fallback_above_mm:
         return r.part_rotations, Y, info
@@ -144,16 +151,24 @@ class ArticulatedStart:
     def __init__(self, model: Any, points: np.ndarray, normals: np.ndarray, tree: cKDTree, view: np.ndarray,
                  pts_sub: np.ndarray, *, headings: int, seed: int, pose_candidates: np.ndarray | None,
                  beta: np.ndarray | None, size_shape: bool, learned_prior: bool, free_space: Any,
-                 free_space_weight: float):
+                 free_space_weight: float, heading_estimate: Any = None):
         self.model, self.points, self.normals = model, points, normals
         self.tree, self.view, self.pts_sub = tree, view, pts_sub
         self.beta, self.size_shape, self.free_space = beta, size_shape, free_space
         self.Rc = None if pose_candidates is None or not len(pose_candidates) else \
             np.stack([model.part_rotations(np.asarray(tw, np.float64)) for tw in pose_candidates])
         self.single = is_single_view(normals)
+        knobs: dict = {}
+        self.heading_info = None
+        if heading_estimate is not None and self.single:
+            yaws = start_yaws(heading_estimate)
+            knobs["start_yaws_deg"] = tuple(float(np.degrees(a)) % 360.0 for a in yaws)
+            # one or two headings instead of eight leave room for the all-around scan's tilts (deep bends)
+            knobs["tilt_deg"] = TrunkSettings().tilt_deg
+            self.heading_info = {**heading_estimate.to_dict(), "start_yaws_deg": list(knobs["start_yaws_deg"])}
         self.settings = PoseSearchSettings.for_view(
             self.single, headings=max(1, headings), seed=seed,
-            free_space_weight=free_space_weight if free_space is not None else 0.0)
+            free_space_weight=free_space_weight if free_space is not None else 0.0, **knobs)
         self.prior = model.pose_prior if learned_prior else None
         r = articulated_search(model, points, normals, self.Rc, self.settings, pose_prior=self.prior,
                                free_space=free_space)

@@ -131,9 +131,9 @@ RIGID_MIN_GAIN = 1e-9
 @dataclass(frozen=True)
 class Placement:
     """A hypothesis between the stages: score (lower is better: the trunk's after the trunk
-    placement, the whole body's after the quick sweep); heading: the index of its start heading
-    (a twin's: that + headings / 2; a given start's: -1); R (L, 3, 3) part rotations; t (3,) m
-    translation of the root pivot."""
+    placement, the whole body's after the quick sweep); heading: its start yaw (degrees; a twin's:
+    that + 180; a given start's: NaN); R (L, 3, 3) part rotations; t (3,) m translation of the
+    root pivot."""
 
     score: float
     heading: float
@@ -273,28 +273,34 @@ class PoseSearch:
             t = D @ (art.pivot[art.root] + t - c) + c + dt - art.pivot[art.root]
         return R, t
 
-    def trunk_start(self, h: int, tilt: np.ndarray) -> Placement:
-        """The trunk placed from heading h (of ``trunk.headings``) tilted by the twist tilt (3,)
-        rad: centred on the scan (its facing vertices), then rigid ICP of the trunk."""
-        art, sc, st = self.art, self.sc, self.s.trunk
-        Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, 2 * np.pi * h / st.headings]))
+    def start_yaws_deg(self) -> list[float]:
+        """The trunk's start yaws (degrees): ``trunk.start_yaws_deg``, else ``trunk.headings``
+        evenly spaced from 0."""
+        st = self.s.trunk
+        return list(st.start_yaws_deg) if st.start_yaws_deg else [360.0 * h / st.headings for h in range(st.headings)]
+
+    def trunk_start(self, yaw_deg: float, tilt: np.ndarray) -> Placement:
+        """The trunk placed from yaw ``yaw_deg`` about z, tilted by the twist tilt (3,) rad: centred
+        on the scan (its facing vertices), then rigid ICP of the trunk."""
+        art, sc = self.art, self.sc
+        Rg = rotation_from_twist(tilt) @ rotation_from_twist(np.array([0.0, 0.0, np.radians(yaw_deg)]))
         R = np.tile(Rg, (art.L, 1, 1))
         Xall, Nall = art.pose(R, np.zeros(3), TEMPLATE_SIZE)
         f = sc.facing(Nall)
         t = self.scan_c - Xall[f].mean(0) if f.any() else self.scan_c - Xall.mean(0)
         R, t = self.rigid_icp(R, t, TRUNK_ITERATIONS, self.trunk_pose)
-        return Placement(self.trunk_score(R, t), h, R, t)
+        return Placement(self.trunk_score(R, t), float(yaw_deg), R, t)
 
     def trunk_placements(self, start: tuple[np.ndarray, np.ndarray] | None) -> list[Placement]:
         """The trunk placements that go on: the given start, or every heading x tilt
         (:meth:`trunk_start`, in the workers), the ``selection.keep_headings`` best distinct ones
         polished (:meth:`polish`) and the best ones' twins (:meth:`add_twins`)."""
         if start is not None:
-            return [Placement(0.0, -1, np.asarray(start[0], np.float64), np.asarray(start[1], np.float64))]
+            return [Placement(0.0, float("nan"), np.asarray(start[0], np.float64), np.asarray(start[1], np.float64))]
         root, st = self.art.root, self.s.trunk
         tilts = [np.zeros(3)] + [np.radians(a) * np.array(v, float) for a in st.tilt_deg
                                  for v in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0))]
-        starts = [(h, tilt) for h in range(st.headings) for tilt in tilts]
+        starts = [(a, tilt) for a in self.start_yaws_deg() for tilt in tilts]
         heads = fork_map(self.trunk_start, starts, self.s.parallel.workers)
         heads.sort(key=lambda p: p.score)
         distinct: list[Placement] = []
@@ -332,7 +338,7 @@ class PoseSearch:
             tf = D @ (art.pivot[root] + p.t - c) + c - art.pivot[root]
             Rf, tf = self.rigid_icp(Rf, tf, POLISH_ITERATIONS * TRUNK_ITERATIONS, self.trunk_pose)
             if all(np.trace(Rf[root] @ o.R[root].T) < self.distinct_trace for o in out):
-                out.append(Placement(self.trunk_score(Rf, tf), p.heading + 0.5 * self.s.trunk.headings, Rf, tf))
+                out.append(Placement(self.trunk_score(Rf, tf), (p.heading + 180.0) % 360.0, Rf, tf))
         return out
 
     # ---- one part with its subtree --------------------------------------------------------------
@@ -538,7 +544,7 @@ class PoseSearch:
     def hypothesis(self, f: FullSearch) -> dict:
         """A full search as ``PoseSearchResult.alternative`` gives it."""
         return {"part_rotations": f.R, "translation": f.t, "scale": f.scale, "score": float(f.score),
-                "heading_deg": 360.0 * f.heading / self.s.trunk.headings,
+                "heading_deg": _deg(f.heading),
                 "center": self.art.pose(f.R, f.t, f.scale)[0].mean(0)}
 
     def alternative(self, k: int) -> dict:
@@ -555,7 +561,7 @@ class PoseSearch:
         rest wait for :meth:`alternative`."""
         art, sel = self.art, self.s.selection
         heads = self.trunk_placements(start)
-        head_scores = [[360.0 * p.heading / self.s.trunk.headings, float(p.score)] for p in heads]
+        head_scores = [[_deg(p.heading), float(p.score)] for p in heads]
         times = {"trunk": time.perf_counter() - self.t_start}
         results = self.stage(self.quick, heads)
         quick_scores = [float(p.score) for p in results]
@@ -572,12 +578,17 @@ class PoseSearch:
         X, _ = art.pose(win.R, win.t, win.scale)
         return PoseSearchResult(win.R, win.t, X, best_s, win.scale, {
             "method": "articulated", "trunk_scores": head_scores,
-            "heading_deg": 360.0 * win.heading / self.s.trunk.headings, "quick_scores": quick_scores,
+            "heading_deg": _deg(win.heading), "start_yaws_deg": self.start_yaws_deg(), "quick_scores": quick_scores,
             "full_scores": full_scores, "trunk_rotations": [p.R[art.root].tolist() for p in heads],
             "part_searches": self.n_evals, "single_view": self.sc.single_view,
             "learned_prior": self.learned is not None, "scale": win.scale, "scale_scores": win.scale_scores,
             "stage_seconds": times, "seconds": time.perf_counter() - self.t_start},
             self.alternative, len(ranked) - 1 + len(self.pending))
+
+
+def _deg(heading: float) -> float | None:
+    """A placement's start yaw for the result's info: degrees, or None for a given start."""
+    return None if not np.isfinite(heading) else float(heading)
 
 
 def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,

@@ -85,6 +85,8 @@ class TrunkSettings:
     """How the trunk is placed before any limb moves.
 
     headings: start yaw angles about the world up axis z, evenly spaced over 360 degrees (count);
+    start_yaws_deg: explicit start yaw angles (degrees) instead (a learned heading estimate's
+    likely headings; () = the evenly spaced ``headings``);
     tilt_deg: each heading is also tried tilted forward, back and sideways (about x and y, both
     signs) by each of these angles (degrees; () = upright only); rigid: the parts aligned as one
     rigid body, "chain" (the root and the parts down to the first branching part) or "root" (the
@@ -93,6 +95,7 @@ class TrunkSettings:
     sits between the tilts of its parts on a strong lean or bend."""
 
     headings: int = 8
+    start_yaws_deg: tuple[float, ...] = ()
     tilt_deg: tuple[float, ...] = (30.0, 60.0)
     rigid: str = "chain"
     root_polish: bool = True
@@ -100,6 +103,7 @@ class TrunkSettings:
     def __post_init__(self) -> None:
         check_int("pose search settings: trunk.headings", self.headings, 1)
         _check_numbers(self, "trunk", "tilt_deg", positive=False)
+        _check_numbers(self, "trunk", "start_yaws_deg", positive=False)
         if self.rigid not in ("chain", "root"):
             raise InputError(f"pose search settings: trunk.rigid must be 'chain' or 'root', got {self.rigid!r}")
         check_bool("pose search settings: trunk.root_polish", self.root_polish)

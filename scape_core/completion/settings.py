@@ -39,6 +39,9 @@ INIT_SHAPE_FROM_SIZE = True
 INIT_SCORE_WARN = 0.1
 #: A completion that matched fewer than this fraction of the model's vertices is flagged.
 MIN_COVERAGE = 0.05
+#: A single view's completion is flagged when the learned heading estimate gives the fitted body's
+#: heading (its bin and both neighbours) less than this probability.
+HEADING_SUPPORT_WARN = 0.05
 
 
 @dataclass(frozen=True)
@@ -130,11 +133,16 @@ class Initialisation:
     method: "articulated" (the hierarchical search over part rotations,
     :mod:`scape_core.completion.pose_search`) or "candidates" (whole-body pose candidates at the
     best headings); headings: coarse heading search; fallback_above (m): the whole-body candidate
-    search also runs when the articulated search's two-sided score exceeds this (0: always)."""
+    search also runs when the articulated search's two-sided score exceeds this (0: always);
+    heading_net: on a single view, the learned heading estimate
+    (:mod:`scape_core.completion.heading_net`) chooses the articulated search's trunk headings
+    instead of ``headings`` evenly spaced ones: "auto" (the shipped weights, or
+    ``$SCAPE_HEADING_NET``), "off", or the path of a weights file."""
 
     method: str = "articulated"
     headings: int = 8
     fallback_above: float = 0.1
+    heading_net: str = "auto"
 
     def __post_init__(self) -> None:
         if self.method not in ("articulated", "candidates"):
@@ -142,6 +150,9 @@ class Initialisation:
                              f"got {self.method!r}")
         check_int("completion settings: init.headings", self.headings, 1)
         check_number("completion settings: init.fallback_above", self.fallback_above)
+        if not isinstance(self.heading_net, str) or not self.heading_net:
+            raise InputError(f"completion settings: init.heading_net must be 'auto', 'off' or the path of a "
+                             f"weights file, got {self.heading_net!r}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,192 @@
+"""A learned estimate of which way a person faces in a single depth view, for the marker-free search.
+
+A torso is nearly front-back symmetric, so the articulated search's trunk score barely tells a
+person facing the sensor from one turned away, and its limb scores then build the body the wrong
+way round (docs/completion.md). A small convolutional network reads the view image
+(:mod:`scape_core.completion.view_image`) and gives a probability for each of ``BINS`` headings
+(the trunk's facing relative to the direction toward the sensor); the search starts its trunk
+from the likely headings only (:func:`start_yaws`).
+
+The weights ship as ``scape_core/data/heading_net.npz`` (float16 arrays, no pickle), trained on
+simulated Kinect views of people of a surveyed population in hard and ordinary poses at every
+heading by ``scape learn-heading`` (the testbed's trainer; the command and seed are in
+the file's ``meta``). Another weights file: ``init.heading_net`` in the completion settings, or
+``SCAPE_HEADING_NET``. torch (installed for the body model) runs the network on the CPU, in
+about 5 ms a view.
+
+Conventions: the template stands along z and faces -y (the scanner convention the search assumes);
+angles in radians unless named ``_deg``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from scape_core.completion.view_image import SIZE, view_image
+from scape_core.errors import InputError
+
+#: heading classes, evenly spaced over the full circle (bin k: k * 360 / BINS degrees)
+BINS = 16
+#: channels of the convolution layers (each halves the image)
+CHANNELS = (2, 16, 32, 64, 64)
+#: hidden units of the classifier
+HIDDEN = 128
+#: the template's forward axis (the scanner convention: the subject faces -y)
+TEMPLATE_FORWARD = np.array([0.0, -1.0, 0.0])
+#: the shipped weights
+DEFAULT_WEIGHTS = "heading_net.npz"
+
+
+def build_network():
+    """The untrained torch module: conv(5x5, stride 2) then three conv(3x3, stride 2), each with ReLU,
+    (64, 4, 4) -> HIDDEN -> BINS logits."""
+    import torch.nn as nn
+
+    layers: list = []
+    for k, (a, b) in enumerate(zip(CHANNELS[:-1], CHANNELS[1:])):
+        ks = 5 if k == 0 else 3
+        layers += [nn.Conv2d(a, b, ks, stride=2, padding=ks // 2), nn.ReLU()]
+    side = SIZE // 2 ** (len(CHANNELS) - 1)
+    layers += [nn.Flatten(), nn.Linear(CHANNELS[-1] * side * side, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, BINS)]
+    return nn.Sequential(*layers)
+
+
+def save_weights(path: str | Path, net, meta: dict) -> None:
+    """The network's parameters as float16 arrays plus ``meta`` (JSON) in an npz, atomically."""
+    from scape_core.io.files import save_npz
+
+    arrays = {f"p{i:02d}": p.detach().cpu().numpy().astype(np.float16) for i, p in enumerate(net.parameters())}
+    save_npz(path, meta=np.array(json.dumps(meta)), **arrays)
+
+
+def weights_path(path: str | Path | None = None) -> Path:
+    """The weights file: ``path``, else ``$SCAPE_HEADING_NET``, else the shipped one."""
+    if path:
+        return Path(path)
+    env = os.environ.get("SCAPE_HEADING_NET")
+    if env:
+        return Path(env)
+    return Path(str(resources.files("scape_core") / "data" / DEFAULT_WEIGHTS))
+
+
+@lru_cache(maxsize=4)
+def load_network(path: str):
+    """(torch module in eval mode, meta dict) from a weights file; InputError naming the file and
+    what is wrong."""
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no heading network weights (train them with `scape learn-heading`)")
+    try:
+        d = np.load(p, allow_pickle=False)
+        meta = json.loads(str(d["meta"]))
+        params = [d[k] for k in sorted(k for k in d.files if k.startswith("p"))]
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(f"{p}: not a heading network weights file ({e})")
+    net = build_network()
+    shapes = [tuple(q.shape) for q in net.parameters()]
+    if [tuple(a.shape) for a in params] != shapes:
+        raise InputError(f"{p}: parameter shapes {[a.shape for a in params]} do not match the network's {shapes}")
+    with torch.no_grad():
+        for q, a in zip(net.parameters(), params):
+            q.copy_(torch.from_numpy(a.astype(np.float32)))
+    net.eval()
+    return net, meta
+
+
+@dataclass(frozen=True)
+class HeadingEstimate:
+    """probabilities (BINS,) of the trunk facing each bin's heading relative to the sensor
+    direction; toward_yaw (rad): the direction toward the sensor's angle about z (from +x)."""
+
+    probabilities: np.ndarray
+    toward_yaw: float
+
+    @property
+    def bin_deg(self) -> np.ndarray:
+        return np.arange(BINS) * 360.0 / BINS
+
+    def relative_deg(self) -> float:
+        """The most likely relative heading (degrees; circular mean of the best bin and its
+        neighbours)."""
+        k = int(np.argmax(self.probabilities))
+        idx = np.array([k - 1, k, k + 1]) % BINS
+        a = np.radians(self.bin_deg[idx])
+        w = self.probabilities[idx]
+        return float(np.degrees(np.arctan2((w * np.sin(a)).sum(), (w * np.cos(a)).sum())) % 360.0)
+
+    def template_yaw(self, relative_deg: float) -> float:
+        """The yaw (rad, about z) that turns the template (facing -y) to face ``relative_deg``
+        from the sensor direction."""
+        facing = self.toward_yaw + np.radians(relative_deg)
+        return float(facing - np.arctan2(TEMPLATE_FORWARD[1], TEMPLATE_FORWARD[0]))
+
+    def to_dict(self) -> dict:
+        return {"relative_deg": self.relative_deg(), "confidence": float(self.probabilities.max()),
+                "toward_yaw_deg": float(np.degrees(self.toward_yaw)),
+                "probabilities": [round(float(p), 4) for p in self.probabilities]}
+
+
+def estimate_heading(points: np.ndarray, normals: np.ndarray, sensor_position: np.ndarray | None = None,
+                     weights: str | Path | None = None) -> HeadingEstimate:
+    """The heading estimate of a single-view scan (points, normals (p, 3) m, normals toward the
+    sensor; sensor_position (3,) m or None) from the network in ``weights`` (:func:`weights_path`)."""
+    import torch
+
+    net, _ = load_network(str(weights_path(weights)))
+    vi = view_image(points, normals, sensor_position)
+    with torch.no_grad():
+        logits = net(torch.from_numpy(vi.image[None]))[0].numpy().astype(np.float64)
+    p = np.exp(logits - logits.max())
+    return HeadingEstimate(p / p.sum(), vi.toward_yaw)
+
+
+#: a mode of the estimate: its peak bin and this many bins either side
+MODE_HALF_WIDTH = 2
+#: a mode starts the search only when it holds at least this much of the probability
+MODE_MIN_MASS = 0.15
+
+
+def heading_modes(est: HeadingEstimate, max_modes: int = 3) -> list[tuple[float, float]]:
+    """[(relative heading (degrees), probability mass)] of the estimate's modes, most probable
+    first: every circular local maximum of the bin probabilities, its heading the circular mean of
+    the bins within ``MODE_HALF_WIDTH`` of it and its mass their sum; modes under
+    ``MODE_MIN_MASS`` are left out (the best one never), at most ``max_modes``."""
+    p = est.probabilities
+    w = MODE_HALF_WIDTH
+    modes = []
+    for k in range(BINS):
+        if p[k] >= p[(k - 1) % BINS] and p[k] > p[(k + 1) % BINS]:
+            idx = np.arange(k - w, k + w + 1) % BINS
+            a = np.radians(idx * 360.0 / BINS)
+            mean = float(np.degrees(np.arctan2((p[idx] * np.sin(a)).sum(), (p[idx] * np.cos(a)).sum())) % 360.0)
+            modes.append((mean, float(p[idx].sum())))
+    modes.sort(key=lambda m: -m[1])
+    return [m for i, m in enumerate(modes[:max_modes]) if i == 0 or m[1] >= MODE_MIN_MASS]
+
+
+def start_yaws(est: HeadingEstimate, max_modes: int = 3) -> list[float]:
+    """Template yaws (rad) to start the trunk search from: one per mode of the estimate
+    (:func:`heading_modes`), most probable first."""
+    return [est.template_yaw(h) for h, _ in heading_modes(est, max_modes)]
+
+
+def heading_support(info: dict, root_rotation: np.ndarray) -> tuple[float, float]:
+    """(relative heading (degrees) of a fitted body, the estimate's probability of it): the body's
+    facing is its root part's rotation (3, 3) applied to the template's forward axis; the
+    probability is that of its nearest bin and both neighbours. ``info``: a
+    :meth:`HeadingEstimate.to_dict`."""
+    f = np.asarray(root_rotation, np.float64) @ TEMPLATE_FORWARD
+    a = np.radians(info["toward_yaw_deg"])
+    rel = float(np.degrees(np.arctan2(f[1], f[0]) - a) % 360.0)
+    k = int(round(rel / (360.0 / BINS))) % BINS
+    p = np.asarray(info["probabilities"], np.float64)
+    return rel, float(p[[(k - 1) % BINS, k, (k + 1) % BINS]].sum())
