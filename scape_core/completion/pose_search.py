@@ -72,13 +72,13 @@ one and runs it. The scores of a part's hypotheses are a
 :class:`~scape_core.completion.articulated.SubtreeScorer`, the prior a
 :class:`~scape_core.completion.articulated.PriorCost`.
 
-Shapes: scan points / normals (p, 3) m; rotations (L, 3, 3); never imports scape_sim.
+Shapes: scan points / normals (p, 3) m; rotations (L, 3, 3); the hypotheses and the result are in
+:mod:`scape_core.completion.search_results`; never imports scape_sim.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -94,6 +94,7 @@ from scape_core.completion.articulated import (
     rotate_subtree,
     sample_parts,
 )
+from scape_core.completion.search_results import FullSearch, Placement, PoseSearchResult, heading_or_none
 from scape_core.completion.search_settings import (BEAM, BEAM_SEPARATION_DEG, GRID_ANGLES_DEG, GRID_AXES,
                                                    ICP_ITERATIONS, MAX_PART_VERTICES, PRIOR_IN_TOTAL,
                                                    REFINE_ANGLES_DEG, REFINE_AXES, TRUNK_ITERATIONS,
@@ -126,55 +127,6 @@ ROOT_TURN_DEG = (15.0, 30.0)
 #: a step is taken when it lowers the score by more than RIGID_MIN_GAIN
 RIGID_STEPS = ((0.01, 2.0), (0.005, 1.0))
 RIGID_MIN_GAIN = 1e-9
-
-
-@dataclass(frozen=True)
-class Placement:
-    """A hypothesis between the stages: score (lower is better: the trunk's after the trunk
-    placement, the whole body's after the quick sweep); heading: its start yaw (degrees; a twin's:
-    that + 180; a given start's: NaN); R (L, 3, 3) part rotations; t (3,) m translation of the
-    root pivot."""
-
-    score: float
-    heading: float
-    R: np.ndarray
-    t: np.ndarray
-
-
-@dataclass(frozen=True)
-class FullSearch:
-    """A hypothesis searched in full: score (the whole body's, lower is better); first: that
-    score after the first full sweep; R (L, 3, 3); t (3,) m; scale: the body size found
-    (relative to the template); scale_scores: body size -> score with the pose held; heading
-    (as in :class:`Placement`)."""
-
-    score: float
-    first: float
-    R: np.ndarray
-    t: np.ndarray
-    scale: float
-    scale_scores: dict
-    heading: float
-
-
-@dataclass(frozen=True)
-class PoseSearchResult:
-    """part_rotations (L, 3, 3); translation (3,) of the root pivot; vertices (n, 3) of the posed
-    articulated template; score (lower is better); scale: the body's size relative to the
-    template; info: per-heading scores and timings. ``alternative(k)`` (0 <= k <
-    ``n_alternatives``; :meth:`PoseSearch.alternative` of the search that found this): the k-th
-    runner-up hypothesis, a dict of part_rotations, translation, scale, score, heading_deg and
-    center (the posed vertices' mean, m): the other trunk placements, searched in full on request
-    (about 4 s each), for a caller that can tell a wrong pose from the fit (``complete``'s retry)."""
-
-    part_rotations: np.ndarray
-    translation: np.ndarray
-    vertices: np.ndarray
-    score: float
-    scale: float
-    info: dict
-    alternative: Callable[[int], dict] | None = None
-    n_alternatives: int = 0
 
 
 def _subsample(ids: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -544,7 +496,7 @@ class PoseSearch:
     def hypothesis(self, f: FullSearch) -> dict:
         """A full search as ``PoseSearchResult.alternative`` gives it."""
         return {"part_rotations": f.R, "translation": f.t, "scale": f.scale, "score": float(f.score),
-                "heading_deg": _deg(f.heading),
+                "heading_deg": heading_or_none(f.heading),
                 "center": self.art.pose(f.R, f.t, f.scale)[0].mean(0)}
 
     def alternative(self, k: int) -> dict:
@@ -561,7 +513,7 @@ class PoseSearch:
         rest wait for :meth:`alternative`."""
         art, sel = self.art, self.s.selection
         heads = self.trunk_placements(start)
-        head_scores = [[_deg(p.heading), float(p.score)] for p in heads]
+        head_scores = [[heading_or_none(p.heading), float(p.score)] for p in heads]
         times = {"trunk": time.perf_counter() - self.t_start}
         results = self.stage(self.quick, heads)
         quick_scores = [float(p.score) for p in results]
@@ -578,17 +530,12 @@ class PoseSearch:
         X, _ = art.pose(win.R, win.t, win.scale)
         return PoseSearchResult(win.R, win.t, X, best_s, win.scale, {
             "method": "articulated", "trunk_scores": head_scores,
-            "heading_deg": _deg(win.heading), "start_yaws_deg": self.start_yaws_deg(), "quick_scores": quick_scores,
+            "heading_deg": heading_or_none(win.heading), "start_yaws_deg": self.start_yaws_deg(), "quick_scores": quick_scores,
             "full_scores": full_scores, "trunk_rotations": [p.R[art.root].tolist() for p in heads],
             "part_searches": self.n_evals, "single_view": self.sc.single_view,
             "learned_prior": self.learned is not None, "scale": win.scale, "scale_scores": win.scale_scores,
             "stage_seconds": times, "seconds": time.perf_counter() - self.t_start},
             self.alternative, len(ranked) - 1 + len(self.pending))
-
-
-def _deg(heading: float) -> float | None:
-    """A placement's start yaw for the result's info: degrees, or None for a given start."""
-    return None if not np.isfinite(heading) else float(heading)
 
 
 def articulated_search(model: Any, points: np.ndarray, normals: np.ndarray,
