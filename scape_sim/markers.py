@@ -62,6 +62,17 @@ def click_markers(points: np.ndarray, landmarks: dict[str, np.ndarray], click_no
     return out
 
 
+def marker_map_on_template(template_V: np.ndarray, positions: dict[str, np.ndarray], click_noise: float = 0.01, seed: int = 0) -> dict[str, int]:
+    """Mocap marker name -> template vertex, as a person marks each marker's place on the template
+    once: a click (:func:`click_markers`, RMS ``click_noise`` m) near the marker's true position on
+    the template person (``positions``: name -> (3,) m, in the template's frame), snapped to the
+    nearest template vertex. Markers with no template vertex within 5 cm are left out."""
+    V = np.asarray(template_V, float)
+    clicked = click_markers(V, positions, click_noise, seed, max_gap=0.05, min_markers=1)
+    _, idx = cKDTree(V).query(np.array(list(clicked.values())))
+    return {n: int(i) for n, i in zip(clicked, idx)}
+
+
 def apply_transform(V: np.ndarray, transform: np.ndarray | None) -> np.ndarray:
     """(n, 3) points mapped by a 4x4 transform (None = identity), e.g. ``Scan.transform``."""
     if transform is None:

@@ -5,200 +5,28 @@ shown comes from data and is HTML-escaped. Each stage contributes a section thro
 :data:`SECTIONS` (stage name -> function returning HTML); stages without one get a
 metrics table.
 
-Every image is cached like a stage (:class:`ImageCache`, ``DIR/report/images.json``): it is
-keyed by the cache keys of the stages it is drawn from (which hash their configuration, seed,
-upstream stages and the code) and by the render settings that decide it (size, samples per
-pixel, number of meshes, renderer); a rerun whose keys match reuses the file, anything
-changed re-renders exactly the images it decides. The page itself is rebuilt from the small
+Every image is cached like a stage (:class:`~scape_sim.report_html.ImageCache`, with the HTML
+building blocks in :mod:`scape_sim.report_html`); the page itself is rebuilt from the small
 JSON outputs every time and is identical for identical inputs.
 """
 
 from __future__ import annotations
 
-import contextvars
-import hashlib
-import html
-import json
 import logging
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
-from scape_core.errors import InputError
-from scape_core.io.files import atomic_write_text, read_json, write_json
+from scape_core.io.files import atomic_write_text, read_json
+from scape_sim.report_html import (CSS, ImageCache, caching_images, esc, figure, fmt, image, kv_table,
+                                   render_settings, renderer_id, save_png, table)
 from scape_sim.scenario import Scenario
 
+__all__ = ["write_report", "headline", "SECTIONS", "TITLES", "HEADLINES", "ImageCache", "esc", "fmt", "table",
+           "kv_table", "figure", "image", "renderer_id"]
+
 log = logging.getLogger(__name__)
-
-CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;background:#f5f6f8;color:#1d2330}
-header{background:#1d2330;color:#fff;padding:18px 32px}header h1{margin:0;font-size:22px}
-header p{margin:6px 0 0;color:#c8cdd8}main{padding:12px 32px 40px;max-width:1400px}
-section{background:#fff;border-radius:8px;box-shadow:0 1px 3px rgba(0,0,0,.08);padding:16px 22px;margin:18px 0}
-h2{font-size:18px;margin:4px 0 12px}h3{font-size:15px;margin:14px 0 8px}
-table{border-collapse:collapse;font-size:13px;margin:6px 0}th,td{border-bottom:1px solid #e3e6ec;padding:4px 10px;text-align:right}
-th{background:#f0f2f6}td.l,th.l{text-align:left}figure{margin:8px 0}figcaption{font-size:12px;color:#5a6272}
-img{max-width:100%;border-radius:4px}.cards{display:flex;flex-wrap:wrap;gap:10px;margin:4px 0 12px}
-.card{background:#f0f4fb;border-radius:6px;padding:8px 14px;min-width:120px}.card .v{font-size:20px;font-weight:600}
-.card .k{font-size:11px;color:#5a6272}details{margin-top:10px}summary{cursor:pointer;font-weight:600}.muted{color:#6b7384;font-size:12px}code{background:#f0f2f6;padding:1px 4px;border-radius:3px}
-"""
-
-
-def esc(x: object) -> str:
-    """HTML-escape any value's string form."""
-    return html.escape(str(x), quote=True)
-
-
-def fmt(v: object) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
-def table(rows: list[dict], columns: list[str] | None = None, left: tuple[str, ...] = ()) -> str:
-    """An HTML table of dict rows (values escaped)."""
-    if not rows:
-        return "<p class='muted'>(none)</p>"
-    columns = columns or list(rows[0])
-    head = "".join(f"<th class='{'l' if c in left else ''}'>{esc(c)}</th>" for c in columns)
-    body = "".join(
-        "<tr>" + "".join(f"<td class='{'l' if c in left else ''}'>{esc(fmt(r.get(c, '')))}</td>" for c in columns) + "</tr>"
-        for r in rows
-    )
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def kv_table(d: dict) -> str:
-    """Two-column table of a flat metrics dict."""
-    rows = [{"figure": k, "value": v if not isinstance(v, (list, dict)) else str(v)} for k, v in d.items()]
-    return table(rows, ["figure", "value"], left=("figure", "value"))
-
-
-def figure(img_dir: Path, name: str, caption: str) -> str:
-    rel = f"{img_dir.name}/{name}"
-    return f"<figure><img src='{esc(rel)}' alt='{esc(caption)}'><figcaption>{esc(caption)}</figcaption></figure>"
-
-
-# ------------------------------------------------------------------------------------------------
-# The image cache
-# ------------------------------------------------------------------------------------------------
-
-
-def _sha256_file(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-class ImageCache:
-    """The report's images, cached like the stages: ``DIR/report/images.json`` maps each
-    image's name to ``{"key", "sha256", "meta"}``.
-
-    ``key`` hashes everything that decides the image (see :func:`image`); ``sha256`` is the
-    file's, so an image edited or half-written by something else is made again; ``meta`` is
-    what the section needs from the image's inputs for its page (a caption's name, a table),
-    so that a reused image needs none of its (large) inputs read. ``made`` and ``reused``
-    list the names of this report's images.
-    """
-
-    INDEX = "images.json"
-
-    def __init__(self, img_dir: Path, run_dir: Path):
-        self.img_dir = Path(img_dir)
-        self.run_dir = Path(run_dir)
-        self.index = self.img_dir / self.INDEX
-        try:
-            old = read_json(self.index, expect=dict) if self.index.exists() else {}
-        except InputError:  # a broken index only costs a re-render
-            old = {}
-        images = old.get("images") if old.get("format") == 1 else None
-        self.old: dict[str, dict] = ({k: v for k, v in images.items() if isinstance(v, dict)}
-                                     if isinstance(images, dict) else {})
-        self.entries: dict[str, dict] = {}
-        self.made: list[str] = []
-        self.reused: list[str] = []
-        self._stage_keys: dict[str, str | None] = {}
-        self._renderer: str | None = None
-
-    def stage_key(self, name: str) -> str | None:
-        """The cache key of a finished stage of this run (from its ``stage.json``), or None."""
-        if name not in self._stage_keys:
-            try:
-                self._stage_keys[name] = str(read_json(self.run_dir / "stages" / name / "stage.json", expect=dict)["key"])
-            except (InputError, KeyError):
-                self._stage_keys[name] = None
-        return self._stage_keys[name]
-
-    def get(self, name: str, stages: tuple[str, ...], settings: dict, make: Callable[[Path], dict | None],
-            renders: bool = False) -> dict:
-        """Reuse ``img_dir/name`` when its key matches, else ``make(path)`` (which writes the
-        file and returns its meta dict, or None). Returns the meta dict."""
-        keys = {s: self.stage_key(s) for s in stages}
-        if renders and self._renderer is None:
-            self._renderer = renderer_id()
-        payload = {"image": name, "stages": keys, "settings": settings,
-                   "renderer": self._renderer if renders else None, "format": 1}
-        key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        path = self.img_dir / name
-        rec = self.old.get(name)
-        if (rec is not None and None not in keys.values() and rec.get("key") == key and path.is_file()
-                and rec.get("sha256") == _sha256_file(path)):
-            self.entries[name] = rec
-            self.reused.append(name)
-            return rec.get("meta") or {}
-        meta = make(path) or {}
-        self.entries[name] = {"key": key, "sha256": _sha256_file(path), "meta": meta}
-        self.made.append(name)
-        return meta
-
-    def save(self) -> None:
-        if self.entries != self.old:
-            write_json(self.index, {"format": 1, "images": self.entries})
-
-
-_CACHE: contextvars.ContextVar[ImageCache | None] = contextvars.ContextVar("scape_report_images", default=None)
-
-
-def image(img_dir: Path, name: str, stages: tuple[str, ...], settings: dict, make: Callable[[Path], dict | None],
-          renders: bool = False) -> dict:
-    """Make ``img_dir/name`` with ``make(path) -> meta`` unless the report's cache holds it.
-
-    ``stages``: the stages whose outputs the image is drawn from (their cache keys go into
-    its key); ``settings``: every other setting that decides it (size, spp, counts, ...);
-    ``renders``: it is a 3-D render, so the renderer in use is part of the key too.
-    Outside :func:`write_report` (no cache) the image is always made."""
-    cache = _CACHE.get()
-    if cache is None or cache.img_dir != Path(img_dir):
-        return make(Path(img_dir) / name) or {}
-    return cache.get(name, stages, settings, make, renders=renders)
-
-
-def renderer_id() -> str:
-    """Which renderer (with its version and Mitsuba variant) makes the 3-D renders now: part of
-    a render's key, so a render made by another renderer is made again."""
-    import importlib.metadata as md
-
-    from scape_sim import render
-
-    def version(pkg: str) -> str:
-        try:
-            return md.version(pkg)
-        except md.PackageNotFoundError:
-            return "?"
-
-    variant = render.mitsuba_render_variant()
-    if variant is not None:
-        return f"mitsuba {version('mitsuba')} {variant}"
-    return f"matplotlib {version('matplotlib')}"
-
-
-def _render_settings(scn: Scenario, **extra: Any) -> dict:
-    r = scn.report
-    return {"size": [r.image_width, r.image_height], "spp": r.spp, **extra}
-
-
-# ------------------------------------------------------------------------------------------------
-# Sections
-# ------------------------------------------------------------------------------------------------
 
 
 def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
@@ -222,10 +50,10 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
             hi = np.max([V.max(0) for V, _ in loaded], axis=0)
             imgs = [render.render_mesh(V, F, view="front", size=size, spp=cfg.spp, bounds=(lo, hi))
                     for V, F in loaded]
-            _save_png(path, render.montage(imgs))
+            save_png(path, render.montage(imgs))
 
         name = f"subjects_{kind}.png"
-        image(img_dir, name, ("subjects",), _render_settings(scn, meshes=meshes), make, renders=True)
+        image(img_dir, name, ("subjects",), render_settings(scn, meshes=meshes), make, renders=True)
         label = "pose data set (one person)" if kind == "pose" else "body data set (different people)"
         out.append(figure(img_dir, name, f"GT {label}: the first {len(meshes)} meshes, front view, one scale"))
     truth_path = sdir / "truth" / "pose.npz"
@@ -240,11 +68,11 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
             V, F = load_mesh(sdir / manifest["template"])
             colors = render.part_colors(vertex_parts(F, truth.face_parts, len(V)))
             imgs = [render.render_mesh(V, F, colors, view=v, size=size, spp=cfg.spp) for v in ("front", "back", "left")]
-            _save_png(path, render.montage(imgs))
+            save_png(path, render.montage(imgs))
             return {"parts": list(PARTS), "triangles": np.bincount(truth.face_parts, minlength=len(PARTS)).tolist()}
 
         # the part table comes with the image (the GT file is read only to render it)
-        meta = image(img_dir, "subjects_parts.png", ("subjects",), _render_settings(scn), make_parts, renders=True)
+        meta = image(img_dir, "subjects_parts.png", ("subjects",), render_settings(scn), make_parts, renders=True)
         parts_html = figure(img_dir, "subjects_parts.png",
                             "GT 16-part segmentation of the template (front, back, left); evaluation only") + table(
             [{"part": p, "triangles": int(c)} for p, c in zip(meta["parts"], meta["triangles"])], ["part", "triangles"],
@@ -285,10 +113,10 @@ def _section_scan(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) ->
                 colors = render.part_colors(scan.head_id[keep].astype(int) * 2)
                 imgs.append(render.render_mesh(scan.points[keep], None, colors, view="three_quarter", size=size,
                                                spp=max(4, cfg.spp // 4), point_radius=0.005))
-            _save_png(path, render.montage(imgs))
+            save_png(path, render.montage(imgs))
 
         name = f"scan_{kind}.png"
-        image(img_dir, name, ("scan",), _render_settings(scn, files=[f.name for f in files]), make, renders=True)
+        image(img_dir, name, ("scan",), render_settings(scn, files=[f.name for f in files]), make, renders=True)
         figs.append(figure(img_dir, name, f"Scans of the {kind} data set, coloured by scanner head (a 60k-point sample of each)"))
     return kv_table(metrics["stages"]["scan"]["metrics"]) + "".join(figs)
 
@@ -314,10 +142,10 @@ def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
                 imgs.append(render.render_mesh(ex["vertices"], ex["faces"], render.error_colors(ex["errors"], vmax),
                                                view=view, size=size, spp=scn.report.spp))
             meta["heat_example"] = str(ex["name"])
-        _save_png(path, render.montage(imgs))
+        save_png(path, render.montage(imgs))
         return meta
 
-    ex_name = image(img_dir, "register.png", ("register",), _render_settings(scn, vmax=vmax), make,
+    ex_name = image(img_dir, "register.png", ("register",), render_settings(scn, vmax=vmax), make,
                     renders=True)["heat_example"]
     cap = "The template (from the template-pose scan, hole-filled and remeshed)"
     if ex_name is not None:
@@ -326,7 +154,27 @@ def _section_register(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
     cols = ["scan", "converged", "distortion", "seconds", "corr_mean_mm", "corr_median_mm", "corr_p95_mm", "corr_within_10mm",
             "mesh_to_scan_mean_mm", "mesh_to_gt_mean_mm"]
     out.append("<h3>Per scan</h3>" + table(rep["scans"], cols, left=("scan",)))
+    out.append(_register_parts_table(rep["scans"]))
     return "".join(out)
+
+
+def _register_parts_table(scans: list[dict]) -> str:
+    """Mean correspondence error of each GT part over each data set's scans (the template's own
+    scan left out), when the body data set was registered too."""
+    kinds = sorted({r.get("kind") for r in scans if r.get("scan") != "pose/pose_000" and r.get("kind")})
+    if "body" not in kinds:
+        return ""
+    parts = list(dict.fromkeys(p for r in scans for p in r.get("corr_mean_mm_per_part", {})))
+    rows = []
+    for p in parts:
+        row = {"part": p}
+        for kind in kinds:
+            vals = [r["corr_mean_mm_per_part"][p] for r in scans if r.get("kind") == kind
+                    and r.get("scan") != "pose/pose_000" and p in r.get("corr_mean_mm_per_part", {})]
+            row[f"{kind} mm"] = round(float(np.mean(vals)), 2) if vals else None
+        rows.append(row)
+    return ("<h3>Correspondence error per part (mean over each data set's scans, mm)</h3>"
+            + table(rows, ["part"] + [f"{k} mm" for k in kinds], left=("part",)))
 
 
 def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path) -> str:
@@ -344,6 +192,13 @@ def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
            "being vertices slid along the surface).</p>",
            table(rows, ["case", "input", "method", "mean_mm", "p95_mm", "seen_mean_mm", "unseen_mean_mm",
                         "surface_mean_mm", "seconds", "low_confidence"], left=("case", "input", "method"))]
+    reg = sdir / "completions_registered.json"
+    if rep.get("meshes", "ground_truth") != "registered" and reg.exists():
+        out += ["<h3>The same cases, models learned from the registrations (against the GT carried to the "
+                "template, mm)</h3>",
+                table(read_json(reg)["rows"], ["case", "input", "method", "mean_mm", "p95_mm", "seen_mean_mm",
+                                               "unseen_mean_mm", "surface_mean_mm", "seconds", "low_confidence"],
+                      left=("case", "input", "method"))]
     rd = sdir / "renders"
     if rd.exists():
         files = sorted(rd.glob("*.png"))[:12]
@@ -358,7 +213,7 @@ def _section_completion(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
                 imgs = [iio.imread(f)[..., :3] for f in files]
                 h = min(i.shape[0] for i in imgs)
                 w = min(i.shape[1] for i in imgs)
-                _save_png(path, render.montage([i[:h, :w] for i in imgs], cols=6))
+                save_png(path, render.montage([i[:h, :w] for i in imgs], cols=6))
 
             image(img_dir, "completion.png", ("completion",), {"files": caps}, make)
             out.append(figure(img_dir, "completion.png", "Completions and baselines coloured by error (0-30 mm): "
@@ -371,12 +226,17 @@ def _section_animation(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pat
 
     sdir = run_dir / "stages" / "animation"
     m = metrics["stages"]["animation"]["metrics"]
-    motions = sorted({k.split(".")[0] for k in m})
-    rows = [{"motion": mo, "frames": m.get(f"{mo}.frames"), "SCAPE mean mm": m.get(f"{mo}.scape_mean_mm"),
-             "SCAPE p95 mm": m.get(f"{mo}.scape_p95_mm"), "LBS mean mm": m.get(f"{mo}.lbs_mean_mm"),
-             "missing markers": m.get(f"{mo}.missing_fraction"),
-             "max jump / GT jump at dropouts": m.get(f"{mo}.dropout_max_jump_ratio"),
-             "frames/s": m.get(f"{mo}.frames_per_second")} for mo in motions]
+    motions = sorted({k.split(".")[0] for k in m if not k.startswith("registered.")})
+    models = [("", "GT meshes")] + ([("registered.", "registrations")] if any(k.startswith("registered.") for k in m)
+                                    else [])
+    rows = [{"motion": mo, "models from": label, "frames": m.get(f"{p}{mo}.frames"),
+             "SCAPE mean mm": m.get(f"{p}{mo}.scape_mean_mm"), "SCAPE p95 mm": m.get(f"{p}{mo}.scape_p95_mm"),
+             "LBS mean mm": m.get(f"{p}{mo}.lbs_mean_mm"), "missing markers": m.get(f"{p}{mo}.missing_fraction"),
+             "max jump / GT jump at dropouts": m.get(f"{p}{mo}.dropout_max_jump_ratio"),
+             "frames/s": m.get(f"{p}{mo}.frames_per_second")} for mo in motions for p, label in models]
+    if len(models) == 1:
+        for r in rows:
+            del r["models from"]
     out = ["<p class='muted'>A person in neither training set, captured with 52 simulated skin markers "
            "(noise, skin sliding, dropouts); SCAPE animated from the markers against linear blend skinning "
            "driven by the same markers.</p>", table(rows, list(rows[0]) if rows else None, left=("motion",))]
@@ -458,11 +318,11 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
                                               view="front", size=size, spp=scn.report.spp)
                 imgs.append(render.render_mesh(X, F, render.part_colors(vertex_parts(F, gt.face_parts, len(X))),
                                                view="front", size=size, spp=scn.report.spp))
-        _save_png(path, render.montage(imgs))
+        save_png(path, render.montage(imgs))
         return {"example": str(ex["name"])}
 
     # the GT parts come from the subjects stage (when it ran in this folder)
-    ex_name = image(img_dir, "pose_model_heatmaps.png", ("pose_model", "subjects"), _render_settings(scn, vmax=vmax),
+    ex_name = image(img_dir, "pose_model_heatmaps.png", ("pose_model", "subjects"), render_settings(scn, vmax=vmax),
                     make_heat, renders=True)["example"]
     out.append(figure(img_dir, "pose_model_heatmaps.png",
                       f"Held-out pose {ex_name}: target; SCAPE and rigid-parts fits coloured by error "
@@ -569,13 +429,15 @@ TITLES: dict[str, str] = {"subjects": "Ground-truth people", "scan": "Virtual sc
                           "animation": "Animation from motion capture"}
 
 
-def _save_png(path: Path, img: np.ndarray) -> None:
-    import imageio.v3 as iio
-
-    from scape_core.io.files import atomic_path
-
-    with atomic_path(path, suffix=".png") as tmp:
-        iio.imwrite(tmp, img, extension=".png")
+def _side_by_side(metrics: dict) -> str:
+    """The models learned from registrations beside the oracle (metrics.json's registered_vs_oracle)."""
+    rows = metrics.get("registered_vs_oracle")
+    if not rows:
+        return ""
+    return ("<h3>Models learned from registrations beside the oracle</h3><p class='muted'>registered: learned "
+            "from the register stage's meshes, scored against the GT carried through the dense correspondence; "
+            "oracle: learned from the GT meshes; difference: registered - oracle.</p>"
+            + table(rows, ["stage", "figure", "registered", "oracle", "difference"], left=("stage", "figure")))
 
 
 def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
@@ -585,9 +447,7 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
     img_dir.mkdir(parents=True, exist_ok=True)
     sections = []
     timing_rows = []
-    cache = ImageCache(img_dir, run_dir)
-    token = _CACHE.set(cache)
-    try:
+    with caching_images(img_dir, run_dir) as cache:
         for name, st in metrics["stages"].items():
             timing_rows.append({"stage": name, "seconds": st["seconds"], "peak memory MiB": st.get("peak_rss_mb", "")})
             fn = SECTIONS.get(name)
@@ -598,9 +458,6 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
                 body = (f"<p class='muted'>section failed: {esc(type(exc).__name__)}: {esc(exc)}</p>"
                         + kv_table(st["metrics"]))
             sections.append(f"<section id='{esc(name)}'><h2>{esc(TITLES.get(name, name))}</h2>{body}</section>")
-    finally:
-        _CACHE.reset(token)
-        cache.save()
     log.info("report: %d images made, %d reused", len(cache.made), len(cache.reused))
     versions = metrics.get("versions", {})
     cards = "".join(
@@ -611,6 +468,7 @@ def write_report(scn: Scenario, run_dir: Path, metrics: dict) -> Path:
         "<section id='summary'><h2>Run</h2>"
         + (f"<div class='cards'>{cards}</div>" if cards else "")
         + kv_table({"scenario": scn.name, "file": scn.source, "seed": scn.seed})
+        + _side_by_side(metrics)
         + "<h3>Stage timings</h3>" + table(timing_rows, ["stage", "seconds", "peak memory MiB"], left=("stage",))
         + "<p class='muted'>Peak memory: the run process's high-water mark when the stage finished "
           "(a cached stage shows the figure of the run that computed it).</p>"

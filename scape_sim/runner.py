@@ -31,6 +31,7 @@ from typing import Callable
 
 from scape_core.errors import InputError
 from scape_core.io.files import read_json, write_json
+from scape_sim.oracle_compare import registered_vs_oracle
 from scape_sim.scenario import Scenario
 from scape_sim.stage import Stage, StageContext
 from scape_sim.stages import STAGES
@@ -153,6 +154,9 @@ def run_scenario(scn: Scenario, out_dir: str | Path, force: bool = False,
             "config": scn.to_dict(), "versions": software_versions(), "stages": stage_metrics,
             "stage_seeds": {name: _stage_seed(scn.seed, name) for name in stage_metrics},
         }
+        side_by_side = registered_vs_oracle(stage_metrics)
+        if side_by_side:
+            metrics["registered_vs_oracle"] = side_by_side
         write_json(out_dir / "metrics.json", metrics)
         from scape_sim.report import write_report
 

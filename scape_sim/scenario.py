@@ -109,9 +109,6 @@ class PoseModelConfig:
         (all of them: the held-out split is drawn over every pose)."""
         if "registered" not in self.sources:
             return
-        if scn.completion is not None and "ground_truth" not in self.sources:
-            raise ConfigError("pose_model.meshes: [completion] uses the GT-topology pose model; use "
-                              "meshes = [\"ground_truth\", \"registered\"]")
         reg = scn.register
         if reg is None:
             raise ConfigError("pose_model.meshes: registered needs the [register] stage (its pose registrations)")
@@ -133,6 +130,13 @@ class PoseModelConfig:
 class CompletionConfig:
     """Body-shape model + shape completion of held-out people in held-out poses (issue 6)."""
 
+    meshes: str | tuple[str, ...] = field(default="ground_truth", metadata=spec(
+        choices=("ground_truth", "registered"),
+        doc="what the shape space learns from: ground_truth, the GT body meshes on the GT pose model (oracle "
+            "registration); registered, the register stage's registrations of the body data set on the pose model "
+            "learned from registrations (needs [register] with every body scan and pose_model.meshes with "
+            "registered); or both, [\"ground_truth\", \"registered\"] (the registered figures under "
+            "completion.registered.*)"))
     components: int = field(default=10, metadata=spec(min=1, max=100, doc="PCA components of the shape space"))
     cases: int = field(default=1, metadata=spec(min=1, max=100, doc="held-out people (each in a held-out pose)"))
     inputs: tuple[str, ...] = field(default=("markers", "wbx+markers"), metadata=spec(
@@ -143,6 +147,43 @@ class CompletionConfig:
     baseline_cases: int | None = field(default=None, metadata=spec(
         min=1, max=100, doc="the first N cases also run the baselines (default: every case); "
                             "nricp_amberg takes about 40 s a scan"))
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        """``meshes`` as a tuple (a single string is one source)."""
+        return (self.meshes,) if isinstance(self.meshes, str) else tuple(self.meshes)
+
+    def validate(self) -> None:
+        if not self.sources:
+            raise ConfigError("completion.meshes: needs ground_truth, registered or both")
+        if len(set(self.sources)) != len(self.sources):
+            raise ConfigError("completion.meshes: names a source twice")
+
+    def check_sources(self, scn: Scenario) -> None:
+        """Each source of the shape space needs the pose model learned from the same source; the
+        registered one needs every body scan registered. The animation and the sweep use the
+        GT-topology model (completion/model.npz), so they need ground_truth among the sources."""
+        pm = scn.pose_model.sources
+        for src in self.sources:
+            if src not in pm:
+                raise ConfigError(f"completion.meshes: {src} needs pose_model.meshes to include {src!r} "
+                                  f"(the shape space sits on the pose model learned from the same meshes)")
+        if "registered" not in self.sources:
+            return
+        if "ground_truth" not in self.sources and (scn.animation is not None
+                                                    or (scn.sweep is not None and scn.sweep.complete)):
+            raise ConfigError("completion.meshes: [animation] and [sweep] use the GT-topology model; use "
+                              "meshes = [\"ground_truth\", \"registered\"]")
+        reg = scn.register
+        if reg is None or "body" not in reg.datasets or (scn.scan is not None and "body" not in scn.scan.datasets):
+            raise ConfigError("completion.meshes: registered needs scan.datasets and register.datasets to include "
+                              "\"body\" (the registrations of the body data set)")
+        if reg.max_scans:
+            n = scn.subjects.bodies + (scn.subjects.poses if "pose" in reg.datasets else 0)
+            if reg.max_scans < n:
+                raise ConfigError(f"completion.meshes: registered learns from the registrations of all "
+                                  f"{scn.subjects.bodies} body scans but register.max_scans = {reg.max_scans} "
+                                  f"stops before them; set register.max_scans = 0 (all) or >= {n}")
 
 
 @dataclass(frozen=True)
@@ -315,6 +356,8 @@ class Scenario:
                               f"per entry and needs at least 7")
         if self.pose_model is not None:
             self.pose_model.check_registered(self)
+        if self.completion is not None:
+            self.completion.check_sources(self)
         if not self.name.strip():
             raise ConfigError("name: must not be empty")
         if any(c in self.name for c in "/\\\0"):

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from scape_core.io.files import save_npz, write_json
+from scape_sim.completion_stage import converged_registrations, stage_completion
 from scape_sim.progress import Progress, dataset_tasks, progress_task
 from scape_sim.stage import Stage, StageContext
 
@@ -151,10 +152,11 @@ def stage_register(ctx: StageContext) -> dict:
             save_ply(ctx.stage_dir / kind / f.name, V, TF)
             ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
                                        truth.face_parts, list(PARTS))
-            rows.append({"scan": f"{kind}/{f.stem}", "seconds": round(secs, 2),
+            rows.append({"scan": f"{kind}/{f.stem}", "kind": kind, "seconds": round(secs, 2),
                          "converged": bool(diag.get("converged")),
                          "message": diag.get("message", ""), "distortion": diag.get("distortion"),
-                         **{k2: v for k2, v in ev.items() if not isinstance(v, dict)}})
+                         **{k2: v for k2, v in ev.items() if not isinstance(v, dict)},
+                         "corr_mean_mm_per_part": ev.get("corr_mean_mm_per_part", {})})
             if heat is None:
                 heat = (V, per_vertex_error(V, face, bary, gtV, gtF), f"{kind}/{f.stem}")
             bar.update(k + 1)
@@ -170,6 +172,23 @@ def stage_register(ctx: StageContext) -> dict:
     def mean(key, of=others):
         vals = [r[key] for r in of if key in r and r[key] == r[key]]
         return round(float(np.mean(vals)), 3) if vals else None
+
+    # per data set (the pose scans are one person, the body scans other people): mean, worst,
+    # unconverged, and the mean error of each GT part over the data set's scans
+    per_kind: dict = {}
+    kinds = list(dict.fromkeys(r["kind"] for r in others))
+    for kind in kinds if len(kinds) > 1 or "body" in kinds else []:
+        of = [r for r in others if r["kind"] == kind]
+        worst = max(of, key=lambda r: r["corr_mean_mm"])
+        per_kind.update({f"{kind}.n_scored": len(of), f"{kind}.corr_mean_mm": mean("corr_mean_mm", of),
+                         f"{kind}.corr_median_mm": mean("corr_median_mm", of),
+                         f"{kind}.corr_max_mm": round(float(worst["corr_mean_mm"]), 3),
+                         f"{kind}.corr_max_scan": worst["scan"],
+                         f"{kind}.n_unconverged": int(sum(not r["converged"] for r in of))})
+        parts = list(dict.fromkeys(p for r in of for p in r["corr_mean_mm_per_part"]))
+        per_kind.update({f"{kind}.part.{p}_mm": round(float(np.mean([r["corr_mean_mm_per_part"][p] for r in of
+                                                                      if p in r["corr_mean_mm_per_part"]])), 2)
+                         for p in parts})
     return {"template": cfg.template, "template_vertices": int(len(TV)), "template_seconds": round(t_template, 1),
             **{f"template_{k}": round(v, 3) for k, v in tmpl_eval.items() if isinstance(v, float)},
             "n_registered": len(rows), "n_converged": int(sum(r["converged"] for r in rows)),
@@ -177,7 +196,8 @@ def stage_register(ctx: StageContext) -> dict:
             "corr_mean_mm": mean("corr_mean_mm"), "corr_median_mm": mean("corr_median_mm"),
             "corr_p95_mm": mean("corr_p95_mm"), "corr_within_10mm": mean("corr_within_10mm"),
             "template_scan_corr_mean_mm": mean("corr_mean_mm", [r for r in rows if r["scan"] == own]),
-            "mesh_to_scan_mean_mm": mean("mesh_to_scan_mean_mm", rows), "seconds_per_scan": mean("seconds", rows)}
+            "mesh_to_scan_mean_mm": mean("mesh_to_scan_mean_mm", rows), "seconds_per_scan": mean("seconds", rows),
+            **per_kind}
 
 
 def stage_pose_model(ctx: StageContext) -> dict:
@@ -256,7 +276,6 @@ def _pose_model_registered(ctx: StageContext, main: bool = False) -> dict:
     leaving out the unconverged ones, scored against the GT carried through the dense
     correspondence (scape_sim.evaluate.pose_model.evaluate_registered_pose_model). ``main``: also
     write the stage's main files (pose_model.npz, evaluation.json, heldout_example.npz)."""
-    from scape_core.io.files import read_json
     from scape_core.io.mesh import load_mesh
     from scape_core.model.scape_model import PoseLearningSettings, fit_pose
     from scape_sim.evaluate.pose_model import evaluate_registered_pose_model
@@ -265,18 +284,7 @@ def _pose_model_registered(ctx: StageContext, main: bool = False) -> dict:
     cfg = ctx.scenario.pose_model
     data_dir, reg_dir = ctx.input("subjects"), ctx.input("register")
     TV, TF = load_mesh(reg_dir / "template.ply")
-    rows = read_json(reg_dir / "registrations.json")["scans"]
-    regs, unconverged = {}, []
-    for r in rows:
-        kind, name = r["scan"].split("/", 1)
-        if kind != "pose":
-            continue
-        if not r.get("converged"):
-            unconverged.append(name)
-            log.warning("pose model from registrations: %s left out: its registration did not converge (%s)",
-                        name, r.get("message", ""))
-            continue
-        regs[name] = load_mesh(reg_dir / "pose" / f"{name}.ply")[0]
+    regs, unconverged = converged_registrations(reg_dir, "pose", "pose model from registrations")
     settings = PoseLearningSettings(n_parts=cfg.parts)
     with progress_task("pose_model (registered)", unit="steps") as bar:
         rep = evaluate_registered_pose_model(data_dir, TV, TF, regs, n_heldout=cfg.heldout,
@@ -375,112 +383,21 @@ def stage_sweep(ctx: StageContext) -> dict:
     return out
 
 
-def stage_completion(ctx: StageContext) -> dict:
-    """Body-shape model (PCA over the body data set) on top of the run's pose model, then
-    completion of held-out people in held-out poses from markers and/or scans, against GT and
-    the baselines (scape_core.model.shape_model/completion, scape_sim.evaluate.completion)."""
-    from scape_core.completion.marker_map import with_marker_map
-    from scape_core.model.scape_model import ScapeModel
-    from scape_core.model.registered_meshes import load_registered_meshes
-    from scape_core.model.shape_model import learn_shape_model
-    from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
-    from scape_sim.mocap import MARKER_NAMES, marker_vertices
-    from scape_sim.scanner import load_rig, scan_mesh
-    from scape_sim.subjects import PARTS, body_model
-
-    cfg = ctx.scenario.completion
-    subj = ctx.input("subjects")
-    model = ScapeModel.load(ctx.input("pose_model") / "pose_model.npz")
-    X, F, B, _ = load_registered_meshes(subj / "body", template=subj / "pose" / "pose_000.ply")
-    t0 = time.time()
-    with progress_task("completion: shape model", unit="steps") as bar:
-        model, stats = learn_shape_model(model, X, F, B, min(cfg.components, len(B) - 1), progress=bar)
-    t_shape = time.time() - t0
-    mm = {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())}
-    model = with_marker_map(model, mm)
-    model.save(ctx.stage_dir / "model.npz")
-    write_json(ctx.stage_dir / "shape_stats.json", stats.to_dict())
-    names = list(mm)
-    ids = np.array([mm[n] for n in names])
-    gt_parts = body_model().face_parts
-    cases = make_heldout_cases(cfg.cases, seed=ctx.seed % (2**31), tissue=ctx.scenario.subjects.tissue)
-    rigs = {"wbx": "cyberware_wbx", "kinect": "kinect_v1_front"}
-    rows = []
-    with progress_task("completion", len(cases) * len(cfg.inputs), "fits") as bar:
-        for ci, case in enumerate(cases):
-            V = case["vertices"]
-            Z = noisy_markers(V, names, ids, cfg.marker_noise, np.random.default_rng(ctx.seed % (2**31) + ci))
-            for inp in cfg.inputs:
-                bar.update(bar.done, what=f"{case['name']} from {inp}")
-                rig_key = inp.split("+")[0]
-                scan = truth = None
-                if rig_key in rigs:
-                    scan, truth = scan_mesh(V, F, load_rig(rigs[rig_key]), seed=ci, compute_coverage=False)
-                use_markers = inp == "markers" or inp.endswith("+markers")
-                with_baselines = cfg.baselines and (cfg.baseline_cases is None or ci < cfg.baseline_cases)
-                res = run_case(model, V, F, gt_parts, markers=Z if use_markers else None, marker_map=mm, scan=scan,
-                               truth=truth, part_names=list(PARTS), baselines=with_baselines,
-                               render_dir=ctx.stage_dir / "renders" if ctx.scenario.report.renders else None,
-                               tag=f"{case['name']}_{inp.replace('+', '_')}")
-                comp = res.pop("_completion")
-                for meth, r in res.items():
-                    m = r["metrics"]
-                    rows.append({"case": case["name"], "input": inp, "method": meth, "mean_mm": m.get("mean_mm"),
-                                 "p95_mm": m.get("p95_mm"), "seen_mean_mm": m.get("seen", {}).get("mean_mm"),
-                                 "unseen_mean_mm": m.get("unseen", {}).get("mean_mm"),
-                                 "surface_mean_mm": m.get("surface", {}).get("mean_mm"),
-                                 "seconds": round(r["seconds"], 2),
-                                 "low_confidence": bool(comp.low_confidence) if meth == "scape" else None})
-                bar.advance()
-    write_json(ctx.stage_dir / "completions.json", {"rows": rows, "marker_noise": cfg.marker_noise})
-    out = {"shape_components": int(stats.n_components),
-           "shape_variance_explained": round(float(stats.cumulative_explained[-1]), 4),
-           "shape_seconds": round(t_shape, 1), "n_cases": len(cases)}
-    for inp in cfg.inputs:
-        for meth in sorted({r["method"] for r in rows if r["input"] == inp}):
-            vals = [r["mean_mm"] for r in rows if r["input"] == inp and r["method"] == meth
-                    and r["mean_mm"] is not None and r["mean_mm"] == r["mean_mm"]]
-            if vals:
-                out[f"{inp}.{meth}_mean_mm"] = round(float(np.mean(vals)), 2)
-        secs = [r["seconds"] for r in rows if r["input"] == inp and r["method"] == "scape"]
-        out[f"{inp}.scape_seconds"] = round(float(np.mean(secs)), 2)
-        out.update(completion_gains(rows, inp))
-    return out
-
-
-def completion_gains(rows: list[dict], inp: str) -> dict[str, float]:
-    """How much SCAPE beats each baseline on one input, over the cases both ran (mm; positive:
-    SCAPE's error is lower): ``INPUT.gain_vs_METHOD_mm`` from the mean per-vertex errors, and for
-    screened Poisson ``INPUT.gain_vs_poisson_unseen_mm`` on the surface the scan did not see
-    (SCAPE's per-vertex error there against Poisson's surface distance, which cannot exceed a
-    per-vertex error: the comparison favours Poisson)."""
-    by = {(r["case"], r["method"]): r for r in rows if r["input"] == inp}
-    out = {}
-    for meth in sorted({m for _, m in by} - {"scape"}):
-        key = "unseen_mean_mm" if meth == "poisson" else "mean_mm"
-        diffs = [by[(c, meth)][key] - by[(c, "scape")][key] for c, m in by if m == meth and (c, "scape") in by
-                 and by[(c, meth)][key] is not None and by[(c, "scape")][key] is not None
-                 and np.isfinite(by[(c, meth)][key]) and np.isfinite(by[(c, "scape")][key])]
-        if diffs:
-            out[f"{inp}.gain_vs_{meth}{'_unseen' if meth == 'poisson' else ''}_mm"] = round(float(np.mean(diffs)), 2)
-    return out
-
-
 def stage_animation(ctx: StageContext) -> dict:
     """GT motions of a new person, simulated mocap, SCAPE animation from the markers, and an
     LBS baseline driven by the same markers (scape_sim.mocap, scape_core.animation,
-    scape_sim.evaluate.animation)."""
-    from scape_core.animation.animate import AnimationSettings, animate
-    from scape_core.completion.marker_map import marker_map_from_model
+    scape_sim.evaluate.animation). When the completion stage also learned from registrations,
+    its model animates the same capture too, scored against the GT carried to the template
+    (figures under ``registered.*``)."""
     from scape_core.model.scape_model import ScapeModel
-    from scape_sim.evaluate.animation import evaluate_animation, lbs_baseline, plot_errors, summary
-    from scape_sim.mocap import CaptureTruth, MocapSettings, capture_motion, load_mocap
+    from scape_sim.mocap import MocapSettings, capture_motion, load_mocap
 
     cfg = ctx.scenario.animation
-    model = ScapeModel.load(ctx.input("completion") / "model.npz")
-    mm = marker_map_from_model(model)
+    comp = ctx.input("completion")
+    models = [("", ScapeModel.load(comp / "model.npz"), None)]
+    if (comp / "model_registered.npz").exists():
+        models.append(("registered.", ScapeModel.load(comp / "model_registered.npz"), _carry_to_template(ctx)))
     out = {}
-    per_motion = {}
     for k, motion in enumerate(cfg.motions):
         mdir = ctx.stage_dir / motion
         with progress_task(f"animation: {motion} capture", unit="frames") as bar:
@@ -489,26 +406,56 @@ def stage_animation(ctx: StageContext) -> dict:
                                  settings=MocapSettings(noise_sigma=cfg.noise_sigma, slide_sigma=cfg.slide_sigma,
                                                         dropout_rate=cfg.dropout_rate), progress=bar)
         Z, names, fps = load_mocap(mdir / "markers.npz")
-        with progress_task(f"animation: {motion}", unit="frames") as bar:
-            anim = animate(model, Z, list(names), fps, AnimationSettings(shape_frames=cfg.shape_frames), marker_map=mm,
-                           progress=bar)
-        anim.save(mdir / "animation.npz")
-        truth = CaptureTruth.load(mdir / "truth.npz")
-        met = evaluate_animation(anim.vertices, truth, lbs_baseline(model, Z, list(names), mm), markers=Z)
-        plot_errors(met, mdir / "errors.png", fps=fps, title=f"{motion}: per-frame vertex error")
-        sm = summary(met)
-        write_json(mdir / "metrics.json", sm)
-        per_motion[motion] = sm
-        s, b = met["scape"], met["lbs"]
-        out.update({f"{motion}.frames": int(anim.n_frames), f"{motion}.scape_mean_mm": round(float(s["mean_mm"]), 2),
-                    f"{motion}.scape_p95_mm": round(float(s["p95_mm"]), 2),
-                    f"{motion}.lbs_mean_mm": round(float(b["mean_mm"]), 2),
-                    f"{motion}.dropout_max_jump_ratio": round(float(s["dropout_max_jump_ratio"]), 3),
-                    f"{motion}.frames_per_second": round(float(anim.frames_per_second), 2),
-                    f"{motion}.missing_fraction": round(cap["missing_fraction"], 4)})
-        for key in ("dropout_max_excess_mm",):
-            if key in s:
-                out[f"{motion}.{key}"] = round(float(s[key]), 2)
+        for prefix, model, carry_fn in models:
+            out.update(_animate_and_score(ctx, mdir, motion, model, Z, list(names), fps, prefix, carry_fn))
+            out[f"{prefix}{motion}.missing_fraction"] = round(cap["missing_fraction"], 4)
+    return out
+
+
+def _carry_to_template(ctx: StageContext):
+    """GT vertices (F, n_gt, 3) of a capture -> where the register stage's template vertices
+    should land (F, n, 3), through the dense correspondence (evaluation only)."""
+    from scape_core.io.mesh import load_mesh
+    from scape_sim.evaluate.registration import carry, dense_correspondence
+
+    TV, _ = load_mesh(ctx.input("register") / "template.ply")
+    gt0, gtF = load_mesh(ctx.input("subjects") / "pose" / "pose_000.ply")
+    face, bary, _ = dense_correspondence(TV, gt0, gtF)
+    return lambda G: np.stack([carry(face, bary, g, gtF) for g in G])
+
+
+def _animate_and_score(ctx: StageContext, mdir, motion: str, model, Z, names: list[str], fps: float, prefix: str,
+                       carry_fn) -> dict:
+    """Animate one capture with one model, score it and the LBS baseline against the truth (carried
+    to the model's topology by ``carry_fn``, or the GT itself); files ``{prefix}animation.npz`` ...
+    in ``mdir``; returns the figures, named ``{prefix}{motion}.*``."""
+    from scape_core.animation.animate import AnimationSettings, animate
+    from scape_core.completion.marker_map import marker_map_from_model
+    from scape_sim.evaluate.animation import evaluate_animation, lbs_baseline, plot_errors, summary
+    from scape_sim.mocap import CaptureTruth
+
+    cfg = ctx.scenario.animation
+    mm = marker_map_from_model(model)
+    tag = prefix.rstrip(".") + "_" if prefix else ""
+    with progress_task(f"animation: {motion}{' (' + prefix.rstrip('.') + ')' if prefix else ''}",
+                       unit="frames") as bar:
+        anim = animate(model, Z, names, fps, AnimationSettings(shape_frames=cfg.shape_frames), marker_map=mm,
+                       progress=bar)
+    anim.save(mdir / f"{tag}animation.npz")
+    truth = CaptureTruth.load(mdir / "truth.npz")
+    G = truth if carry_fn is None else carry_fn(truth.vertices)
+    met = evaluate_animation(anim.vertices, G, lbs_baseline(model, Z, names, mm), markers=Z)
+    plot_errors(met, mdir / f"{tag}errors.png", fps=fps, title=f"{motion}: per-frame vertex error")
+    s, b = met["scape"], met["lbs"]
+    write_json(mdir / f"{tag}metrics.json", summary(met))
+    out = {f"{prefix}{motion}.frames": int(anim.n_frames),
+           f"{prefix}{motion}.scape_mean_mm": round(float(s["mean_mm"]), 2),
+           f"{prefix}{motion}.scape_p95_mm": round(float(s["p95_mm"]), 2),
+           f"{prefix}{motion}.lbs_mean_mm": round(float(b["mean_mm"]), 2),
+           f"{prefix}{motion}.dropout_max_jump_ratio": round(float(s["dropout_max_jump_ratio"]), 3),
+           f"{prefix}{motion}.frames_per_second": round(float(anim.frames_per_second), 2)}
+    if "dropout_max_excess_mm" in s:
+        out[f"{prefix}{motion}.dropout_max_excess_mm"] = round(float(s["dropout_max_excess_mm"]), 2)
     return out
 
 
@@ -524,7 +471,10 @@ STAGES: list[Stage] = [
           lambda s: (s.pose_model, s.register) if "registered" in s.pose_model.sources else s.pose_model,
           lambda s: s.pose_model is not None, needs=("subjects",)),
     # the error renders are the report's: made only when the report renders (report.renders > 0)
-    Stage("completion", stage_completion, lambda s: (s.completion, s.report.renders > 0),
+    # from registrations it reads the register stage too; its configuration joins the key then
+    Stage("completion", stage_completion,
+          lambda s: (s.completion, s.report.renders > 0) + (
+              (s.register,) if s.completion is not None and "registered" in s.completion.sources else ()),
           lambda s: s.completion is not None,
           needs=("subjects", "pose_model")),
     Stage("animation", stage_animation, lambda s: s.animation, lambda s: s.animation is not None,

@@ -11,6 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from scape_core.errors import InputError
+from scape_core.io.files import read_json, write_json
+from scape_core.io.mesh import load_mesh, save_ply
 from scape_core.model.scape_model import ScapeModel, learn_pose_model
 from scape_core.model.registered_meshes import load_registered_meshes
 from scape_core.model.shape_model import estimate_shape_deformations, learn_shape_model, project_shape
@@ -182,3 +184,99 @@ def test_cli_learn_shape_adds_the_shape_model_to_the_model_file(sm, tmp_path):
     # a folder with meshes of another topology: one-line error, exit 2
     res = CliRunner().invoke(app, ["learn-shape", str(tmp_path), "--model", str(pm_path), "--out", str(out)])
     assert res.exit_code == 2 and "error:" in res.output
+
+
+# ---------------------------------------------------------------------------------------------
+# The completion stage's shape space from registrations of the body data set (issue 42)
+# ---------------------------------------------------------------------------------------------
+
+
+def _registered_run(tmp_path, sm, unconverged=()):
+    """A run folder whose register stage holds the GT meshes as 'registrations' of a template equal
+    to GT pose_000 (so the carried truth is the GT itself), and whose pose model stage holds the
+    fixture's pose model under both names."""
+    d = sm["dir"]
+    reg, pm = tmp_path / "register", tmp_path / "pose_model"
+    X, F = load_mesh(d / "pose" / "pose_000.ply")
+    save_ply(reg / "template.ply", X, F)
+    rows = []
+    for f in sorted((d / "body").glob("*.ply")):
+        save_ply(reg / "body" / f.name, load_mesh(f)[0], F)
+        rows.append({"scan": f"body/{f.stem}", "kind": "body", "converged": f.stem not in unconverged,
+                     "message": "test"})
+    write_json(reg / "registrations.json", {"scans": rows})
+    pm.mkdir(parents=True)
+    for name in ("pose_model.npz", "pose_model_registered.npz"):
+        sm["pose_model"].save(pm / name)
+    return {"subjects": d, "register": reg, "pose_model": pm}
+
+
+def _run_stage(tmp_path, inputs, meshes):
+    from scape_sim.completion_stage import stage_completion
+    from scape_sim.scenario import (CompletionConfig, PoseModelConfig, RegisterConfig, ReportConfig, ScanConfig,
+                                    Scenario)
+    from scape_sim.stage import StageContext
+
+    scn = Scenario(scan=ScanConfig(datasets=("pose", "body")),
+                   register=RegisterConfig(datasets=("pose", "body"), click_noise=0.0),
+                   pose_model=PoseModelConfig(meshes=("ground_truth", "registered")),
+                   completion=CompletionConfig(meshes=meshes, components=3, cases=1, inputs=("markers",),
+                                               baselines=False),
+                   report=ReportConfig(renders=0))
+    sdir = tmp_path / "completion"
+    sdir.mkdir()
+    return stage_completion(StageContext(scn, tmp_path, sdir, inputs, seed=0)), sdir
+
+
+def test_registrations_equal_to_the_truth_give_the_oracle_figures(tmp_path):
+    """GT meshes as registrations, markers mapped with no click noise: the registered source learns
+    the same shape space and completes the same case to the same error as the GT source."""
+    sm = small_models()
+    m, sdir = _run_stage(tmp_path, _registered_run(tmp_path, sm), ("ground_truth", "registered"))
+    assert m["meshes"] == ["ground_truth", "registered"]
+    assert m["registered.n_bodies_learned"] == m["registered.shape_components"] + 3   # 6 bodies, 3 components
+    assert m["registered.n_bodies_left_out"] == 0 and m["registered.n_markers_mapped"] == 52
+    assert m["registered.markers.scape_mean_mm"] == pytest.approx(m["markers.scape_mean_mm"], abs=0.01)
+    assert m["registered.shape_variance_explained"] == pytest.approx(m["shape_variance_explained"], abs=1e-4)
+    for f in ("model.npz", "model_registered.npz", "completions.json", "completions_registered.json",
+              "shape_stats_registered.json"):
+        assert (sdir / f).exists(), f
+    assert read_json(sdir / "completions_registered.json")["meshes"] == "registered"
+
+
+def test_unconverged_body_registrations_are_left_out_and_registered_alone_writes_the_main_files(tmp_path):
+    sm = small_models()
+    bodies = sorted(p.stem for p in (sm["dir"] / "body").glob("*.ply"))
+    m, sdir = _run_stage(tmp_path, _registered_run(tmp_path, sm, unconverged={bodies[1]}), "registered")
+    assert m["registered.n_bodies_left_out"] == 1 and m["registered.n_bodies_learned"] == len(bodies)
+    assert "markers.scape_mean_mm" not in m and np.isfinite(m["registered.markers.scape_mean_mm"])
+    for f in ("model.npz", "model_registered.npz", "completions.json", "completions_registered.json"):
+        assert (sdir / f).exists(), f
+
+
+def test_animation_stage_animates_with_the_model_from_registrations_too(tmp_path):
+    """With model_registered.npz beside model.npz the same capture is animated by both; a
+    'registered' model in the GT topology (template = GT pose_000) scores as the GT one."""
+    from scape_core.completion.marker_map import with_marker_map
+    from scape_sim.mocap import MARKER_NAMES, marker_vertices
+    from scape_sim.scenario import AnimationConfig, Scenario
+    from scape_sim.stage import StageContext
+    from scape_sim.stages import stage_animation
+
+    sm = small_models()
+    inputs = _registered_run(tmp_path, sm)
+    comp = tmp_path / "completion_in"
+    comp.mkdir()
+    model = with_marker_map(sm["model"], {n: int(i) for n, i in zip(MARKER_NAMES, marker_vertices())})
+    for name in ("model.npz", "model_registered.npz"):
+        model.save(comp / name)
+    scn = Scenario(animation=AnimationConfig(motions=("walk",), fps=2.0, shape_frames=1))
+    sdir = tmp_path / "animation"
+    sdir.mkdir()
+    m = stage_animation(StageContext(scn, tmp_path, sdir, {**inputs, "completion": comp}, seed=0))
+    assert m["registered.walk.frames"] == m["walk.frames"] > 0
+    assert m["registered.walk.scape_mean_mm"] == pytest.approx(m["walk.scape_mean_mm"], abs=0.05)
+    assert m["registered.walk.lbs_mean_mm"] == pytest.approx(m["walk.lbs_mean_mm"], abs=0.05)
+    for f in ("animation.npz", "registered_animation.npz", "metrics.json", "registered_metrics.json",
+              "registered_errors.png"):
+        assert (sdir / "walk" / f).exists(), f

@@ -28,6 +28,15 @@ def carry(face: np.ndarray, bary: np.ndarray, gt_V: np.ndarray, gt_F: np.ndarray
     return np.einsum("ka,kad->kd", bary, gt_V[gt_F[face]])
 
 
+def template_face_parts(face: np.ndarray, gt_face_parts: np.ndarray, template_F: np.ndarray) -> np.ndarray:
+    """(m,) GT part of each template face (evaluation only): each template vertex takes the part of
+    the GT face its dense correspondence lands on (``face`` (n,)); a face takes the part two or
+    three of its vertices share, else its first vertex's."""
+    vp = np.asarray(gt_face_parts)[np.asarray(face)]
+    fp = vp[np.asarray(template_F)]
+    return np.where(fp[:, 1] == fp[:, 2], fp[:, 1], fp[:, 0])
+
+
 def per_vertex_error(reg_V: np.ndarray, face, bary, gt_V, gt_F) -> np.ndarray:
     """(n,) correspondence error (m) of a registered mesh; for heat maps (render.error_colors)."""
     return np.linalg.norm(reg_V - carry(face, bary, gt_V, gt_F), axis=1)
