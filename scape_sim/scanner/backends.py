@@ -280,6 +280,18 @@ class MitsubaBackend(Backend):
         p["faces"] = type(p["faces"])(self.F.astype(np.uint32).ravel())
         p.update()
         self._scene = mi.load_dict({"type": "scene", "m": mesh})
+        #: data other modules derive from this scene and keep with it (the Dr.Jit face tables)
+        self.derived: dict = {}
+
+    @property
+    def mi(self):
+        """The mitsuba module, with this backend's variant set."""
+        return self._mi
+
+    @property
+    def scene(self):
+        """The Mitsuba scene of (V, F)."""
+        return self._scene
 
     def _ray(self, rays, maxt=None):
         mi = self._mi

@@ -69,7 +69,7 @@ class Hits:
 
     Geometry (fixed after :func:`exact_hits`): ``head`` (n,) int64 head index, ``cell``
     (n,) int64 flat grid index in its head's (R, C) grid, ``face`` (n,) int64 scene face,
-    ``face_rows`` (n, 13) float64 the face's :func:`~scape_sim.scanner.scanner.face_table`
+    ``face_rows`` (n, 13) float64 the face's :func:`face_table`
     row, ``origin``, ``direction`` (n, 3) float64 ray origin (m) and unit direction, ``t`` (n,)
     true distance (m), ``point`` (n, 3) true hit point (m), ``normal`` (n, 3) unit face
     normal facing the ray, ``cos_in`` (n,) cosine and ``theta_deg`` (n,) angle of incidence.
@@ -344,3 +344,26 @@ def confidence(hits: Hits, heads: HeadTable, kept: np.ndarray, normals: np.ndarr
     flags = hits.flags.copy()
     flags[kept[~all_seen]] |= FLAG_ONE_WITNESS
     return conf, replace(hits, flags=flags)
+
+
+def face_table(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(m, 13) float64 per face: v0 (3), dual vectors A, B (3 + 3) with barycentric
+    ``u = (p - v0) . A``, ``v = (p - v0) . B``, unit normal n (3) and plane offset ``n . v0``.
+    Degenerate faces get zeros (never hit by a ray)."""
+    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    e1, e2 = v1 - v0, v2 - v0
+    d00 = np.einsum("ij,ij->i", e1, e1)
+    d01 = np.einsum("ij,ij->i", e1, e2)
+    d11 = np.einsum("ij,ij->i", e2, e2)
+    den = d00 * d11 - d01 * d01
+    inv = np.where(den > 0, 1.0 / np.where(den > 0, den, 1.0), 0.0)
+    n = np.cross(e1, e2)
+    nn = np.linalg.norm(n, axis=1)
+    n = n / np.where(nn > 0, nn, 1.0)[:, None]
+    out = np.empty((len(F), 13))
+    out[:, 0:3] = v0
+    out[:, 3:6] = (d11[:, None] * e1 - d01[:, None] * e2) * inv[:, None]
+    out[:, 6:9] = (d00[:, None] * e2 - d01[:, None] * e1) * inv[:, None]
+    out[:, 9:12] = n
+    out[:, 12] = np.einsum("ij,ij->i", n, v0)
+    return out

@@ -3,7 +3,10 @@
 All rays of all enabled heads go to the backend in one ``cast`` call and all shadow
 (witness) rays in one ``occluded`` call; everything else is vectorised numpy over the
 hit samples and the per-head range grids, one function per step in
-:mod:`scape_sim.scanner.hits`. The order of the effects:
+:mod:`scape_sim.scanner.hits` -- or, with the Mitsuba backend on a JIT variant
+(``per_hit="auto"`` / ``"drjit"``), the same steps as Dr.Jit kernels on that variant,
+from the ray generation to the confidence (:mod:`scape_sim.scanner.drjit_hits`), the numpy
+steps staying the reference. The order of the effects:
 
 1. laser/camera rays -> first hit within the head's [near, far] range;
 2. triangulation shadowing: valid where >= 1 witness (camera of a stripe head, the
@@ -34,8 +37,8 @@ from scape_core.errors import InputError
 from scape_core.io.scan import Scan
 import scape_sim.scanner.noise as noise_mod
 from scape_sim.scanner.backends import Backend, make_backend
-from scape_sim.scanner.hits import (HeadTable, Hits, confidence, dropout, exact_hits, grid_normals, measured_points,
-                                    mixed_pixels, outliers, quantize, range_noise, shadowing)
+from scape_sim.scanner.hits import (HeadTable, Hits, confidence, dropout, exact_hits, face_table, grid_normals,
+                                    measured_points, mixed_pixels, outliers, quantize, range_noise, shadowing)
 from scape_sim.scanner.rig import CameraHead, Occluder, Rig, StripeHead
 from scape_sim.scanner.truth import FLAG_OCCLUDER, FLAG_OUTLIER, ScanTruth, surface_coverage
 
@@ -76,10 +79,11 @@ def _slab(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, t0: floa
     return inside & (np.maximum(tmin, t0) <= np.minimum(tmax, t1))
 
 
-def candidate_rays(hr: "HeadRays", lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rays of a head that can meet the scene's bounding box [lo, hi] (exact culling:
-    a ray that misses the box misses the scene). Returns local flat indices (k,) into the
-    head's grid and the packed rays (k, 6) float32 ``[origin, unit direction]``."""
+def candidate_cells(hr: "HeadRays", lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The cells of a head whose rays can meet the scene's bounding box [lo, hi] (exact
+    culling: a ray that misses the box misses the scene): ``(rows, cols)`` (the selected
+    profiles and fan columns) of a stripe head, whose candidates are every row x column in
+    row-major order, or ``(cells,)`` flat grid indices of a camera head."""
     pad = 1e-6
     lo = np.asarray(lo) - pad
     hi = np.asarray(hi) + pad
@@ -87,6 +91,17 @@ def candidate_rays(hr: "HeadRays", lo: np.ndarray, hi: np.ndarray) -> tuple[np.n
         rows = np.flatnonzero((hr.row_z >= lo[2]) & (hr.row_z <= hi[2]))
         o2 = np.broadcast_to(np.asarray(hr.xy, float), (len(hr.col_dirs), 2))
         cols = np.flatnonzero(_slab(o2, hr.col_dirs[:, :2], lo[:2], hi[:2], hr.near, hr.far))
+        return rows, cols
+    return (np.flatnonzero(_slab(hr.origins, hr.dirs, lo, hi, hr.near, hr.far)),)
+
+
+def candidate_rays(hr: "HeadRays", lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rays of a head that can meet the scene's bounding box [lo, hi]
+    (:func:`candidate_cells`). Returns local flat indices (k,) into the head's grid and the
+    packed rays (k, 6) float32 ``[origin, unit direction]``."""
+    cand = candidate_cells(hr, lo, hi)
+    if hr.row_z is not None:
+        rows, cols = cand
         C = len(hr.col_dirs)
         local = (rows[:, None] * C + cols[None, :]).reshape(-1)
         rays = np.empty((len(rows), len(cols), 6), np.float32)
@@ -95,7 +110,7 @@ def candidate_rays(hr: "HeadRays", lo: np.ndarray, hi: np.ndarray) -> tuple[np.n
         rays[..., 2] = hr.row_z[rows][:, None]
         rays[..., 3:] = hr.col_dirs[cols][None]
         return local, rays.reshape(-1, 6)
-    ok = np.flatnonzero(_slab(hr.origins, hr.dirs, lo, hi, hr.near, hr.far))
+    (ok,) = cand
     rays = np.empty((len(ok), 6), np.float32)
     rays[:, :3] = hr.origins[ok]
     rays[:, 3:] = hr.dirs[ok]
@@ -187,29 +202,6 @@ def build_scene(V: np.ndarray, F: np.ndarray, occluders) -> tuple[np.ndarray, np
     return np.concatenate(Vs), np.concatenate(Fs)
 
 
-def face_table(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """(m, 13) float64 per face: v0 (3), dual vectors A, B (3 + 3) with barycentric
-    ``u = (p - v0) . A``, ``v = (p - v0) . B``, unit normal n (3) and plane offset ``n . v0``.
-    Degenerate faces get zeros (never hit by a ray)."""
-    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    e1, e2 = v1 - v0, v2 - v0
-    d00 = np.einsum("ij,ij->i", e1, e1)
-    d01 = np.einsum("ij,ij->i", e1, e2)
-    d11 = np.einsum("ij,ij->i", e2, e2)
-    den = d00 * d11 - d01 * d01
-    inv = np.where(den > 0, 1.0 / np.where(den > 0, den, 1.0), 0.0)
-    n = np.cross(e1, e2)
-    nn = np.linalg.norm(n, axis=1)
-    n = n / np.where(nn > 0, nn, 1.0)[:, None]
-    out = np.empty((len(F), 13))
-    out[:, 0:3] = v0
-    out[:, 3:6] = (d11[:, None] * e1 - d01[:, None] * e2) * inv[:, None]
-    out[:, 6:9] = (d00[:, None] * e2 - d01[:, None] * e1) * inv[:, None]
-    out[:, 9:12] = n
-    out[:, 12] = np.einsum("ij,ij->i", n, v0)
-    return out
-
-
 def _check_mesh(V, F) -> tuple[np.ndarray, np.ndarray]:
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
@@ -288,8 +280,16 @@ def build_scan(hits: Hits, heads: HeadTable, kept: np.ndarray, normals: np.ndarr
     normals (p, 3), head ids, confidence (p,), (row, col) grid indices and the range grids."""
     hh = hits.head[kept]
     rr, cc = np.divmod(hits.cell[kept], np.array([s[1] for s in heads.shapes])[hh])
-    return Scan(points=hits.measured[kept], normals=normals, head_id=hh.astype(np.uint8),
-                confidence=conf.astype(np.float32), grid_index=np.column_stack([rr, cc]).astype(np.int32),
+    return scan_from_arrays(hits.measured[kept], normals, hh.astype(np.uint8), conf.astype(np.float32),
+                            np.column_stack([rr, cc]).astype(np.int32), grids, rig, settings, transform)
+
+
+def scan_from_arrays(points: np.ndarray, normals: np.ndarray, head_id: np.ndarray, conf: np.ndarray,
+                     grid_index: np.ndarray, grids: tuple[np.ndarray, ...], rig: Rig, settings: dict,
+                     transform: np.ndarray | None) -> Scan:
+    """The :class:`Scan` of p kept samples: points, normals (p, 3) float64, head_id (p,) uint8,
+    conf (p,) float32, grid_index (p, 2) int32 and one range grid per head."""
+    return Scan(points=points, normals=normals, head_id=head_id, confidence=conf, grid_index=grid_index,
                 range_grids=grids, head_names=tuple(h.name for h in rig.enabled_heads), rig_name=rig.name,
                 settings=settings, transform=np.eye(4) if transform is None else np.asarray(transform, float))
 
@@ -312,20 +312,59 @@ def build_truth(hits: Hits, kept: np.ndarray, V: np.ndarray, F: np.ndarray, comp
     bu = np.einsum("ij,ij->i", rel, tab[kept, 3:6])
     bv = np.einsum("ij,ij->i", rel, tab[kept, 6:9])
     bary = np.column_stack([1.0 - bu - bv, bu, bv])
+    return truth_from_arrays(np.where(on_occ, -1, f_kept).astype(np.int64), bary, P,
+                             hits.theta_deg[kept].astype(np.float32), flags, V, F, compute_coverage,
+                             coverage_radius, coverage_samples)
+
+
+def truth_from_arrays(face_id: np.ndarray, bary: np.ndarray, P: np.ndarray, incidence_deg: np.ndarray,
+                      flags: np.ndarray, V: np.ndarray, F: np.ndarray, compute_coverage: bool,
+                      coverage_radius: float, coverage_samples: int) -> ScanTruth:
+    """The :class:`ScanTruth` of p kept samples: subject face (p,) int64 (-1 on an occluder),
+    barycentrics and true points (p, 3), incidence (p,) float32 and flags (p,) uint8
+    (``FLAG_OCCLUDER`` set); the coverage as in :func:`build_truth`."""
     cov, cov_r, face_cov = float("nan"), float("nan"), np.zeros(0, np.float32)
     if compute_coverage:
         cov_r = coverage_radius
-        good = ~on_occ & ((flags & FLAG_OUTLIER) == 0)
+        good = (face_id >= 0) & ((flags & FLAG_OUTLIER) == 0)
         cov, face_cov = surface_coverage(V, F, P[good], cov_r, n_samples=coverage_samples)
-    return ScanTruth(face_id=np.where(on_occ, -1, f_kept).astype(np.int64), bary=bary, gt_points=P,
-                     incidence_deg=hits.theta_deg[kept].astype(np.float32), flags=flags,
+    return ScanTruth(face_id=face_id, bary=bary, gt_points=P, incidence_deg=incidence_deg, flags=flags,
                      coverage=cov, coverage_radius=float(cov_r), face_coverage=face_cov)
+
+
+PER_HIT = ("auto", "drjit", "numpy")
+"""Where the per-hit work runs (``scan_mesh(per_hit=...)``): ``drjit`` kernels on the Mitsuba
+variant of the cast (:mod:`scape_sim.scanner.drjit_hits`), the ``numpy`` reference
+(:mod:`scape_sim.scanner.hits`), or ``auto``: drjit when the backend is Mitsuba with a JIT
+variant (``llvm_ad_rgb``, ``cuda_ad_rgb``), else numpy."""
+
+
+def check_per_hit(per_hit: str | None) -> str:
+    """The ``per_hit`` option checked (None -> ``auto``); InputError naming it and the allowed values."""
+    v = "auto" if per_hit is None else per_hit
+    if not isinstance(v, str) or v not in PER_HIT:
+        raise InputError(f"per_hit {per_hit!r} is not one the scanner supports (allowed: {', '.join(PER_HIT)})")
+    return v
+
+
+def resolve_per_hit(per_hit: str, be: Backend) -> str:
+    """``drjit`` or ``numpy`` for a checked ``per_hit`` and the backend that casts: ``drjit``
+    needs the Mitsuba backend on a JIT variant (InputError otherwise)."""
+    jit = be.name == "mitsuba" and hasattr(be, "_scene") and not getattr(be, "_scalar", True)
+    if per_hit == "auto":
+        return "drjit" if jit else "numpy"
+    if per_hit == "drjit" and not jit:
+        what = f"mitsuba {getattr(be, 'variant', '')}" if be.name == "mitsuba" else be.name
+        raise InputError(f"per_hit 'drjit' needs the mitsuba backend on a JIT variant (llvm_ad_rgb or "
+                         f"cuda_ad_rgb); this scan casts with {what} (use per_hit 'numpy' or 'auto')")
+    return per_hit
 
 
 def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: str | Backend | None = None,
               occluders: tuple[Occluder, ...] | list[Occluder] = (), transform: np.ndarray | None = None,
               compute_coverage: bool = True, coverage_radius: float | None = None,
-              coverage_samples: int = 200_000, variant: str | None = None) -> tuple[Scan, ScanTruth]:
+              coverage_samples: int = 200_000, variant: str | None = None,
+              per_hit: str = "auto") -> tuple[Scan, ScanTruth]:
     """Scan the mesh (V, F) (world frame, metres) with ``rig``.
 
     V (n, 3) float, F (m, 3) int; ``seed`` for every random draw; ``backend`` a name
@@ -336,11 +375,14 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     truth carries the GT surface coverage (radius default: 2x the rig's nominal spacing).
     ``variant`` is Mitsuba's (``auto``/None, ``llvm_ad_rgb``, ``cuda_ad_rgb``, ``scalar_rgb``;
     see :func:`scape_sim.scanner.variants.mitsuba_variant`); ``settings["backend_variant"]``
-    records the one that ran.
+    records the one that ran. ``per_hit`` (:data:`PER_HIT`): where the per-hit work runs,
+    ``auto`` (Dr.Jit kernels with a JIT Mitsuba variant, else numpy), ``drjit`` or ``numpy``;
+    ``settings["per_hit"]`` records the one that ran.
     Returns the :class:`Scan` and its :class:`ScanTruth` (same sample order).
     """
     t_start = time.perf_counter()
     V, F = _check_mesh(V, F)
+    per_hit = check_per_hit(per_hit)
     heads = rig.enabled_heads
     if not heads:
         raise InputError(f"rig {rig.name}: every head is switched off")
@@ -350,11 +392,39 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     SV, SF = build_scene(V, F, occ_all)
     be = backend if isinstance(backend, Backend) else make_backend(backend, SV, SF, variant=variant)
     timings["build_scene"] = time.perf_counter() - t0
+    path = resolve_per_hit(per_hit, be)
     key = noise_mod.sample_key(seed)
     ph, nz = rig.physics, rig.noise
 
     rays = [head_rays(h, rig) for h in heads]
     table = head_table(rays)
+    cov_r = coverage_radius if coverage_radius is not None else 2.0 * rig.nominal_spacing
+    settings = {
+        "rig": rig.to_dict(),
+        "seed": int(seed),
+        "backend": be.name,
+        "backend_variant": getattr(be, "variant", None),
+        "per_hit": path,
+    }
+    if path == "drjit":
+        from scape_sim.scanner.drjit_hits import scan_hits_drjit
+
+        lo, hi = SV.min(axis=0), SV.max(axis=0)
+        cands = [candidate_cells(r, lo, hi) for r in rays]
+        res = scan_hits_drjit(be, rays, table, cands, SV, SF, len(F), key, rig)
+        timings.update(res.timings)
+        timings["total_scan"] = time.perf_counter() - t_start
+        settings.update({"n_primary_rays": res.n_primary, "n_cast_rays": res.n_cast, "n_shadow_rays": res.n_shadow,
+                         "n_points": int(len(res.head)), "occluders": [o.__dict__ for o in occ_all],
+                         "timings_s": timings})
+        scan = scan_from_arrays(res.measured, res.normals, res.head, res.confidence, res.grid_index, res.grids,
+                                rig, settings, transform)
+        truth = truth_from_arrays(res.face, res.bary, res.gt_points, res.incidence_deg, res.flags, V, F,
+                                  compute_coverage, cov_r, coverage_samples)
+        log.info("scanned %s with %s (drjit per-hit): %d points, %.3f s%s", rig.name, be.name, scan.n_points,
+                 timings["total_scan"], f", coverage {truth.coverage:.3f}" if compute_coverage else "")
+        return scan, truth
+
     cast = cast_primary(be, rays, SV.min(axis=0), SV.max(axis=0))
     timings["cast_primary"] = cast.seconds
     face_rows = np.take(face_table(SV, SF), cast.face, axis=0)
@@ -374,20 +444,15 @@ def scan_mesh(V: np.ndarray, F: np.ndarray, rig: Rig, seed: int = 0, backend: st
     conf, hits = confidence(hits, table, kept, normals, ok_n)
 
     timings["total_scan"] = time.perf_counter() - t_start
-    settings = {
-        "rig": rig.to_dict(),
-        "seed": int(seed),
-        "backend": be.name,
-        "backend_variant": getattr(be, "variant", None),
+    settings.update({
         "n_primary_rays": int(cast.n_primary),
         "n_cast_rays": int(cast.n_cast),
         "n_shadow_rays": n_shadow,
         "n_points": int(len(kept)),
         "occluders": [o.__dict__ for o in occ_all],
         "timings_s": timings,
-    }
+    })
     scan = build_scan(hits, table, kept, normals, conf, grids, rig, settings, transform)
-    cov_r = coverage_radius if coverage_radius is not None else 2.0 * rig.nominal_spacing
     truth = build_truth(hits, kept, V, F, compute_coverage, cov_r, coverage_samples)
     log.info("scanned %s with %s: %d points, %.3f s%s", rig.name, be.name, len(kept), timings["total_scan"],
              f", coverage {truth.coverage:.3f}" if compute_coverage else "")
