@@ -244,13 +244,27 @@ def test_registrations_equal_to_the_truth_give_the_oracle_figures(tmp_path):
     assert read_json(sdir / "completions_registered.json")["meshes"] == "registered"
 
 
-def test_unconverged_body_registrations_are_left_out_and_registered_alone_writes_the_main_files(tmp_path):
+def test_unconverged_body_registrations_are_left_out_and_registered_alone_writes_the_main_files(tmp_path, caplog):
+    from scape_sim.completion_stage import converged_registrations, learn_shape, registered_source
+    from scape_sim.scenario import CompletionConfig, RegisterConfig, Scenario
+    from scape_sim.stage import StageContext
+
     sm = small_models()
     bodies = sorted(p.stem for p in (sm["dir"] / "body").glob("*.ply"))
-    m, sdir = _run_stage(tmp_path, _registered_run(tmp_path, sm, unconverged={bodies[1]}), "registered")
-    assert m["registered.n_bodies_left_out"] == 1 and m["registered.n_bodies_learned"] == len(bodies)
-    assert "markers.scape_mean_mm" not in m and np.isfinite(m["registered.markers.scape_mean_mm"])
-    for f in ("model.npz", "model_registered.npz", "completions.json", "completions_registered.json"):
+    inputs = _registered_run(tmp_path, sm, unconverged={bodies[1]})
+    regs, left_out = converged_registrations(inputs["register"], "body", "test")
+    assert left_out == [bodies[1]] and list(regs) == [b for b in bodies if b != bodies[1]]
+    assert f"test: {bodies[1]} left out: its registration did not converge" in caplog.text
+    assert converged_registrations(inputs["register"], "pose", "test") == ({}, [])
+    scn = Scenario(register=RegisterConfig(click_noise=0.0), completion=CompletionConfig(components=3))
+    sdir = tmp_path / "completion"
+    sdir.mkdir()
+    ctx = StageContext(scn, tmp_path, sdir, inputs, seed=0)
+    src = registered_source(ctx)
+    assert len(src.Ys) == len(bodies) and src.notes["n_bodies_left_out"] == 1
+    _, figs = learn_shape(ctx, src, main=True)           # registered alone: also the main names
+    assert figs["registered.n_bodies_learned"] == len(bodies) and figs["registered.shape_components"] == 3
+    for f in ("model.npz", "model_registered.npz", "shape_stats.json", "shape_stats_registered.json"):
         assert (sdir / f).exists(), f
 
 
