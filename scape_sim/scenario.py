@@ -43,6 +43,10 @@ class ScanConfig:
         choices=("auto", "llvm_ad_rgb", "cuda_ad_rgb", "scalar_rgb"),
         doc="Mitsuba variant; auto: $SCAPE_MITSUBA_VARIANT, else cuda_ad_rgb on a GPU, else llvm_ad_rgb "
             "(one that fails its probe is an error)"))
+    per_hit: str = field(default="auto", metadata=spec(
+        choices=("auto", "drjit", "numpy"),
+        doc="where the per-hit work runs: Dr.Jit kernels on the Mitsuba variant, or numpy (the reference); auto: "
+            "drjit with Mitsuba on a JIT variant, else numpy (docs/scanner.md)"))
     noise: bool = field(default=True, metadata=spec(doc="false switches dropout, noise, mixed pixels, outliers off"))
     datasets: tuple[str, ...] = field(default=("pose", "body"), metadata=spec(choices=("pose", "body"),
                                                                              doc="which data sets to scan"))

@@ -76,7 +76,7 @@ def stage_scan(ctx: StageContext) -> dict:
             bar.update(i, what=f"{kind}/{mesh.stem}")
             V, F = load_mesh(mesh)
             scan, truth = scan_mesh(V, F, rig, seed=(ctx.seed + i) % (2**32), backend=cfg.backend,
-                                    variant=cfg.variant)
+                                    variant=cfg.variant, per_hit=cfg.per_hit)
             ply = ctx.stage_dir / kind / mesh.name
             scan.save(ply)
             truth.save(truth_path(ply))

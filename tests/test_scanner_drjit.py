@@ -195,3 +195,30 @@ def test_per_hit_option_is_checked_and_recorded(body):
             scan_mesh(*tri, load_rig("wbx_single_head"), backend=other[0], per_hit="drjit")
         s, _ = scan_mesh(body.vertices, body.faces, _small_wbx(), backend=other[0], compute_coverage=False)
         assert s.settings["per_hit"] == "numpy"
+
+
+def test_per_hit_cli_option_and_scenario_key(tmp_path):
+    from typer.testing import CliRunner
+
+    from scape_sim.cli import app
+    from scape_sim.config import ConfigError
+    from scape_sim.scenario import load_scenario
+
+    good = tmp_path / "tri.ply"
+    trimesh.Trimesh(*_tri()).export(good)
+    res = CliRunner().invoke(app, ["scan", str(good), "--out", str(tmp_path / "o"), "--per-hit", "gpu"])
+    assert res.exit_code == 2 and "per_hit 'gpu' is not one the scanner supports" in res.output, res.output
+    assert not (tmp_path / "o").exists()                     # refused before any work
+    res = CliRunner().invoke(app, ["scan", str(good), "--out", str(tmp_path / "o"), "--per-hit", "numpy",
+                                   "--rig", "wbx_single_head", "--no-coverage", "--no-place"])
+    assert res.exit_code == 0, res.output
+    import json
+    assert json.loads((tmp_path / "o" / "tri.json").read_text())["settings"]["per_hit"] == "numpy"
+    scn = tmp_path / "s.toml"
+    scn.write_text('[scan]\nper_hit = "numpy"\n')
+    assert load_scenario(scn).scan.per_hit == "numpy"
+    scn.write_text("[scan]\n")
+    assert load_scenario(scn).scan.per_hit == "auto"
+    scn.write_text('[scan]\nper_hit = "gpu"\n')
+    with pytest.raises(ConfigError, match="per_hit"):
+        load_scenario(scn)

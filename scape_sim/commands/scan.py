@@ -49,6 +49,8 @@ def scan(
     backend: str = typer.Option(None, "--backend", help="mitsuba | open3d | embreex (default: fastest available)."),
     variant: str = typer.Option("auto", "--variant", help="Mitsuba variant: auto | llvm_ad_rgb | cuda_ad_rgb | "
                                 "scalar_rgb (default: $SCAPE_MITSUBA_VARIANT, else cuda_ad_rgb on a GPU, else llvm_ad_rgb)."),
+    per_hit: str = typer.Option("auto", "--per-hit", help="Where the per-hit work runs: auto | drjit | numpy "
+                                "(auto: Dr.Jit kernels with Mitsuba on a JIT variant, else numpy; docs/scanner.md)."),
     seed: int = typer.Option(0, "--seed", help="Random seed of the noise (same seed, same scan)."),
     up: str = typer.Option("z", "--up", help="Up axis of the input: x, y or z (see docs/scanner.md)."),
     heading: float = typer.Option(0.0, "--heading", help="Turn the mesh by DEG about the vertical axis (after --up, "
@@ -63,6 +65,7 @@ def scan(
     from scape_core.io.mesh import load_mesh
     from scape_sim.progress import progress_task
     from scape_sim.scanner import load_rig, place_mesh, scan_mesh, truth_path
+    from scape_sim.scanner.scanner import check_per_hit
     from scape_sim.scanner.variants import requested_variant
 
     from scape_core.validate import check_output_dir, check_real
@@ -74,6 +77,7 @@ def scan(
     check_seed("--seed", seed)
     check_output_dir(out)
     requested_variant(variant)  # an unknown name fails before any work
+    check_per_hit(per_hit)
     r = load_rig(rig)
     if heads:
         r = r.with_heads([h.strip() for h in heads.split(",") if h.strip()])
@@ -95,7 +99,7 @@ def scan(
                 typer.echo(f"warning: {f.name} is {height:.3g} m tall after placement; the scanner works in "
                            "metres (is the mesh in millimetres, or is --up wrong?)", err=True)
             s, truth = scan_mesh(Vw, F, r, seed=seed, backend=backend, transform=T, compute_coverage=coverage,
-                                 variant=variant)
+                                 variant=variant, per_hit=per_hit)
             ply = out / f"{f.stem}.ply"
             s.save(ply)
             truth.save(truth_path(ply))
