@@ -62,7 +62,8 @@ def _section_subjects(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Path
         def make_parts(path: Path) -> dict:
             from scape_core.io.mesh import load_mesh
             from scape_sim import render
-            from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
+            from scape_sim.parts import vertex_parts
+            from scape_sim.subjects import PARTS, DatasetTruth
 
             truth = DatasetTruth.load(truth_path)
             V, F = load_mesh(sdir / manifest["template"])
@@ -292,7 +293,8 @@ def _section_pose_model(scn: Scenario, run_dir: Path, metrics: dict, img_dir: Pa
     def make_heat(path: Path) -> dict:
         from scape_core.io.files import load_npz
         from scape_core.model.scape_model import ScapeModel
-        from scape_sim.subjects import DatasetTruth, vertex_parts
+        from scape_sim.parts import vertex_parts
+        from scape_sim.subjects import DatasetTruth
 
         ex = load_npz(sdir / "heldout_example.npz")
         model = ScapeModel.load(sdir / "pose_model.npz")

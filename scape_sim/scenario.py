@@ -85,17 +85,11 @@ class RegisterConfig:
         doc="a fit whose distortion of the template exceeds this is reported unconverged (docs/registration.md)"))
 
 
-@dataclass(frozen=True)
-class PoseModelConfig:
-    """Skeleton and SCAPE pose model (scape_core.model.skeleton, pose_model), evaluated on held-out poses."""
+class MeshSources:
+    """What a learning stage learns from, its ``meshes`` key: ``ground_truth``, ``registered`` or
+    both; ``SECTION`` names the table in errors."""
 
-    meshes: str | tuple[str, ...] = field(default="ground_truth", metadata=spec(
-        choices=("ground_truth", "registered"),
-        doc="what the model learns from: ground_truth, the GT meshes (oracle registration); registered, the "
-            "register stage's meshes of the pose data set (needs [register] with every pose scan); or both, "
-            "[\"ground_truth\", \"registered\"] (the registered figures under pose_model.registered.*)"))
-    parts: int = field(default=16, metadata=spec(min=2, max=40, doc="rigid parts of the skeleton"))
-    heldout: int = field(default=4, metadata=spec(min=1, max=100, doc="poses held out for evaluation"))
+    SECTION = ""
 
     @property
     def sources(self) -> tuple[str, ...]:
@@ -104,9 +98,23 @@ class PoseModelConfig:
 
     def validate(self) -> None:
         if not self.sources:
-            raise ConfigError("pose_model.meshes: needs ground_truth, registered or both")
+            raise ConfigError(f"{self.SECTION}.meshes: needs ground_truth, registered or both")
         if len(set(self.sources)) != len(self.sources):
-            raise ConfigError("pose_model.meshes: names a source twice")
+            raise ConfigError(f"{self.SECTION}.meshes: names a source twice")
+
+
+@dataclass(frozen=True)
+class PoseModelConfig(MeshSources):
+    """Skeleton and SCAPE pose model (scape_core.model.skeleton, pose_model), evaluated on held-out poses."""
+
+    SECTION = "pose_model"
+    meshes: str | tuple[str, ...] = field(default="ground_truth", metadata=spec(
+        choices=("ground_truth", "registered"),
+        doc="what the model learns from: ground_truth, the GT meshes (oracle registration); registered, the "
+            "register stage's meshes of the pose data set (needs [register] with every pose scan); or both, "
+            "[\"ground_truth\", \"registered\"] (the registered figures under pose_model.registered.*)"))
+    parts: int = field(default=16, metadata=spec(min=2, max=40, doc="rigid parts of the skeleton"))
+    heldout: int = field(default=4, metadata=spec(min=1, max=100, doc="poses held out for evaluation"))
 
     def check_registered(self, scn: Scenario) -> None:
         """With registered meshes: the register stage must register every pose scan the split needs
@@ -131,9 +139,10 @@ class PoseModelConfig:
 
 
 @dataclass(frozen=True)
-class CompletionConfig:
+class CompletionConfig(MeshSources):
     """Body-shape model + shape completion of held-out people in held-out poses (issue 6)."""
 
+    SECTION = "completion"
     meshes: str | tuple[str, ...] = field(default="ground_truth", metadata=spec(
         choices=("ground_truth", "registered"),
         doc="what the shape space learns from: ground_truth, the GT body meshes on the GT pose model (oracle "
@@ -151,17 +160,6 @@ class CompletionConfig:
     baseline_cases: int | None = field(default=None, metadata=spec(
         min=1, max=100, doc="the first N cases also run the baselines (default: every case); "
                             "nricp_amberg takes about 40 s a scan"))
-
-    @property
-    def sources(self) -> tuple[str, ...]:
-        """``meshes`` as a tuple (a single string is one source)."""
-        return (self.meshes,) if isinstance(self.meshes, str) else tuple(self.meshes)
-
-    def validate(self) -> None:
-        if not self.sources:
-            raise ConfigError("completion.meshes: needs ground_truth, registered or both")
-        if len(set(self.sources)) != len(self.sources):
-            raise ConfigError("completion.meshes: names a source twice")
 
     def check_sources(self, scn: Scenario) -> None:
         """Each source of the shape space needs the pose model learned from the same source; the

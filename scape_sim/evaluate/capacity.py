@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from scape_sim.subjects import vertex_parts
+from scape_sim.parts import vertex_parts
 
 CASE_KINDS = ("pose", "shape", "both")
 

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from scape_sim.subjects import vertex_parts
+from scape_sim.parts import vertex_parts
 
 log = logging.getLogger(__name__)
 

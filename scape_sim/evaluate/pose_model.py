@@ -184,7 +184,8 @@ def evaluate_pose_model(data_dir: str | Path, n_heldout: int = 10, seed: int = 0
     scape / rigid / lbs on the held-out poses (and scape on the training poses), timings (s).
     ``progress``: optional ``progress(done, total, what)`` over the learning's 3 steps, the LBS
     baselines and each held-out pose."""
-    from scape_sim.subjects import PARTS, DatasetTruth, vertex_parts
+    from scape_sim.parts import vertex_parts
+    from scape_sim.subjects import PARTS, DatasetTruth
 
     data_dir = Path(data_dir)
     truth = DatasetTruth.load(data_dir / "truth" / "pose.npz")
