@@ -1,6 +1,9 @@
 """Sparse symmetric positive definite solvers: one CHOLMOD probe, one factorisation routine.
 
 CHOLMOD (scikit-sparse, optional) when importable, else ``scipy.sparse.linalg.splu``.
+CHOLMOD runs its simplicial (LDL') factorization for systems up to :data:`SIMPLICIAL_MAX`
+unknowns: the mesh-sized, very sparse systems of this package factor and solve faster that way
+than supernodally; above that CHOLMOD chooses.
 :func:`factorize` factors a matrix once for many back-substitutions (the deformation solver);
 :class:`SparseSPD` keeps one factor and refactors it in place for a matrix with the same
 sparsity pattern (the registration's ICP iterations).
@@ -25,17 +28,34 @@ except Exception:  # pragma: no cover - depends on the environment
     _cholmod_cholesky = cholmod_analyze = None
     HAVE_CHOLMOD = False
 
+#: Unknowns up to which CHOLMOD is asked for its simplicial factorization (above: its own choice).
+SIMPLICIAL_MAX = 300_000
+
+
+def cholmod_mode(n: int) -> str:
+    """The CHOLMOD factorization mode for an (n, n) system: "simplicial" up to
+    :data:`SIMPLICIAL_MAX` unknowns, else "auto"."""
+    return "simplicial" if n <= SIMPLICIAL_MAX else "auto"
+
+
+def cholmod_symbolic(A: sp.spmatrix) -> Any:
+    """CHOLMOD's symbolic factorization (fill-reducing ordering) of A's pattern, in the mode of
+    :func:`cholmod_mode`, for :func:`factorize`'s ``symbolic``. Needs scikit-sparse."""
+    if not HAVE_CHOLMOD:
+        raise InputError("CHOLMOD is not available (pip install scikit-sparse==0.4.16)")
+    return cholmod_analyze(sp.csc_matrix(A), mode=cholmod_mode(A.shape[0]))
+
 
 def factorize(A: sp.spmatrix, backend: str = "auto",
                symbolic: Any = None) -> tuple[Callable[[np.ndarray], np.ndarray], str]:
     """Factor a sparse SPD matrix; return (solve(B) for B (n, r), backend name). ``symbolic``:
-    a CHOLMOD symbolic factorization (``sksparse.cholmod.analyze``) of a matrix with A's sparsity
+    a CHOLMOD symbolic factorization (:func:`cholmod_symbolic`) of a matrix with A's sparsity
     pattern, reused instead of a new fill-reducing ordering (CHOLMOD only; the same factor)."""
     A = sp.csc_matrix(A)
     if backend not in ("auto", "cholmod", "splu"):
         raise ValueError(f"backend must be auto, cholmod or splu, got {backend!r}")
     if backend in ("auto", "cholmod") and HAVE_CHOLMOD:
-        fac = symbolic.cholesky(A) if symbolic is not None else _cholmod_cholesky(A)
+        fac = symbolic.cholesky(A) if symbolic is not None else _cholmod_cholesky(A, mode=cholmod_mode(A.shape[0]))
         return (lambda B: fac(B)), "cholmod"
     if backend == "cholmod":
         raise InputError("backend 'cholmod' requested but scikit-sparse is not importable "
@@ -61,7 +81,7 @@ class SparseSPD:
         A = sp.csc_matrix(A)
         if self.backend == "cholmod":
             if self._factor is None:
-                self._factor = _cholmod_cholesky(A)
+                self._factor = _cholmod_cholesky(A, mode=cholmod_mode(A.shape[0]))
             else:
                 self._factor.cholesky_inplace(A)
         else:
@@ -72,3 +92,84 @@ class SparseSPD:
         if self.backend == "cholmod":
             return self._factor(b)
         return self._factor.solve(b)
+
+
+class SumPattern:
+    """The sparsity pattern of a sum of sparse (n, n) matrices whose own patterns never change,
+    built once: each term's stored entries get their positions in the union pattern, so a sum
+    with new values is a scatter into one data array and no sparse addition (the registration
+    assembles one such sum per ICP iteration).
+
+    ``terms``: matrices giving the patterns (their values are ignored). :meth:`positions` maps a
+    matrix of a term's pattern (or any sub-pattern) into the union; :meth:`matrix` wraps a data
+    array (nnz,) in the pattern as a CSC matrix, indices sorted (what CHOLMOD's refactor needs).
+    """
+
+    def __init__(self, *terms: sp.spmatrix):
+        if not terms:
+            raise ValueError("SumPattern needs at least one term")
+        self.shape = terms[0].shape
+        P = sp.csc_matrix(self.shape)
+        for T in terms:
+            if T.shape != self.shape:
+                raise ValueError(f"SumPattern: term of shape {T.shape}, expected {self.shape}")
+            Tc = sp.csc_matrix(T, copy=True)
+            Tc.data = np.ones_like(Tc.data, dtype=np.float64)
+            P = P + Tc
+        P = sp.csc_matrix(P)
+        P.sort_indices()
+        self.indptr, self.indices = P.indptr.copy(), P.indices.copy()
+        cols = np.repeat(np.arange(self.shape[1], dtype=np.int64), np.diff(self.indptr))
+        self._keys = cols * self.shape[0] + self.indices        # sorted: column-major, rows ascending
+        self.nnz = len(self.indices)
+
+    def keys_positions(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Positions (k,) in the pattern of the entries (rows[i], cols[i]); ValueError if one is
+        not in it."""
+        keys = np.asarray(cols, np.int64) * self.shape[0] + np.asarray(rows, np.int64)
+        pos = np.searchsorted(self._keys, keys)
+        if len(keys) and (pos.max() >= self.nnz or not np.array_equal(self._keys[pos], keys)):
+            raise ValueError("SumPattern: an entry outside the pattern")
+        return pos
+
+    def positions(self, M: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (k,), values (k,)) of the stored entries of M in the pattern."""
+        C = sp.coo_matrix(M)
+        return self.keys_positions(C.row, C.col), np.asarray(C.data, np.float64)
+
+    def scatter(self, M: sp.spmatrix) -> np.ndarray:
+        """M's values as a data array (nnz,) of the pattern (zeros where M has no entry)."""
+        pos, val = self.positions(M)
+        return np.bincount(pos, weights=val, minlength=self.nnz)
+
+    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
+        """The (n, n) CSC matrix of the pattern holding ``data`` (nnz,)."""
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+class TripletPattern:
+    """A sparse matrix assembled from (row, col, value) triplets whose positions never change:
+    the CSR structure and each triplet's slot in it (duplicates summed) are found once, so a
+    matrix with new values is one ``bincount`` (no sort). For operators rebuilt with new weights
+    on a fixed mesh (the registration's ARAP terms, rescaled and softened per pass).
+
+    rows, cols (t,) int: the triplets' positions; ``shape``: the matrix's (rows, cols)."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]):
+        rows = np.asarray(rows, np.int64).ravel()
+        cols = np.asarray(cols, np.int64).ravel()
+        if rows.shape != cols.shape:
+            raise ValueError(f"TripletPattern: {rows.shape} rows for {cols.shape} cols")
+        self.shape = (int(shape[0]), int(shape[1]))
+        keys, self._slot = np.unique(rows * self.shape[1] + cols, return_inverse=True)
+        self.indices = keys % self.shape[1]
+        self.indptr = np.searchsorted(keys // self.shape[1], np.arange(self.shape[0] + 1))
+        self.n_triplets = len(rows)
+
+    def matrix(self, values: np.ndarray) -> sp.csr_matrix:
+        """The CSR matrix of the triplets with ``values`` (t,) (sorted indices)."""
+        values = np.asarray(values, np.float64).ravel()
+        if len(values) != self.n_triplets:
+            raise ValueError(f"TripletPattern: {len(values)} values for {self.n_triplets} triplets")
+        data = np.bincount(self._slot.ravel(), weights=values, minlength=len(self.indices))
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)

@@ -40,7 +40,7 @@ from scipy.sparse.csgraph import connected_components
 
 from scape_core.errors import InputError
 from scape_core.geometry.mesh import check_triangles, template_edges
-from scape_core.geometry.sparse import HAVE_CHOLMOD, cholmod_analyze, factorize
+from scape_core.geometry.sparse import HAVE_CHOLMOD, cholmod_symbolic, factorize
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +201,7 @@ class DeformationSolver:
                 A.sort_indices()
                 cached = cache.get(sym_key)
                 if cached is None or not (np.array_equal(cached[0], A.indptr) and np.array_equal(cached[1], A.indices)):
-                    cached = cache[sym_key] = (A.indptr.copy(), A.indices.copy(), cholmod_analyze(A))
+                    cached = cache[sym_key] = (A.indptr.copy(), A.indices.copy(), cholmod_symbolic(A))
                 sym = cached[2]
             solve, name = factorize(A, backend, sym)
         cache["checked"] = True

@@ -34,7 +34,9 @@ from __future__ import annotations
 
 import copy
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import numpy as np
@@ -49,7 +51,7 @@ from scape_core.geometry.mesh import (
 )
 from scape_core.geometry.rigid import similarity_transform
 from scape_core.geometry.rotations import nearest_rotation
-from scape_core.geometry.sparse import SparseSPD
+from scape_core.geometry.sparse import SparseSPD, SumPattern, TripletPattern
 from scape_core.registration.config import RegistrationConfig, RegistrationResult
 from scape_core.registration.geodesics import mls_rigid_deform
 from scape_core.registration.markers import MarkerPairs
@@ -117,8 +119,6 @@ class ArapSolver:
         self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
         self.e0 = X0[i] - X0[j]                      # (E, 3) rest edge vectors
         self.B = B
-        self.BtB = (B.T @ B).tocsc() if B is not None and B.shape[0] else sp.csc_matrix((n, n))
-        self.eye = sp.identity(n, format="csc")
         self.solver: SparseSPD | None = None
         # incidence (n, E): sums the edge covariances onto both ends in one product
         self.inc = sp.csr_matrix((np.ones(2 * E), (np.r_[i, j], np.r_[np.arange(E), np.arange(E)])), shape=(n, E))
@@ -129,6 +129,7 @@ class ArapSolver:
             A.data[:] = 1.0
             self.walk = sp.diags(1.0 / np.asarray(A.sum(1)).ravel()) @ A
         self._K = self._J = None                      # built on first use (_linear_ops)
+        self._patterns: dict[str, TripletPattern] = {}    # shared with rescaled copies (same edges)
 
     def _linear_ops(self) -> tuple[sp.csr_matrix, sp.csr_matrix]:
         """The local step's covariances and the global step's right-hand side are linear in X and
@@ -138,24 +139,32 @@ class ArapSolver:
         sum over v's edges of w2/2 e0[e, a] (X_i - X_j)[b] (vertex v's covariance entry (a, b)).
         J (n, 3n): block b is D^T diag(w2/2 e0[:, b]) |D|, so J applied to R stacked by column b
         gives D^T (w2 * (R_i + R_j) e0 / 2)."""
-        n = self.n
-        i, j = self.edges[:, 0], self.edges[:, 1]
         g = (0.5 * self.w2)[:, None] * self.e0                        # (E, 3)
-        off = (np.arange(3) * n)[:, None]                             # (3, 1) block offsets
-        # per edge and block: K (i, i) +g, (i, j) -g, (j, i) +g, (j, j) -g; J (i, i) +g, (i, j) +g,
-        # (j, i) -g, (j, j) -g, J's columns offset by the block
-        r4 = np.stack([i, i, j, j])                                   # (4, E)
-        c4 = np.stack([i, j, i, j])
         sK = np.array([1.0, -1.0, 1.0, -1.0])[:, None, None]
         sJ = np.array([1.0, 1.0, -1.0, -1.0])[:, None, None]
         vals = g.T[None, :, :]                                        # (1, 3, E)
-        self._K = sp.csr_matrix(((sK * vals).ravel(), ((r4[:, None, :] + off[None]).ravel(),
-                                                       np.broadcast_to(c4[:, None, :], (4, 3, len(i))).ravel())),
-                                shape=(3 * n, n))
-        self._J = sp.csr_matrix(((sJ * vals).ravel(), (np.broadcast_to(r4[:, None, :], (4, 3, len(i))).ravel(),
-                                                       (c4[:, None, :] + off[None]).ravel())),
-                                shape=(n, 3 * n))
+        pK, pJ = self._op_patterns()
+        self._K = pK.matrix(sK * vals)
+        self._J = pJ.matrix(sJ * vals)
         return self._K, self._J
+
+    def _op_patterns(self) -> tuple[TripletPattern, TripletPattern]:
+        """The triplet patterns of K and J (their positions depend on the edges only): found once and
+        shared by :meth:`rescaled` copies and kept through :meth:`scale_edges`."""
+        if "K" not in self._patterns:
+            n = self.n
+            i, j = self.edges[:, 0], self.edges[:, 1]
+            E = len(i)
+            off = (np.arange(3) * n)[:, None]                         # (3, 1) block offsets
+            # per edge and block: K (i, i) +g, (i, j) -g, (j, i) +g, (j, j) -g; J (i, i) +g, (i, j) +g,
+            # (j, i) -g, (j, j) -g, J's columns offset by the block
+            r4 = np.stack([i, i, j, j])                               # (4, E)
+            c4 = np.stack([i, j, i, j])
+            self._patterns["K"] = TripletPattern(r4[:, None, :] + off[None], np.broadcast_to(c4[:, None, :], (4, 3, E)),
+                                                 (3 * n, n))
+            self._patterns["J"] = TripletPattern(np.broadcast_to(r4[:, None, :], (4, 3, E)), c4[:, None, :] + off[None],
+                                                 (n, 3 * n))
+        return self._patterns["K"], self._patterns["J"]
 
     def rescaled(self, scale: float) -> "ArapSolver":
         """The same ARAP term with its rest shape scaled by ``scale``: the cotangent weights, the
@@ -171,7 +180,10 @@ class ArapSolver:
     def scale_edges(self, factor: np.ndarray) -> None:
         """Multiply every edge's ARAP weight by ``factor`` (E,) (in the energy and in the local step)."""
         self.w2 = self.w2 * factor
-        self.L = (self.D.T @ sp.diags(self.w2) @ self.D).tocsc()
+        if "L" not in self._patterns:                 # D^T diag(w2) D: (i, i) (j, j) +w, (i, j) (j, i) -w
+            i, j = self.edges[:, 0], self.edges[:, 1]
+            self._patterns["L"] = TripletPattern(np.r_[i, j, i, j], np.r_[i, j, j, i], (self.n, self.n))
+        self.L = self._patterns["L"].matrix(np.r_[self.w2, self.w2, -self.w2, -self.w2]).tocsc()
         self._K = self._J = None
 
     def joint_factors(self, X: np.ndarray, theta0: float, floor: float) -> np.ndarray:
@@ -183,11 +195,6 @@ class ArapSolver:
         cos = (np.einsum("eab,eab->e", R[i], R[j]) - 1.0) / 2.0       # (trace(R_i^T R_j) - 1) / 2
         theta = np.arccos(np.clip(cos, -1.0, 1.0))
         return np.maximum(1.0 / (1.0 + (theta / theta0) ** 2), floor)
-
-    def matrix(self, ws: float, wd: np.ndarray, wm: np.ndarray | float, Bw: sp.spmatrix | None) -> sp.csc_matrix:
-        # identity * 0 keeps the diagonal in the pattern whatever wd is
-        A = ws * self.L + sp.diags(wd + 1e-6) + (Bw if Bw is not None else 0 * self.BtB) + 0.0 * self.eye
-        return sp.csc_matrix(A)
 
     def rotations(self, X: np.ndarray) -> np.ndarray:
         """Local step: per-vertex best rotations (n, 3, 3) mapping rest edges onto current edges."""
@@ -206,19 +213,22 @@ class ArapSolver:
         return J @ np.ascontiguousarray(R.transpose(2, 0, 1)).reshape(3 * self.n, 3)
 
 
-def data_pairs(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_distance: float, cfg: RegistrationConfig
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def data_pairs(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_distance: float, cfg: RegistrationConfig,
+               workers: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The data pairs of the mesh ``(X, F)`` on ``scan``: each vertex's closest scan point within
     ``max_distance`` (m), kept when the normals agree (``data.normal_angle_deg``) and the scan is
     under the vertex (tangential offset within ``data.tangential_factor`` x the spacing, at least
-    3 mm, or 0.7 x the normal distance). Returns ok (n,) bool, dn (n,) signed normal distance (m),
+    3 mm, or 0.7 x the normal distance); ``workers``: the k-d tree query's threads (default: two or
+    more on meshes of 8,000 vertices or more, else one). Returns ok (n,) bool, dn (n,) signed normal distance (m),
     nq (n, 3) the scan normals (oriented against the mesh when the scan had none), p (n, 3) the
     scan points."""
     P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
     cos_max = np.cos(np.radians(cfg.data.normal_angle_deg))
     tang_max = max(cfg.data.tangential_factor * spacing, 0.003)
     Nx = vertex_normals(X, F)
-    d, idx = tree.query(X, k=1, workers=-1, distance_upper_bound=max_distance)
+    if workers is None:             # threads pay for themselves on the full template, not on its proxy
+        workers = -1 if len(X) >= 8000 else 1
+    d, idx = tree.query(X, k=1, workers=workers, distance_upper_bound=max_distance)
     ok = np.isfinite(d)
     idx_c = np.where(ok, idx, 0)
     p = P[idx_c]
@@ -231,6 +241,26 @@ def data_pairs(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_distance: f
     cosang = np.einsum("ij,ij->i", nq, Nx)
     ok &= (cosang >= cos_max) & (tang <= np.maximum(tang_max, 0.7 * np.abs(dn)))
     return ok, dn, nq, p
+
+
+_PAIRS_POOL: tuple[int, ThreadPoolExecutor] | None = None     # (the process that made it, the pool)
+
+
+def pairs_and_rotations(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_distance: float,
+                        cfg: RegistrationConfig, arap: ArapSolver
+                        ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """:func:`data_pairs` of X (n, 3) and ``arap.rotations(X)`` (n, 3, 3): the two halves of an ICP
+    iteration that depend only on X, computed concurrently when the machine has two cores or more
+    (the k-d tree query releases the GIL, in a worker thread, while this thread fits the
+    rotations). The results do not depend on the concurrency."""
+    global _PAIRS_POOL
+    if (os.cpu_count() or 1) < 2:
+        return data_pairs(X, F, scan, max_distance, cfg), arap.rotations(X)
+    if _PAIRS_POOL is None or _PAIRS_POOL[0] != os.getpid():   # a forked child gets no thread: a new pool
+        _PAIRS_POOL = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="scape-data-pairs"))
+    fut = _PAIRS_POOL[1].submit(data_pairs, X, F, scan, max_distance, cfg, 1)
+    R = arap.rotations(X)
+    return fut.result(), R
 
 
 class LevelSolver:
@@ -253,26 +283,61 @@ class LevelSolver:
         self.factor: SparseSPD | None = None
         self.total_iterations = 0
         self.levels: list[dict] = []
+        # the system ws L + diag(wd) + B^T diag(cw) B keeps one pattern for the whole call: built
+        # once, every ICP iteration scatters its values into it (no sparse sums)
+        n = arap.n
+        terms = [arap.L, sp.identity(n, format="csc")]
+        if B is not None:
+            terms.append(B.T @ B)
+        self.pattern = SumPattern(*terms)
+        self._diag = self.pattern.keys_positions(np.arange(n), np.arange(n))
+        self._marker_data = self._marker_scatter(F, markers) if B is not None else None
+        self._l_of: sp.spmatrix | None = None
+        self._l_data = np.zeros(0)
 
-    def solve(self, ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int) -> np.ndarray:
+    def _marker_scatter(self, F: np.ndarray, markers: MarkerPairs) -> sp.csr_matrix:
+        """(nnz, k): column k holds marker k's entries of B^T B (bary_a bary_b at its face's
+        corners (v_a, v_b)) at their positions in the pattern, so ``S @ cw`` is B^T diag(cw) B."""
+        v = F[markers.faces]                                            # (k, 3)
+        k = len(v)
+        rows = np.broadcast_to(v[:, :, None], (k, 3, 3)).ravel()
+        cols = np.broadcast_to(v[:, None, :], (k, 3, 3)).ravel()
+        vals = (markers.bary[:, :, None] * markers.bary[:, None, :]).ravel()
+        which = np.repeat(np.arange(k), 9)
+        nz = vals != 0
+        pos = self.pattern.keys_positions(rows[nz], cols[nz])
+        return sp.csr_matrix((vals[nz], (pos, which[nz])), shape=(self.pattern.nnz, k))
+
+    def _laplacian_data(self) -> np.ndarray:
+        """The ARAP Laplacian's values in the pattern (re-scattered when the term changed)."""
+        if self._l_of is not self.arap.L:
+            self._l_data = self.pattern.scatter(self.arap.L)
+            self._l_of = self.arap.L
+        return self._l_data
+
+    def solve(self, ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
+              R0: np.ndarray | None = None) -> np.ndarray:
         """``inner`` local/global ARAP iterations from X (n, 3) at stiffness ``ws``, data weights
         wd (n,) toward targets T (n, 3) and marker weight ``wm`` (times each marker's confidence
-        and fade); one factorisation. Returns the new X (n, 3)."""
+        and fade); one factorisation. ``R0``: the rotations of X (n, 3, 3) when the caller has them
+        (the first inner iteration's local step). Returns the new X (n, 3)."""
         B, markers = self.B, self.markers
+        data = ws * self._laplacian_data()
+        data[self._diag] += wd + 1e-6                # the diagonal is in the pattern whatever wd is
         if B is not None:
             cw = wm * markers.weights * self.fade
-            Bw = (B.T @ sp.diags(cw) @ B)
+            data += self._marker_data @ cw               # B^T diag(cw) B, scattered
             rhs_m = B.T @ (cw[:, None] * markers.targets)
         else:
-            Bw, rhs_m = None, 0.0
-        A = self.arap.matrix(ws, wd, wm, Bw)
+            rhs_m = 0.0
+        A = self.pattern.matrix(data)
         if self.factor is None:
             self.factor = SparseSPD(A)
         else:
             self.factor.refactor(A)
         base = wd[:, None] * T + rhs_m + 1e-6 * X     # tiny pull to the start: SPD even with no data
-        for _ in range(inner):
-            R = self.arap.rotations(X)
+        for it in range(inner):
+            R = R0 if it == 0 and R0 is not None else self.arap.rotations(X)
             X = self.factor.solve(ws * self.arap.rhs_arap(R) + base)
         return X
 
@@ -314,7 +379,7 @@ class LevelSolver:
         res = np.zeros(0)
         accel = Anderson(L.anderson) if L.anderson > 0 else None   # history restarts every level
         for it in range(L.iterations):
-            ok, dn, nq, p = data_pairs(X, self.F, scan, dmax, cfg)
+            (ok, dn, nq, p), R0 = pairs_and_rotations(X, self.F, scan, dmax, cfg, self.arap)
             T = X - dn[:, None] * nq                              # foot on the scan's tangent plane
             T = (1 - cfg.data.point_to_point) * T + cfg.data.point_to_point * p
             rs = cfg.data.robust_scale
@@ -324,7 +389,7 @@ class LevelSolver:
                 rm = np.linalg.norm(self.B[n_fine:] @ X - self.markers.targets[n_fine:], axis=1)
                 self.fade[n_fine:] = L.coarse_marker_fade[min(lev, len(L.coarse_marker_fade) - 1)] * \
                     tau ** 2 / (tau ** 2 + rm ** 2)
-            Xn = self.solve(ws, wd, T, wm, X, L.inner)
+            Xn = self.solve(ws, wd, T, wm, X, L.inner, R0)
             if accel is not None:
                 Xn = accel.step(X, Xn)
             moved = float(np.sqrt(((Xn - X) ** 2).sum(1)).max())
