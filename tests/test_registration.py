@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from scape_core.errors import InputError
-from scape_core.registration.nonrigid import Anderson, register
+from scape_core.registration.anderson import Anderson
+from scape_core.registration.nonrigid import register
 from scape_core.registration.markers import MarkerPairs
 from scape_core.registration.config import (
     ArapPrior,
