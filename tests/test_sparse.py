@@ -8,7 +8,6 @@ from scape_core.geometry.sparse import (
     HAVE_CHOLMOD,
     SIMPLICIAL_MAX,
     SparseSPD,
-    SumPattern,
     TripletPattern,
     cholmod_mode,
     factorize,
@@ -36,34 +35,33 @@ def test_triplet_pattern_sums_duplicates_like_coo():
         pat.matrix(np.ones(3))
 
 
-def test_sum_pattern_scatters_every_term():
-    L = _spd(40, 3)
+def test_triplet_pattern_of_a_sum_is_the_sum():
+    """The registration's system: a Laplacian's edge triplets, the diagonal and marker triplets in
+    one pattern; the symmetric sum's CSR arrays serve as its CSC ones."""
     rng = np.random.default_rng(4)
-    B = sp.random(5, 40, density=0.1, random_state=5, format="csr")
-    pat = SumPattern(L, sp.identity(40), B.T @ B)
-    diag = pat.keys_positions(np.arange(40), np.arange(40))
-    d = rng.random(40)
-    data = 2.0 * pat.scatter(L) + pat.scatter(B.T @ sp.diags(np.arange(1.0, 6.0)) @ B)
-    data[diag] += d
-    want = 2.0 * L + B.T @ sp.diags(np.arange(1.0, 6.0)) @ B + sp.diags(d)
-    A = pat.matrix(data)
-    assert A.has_sorted_indices
-    np.testing.assert_allclose(A.toarray(), want.toarray(), atol=1e-12)
-    with pytest.raises(ValueError, match="outside the pattern"):
-        SumPattern(sp.identity(4)).keys_positions(np.array([0]), np.array([3]))
+    n, E = 40, 90
+    i, j = rng.integers(0, n, E), rng.integers(0, n, E)
+    keep = i != j
+    i, j = i[keep], j[keep]
+    rm, cm = rng.integers(0, n, 12), rng.integers(0, n, 12)
+    rows = np.concatenate([i, j, i, j, np.arange(n), rm, cm])
+    cols = np.concatenate([i, j, j, i, np.arange(n), cm, rm])
+    pat = TripletPattern(rows, cols, (n, n))
+    w, d, m = rng.random(len(i)), rng.random(n), rng.random(12)
+    A = pat.matrix(np.concatenate([w, w, -w, -w, d, m, m])).T.tocsc()
+    want = sp.coo_matrix((np.concatenate([w, w, -w, -w, d, m, m]), (rows, cols)), shape=(n, n)).toarray()
+    np.testing.assert_allclose(A.toarray(), want, atol=1e-12)
+    np.testing.assert_allclose(want, want.T, atol=1e-12)
 
 
 def test_refactor_in_a_fixed_pattern_matches_a_fresh_factor():
     A = _spd(60, 6)
-    pat = SumPattern(A, sp.identity(60))
-    base = pat.scatter(A)
-    diag = pat.keys_positions(np.arange(60), np.arange(60))
-    f = SparseSPD(pat.matrix(base))
+    C = sp.coo_matrix(A)
+    pat = TripletPattern(np.r_[C.row, np.arange(60)], np.r_[C.col, np.arange(60)], (60, 60))
+    f = SparseSPD(pat.matrix(np.r_[C.data, np.zeros(60)]).T.tocsc())
     b = np.random.default_rng(7).standard_normal((60, 3))
     for shift in (0.5, 2.0):
-        data = base.copy()
-        data[diag] += shift
-        M = pat.matrix(data)
+        M = pat.matrix(np.r_[C.data, np.full(60, shift)]).T.tocsc()
         f.refactor(M)
         fresh, _ = factorize(M)
         np.testing.assert_allclose(f.solve(b), fresh(b), atol=1e-10)

@@ -94,59 +94,6 @@ class SparseSPD:
         return self._factor.solve(b)
 
 
-class SumPattern:
-    """The sparsity pattern of a sum of sparse (n, n) matrices whose own patterns never change,
-    built once: each term's stored entries get their positions in the union pattern, so a sum
-    with new values is a scatter into one data array and no sparse addition (the registration
-    assembles one such sum per ICP iteration).
-
-    ``terms``: matrices giving the patterns (their values are ignored). :meth:`positions` maps a
-    matrix of a term's pattern (or any sub-pattern) into the union; :meth:`matrix` wraps a data
-    array (nnz,) in the pattern as a CSC matrix, indices sorted (what CHOLMOD's refactor needs).
-    """
-
-    def __init__(self, *terms: sp.spmatrix):
-        if not terms:
-            raise ValueError("SumPattern needs at least one term")
-        self.shape = terms[0].shape
-        P = sp.csc_matrix(self.shape)
-        for T in terms:
-            if T.shape != self.shape:
-                raise ValueError(f"SumPattern: term of shape {T.shape}, expected {self.shape}")
-            Tc = sp.csc_matrix(T, copy=True)
-            Tc.data = np.ones_like(Tc.data, dtype=np.float64)
-            P = P + Tc
-        P = sp.csc_matrix(P)
-        P.sort_indices()
-        self.indptr, self.indices = P.indptr.copy(), P.indices.copy()
-        cols = np.repeat(np.arange(self.shape[1], dtype=np.int64), np.diff(self.indptr))
-        self._keys = cols * self.shape[0] + self.indices        # sorted: column-major, rows ascending
-        self.nnz = len(self.indices)
-
-    def keys_positions(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """Positions (k,) in the pattern of the entries (rows[i], cols[i]); ValueError if one is
-        not in it."""
-        keys = np.asarray(cols, np.int64) * self.shape[0] + np.asarray(rows, np.int64)
-        pos = np.searchsorted(self._keys, keys)
-        if len(keys) and (pos.max() >= self.nnz or not np.array_equal(self._keys[pos], keys)):
-            raise ValueError("SumPattern: an entry outside the pattern")
-        return pos
-
-    def positions(self, M: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
-        """(positions (k,), values (k,)) of the stored entries of M in the pattern."""
-        C = sp.coo_matrix(M)
-        return self.keys_positions(C.row, C.col), np.asarray(C.data, np.float64)
-
-    def scatter(self, M: sp.spmatrix) -> np.ndarray:
-        """M's values as a data array (nnz,) of the pattern (zeros where M has no entry)."""
-        pos, val = self.positions(M)
-        return np.bincount(pos, weights=val, minlength=self.nnz)
-
-    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
-        """The (n, n) CSC matrix of the pattern holding ``data`` (nnz,)."""
-        return sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
-
-
 class TripletPattern:
     """A sparse matrix assembled from (row, col, value) triplets whose positions never change:
     the CSR structure and each triplet's slot in it (duplicates summed) are found once, so a

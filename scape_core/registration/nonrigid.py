@@ -51,7 +51,7 @@ from scape_core.geometry.mesh import (
 )
 from scape_core.geometry.rigid import similarity_transform
 from scape_core.geometry.rotations import nearest_rotation
-from scape_core.geometry.sparse import SparseSPD, SumPattern, TripletPattern
+from scape_core.geometry.sparse import SparseSPD, TripletPattern
 from scape_core.registration.anderson import Anderson
 from scape_core.registration.config import RegistrationConfig, RegistrationResult
 from scape_core.registration.geodesics import mls_rigid_deform
@@ -244,37 +244,22 @@ class LevelSolver:
         self.factor: SparseSPD | None = None
         self.total_iterations = 0
         self.levels: list[dict] = []
-        # the system ws L + diag(wd) + B^T diag(cw) B keeps one pattern for the whole call: built
-        # once, every ICP iteration scatters its values into it (no sparse sums)
+        # the system ws L + diag(wd) + B^T diag(cw) B keeps one pattern for the whole call: its
+        # triplets (L's four per edge, the diagonal, nine per marker) are placed once, every ICP
+        # iteration sums its values into it (no sparse sums)
         n = arap.n
-        terms = [arap.L, sp.identity(n, format="csc")]
-        if B is not None:
-            terms.append(B.T @ B)
-        self.pattern = SumPattern(*terms)
-        self._diag = self.pattern.keys_positions(np.arange(n), np.arange(n))
-        self._marker_data = self._marker_scatter(F, markers) if B is not None else None
-        self._l_of: sp.spmatrix | None = None
-        self._l_data = np.zeros(0)
-
-    def _marker_scatter(self, F: np.ndarray, markers: MarkerPairs) -> sp.csr_matrix:
-        """(nnz, k): column k holds marker k's entries of B^T B (bary_a bary_b at its face's
-        corners (v_a, v_b)) at their positions in the pattern, so ``S @ cw`` is B^T diag(cw) B."""
-        v = F[markers.faces]                                            # (k, 3)
-        k = len(v)
-        rows = np.broadcast_to(v[:, :, None], (k, 3, 3)).ravel()
-        cols = np.broadcast_to(v[:, None, :], (k, 3, 3)).ravel()
-        vals = (markers.bary[:, :, None] * markers.bary[:, None, :]).ravel()
-        which = np.repeat(np.arange(k), 9)
-        nz = vals != 0
-        pos = self.pattern.keys_positions(rows[nz], cols[nz])
-        return sp.csr_matrix((vals[nz], (pos, which[nz])), shape=(self.pattern.nnz, k))
-
-    def _laplacian_data(self) -> np.ndarray:
-        """The ARAP Laplacian's values in the pattern (re-scattered when the term changed)."""
-        if self._l_of is not self.arap.L:
-            self._l_data = self.pattern.scatter(self.arap.L)
-            self._l_of = self.arap.L
-        return self._l_data
+        i, j = arap.edges[:, 0], arap.edges[:, 1]
+        rows, cols = [i, j, i, j, np.arange(n)], [i, j, j, i, np.arange(n)]
+        self._bb = self._bk = np.zeros(0, np.int64)
+        if B is not None:                   # marker k: bary_a bary_b at its face's corners (v_a, v_b)
+            v = F[markers.faces]                                        # (k, 3)
+            k = len(v)
+            bb = (markers.bary[:, :, None] * markers.bary[:, None, :]).ravel()
+            nz = bb != 0
+            rows.append(np.broadcast_to(v[:, :, None], (k, 3, 3)).ravel()[nz])
+            cols.append(np.broadcast_to(v[:, None, :], (k, 3, 3)).ravel()[nz])
+            self._bb, self._bk = bb[nz], np.repeat(np.arange(k), 9)[nz]
+        self.system = TripletPattern(np.concatenate(rows), np.concatenate(cols), (n, n))
 
     def solve(self, ws: float, wd: np.ndarray, T: np.ndarray, wm: float, X: np.ndarray, inner: int,
               R0: np.ndarray | None = None) -> np.ndarray:
@@ -283,15 +268,16 @@ class LevelSolver:
         and fade); one factorisation. ``R0``: the rotations of X (n, 3, 3) when the caller has them
         (the first inner iteration's local step). Returns the new X (n, 3)."""
         B, markers = self.B, self.markers
-        data = ws * self._laplacian_data()
-        data[self._diag] += wd + 1e-6                # the diagonal is in the pattern whatever wd is
+        wl = ws * self.arap.w2
         if B is not None:
             cw = wm * markers.weights * self.fade
-            data += self._marker_data @ cw               # B^T diag(cw) B, scattered
+            wb = self._bb * cw[self._bk]                                # B^T diag(cw) B
             rhs_m = B.T @ (cw[:, None] * markers.targets)
         else:
-            rhs_m = 0.0
-        A = self.pattern.matrix(data)
+            wb, rhs_m = np.zeros(0), 0.0
+        # (the diagonal stays in the pattern whatever wd is; the matrix is symmetric, so its CSR
+        # arrays are its CSC arrays too)
+        A = self.system.matrix(np.concatenate([wl, wl, -wl, -wl, wd + 1e-6, wb])).T.tocsc()
         if self.factor is None:
             self.factor = SparseSPD(A)
         else:
