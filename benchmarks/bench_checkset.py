@@ -19,6 +19,9 @@ population, 10 components; cached). Per set and rig it prints:
   beside SCAPE's on the same vertices, and the worst per-case ratio;
 - seconds per completion.
 
+Each case's line also says how far apart its restarts ended (the largest mean per-vertex distance
+of a restart's body to the chosen one, mm; single views, ``restart_spread_mm`` in the report).
+
 Tune on the dev figures; the check figures are the ones to report. ``--no-check`` runs the dev
 set only (while tuning).
 """
@@ -67,7 +70,7 @@ def run_set(model, folder: Path, rigs: list[str], settings, with_poisson: bool, 
             seen = seen_mask(case.vertices, truth.gt_points[truth.face_id >= 0])
             t = time.perf_counter()
             comp = complete(model, None, scan.points, scan.normals, settings=settings,
-                            sensor_position=scan.camera_position())
+                            sensor_position=scan.camera_position(), views=scan.head_views())
             dt = time.perf_counter() - t
             met, _ = evaluate_completion(case.vertices, case.faces, gt_parts, comp.vertices, seen, list(PARTS))
             surf = surface_metrics(case.vertices, case.faces, comp.vertices, seen)
@@ -76,7 +79,9 @@ def run_set(model, folder: Path, rigs: list[str], settings, with_poisson: bool, 
                    "sex": case.person["sex"], "mean_mm": met["mean_mm"], "p95_mm": met["p95_mm"],
                    "surface_mm": surf["mean_mm"], "surface_seen_mm": surf.get("seen", {}).get("mean_mm"),
                    "low_confidence": bool(comp.low_confidence), "warnings": list(comp.warnings),
-                   "seconds": dt, "points": int(scan.n_points), "seen_fraction": float(seen.mean())}
+                   "seconds": dt, "points": int(scan.n_points), "seen_fraction": float(seen.mean()),
+                   "restart_spread_mm": max((r["mean_distance_to_chosen_mm"] for r in comp.diagnostics.get("restarts") or []),
+                                            default=None)}
             if with_poisson:
                 t = time.perf_counter()
                 rV, rF = poisson_baseline(scan.points, scan.normals)
@@ -89,7 +94,9 @@ def run_set(model, folder: Path, rigs: list[str], settings, with_poisson: bool, 
                      if with_poisson else "")
             print(f"{manifest['split']:>5} {case.name} {rk:>6} {case.pose_name:>22} heading {case.heading_deg:5.0f} "
                   f"BMI {case.person['bmi']:4.1f}: mean {row['mean_mm']:6.1f} mm, surface {row['surface_mm']:5.1f}"
-                  f"{extra}, {dt:5.1f} s{flag}", flush=True)
+                  f"{extra}, {dt:5.1f} s{flag}"
+                  + (f", restarts {row['restart_spread_mm']:.0f} mm apart" if row["restart_spread_mm"] is not None else ""),
+                  flush=True)
     return rows
 
 

@@ -185,3 +185,50 @@ def test_a_body_fitted_against_the_estimate_is_flagged():
     assert turned.low_confidence and "turned round" in turned.warnings[-1]
     assert abs(turned.diagnostics["heading_net_support"]["fitted_relative_deg"] - 180.0) < 1e-6
     assert "heading_net_support" not in _check_heading(model, completed(180.0, info=False)).diagnostics
+
+
+def test_probability_at_interpolates_between_bins_round_the_circle():
+    p = np.zeros(hn.BINS)
+    p[0], p[1] = 0.75, 0.25
+    est = hn.HeadingEstimate(p, 0.0)
+    step = 360.0 / hn.BINS
+    got = hn.probability_at(est, np.array([0.0, step, step / 2, 360.0, -step / 2]))
+    assert np.allclose(got, [0.75, 0.25, 0.5, 0.75, 0.375])
+
+
+def test_views_all_around_needs_no_gap_of_half_a_circle():
+    pts = np.zeros((10, 3))
+    ring = lambda *deg: [np.array([np.cos(np.radians(a)), np.sin(np.radians(a)), 1.0]) for a in deg]  # noqa: E731
+    assert hn.views_all_around(pts, ring(45, 135, 225, 315))            # the four WBX heads
+    assert not hn.views_all_around(pts, ring(-90, 90))                  # front and back
+    assert not hn.views_all_around(pts, ring(-45, -135))                # two front heads
+    assert not hn.views_all_around(pts, ring(0, 100, 170))              # a 190-degree gap
+
+
+def test_a_partial_multi_view_scan_is_read_view_by_view():
+    """Front-and-back laser heads (not a single view, not all round): the scan's head views, the
+    fused estimate within 45 degrees of the truth facing and turned away, and complete's choice
+    of estimate: the fused one here, none for the four-head WBX."""
+    from scape_sim import poses as P
+    from scape_sim.heading_training import trunk_facing
+    from scape_sim.scanner import load_rig, scan_mesh
+    from scape_sim.subjects import Phenotype, body_model
+
+    from scape_core.completion.complete import _heading_estimate
+
+    model = body_model()
+    rest = model.rest_shape(Phenotype())
+    rig = load_rig("front_back")
+    for heading in (20.0, 160.0):
+        inst = model.pose(rest, P.named_pose("scan_stance"), heading_deg=heading)
+        scan, _ = scan_mesh(inst.vertices, model.faces, rig, seed=1, compute_coverage=False)
+        views = scan.head_views()
+        assert len(views) == 2 and sum(len(i) for i, _ in views) == scan.n_points
+        assert all(pos.shape == (3,) for _, pos in views)
+        est = _heading_estimate((scan.points, scan.normals), None, views, None)
+        assert est is not None
+        facing = np.degrees(np.arctan2(*trunk_facing(inst.part_rotations)[[1, 0]]))
+        got = np.degrees(est.toward_yaw) + est.relative_deg()
+        assert abs((got - facing + 180) % 360 - 180) < 45, (heading, got, facing)
+    wbx, _ = scan_mesh(inst.vertices, model.faces, load_rig("cyberware_wbx"), seed=1, compute_coverage=False)
+    assert _heading_estimate((wbx.points, wbx.normals), None, wbx.head_views(), None) is None

@@ -68,14 +68,19 @@ import logging
 import time
 from dataclasses import replace
 from functools import partial
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from scape_core.completion.fit import Refit, fit_once
 from scape_core.completion.free_space import FreeSpaceMap
-from scape_core.completion.heading_net import estimate_heading, heading_support
+from scape_core.completion.heading_net import (
+    estimate_heading,
+    estimate_heading_views,
+    heading_support,
+    views_all_around,
+)
 from scape_core.completion.hops import hop_settings, part_hop
 from scape_core.completion.objective import completion_objective, standing_warnings
 from scape_core.completion.scan_terms import check_scan
@@ -88,6 +93,7 @@ from scape_core.completion.settings import (
 from scape_core.completion.state import Completion, CompletionState
 from scape_core.errors import InputError
 from scape_core.geometry.pointcloud import is_single_view
+from scape_core.io.scan import Scan
 from scape_core.parallel import fork_map
 
 log = logging.getLogger(__name__)
@@ -104,6 +110,7 @@ def complete(
     fixed_shape: np.ndarray | None = None,
     pose_candidates: np.ndarray | None = None,
     sensor_position: np.ndarray | None = None,
+    views: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     settings: CompletionSettings = CompletionSettings(),
     progress: Callable[[int, int, str], None] | None = None,
 ) -> Completion:
@@ -114,6 +121,13 @@ def complete(
     (:func:`scape_core.geometry.normals.estimate_oriented_normals`); ``sensor_position`` (3,) m, where
     known (a depth image in camera coordinates: the origin), turns every normal, given or
     estimated, to face it. ``diagnostics["scan_normals"]`` says which.
+
+    ``views``: where the scan's points came from, [(indices (k,) of the points one sensor saw,
+    that sensor's position (3,) m)] (:meth:`Scan.head_views <scape_core.io.scan.Scan.head_views>`;
+    taken from the scan when ``scan_points`` is a :class:`~scape_core.io.scan.Scan`). A marker-free
+    scan whose views do not see the body from all round (front and back heads, two heads of
+    four) then starts its search from the learned heading estimate of its views, as a single
+    view does (:func:`~scape_core.completion.heading_net.estimate_heading_views`).
 
     ``model``: a ScapeModel (with or without a shape model: without one, or with
     ``fixed_shape``, the shape is not fitted). ``marker_map`` name -> template vertex id
@@ -147,13 +161,15 @@ def complete(
                 free_space = FreeSpaceMap(scan[0], np.asarray(sensor_position, np.float64))
             except ValueError as exc:
                 raise InputError(f"sensor position {np.asarray(sensor_position).tolist()}: {exc}") from None
+    if views is None and isinstance(scan_points, Scan):
+        views = scan_points.head_views()
     heading = None
     s_init = settings.init
     if (scan is not None and init is None and not markers and s_init.heading_net != "off"
-            and s_init.method == "articulated" and is_single_view(scan[1])):
+            and s_init.method == "articulated"):
         # here, before any fork: torch's thread pool does not survive one
-        heading = estimate_heading(scan[0], scan[1], sensor_position,
-                                   None if s_init.heading_net == "auto" else s_init.heading_net)
+        heading = _heading_estimate(scan, sensor_position, views,
+                                    None if s_init.heading_net == "auto" else s_init.heading_net)
     if scan is not None and init is None and not markers and restarts_for(settings, scan[1]) > 1:
         result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space,
                                    progress, heading)
@@ -167,6 +183,23 @@ def complete(
     for w_ in result.warnings:
         log.warning("completion: %s", w_)
     return result
+
+
+def _heading_estimate(scan: tuple[np.ndarray, np.ndarray], sensor_position: np.ndarray | None,
+                      views: Sequence[tuple[np.ndarray, np.ndarray]] | None, weights: str | None) -> Any:
+    """The learned heading estimate a marker-free scan starts from, or None: a single view's from
+    its sensor (``sensor_position``, else its one view's head, else its normals); a partial
+    multi-view scan's (``views`` that do not see the body from all round,
+    :func:`~scape_core.completion.heading_net.views_all_around`) fused from its views; an
+    all-around scan (or one without views) takes none: its search tries every heading."""
+    P, N = scan
+    if is_single_view(N):
+        if sensor_position is None and views is not None and len(views) == 1:
+            sensor_position = views[0][1]
+        return estimate_heading(P, N, sensor_position, weights)
+    if not views or views_all_around(P, [v[1] for v in views]):
+        return None
+    return estimate_heading_views(P, N, views, weights)
 
 
 def _check_heading(model: Any, result: Completion) -> Completion:
@@ -195,7 +228,7 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     first leaves its CPU to the others (``fork_map(share=True)``). The part hop
     (:func:`part_hop`) runs once, on the winner, its refits on the CPUs the fits used. The
     winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
-    distance, warnings, seconds, chosen) and ``seconds`` becomes the wall time of them all.
+    distance, warnings, seconds, chosen, its mean per-vertex distance to the chosen fit before the part hop) and ``seconds`` becomes the wall time of them all.
     ``progress(done, total, what)``: 0 of k + 1 while the k fits run, k once they are back, k + 1
     after the choice and its part hop."""
     t0 = time.perf_counter()
@@ -240,8 +273,10 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
             diag["iterations"] = len(log)
             best = hopped
         diag["part_hop"] = hop
+    Yk = np.asarray(fits[k].vertices, np.float64)
     diag["restarts"] = [{"seed": sd, "objective": o, "scan_to_model_truncated_mm": c.diagnostics["scan_to_model_truncated_mm"],
-                         "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k}
+                         "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k,
+                         "mean_distance_to_chosen_mm": float(np.linalg.norm(np.asarray(c.vertices) - Yk, axis=1).mean() * 1e3)}
                         for i, (sd, o, c) in enumerate(zip(seeds, objs, fits))]
     diag["seconds"] = time.perf_counter() - t0
     if progress:

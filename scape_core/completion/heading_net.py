@@ -149,6 +149,59 @@ def estimate_heading(points: np.ndarray, normals: np.ndarray, sensor_position: n
     return HeadingEstimate(p / p.sum(), vi.toward_yaw)
 
 
+#: a view with fewer points than this gives no estimate of its own in :func:`estimate_heading_views`
+MIN_VIEW_POINTS = 500
+#: added to every bin's probability before the views' estimates multiply (one view's confident
+#: mistake cannot veto the others)
+VIEW_FLOOR = 0.01
+
+
+def probability_at(est: HeadingEstimate, relative_deg: np.ndarray) -> np.ndarray:
+    """The estimate's bin probabilities at relative headings (degrees, any shape), interpolated
+    linearly between neighbouring bins round the circle."""
+    x = (np.asarray(relative_deg, np.float64) % 360.0) / (360.0 / BINS)
+    k0 = np.floor(x).astype(np.int64) % BINS
+    f = x - np.floor(x)
+    p = est.probabilities
+    return (1.0 - f) * p[k0] + f * p[(k0 + 1) % BINS]
+
+
+def views_all_around(points: np.ndarray, positions: list[np.ndarray]) -> bool:
+    """Whether sensors at ``positions`` ((3,) m each) see the body (points (p, 3) m) from all
+    round: the horizontal directions from the points' centroid to them leave no gap of 180
+    degrees or more (four WBX heads: yes; front and back, or two front heads: no)."""
+    c = np.asarray(points, np.float64).mean(0)
+    a = np.sort([np.arctan2(p[1] - c[1], p[0] - c[0]) for p in positions])
+    if len(a) < 3:
+        return False
+    gaps = np.diff(np.concatenate([a, a[:1] + 2 * np.pi]))
+    return bool(gaps.max() < np.pi - 1e-6)
+
+
+def estimate_heading_views(points: np.ndarray, normals: np.ndarray, views: list[tuple[np.ndarray, np.ndarray]],
+                           weights: str | Path | None = None) -> HeadingEstimate | None:
+    """One heading estimate from several views of one scan (a partial multi-head scan: front and
+    back, two heads of four): views [(indices (k,) of the points one sensor saw, its position (3,)
+    m)]. Every view with at least ``MIN_VIEW_POINTS`` points is read on its own
+    (:func:`estimate_heading`, in its sensor's direction); each view's probabilities, taken at the
+    body facings of the largest view's bins (:func:`probability_at`), plus ``VIEW_FLOOR``,
+    multiply (the views are independent evidence) and are normalised. The estimate is relative to
+    the largest view's sensor direction; None when no view is large enough."""
+    P, N = np.asarray(points, np.float64), np.asarray(normals, np.float64)
+    ests = []
+    for idx, pos in sorted(views, key=lambda v: -len(v[0])):
+        if len(idx) >= MIN_VIEW_POINTS:
+            ests.append(estimate_heading(P[idx], N[idx], np.asarray(pos, np.float64), weights))
+    if not ests:
+        return None
+    ref = ests[0]
+    facing = ref.toward_yaw + np.radians(np.arange(BINS) * 360.0 / BINS)
+    p = np.ones(BINS)
+    for e in ests:
+        p *= probability_at(e, np.degrees(facing - e.toward_yaw)) + VIEW_FLOOR
+    return HeadingEstimate(p / p.sum(), ref.toward_yaw)
+
+
 #: a mode of the estimate: its peak bin and this many bins either side
 MODE_HALF_WIDTH = 2
 #: a mode starts the search only when it holds at least this much of the probability

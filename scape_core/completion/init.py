@@ -103,10 +103,10 @@ def init_from_scan(model: Any, points: np.ndarray, normals: np.ndarray, tree: cK
     ``complete`` pops both before it stores ``info``. ``free_space`` / ``free_space_weight``: the
     scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` for the articulated search (its
     ``free_space_weight``); None: none. ``heading_estimate``: a single view's learned
-    :class:`~scape_core.completion.heading_net.HeadingEstimate`; the articulated search then starts
+    :class:`~scape_core.completion.heading_net.HeadingEstimate` (or a partial multi-view scan's); the articulated search then starts
     its trunk from the estimate's likely headings (:func:`~scape_core.completion.heading_net.start_yaws`)
-    instead of ``headings`` evenly spaced ones, each also tilted by the all-around scan's tilts
-    (``info["heading_net"]`` records the estimate)."""
+    instead of ``headings`` evenly spaced ones, each also tilted by the all-around scan's tilts,
+    and takes no trunk twins (``info["heading_net"]`` records the estimate)."""
     rng = np.random.default_rng(seed)
     view = normals.mean(0)
     view = view / max(np.linalg.norm(view), 1e-12)
@@ -160,11 +160,12 @@ class ArticulatedStart:
         self.single = is_single_view(normals)
         knobs: dict = {}
         self.heading_info = None
-        if heading_estimate is not None and self.single:
+        if heading_estimate is not None:
             yaws = start_yaws(heading_estimate)
             knobs["start_yaws_deg"] = tuple(float(np.degrees(a)) % 360.0 for a in yaws)
             # one or two headings instead of eight leave room for the all-around scan's tilts (deep bends)
             knobs["tilt_deg"] = TrunkSettings().tilt_deg
+            knobs["flip_twins"] = 0         # the estimate tells front from back (a partial multi-view scan)
             self.heading_info = {**heading_estimate.to_dict(), "start_yaws_deg": list(knobs["start_yaws_deg"])}
         self.settings = PoseSearchSettings.for_view(
             self.single, headings=max(1, headings), seed=seed,

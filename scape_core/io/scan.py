@@ -100,6 +100,29 @@ class Scan:
             return None
         return pos                      # heads and points are both in the scanner frame
 
+    def head_views(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """[(indices (k,) int64 of the points one head saw, that head's position (3,) m)] for every
+        head that saw points and whose position the rig in ``settings["rig"]`` records (a camera's
+        centre; a stripe head's place on the floor, (x, y), given the height of its points'
+        centroid); [] when the rig records none. The completion's learned heading estimate reads
+        each view from its head's direction (:func:`scape_core.completion.heading_net.estimate_heading_views`)."""
+        heads = {h.get("name"): h for h in (self.settings.get("rig") or {}).get("heads") or [] if isinstance(h, dict)}
+        out = []
+        for k, name in enumerate(self.head_names):
+            idx = np.flatnonzero(self.head_id == k)
+            h = heads.get(name)
+            if h is None or not len(idx):
+                continue
+            try:
+                pos = np.asarray(h.get("position", ()), np.float64)
+            except (TypeError, ValueError):
+                continue
+            if pos.shape == (2,):
+                pos = np.array([pos[0], pos[1], float(self.points[idx, 2].mean())])
+            if pos.shape == (3,) and np.isfinite(pos).all():
+                out.append((idx, pos))
+        return out
+
     def head_points(self, head: int | str) -> np.ndarray:
         """Boolean (n,) mask of the points seen by one head (index or name)."""
         h = self.head_names.index(head) if isinstance(head, str) else int(head)

@@ -128,7 +128,7 @@ def complete_cmd(
         if not Path(scan).exists():
             raise InputError(f"{scan}: file not found")
         P, N = load_scan_file(scan)
-    sensor_xyz = None
+    sensor_xyz = views = None
     if sensor is not None:
         try:
             sensor_xyz = np.array([float(v) for v in sensor.split(",")])
@@ -141,8 +141,9 @@ def complete_cmd(
     elif scan is not None and Path(scan).suffix.lower() == ".ply" and Path(scan).with_suffix(".json").exists():
         from scape_core.io.scan import Scan
 
-        try:                                  # a scape-scan from one depth camera records where it was
-            sensor_xyz = Scan.load(scan).camera_position()
+        try:                                  # a scape-scan records where its heads were
+            loaded = Scan.load(scan)
+            sensor_xyz, views = loaded.camera_position(), loaded.head_views()
         except InputError:
             sensor_xyz = None
         if sensor_xyz is not None:
@@ -153,8 +154,8 @@ def complete_cmd(
 
     st = CompletionSettings() if restarts is None else CompletionSettings.from_dict({"restarts": {"count": restarts}})
     with progress_task("complete", unit="steps") as bar:
-        res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, settings=st,
-                       progress=bar)
+        res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, views=views,
+                       settings=st, progress=bar)
     save_ply(out, res.vertices, m.faces)
     rep = {"pose": {"part_rotations": res.part_rotations, "joint_twists": res.joint_twists},
            "shape": None if res.shape is None else res.shape, "translation": res.translation,

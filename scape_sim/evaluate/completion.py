@@ -227,7 +227,9 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
     out: dict[str, Any] = {}
     t = time.perf_counter()
     sensor = scan.camera_position() if scan is not None else None
-    comp = complete(model, markers, P, N, marker_map=marker_map, settings=settings, sensor_position=sensor)
+    views = scan.head_views() if scan is not None else None
+    comp = complete(model, markers, P, N, marker_map=marker_map, settings=settings, sensor_position=sensor,
+                    views=views)
     dt = time.perf_counter() - t
     met, err = evaluate_completion(V_gt, F, gt_face_parts, comp.vertices, seen, part_names)
     out["scape"] = {"metrics": met, "seconds": dt, "errors": err, "vertices": comp.vertices}
@@ -255,7 +257,7 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
         if model.has_shape_model:
             t = time.perf_counter()
             c0 = complete(model, markers, P, N, marker_map=marker_map, settings=settings,
-                          fixed_shape=np.zeros(len(model.shape_basis)), sensor_position=sensor)
+                          fixed_shape=np.zeros(len(model.shape_basis)), sensor_position=sensor, views=views)
             met, err = evaluate_completion(V_gt, F, gt_face_parts, c0.vertices, seen, part_names)
             out["scape_mean_shape"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
                                        "vertices": c0.vertices}
