@@ -129,3 +129,51 @@ def _gather(ctx: Any, targets: list, n_jobs: int) -> list:
                 p.terminate()
                 p.join()
             r.close()
+
+
+def _beside_worker(fn: Callable, args: tuple, conn: Any) -> None:
+    _send(conn, 0, _run_job(fn, [args], 0))
+    conn.close()
+
+
+class Beside:
+    """``fn(*args)`` run in a forked process beside the caller, who goes on meanwhile; ``result()``
+    waits for it (and raises its exception). Where no second CPU or no fork is at hand (see
+    :func:`fork_slots`), ``fn`` runs in the caller at the first ``result()``. ``fn`` must not use
+    a thread pool the parent started (torch's, Dr.Jit's): the fork does not carry it."""
+
+    def __init__(self, fn: Callable, *args: Any):
+        self._fn, self._args, self._out = fn, args, None
+        self._proc = self._conn = None
+        if fork_slots(0, 2) > 1:
+            ctx = mp.get_context("fork")
+            r, w = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=_beside_worker, args=(fn, args, w), daemon=True)
+            self._proc.start()
+            w.close()
+            self._conn = r
+
+    def done(self) -> bool:
+        """Whether the result is in (or waits in the pipe); in the caller's own turn: once asked."""
+        if self._out is not None:
+            return True
+        return self._proc is not None and self._conn.poll()
+
+    def result(self) -> Any:
+        if self._out is None:
+            if self._proc is None:
+                self._out = _run_job(self._fn, [self._args], 0)
+            else:
+                try:
+                    _, ok, val = self._conn.recv()
+                    self._out = (ok, val)
+                except EOFError:
+                    self._out = (False, RuntimeError(f"the process beside ended without a result "
+                                                     f"(exit code {self._proc.exitcode})"))
+                finally:
+                    self._proc.join()
+                    self._conn.close()
+        ok, val = self._out
+        if not ok:
+            raise val
+        return val

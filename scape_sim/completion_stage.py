@@ -22,6 +22,7 @@ registered model sit where a person clicked them on the template (the scenario's
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -152,7 +153,7 @@ def stage_completion(ctx: StageContext) -> dict:
     markers and/or scans, against GT and the baselines (scape_core.model.shape_model/completion,
     scape_sim.evaluate.completion). Every source completes the same cases from the same inputs."""
     from scape_core.io.mesh import load_mesh
-    from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, run_case
+    from scape_sim.evaluate.completion import make_heldout_cases, noisy_markers, nricp_beside, run_case
     from scape_sim.mocap import MARKER_NAMES, marker_vertices
     from scape_sim.scanner import load_rig, scan_mesh
     from scape_sim.subjects import PARTS
@@ -172,26 +173,44 @@ def stage_completion(ctx: StageContext) -> dict:
     cases = make_heldout_cases(cfg.cases, seed=ctx.seed % (2**31), tissue=ctx.scenario.subjects.tissue)
     rows: dict[str, list] = {s.name: [] for s in sources}
     render_dir = ctx.stage_dir / "renders" if ctx.scenario.report.renders else None
-    with progress_task("completion", len(cases) * len(cfg.inputs) * len(sources), "fits") as bar:
-        for ci, case in enumerate(cases):
-            V = case["vertices"]
-            Z = noisy_markers(V, names, gt_ids, cfg.marker_noise, np.random.default_rng(ctx.seed % (2**31) + ci))
-            for inp in cfg.inputs:
-                rig_key = inp.split("+")[0]
-                scan = truth = None
-                if rig_key in RIGS:      # one scan of the GT surface per case and input, for every source
-                    scan, truth = scan_mesh(V, F, load_rig(RIGS[rig_key]), seed=ci, compute_coverage=False)
-                use_markers = inp == "markers" or inp.endswith("+markers")
-                with_baselines = cfg.baselines and (cfg.baseline_cases is None or ci < cfg.baseline_cases)
-                for src in sources:
-                    bar.update(bar.done, what=f"{case['name']} from {inp} ({src.name})")
-                    res = run_case(models[src.name], src.to_eval(V), src.F, src.face_parts,
-                                   markers=Z if use_markers else None, marker_map=src.marker_map, scan=scan,
-                                   truth=truth, part_names=list(PARTS), baselines=with_baselines,
-                                   render_dir=render_dir,
-                                   tag=f"{case['name']}_{inp.replace('+', '_')}{src.suffix}")
-                    rows[src.name].extend(case_rows(res, case["name"], inp))
-                    bar.advance()
+    # every case's inputs first (one scan of the GT surface per case and input, for every
+    # source); the fits with baselines go last, and their nricp (the slowest baseline) runs beside
+    # the other fits, started in turn as CPUs free up
+    fits = []
+    for ci, case in enumerate(cases):
+        Z = noisy_markers(case["vertices"], names, gt_ids, cfg.marker_noise, np.random.default_rng(ctx.seed % (2**31) + ci))
+        for inp in cfg.inputs:
+            rig_key = inp.split("+")[0]
+            scan = truth = None
+            if rig_key in RIGS:
+                scan, truth = scan_mesh(case["vertices"], F, load_rig(RIGS[rig_key]), seed=ci, compute_coverage=False)
+            use_markers = inp == "markers" or inp.endswith("+markers")
+            with_baselines = cfg.baselines and (cfg.baseline_cases is None or ci < cfg.baseline_cases)
+            fits += [_Fit(ci, case, inp, Z if use_markers else None, scan, truth, src, with_baselines)
+                     for src in sources]
+    fits.sort(key=lambda f: f.baselines)               # stable: the fits without baselines first
+    waiting = [f for f in fits if f.baselines and f.scan is not None]
+    slots = max(1, (os.cpu_count() or 1) - 1)
+
+    def start_nricp() -> None:
+        running = sum(1 for f in fits if f.nricp is not None and not f.nricp.done())
+        while waiting and running < slots:
+            f = waiting.pop(0)
+            f.nricp = nricp_beside(models[f.src.name], f.scan, f.markers, f.src.marker_map)
+            running += 1
+
+    with progress_task("completion", len(fits), "fits") as bar:
+        for f in fits:
+            start_nricp()
+            bar.update(bar.done, what=f"{f.case['name']} from {f.inp} ({f.src.name})")
+            res = run_case(models[f.src.name], f.src.to_eval(f.case["vertices"]), f.src.F, f.src.face_parts,
+                           markers=f.markers, marker_map=f.src.marker_map, scan=f.scan, truth=f.truth,
+                           part_names=list(PARTS), baselines=f.baselines, render_dir=render_dir, nricp=f.nricp,
+                           tag=f"{f.case['name']}_{f.inp.replace('+', '_')}{f.src.suffix}")
+            rows[f.src.name].extend((f.ci, cfg.inputs.index(f.inp), r) for r in case_rows(res, f.case["name"], f.inp))
+            f.scan = f.truth = f.nricp = None
+            bar.advance()
+    rows = {k: [r for _, _, r in sorted(v, key=lambda x: x[:2])] for k, v in rows.items()}   # in case order
     for src in sources:
         for suffix in {src.suffix, ""} if src.name == main else {src.suffix}:
             write_json(ctx.stage_dir / f"completions{suffix}.json",
@@ -199,6 +218,23 @@ def stage_completion(ctx: StageContext) -> dict:
         out.update({f"{src.prefix}{k}": v for k, v in input_figures(rows[src.name], cfg.inputs).items()})
     out["n_cases"] = len(cases)
     return out
+
+
+@dataclass
+class _Fit:
+    """One completion of the stage: case ci with its GT, an input (name, noisy markers or None, the
+    scan and its truth or None), a shape source, whether the baselines run, the nricp baseline once
+    started (:func:`scape_sim.evaluate.completion.nricp_beside`)."""
+
+    ci: int
+    case: dict
+    inp: str
+    markers: dict | None
+    scan: Any
+    truth: Any
+    src: Any
+    baselines: bool
+    nricp: Any = None
 
 
 def case_rows(res: dict, case: str, inp: str) -> list[dict]:

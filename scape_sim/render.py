@@ -109,7 +109,8 @@ def render_mesh(
     point_radius: float = 0.004,
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Render a mesh (V (n,3), F (m,3)) or, with F None, a point cloud, headless.
+    """Render a mesh (V (n,3), F (m,3)) or, with F None, a point cloud, headless (a cloud's
+    points as octahedra of ``point_radius`` m, one for each cell of that size).
 
     colors: (n, 3) per-vertex RGB in [0, 1] (default skin tone). ``bounds`` (lo, hi) frames
     the camera on a fixed box (so several renders share one scale); default: the mesh's own.
@@ -134,47 +135,62 @@ def render_mesh(
 
 
 def _render_mitsuba(V, F, colors, view, size, spp, point_radius, frame) -> np.ndarray:
-    import tempfile
-
     import mitsuba as mi
-
-    from scape_core.io.mesh import save_ply
 
     if mi.variant() not in RENDER_VARIANTS:  # none set (mitsuba_render_variant): never switch the scanner's
         mi.set_variant("llvm_ad_rgb")
     w, h = size
     origin, target, dist = _camera(frame, view, 28.0, w / h)
     if F is None or len(F) == 0:
-        # points as small octahedra: cheap, and shaded like a surface
-        V, F, colors = _points_as_octahedra(V, colors, point_radius)
+        # points as small octahedra: cheap, and shaded like a surface; one a point_radius cell
+        # (more overlap there and show nothing more)
+        keep = _one_per_cell(V, point_radius)
+        V, F, colors = _points_as_octahedra(V[keep], colors[keep], point_radius)
     d = (origin - target) / dist
     side = np.cross(d, [0, 0, 1.0])
     side /= np.linalg.norm(side) + 1e-9
     key = target + dist * (0.8 * d + 0.45 * side + np.array([0, 0, 0.5]))
-    with tempfile.TemporaryDirectory() as tmp:
-        ply = Path(tmp) / "mesh.ply"
-        c = np.clip(colors, 0.0, 1.0).astype(np.float32)
-        save_ply(ply, V, F, vertex_attributes={"red": c[:, 0], "green": c[:, 1], "blue": c[:, 2]})
-        scene = mi.load_dict({
-            "type": "scene",
-            "integrator": {"type": "direct", "emitter_samples": 2, "bsdf_samples": 2},
-            "sensor": {
-                "type": "perspective", "fov": 28.0, "fov_axis": "y",
-                "to_world": mi.ScalarTransform4f().look_at(origin=origin.tolist(), target=target.tolist(),
-                                                           up=[0, 0, 1]),
-                "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "gaussian"}},
-                "sampler": {"type": "independent", "sample_count": spp},
-            },
-            "body": {"type": "ply", "filename": str(ply), "face_normals": False,
-                     "bsdf": {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}},
-            "key": {"type": "directional", "direction": (target - key).tolist(),
-                    "irradiance": {"type": "rgb", "value": [1.5, 1.45, 1.4]}},
-            "fill": {"type": "directional", "direction": (target - (origin + np.array([0, 0, dist * 0.3]) - 0.6 * dist * side)).tolist(),
-                     "irradiance": {"type": "rgb", "value": [0.45, 0.47, 0.52]}},
-            "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.22, 0.23, 0.26]}},
-        })
-        img = mi.render(scene, spp=spp)
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "direct", "emitter_samples": 2, "bsdf_samples": 2},
+        "sensor": {
+            "type": "perspective", "fov": 28.0, "fov_axis": "y",
+            "to_world": mi.ScalarTransform4f().look_at(origin=origin.tolist(), target=target.tolist(),
+                                                       up=[0, 0, 1]),
+            "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "gaussian"}},
+            "sampler": {"type": "independent", "sample_count": spp},
+        },
+        "body": _mitsuba_mesh(mi, V, F, colors),
+        "key": {"type": "directional", "direction": (target - key).tolist(),
+                "irradiance": {"type": "rgb", "value": [1.5, 1.45, 1.4]}},
+        "fill": {"type": "directional", "direction": (target - (origin + np.array([0, 0, dist * 0.3]) - 0.6 * dist * side)).tolist(),
+                 "irradiance": {"type": "rgb", "value": [0.45, 0.47, 0.52]}},
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.22, 0.23, 0.26]}},
+    })
+    img = mi.render(scene, spp=spp)
     return np.asarray(mi.util.convert_to_bitmap(img))[..., :3].astype(np.uint8)
+
+
+def _mitsuba_mesh(mi, V: np.ndarray, F: np.ndarray, colors: np.ndarray):
+    """A Mitsuba mesh built in memory (no file): V (n, 3) m, F (m, 3), colors (n, 3) in [0, 1] as
+    its diffuse reflectance, smooth vertex normals."""
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "diffuse",
+                                  "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}})
+    mesh = mi.Mesh("body", len(V), len(F), props=props, has_vertex_normals=True, has_vertex_texcoords=False)
+    mesh.add_attribute("vertex_color", 3, mi.Float(np.clip(colors, 0.0, 1.0).astype(np.float32).ravel()))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(V, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(F, np.uint32).ravel())
+    params.update()
+    mesh.recompute_vertex_normals()
+    return mesh
+
+
+def _one_per_cell(P: np.ndarray, cell: float) -> np.ndarray:
+    """Sorted indices (k,) of the first point (p, 3) in each cubic cell of side ``cell`` m."""
+    _, idx = np.unique(np.floor(np.asarray(P) / cell).astype(np.int64), axis=0, return_index=True)
+    return np.sort(idx)
 
 
 def _points_as_octahedra(P: np.ndarray, colors: np.ndarray, r: float):

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from scape_core.io.files import save_npz, write_json
+from scape_core.parallel import fork_map, fork_slots
 from scape_sim.completion_stage import converged_registrations, stage_completion
 from scape_sim.progress import Progress, dataset_tasks, progress_task
 from scape_sim.stage import Stage, StageContext
@@ -71,20 +73,28 @@ def stage_scan(ctx: StageContext) -> dict:
     src = ctx.input("subjects")
     covs, npts, secs, backend = [], [], [], None
     meshes = [(kind, mesh) for kind in cfg.datasets for mesh in sorted((src / kind).glob("*.ply"))]
-    with progress_task(f"scan ({rig.name})", len(meshes), "scans") as bar:
+    def save(scan, truth, ply) -> None:
+        scan.save(ply)
+        truth.save(truth_path(ply))
+
+    # each scan is written in a thread while the next one is cast
+    with progress_task(f"scan ({rig.name})", len(meshes), "scans") as bar, ThreadPoolExecutor(1) as writer:
+        pending = None
         for i, (kind, mesh) in enumerate(meshes):
             bar.update(i, what=f"{kind}/{mesh.stem}")
             V, F = load_mesh(mesh)
             scan, truth = scan_mesh(V, F, rig, seed=(ctx.seed + i) % (2**32), backend=cfg.backend,
                                     variant=cfg.variant, per_hit=cfg.per_hit)
-            ply = ctx.stage_dir / kind / mesh.name
-            scan.save(ply)
-            truth.save(truth_path(ply))
+            if pending is not None:
+                pending.result()                    # the previous scan's files (raises what it raised)
+            pending = writer.submit(save, scan, truth, ctx.stage_dir / kind / mesh.name)
             covs.append(truth.coverage)
             npts.append(scan.n_points)
             secs.append(scan.settings["timings_s"]["total_scan"])
             backend = scan.settings["backend"]
             bar.update(i + 1)
+        if pending is not None:
+            pending.result()
     return {"rig": rig.name, "noise": cfg.noise, "backend": backend, "n_scans": len(meshes),
             "coverage_mean": round(float(np.mean(covs)), 4), "coverage_min": round(float(np.min(covs)), 4),
             "points_mean": int(np.mean(npts)), "seconds_per_scan": round(float(np.mean(secs)), 3)}
@@ -133,37 +143,60 @@ def stage_register(ctx: StageContext) -> dict:
     rows, heat = [], None
     files = [f for kind in cfg.datasets for f in sorted((scans / kind).glob("*.ply"))]
     files = files[: cfg.max_scans] if cfg.max_scans else files
+
+    def register_file(k: int, steps=None) -> tuple[dict, np.ndarray, np.ndarray]:
+        """Scan k of ``files``: its clicks, registration and evaluation -> (row, vertices, per-vertex error)."""
+        f = files[k]
+        kind = f.parent.name
+        t = truth if kind == "pose" else DatasetTruth.load(subj / "truth" / f"{kind}.npz")
+        gtV, _ = load_mesh(subj / kind / f.name)
+        scan = Scan.load(f)
+        sm = markers_for_scan(scan.points, t, gtV, click_noise=cfg.click_noise, seed=(ctx.seed + k) % (2**32),
+                              transform=scan.transform)
+        write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
+        t1 = time.time()
+        V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc, config=reg_cfg, template=prepared,
+                                    progress=steps)
+        secs = time.time() - t1
+        ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
+                                   truth.face_parts, list(PARTS))
+        row = {"scan": f"{kind}/{f.stem}", "kind": kind, "seconds": round(secs, 2),
+               "converged": bool(diag.get("converged")),
+               "message": diag.get("message", ""), "distortion": diag.get("distortion"),
+               **{k2: v for k2, v in ev.items() if not isinstance(v, dict)},
+               "corr_mean_mm_per_part": ev.get("corr_mean_mm_per_part", {})}
+        return row, V, per_vertex_error(V, face, bary, gtV, gtF) if k == 0 else np.zeros(0)
+
+    # the scans are independent: as many at once as there are CPUs (forked; each one's own
+    # progress shows only when they run one at a time)
+    batch = fork_slots(0, len(files))
     with Progress() as shown:
         bar = shown.task("register", len(files), "scans")
-        for k, f in enumerate(files):
-            bar.update(k, what=f"{f.parent.name}/{f.stem}")
-            kind = f.parent.name
-            t = truth if kind == "pose" else DatasetTruth.load(subj / "truth" / f"{kind}.npz")
-            gtV, _ = load_mesh(subj / kind / f.name)
-            scan = Scan.load(f)
-            sm = markers_for_scan(scan.points, t, gtV, click_noise=cfg.click_noise, seed=(ctx.seed + k) % (2**32),
-                                  transform=scan.transform)
-            write_markers(ctx.stage_dir / "markers" / kind / f"{f.stem}.json", sm, comment="simulated clicks")
-            t1 = time.time()
-            with shown.task(f"  {f.parent.name}/{f.stem}", unit="steps", transient=True) as steps:
-                V, diag = register_one_scan(TV, TF, scan, tm, sm, use_cc=cfg.cc, config=reg_cfg, template=prepared,
-                                            progress=steps)
-            secs = time.time() - t1
-            save_ply(ctx.stage_dir / kind / f.name, V, TF)
-            ev = evaluate_registration(V, TF, face, bary, gtV, gtF, scan.points, scan.normals,
-                                       truth.face_parts, list(PARTS))
-            rows.append({"scan": f"{kind}/{f.stem}", "kind": kind, "seconds": round(secs, 2),
-                         "converged": bool(diag.get("converged")),
-                         "message": diag.get("message", ""), "distortion": diag.get("distortion"),
-                         **{k2: v for k2, v in ev.items() if not isinstance(v, dict)},
-                         "corr_mean_mm_per_part": ev.get("corr_mean_mm_per_part", {})})
-            if heat is None:
-                heat = (V, per_vertex_error(V, face, bary, gtV, gtF), f"{kind}/{f.stem}")
-            bar.update(k + 1)
+        for a in range(0, len(files), batch):
+            ks = list(range(a, min(a + batch, len(files))))
+            bar.update(a, what=", ".join(f"{files[k].parent.name}/{files[k].stem}" for k in ks))
+            if len(ks) == 1:
+                with shown.task(f"  {files[a].parent.name}/{files[a].stem}", unit="steps", transient=True) as steps:
+                    done = [register_file(a, steps)]
+            else:
+                done = fork_map(register_file, [(k,) for k in ks], batch)
+            for k, (row, V, err) in zip(ks, done):
+                save_ply(ctx.stage_dir / files[k].parent.name / files[k].name, V, TF)
+                rows.append(row)
+                if heat is None:
+                    heat = (V, err, row["scan"])
+            bar.update(ks[-1] + 1)
     write_json(ctx.stage_dir / "registrations.json", {"template": tres.diagnostics, "template_error": tmpl_eval,
                                                       "scans": rows})
     if heat is not None:
         save_npz(ctx.stage_dir / "heat_example.npz", vertices=heat[0], errors=heat[1], faces=TF, name=np.array(heat[2]))
+    return {"template": cfg.template, "template_vertices": int(len(TV)), "template_seconds": round(t_template, 1),
+            **{f"template_{k}": round(v, 3) for k, v in tmpl_eval.items() if isinstance(v, float)},
+            **registration_figures(rows)}
+
+
+def registration_figures(rows: list[dict]) -> dict:
+    """The register stage's figures from its per-scan rows (``registrations.json``'s ``scans``)."""
     # the template was made from (or is the truth of) pose_000: its own registration says little
     # about registering other scans, so the correspondence figures are over the other scans only
     own = "pose/pose_000"
@@ -189,9 +222,7 @@ def stage_register(ctx: StageContext) -> dict:
         per_kind.update({f"{kind}.part.{p}_mm": round(float(np.mean([r["corr_mean_mm_per_part"][p] for r in of
                                                                       if p in r["corr_mean_mm_per_part"]])), 2)
                          for p in parts})
-    return {"template": cfg.template, "template_vertices": int(len(TV)), "template_seconds": round(t_template, 1),
-            **{f"template_{k}": round(v, 3) for k, v in tmpl_eval.items() if isinstance(v, float)},
-            "n_registered": len(rows), "n_converged": int(sum(r["converged"] for r in rows)),
+    return {"n_registered": len(rows), "n_converged": int(sum(r["converged"] for r in rows)),
             "n_scored": len(others),
             "corr_mean_mm": mean("corr_mean_mm"), "corr_median_mm": mean("corr_median_mm"),
             "corr_p95_mm": mean("corr_p95_mm"), "corr_within_10mm": mean("corr_within_10mm"),

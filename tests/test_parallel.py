@@ -67,3 +67,39 @@ def test_pool_workers_run_nested_jobs_in_turn_and_errors_reach_the_caller():
         with pytest.raises(ValueError, match="job 1 failed"):
             fork_map(boom, [(0,), (1,)], 0, share=share)
     assert parallel._SIBLINGS is None
+
+
+@forks
+def test_beside_runs_in_another_process_while_the_caller_goes_on():
+    from scape_core.parallel import Beside
+
+    ctx = mp.get_context("fork")
+    go = ctx.Event()
+
+    def job(a):
+        assert go.wait(30)                 # runs only once the caller, still going, says so
+        return a + 1, os.getpid()
+
+    b = Beside(job, 41)
+    assert not b.done()
+    go.set()
+    val, pid = b.result()
+    assert b.done()
+    assert val == 42 and pid != os.getpid()
+    assert b.result() == (42, pid)                         # asked again: the same answer
+
+    def fails():
+        raise ValueError("no such thing")
+
+    with pytest.raises(ValueError, match="no such thing"):
+        Beside(fails).result()
+
+
+def test_beside_without_a_second_cpu_runs_when_asked(monkeypatch):
+    from scape_core.parallel import Beside
+
+    monkeypatch.setattr(parallel, "_cpus", lambda: 1)
+    calls = []
+    b = Beside(lambda: calls.append(os.getpid()) or "done")
+    assert calls == [] and not b.done()                    # nothing has run yet
+    assert b.result() == "done" and calls == [os.getpid()] and b.done()

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from scape_core.errors import InputError
+from scape_core.io.files import read_json
 from scape_sim.regression import QUICKSTART_THRESHOLDS as THRESHOLDS
 from scape_sim.regression import check, load_thresholds, suggest
 
@@ -76,6 +77,14 @@ def test_quickstart_metrics_are_within_the_stored_thresholds(tmp_path):
     rows = check(metrics, load_thresholds(THRESHOLDS))
     bad = [r.message for r in rows if not r.ok]
     assert not bad, "accuracy regression: " + "; ".join(bad)
+    # the scans registered two at a time and the baseline case fitted last (its nricp beside the
+    # other fits) still list in their own order
+    stages = tmp_path / "quickstart" / "stages"
+    scans = [r["scan"] for r in read_json(stages / "register" / "registrations.json")["scans"]]
+    assert scans == [f"pose/pose_{k:03d}" for k in range(4)]
+    comp = read_json(stages / "completion" / "completions.json")["rows"]
+    assert [r["case"] for r in comp] == sorted(r["case"] for r in comp)
+    assert {"nricp", "poisson"} <= {r["method"] for r in comp if r["case"] == "heldout_00"}
 
 
 def test_check_command_takes_a_run_directory_or_its_metrics_file(tmp_path):

@@ -63,8 +63,8 @@ def mesh_checks(V: np.ndarray, F: np.ndarray) -> dict:
     import trimesh
 
     m = trimesh.Trimesh(V, F, process=False)
-    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    _, counts = np.unique(e[:, 0] * np.int64(max(len(V), 1)) + e[:, 1], return_counts=True)  # 1-D keys: fast
     n_comp = int(trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(F)), min_len=1).__len__())
     chi = int(len(V) - len(counts) + len(F))
     return {
@@ -94,7 +94,12 @@ def _clean(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     area2 = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     good = (area2 > 1e-14) & (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
     F = F[good]
-    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    S = np.sort(F, axis=1).astype(np.int64)
+    n = np.int64(max(len(V), 1))
+    if len(V) < 2**21:                  # 1-D keys (n^3 < 2^63): far faster than unique rows
+        _, first = np.unique((S[:, 0] * n + S[:, 1]) * n + S[:, 2], return_index=True)
+    else:
+        _, first = np.unique(S, axis=0, return_index=True)
     F = F[np.sort(first)]
     used, inv = np.unique(F.ravel(), return_inverse=True)
     return V[used], inv.reshape(-1, 3).astype(np.int64)

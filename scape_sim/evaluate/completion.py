@@ -203,13 +203,15 @@ def oracle_state(model: Any, V_gt: np.ndarray, every: int = 4) -> Any:
 def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndarray, *,
              markers: dict | None = None, marker_map: dict | None = None, scan: Any = None, truth: Any = None,
              part_names: list[str] | None = None, baselines: bool = True, settings: Any = None,
-             render_dir=None, tag: str = "case", oracle_start: bool = False, scan_normals: bool = True) -> dict:
+             render_dir=None, tag: str = "case", oracle_start: bool = False, scan_normals: bool = True,
+             nricp: Any = None) -> dict:
     """SCAPE completion and the baselines on one case, side by side. Returns
     ``{method: {"metrics": ..., "seconds": ..., "errors": (n,) m}}`` plus ``"_completion"``;
     every method's metrics carry ``"surface"`` (GT vertices -> its surface); ``oracle_start`` adds
     the ablation ``scape_from_truth`` (module docstring). ``scan_normals=False`` drops the scanner's
     normals, as in a bare point cloud: SCAPE estimates its own; the ablation and the baselines share
-    one estimate by the same function."""
+    one estimate by the same function. ``nricp``: the nricp baseline already started
+    (:func:`nricp_beside`, for these markers and scan), else it runs here."""
     from pathlib import Path
 
     from scape_core.completion.settings import CompletionSettings
@@ -275,20 +277,13 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
             met, err = evaluate_surface(V_gt, F, gt_face_parts, rV, rF, seen, part_names)
             out["poisson"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err,
                               "mesh": (rV, rF)}
-            t = time.perf_counter()
             try:
-                ids = Zm = None
-                if markers and marker_map:
-                    names = [k for k in markers if k in marker_map and np.isfinite(markers[k]).all()]
-                    ids = np.array([marker_map[k] for k in names], dtype=np.int64)
-                    Zm = np.array([markers[k] for k in names], dtype=np.float64)
-                Vn = nricp_baseline(model.template_vertices, model.faces, P, rigid_template(model, P, ids, Zm),
-                                    landmark_ids=ids, landmark_targets=Zm)
+                Vn, secs = nricp.result() if nricp is not None else _nricp_vertices(model, P, markers, marker_map)
                 met, err = evaluate_completion(V_gt, F, gt_face_parts, Vn, seen, part_names)
-                out["nricp"] = {"metrics": met, "seconds": time.perf_counter() - t, "errors": err, "vertices": Vn}
+                out["nricp"] = {"metrics": met, "seconds": secs, "errors": err, "vertices": Vn}
             except Exception as exc:  # pragma: no cover - a baseline failing is a result, not a crash
                 log.warning("nricp baseline failed: %s", exc)
-                out["nricp"] = {"metrics": {"mean_mm": float("nan"), "error": str(exc)}, "seconds": time.perf_counter() - t}
+                out["nricp"] = {"metrics": {"mean_mm": float("nan"), "error": str(exc)}, "seconds": float("nan")}
     for k, v in out.items():
         if k.startswith("_") or "errors" not in v:
             continue
@@ -315,6 +310,29 @@ def run_case(model: Any, V_gt: np.ndarray, F: np.ndarray, gt_face_parts: np.ndar
             except Exception as exc:  # pragma: no cover
                 log.warning("render of the scan failed: %s", exc)
     return out
+
+
+def _nricp_vertices(model: Any, P: np.ndarray, markers: dict | None, marker_map: dict | None) -> tuple[np.ndarray, float]:
+    """The nricp_amberg baseline of :func:`run_case`: the template rigidly placed on the scan
+    points P (p, 3) m, the markers as landmarks, then nricp -> (vertices (n, 3) m, seconds)."""
+    t = time.perf_counter()
+    ids = Zm = None
+    if markers and marker_map:
+        names = [k for k in markers if k in marker_map and np.isfinite(markers[k]).all()]
+        ids = np.array([marker_map[k] for k in names], dtype=np.int64)
+        Zm = np.array([markers[k] for k in names], dtype=np.float64)
+    Vn = nricp_baseline(model.template_vertices, model.faces, P, rigid_template(model, P, ids, Zm),
+                        landmark_ids=ids, landmark_targets=Zm)
+    return Vn, time.perf_counter() - t
+
+
+def nricp_beside(model: Any, scan: Any, markers: dict | None, marker_map: dict | None) -> Any:
+    """The nricp baseline of one case started in a forked process beside the caller (where a
+    second CPU is free; :class:`scape_core.parallel.Beside`), to pass to :func:`run_case` as its
+    ``nricp``; it runs on a shared machine then, and its seconds say so."""
+    from scape_core.parallel import Beside
+
+    return Beside(_nricp_vertices, model, scan.points, markers, marker_map)
 
 
 def heldout_draws(n: int, seed: int = 1234) -> tuple[list, list]:
