@@ -86,6 +86,7 @@ from scape_core.completion.objective import completion_objective, standing_warni
 from scape_core.completion.scan_terms import check_scan
 from scape_core.completion.settings import (
     HEADING_SUPPORT_WARN,
+    RESTART_SPREAD_WARN,
     CompletionSettings,
     hop_parts_for,
     restarts_for,
@@ -228,7 +229,8 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     first leaves its CPU to the others (``fork_map(share=True)``). The part hop
     (:func:`part_hop`) runs once, on the winner, its refits on the CPUs the fits used. The
     winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
-    distance, warnings, seconds, chosen, its mean per-vertex distance to the chosen fit before the part hop) and ``seconds`` becomes the wall time of them all.
+    distance, warnings, seconds, chosen, its mean per-vertex distance to the chosen fit before the part hop) and ``seconds`` becomes the wall time of them all;
+    a fit farther than ``RESTART_SPREAD_WARN`` from the chosen one flags it (low confidence).
     ``progress(done, total, what)``: 0 of k + 1 while the k fits run, k once they are back, k + 1
     after the choice and its part hop."""
     t0 = time.perf_counter()
@@ -278,6 +280,12 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
                          "low_confidence": c.low_confidence, "seconds": c.diagnostics["seconds"], "chosen": i == k,
                          "mean_distance_to_chosen_mm": float(np.linalg.norm(np.asarray(c.vertices) - Yk, axis=1).mean() * 1e3)}
                         for i, (sd, o, c) in enumerate(zip(seeds, objs, fits))]
+    spread = max((r["mean_distance_to_chosen_mm"] for r in diag["restarts"]), default=0.0)
+    if spread > RESTART_SPREAD_WARN * 1e3:
+        diag["warnings"] = list(diag["warnings"]) + [
+            f"the {len(seeds)} fits from other subsamples of the scan end up to {spread:.0f} mm apart (mean per "
+            f"vertex): the scan does not pin the body down"]
+        diag["low_confidence"] = True
     diag["seconds"] = time.perf_counter() - t0
     if progress:
         progress(len(seeds) + 1, len(seeds) + 1, "done")

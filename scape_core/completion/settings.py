@@ -42,6 +42,9 @@ MIN_COVERAGE = 0.05
 #: A single view's completion is flagged when the learned heading estimate gives the fitted body's
 #: heading (its bin and both neighbours) less than this probability.
 HEADING_SUPPORT_WARN = 0.05
+#: A marker-free completion fitted several times (``restarts``) is flagged when another fit's body
+#: ends farther than this (m, mean per vertex) from the chosen one: the scan does not pin it down.
+RESTART_SPREAD_WARN = 0.03
 
 
 @dataclass(frozen=True)
