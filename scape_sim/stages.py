@@ -73,6 +73,7 @@ def stage_scan(ctx: StageContext) -> dict:
     src = ctx.input("subjects")
     covs, npts, secs, backend = [], [], [], None
     meshes = [(kind, mesh) for kind in cfg.datasets for mesh in sorted((src / kind).glob("*.ply"))]
+
     def save(scan, truth, ply) -> None:
         scan.save(ply)
         truth.save(truth_path(ply))
