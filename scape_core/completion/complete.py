@@ -229,8 +229,9 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     first leaves its CPU to the others (``fork_map(share=True)``). The part hop
     (:func:`part_hop`) runs once, on the winner, its refits on the CPUs the fits used. The
     winner's diagnostics gain ``restarts`` (per fit: seed, objective, truncated scan -> mesh
-    distance, warnings, seconds, chosen, its mean per-vertex distance to the chosen fit before the part hop) and ``seconds`` becomes the wall time of them all;
-    a fit farther than ``RESTART_SPREAD_WARN`` from the chosen one flags it (low confidence).
+    distance, low confidence, seconds, chosen, and its mean per-vertex distance to the chosen fit
+    before the part hop) and ``seconds`` becomes the wall time of them all; a fit farther than
+    ``RESTART_SPREAD_WARN`` from the chosen one flags the result (low confidence).
     ``progress(done, total, what)``: 0 of k + 1 while the k fits run, k once they are back, k + 1
     after the choice and its part hop."""
     t0 = time.perf_counter()
