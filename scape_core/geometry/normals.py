@@ -62,21 +62,26 @@ def convexity_vote(points: np.ndarray, normals: np.ndarray, k: int = 64) -> floa
 
 
 def view_direction(points: np.ndarray, cell: float = 0.03, gap: float = 0.10, n_directions: int = 400,
-                   max_layered: float = 0.3, max_points: int = 40000) -> np.ndarray | None:
+                   max_layered: float = 0.3, max_points: int = 40000,
+                   normals: np.ndarray | None = None) -> np.ndarray | None:
     """The axis (3,) (unit, sign undetermined) along which ``points`` (p, 3) m form one layer, as a
     single depth image does, or None for a scan seen from around. For each of ``n_directions``
     directions the points are binned in ``cell``-sized squares across it; the share of squares whose
     points spread more than ``gap`` along it (a near and a far surface) is the direction's layered
     fraction. The direction with the least is returned when that is under ``max_layered``
-    (a single view: a few per cent, at occlusion edges; all-around: most squares). A cloud of
-    more than ``max_points`` is tested on a voxel subsample of that size."""
+    (a single view: a few per cent, at occlusion edges; all-around: most squares). A depth image
+    is one layer along a whole cone of directions round its view axis, though: with ``normals``
+    (p, 3), unit, either sign, the direction returned is, among those within one percentage point
+    of the least, the one the surface faces most squarely (largest mean |n . d|), as a camera sees
+    it. A cloud of more than ``max_points`` is tested on a voxel subsample of that size."""
 
     P = np.asarray(points, np.float64)
-    P = P[voxel_subsample(P, int(max_points))]
+    keep = voxel_subsample(P, int(max_points))
+    P = P[keep]
     D = fibonacci_axes(n_directions)
     D = D[D[:, 2] >= 0]                                  # +-d bin alike: one hemisphere
-    best, best_d = np.inf, None
-    for d in D:
+    fracs = np.empty(len(D))
+    for i, d in enumerate(D):
         u = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
         u /= np.linalg.norm(u)
         v = np.cross(d, u)
@@ -89,10 +94,15 @@ def view_direction(points: np.ndarray, cell: float = 0.03, gap: float = 0.10, n_
         starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
         ends = np.r_[starts[1:], len(k)] - 1
         spread = z[order][ends] - z[order][starts]
-        frac = float(np.mean(spread > gap))
-        if frac < best:
-            best, best_d = frac, d
-    return best_d if best < max_layered else None
+        fracs[i] = np.mean(spread > gap)
+    best = float(fracs.min())
+    if not best < max_layered:
+        return None
+    near = np.flatnonzero(fracs <= best + 0.01)
+    if normals is None:
+        return D[near[np.argmin(fracs[near])]]
+    Nn = np.asarray(normals, np.float64)[keep]
+    return D[near[np.argmax(np.abs(Nn @ D[near].T).mean(axis=0))]]
 
 
 def estimate_oriented_normals(points: np.ndarray, *, sensor: np.ndarray | None = None, radius: float = 0.03,
@@ -127,7 +137,7 @@ def estimate_oriented_normals(points: np.ndarray, *, sensor: np.ndarray | None =
 
     sub = voxel_subsample(P, int(max_orient_points))
     Ps = P[sub]
-    d = view_direction(Ps, max_points=len(Ps))
+    d = view_direction(Ps, max_points=len(Ps), normals=N[sub])
     if d is not None:
         # a single view: every visible surface faces it; the shape says from which side
         N *= np.where(N @ d < 0, -1.0, 1.0)[:, None]
