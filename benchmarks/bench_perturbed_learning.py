@@ -17,9 +17,11 @@ exact meshes give about 7.6 mm held out, the torso not yet split into its parts)
 
 Each training mesh is perturbed independently (the template, pose_000, too), written as PLY and
 read back with :func:`scape_core.model.load_registered_meshes` (so re-triangulated meshes take the
-template's faces, as with real data). Every model then fits each held-out pose and the template
-pose UNPERTURBED (:func:`scape_core.model.fit_pose`): the per-vertex error against the truth, mean
-and p95 in mm, with the ratio to the exact model. Also printed: the spread the perturbation made,
+template's faces, as with real data). Each set is learned twice: with the per-instance scale
+(``instance_scale``, the default) and, as the baseline, with the plain regression. Every model
+then fits each held-out pose and the template pose UNPERTURBED (:func:`scape_core.model.fit_pose`):
+the per-vertex error against the truth, mean and p95 in mm, with the ratio to the exact meshes'
+model of the same regression. Also printed: the spread the perturbation made,
 as the 5th / 95th percentile of the edge-length ratio between each training mesh and the template
 (median over meshes; the exact row is the pose alone), the share of faces re-cut, and the area's
 standard deviation relative to the unperturbed meshes.
@@ -52,7 +54,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     from scape_core.io.mesh import save_ply
     from scape_core.model.registered_meshes import load_registered_meshes
-    from scape_core.model.scape_model import fit_pose, learn_pose_model
+    from scape_core.model.scape_model import PoseLearningSettings, fit_pose, learn_pose_model
     from scape_sim.perturb import (
         NONE,
         RIGID_ONLY,
@@ -90,29 +92,39 @@ def main(argv: list[str] | None = None) -> list[dict]:
             Xp, Fp, Yp, _ = load_registered_meshes(tmp, Path(tmp) / names[0])
         for k in range(1, len(Yp)):
             spreads.append(edge_ratio_percentiles(Yp[0], Yp[k], F))
-        t0 = time.perf_counter()
-        model = learn_pose_model(Xp, Fp, Yp)
-        t_learn = time.perf_counter() - t0
-        err = np.concatenate([fit_pose(model, Ys[i]).errors for i in held]) * 1e3
-        tpl = fit_pose(model, Ys[0]).errors * 1e3
         sp = np.median(np.array(spreads), axis=0)
-        rows.append({"config": label, "heldout_mean_mm": float(err.mean()), "heldout_p95_mm": float(np.percentile(err, 95)),
-                     "template_mean_mm": float(tpl.mean()), "template_p95_mm": float(np.percentile(tpl, 95)),
-                     "edge_p5": float(sp[0]), "edge_p95": float(sp[1]), "recut": float(np.mean(recut[1:] or [0.0])),
-                     "area_sd_pct": float(np.std(areas) * 100), "perturb_s": t_perturb, "learn_s": t_learn})
-        print(f"  {label}: perturbed in {t_perturb:.1f} s, learned in {t_learn:.1f} s", flush=True)
+        for regression, scaled in (("scaled", True), ("plain", False)):
+            t0 = time.perf_counter()
+            model = learn_pose_model(Xp, Fp, Yp, PoseLearningSettings(instance_scale=scaled))
+            t_learn = time.perf_counter() - t0
+            err = np.concatenate([fit_pose(model, Ys[i]).errors for i in held]) * 1e3
+            tpl = fit_pose(model, Ys[0]).errors * 1e3
+            rows.append({"config": label, "regression": regression,
+                         "heldout_mean_mm": float(err.mean()), "heldout_p95_mm": float(np.percentile(err, 95)),
+                         "template_mean_mm": float(tpl.mean()), "template_p95_mm": float(np.percentile(tpl, 95)),
+                         "scale_sd_pct": model.settings["instance_scale"]["sd_percent"],
+                         "edge_p5": float(sp[0]), "edge_p95": float(sp[1]), "recut": float(np.mean(recut[1:] or [0.0])),
+                         "area_sd_pct": float(np.std(areas) * 100), "perturb_s": t_perturb, "learn_s": t_learn})
+            print(f"  {label}, {regression} regression: perturbed in {t_perturb:.1f} s, learned in {t_learn:.1f} s",
+                  flush=True)
 
-    base = rows[0]
+    base = {r["regression"]: r for r in rows if r["config"] == "exact"}
     print(f"\npose model learned from {len(train)} meshes ({len(X)} vertices), {len(held)} held-out poses "
           f"{held.tolist()} and the template pose fitted unperturbed; errors per vertex vs the truth")
-    print(f"  {'training meshes':<27} {'held mean':>9} {'held p95':>9} {'mean/exact':>10} {'tpl mean':>9} "
-          f"{'tpl p95':>8} {'tpl/exact':>9} {'edge p5':>8} {'edge p95':>8} {'re-cut':>7} {'area sd':>8}")
+    print(f"  {'training meshes':<27} {'regression':<10} {'held mean':>9} {'held p95':>9} {'mean/exact':>10} "
+          f"{'tpl mean':>9} {'tpl p95':>8} {'tpl/exact':>9} {'scale sd':>8} {'edge p5':>8} {'edge p95':>8} "
+          f"{'re-cut':>7} {'area sd':>8}")
     for r in rows:
-        print(f"  {r['config']:<27} {r['heldout_mean_mm']:>9.2f} {r['heldout_p95_mm']:>9.2f} "
-              f"{r['heldout_mean_mm'] / base['heldout_mean_mm']:>10.2f} {r['template_mean_mm']:>9.2f} "
-              f"{r['template_p95_mm']:>8.2f} {r['template_mean_mm'] / base['template_mean_mm']:>9.2f} "
-              f"{r['edge_p5']:>8.3f} {r['edge_p95']:>8.3f} {100 * r['recut']:>6.1f}% {r['area_sd_pct']:>7.2f}%")
-    print("  errors in mm; edge p5 / p95: edge-length ratio of each training mesh to the template (median over meshes;")
+        b = base[r["regression"]]
+        print(f"  {r['config']:<27} {r['regression']:<10} {r['heldout_mean_mm']:>9.2f} {r['heldout_p95_mm']:>9.2f} "
+              f"{r['heldout_mean_mm'] / b['heldout_mean_mm']:>10.2f} {r['template_mean_mm']:>9.2f} "
+              f"{r['template_p95_mm']:>8.2f} {r['template_mean_mm'] / b['template_mean_mm']:>9.2f} "
+              f"{r['scale_sd_pct']:>7.2f}% {r['edge_p5']:>8.3f} {r['edge_p95']:>8.3f} {100 * r['recut']:>6.1f}% "
+              f"{r['area_sd_pct']:>7.2f}%")
+    print("  regression: scaled = one isotropic scale per training mesh beside the regression (the default),")
+    print("  plain = the regression alone (the baseline); scale sd: the spread of the fitted per-mesh scales")
+    print("  errors in mm; mean/exact and tpl/exact against the exact meshes' model of the same regression;")
+    print("  edge p5 / p95: edge-length ratio of each training mesh to the template (median over meshes;")
     print("  the exact row is the pose alone); re-cut: share of faces differing from the template's;")
     print("  area sd: standard deviation of each mesh's area over its unperturbed area")
     print("  real registered data (one person): edge p5 / p95 about 0.75 / 1.45 between poses, area sd 1.3 %, "

@@ -172,8 +172,9 @@ def test_non_finite_learned_arrays_raise_and_are_never_saved(arms, arm_files, tm
     import scape_core.model.shape_model as shape_mod
 
     X, F, Ys = arms
-    real_fit = sm_mod.fit_regression
-    monkeypatch.setattr(sm_mod, "fit_regression", lambda *a, **k: real_fit(*a, **k) * np.nan)
+    real_fit = sm_mod.fit_scaled_regression
+    monkeypatch.setattr(sm_mod, "fit_scaled_regression",
+                        lambda *a, **k: (lambda A, scales: (A * np.nan, scales))(*real_fit(*a, **k)))
     with pytest.raises(InputError, match=r"regression coefficients have \d+ of \d+ values NaN.*ridge"):
         learn_pose_model(X, F, Ys, PoseLearningSettings(n_parts=2), where="arms")
     monkeypatch.undo()

@@ -183,13 +183,18 @@ def test_synthesize_accepts_joint_twists(learned):
     assert np.abs(V1 - V2).max() < 1e-9
 
 
-def test_regression_is_exact_for_linear_data():
-    rng = np.random.default_rng(3)
-    N, m, J = 20, 30, 4
+def _twists_and_joints(rng, N=20, m=30, J=4):
+    """Random joint twists (N, J, 3) and triangle joints (m, 2) for regression tests."""
     tw = rng.normal(scale=0.5, size=(N, J, 3))
     tj = np.stack([rng.integers(0, J, m), rng.integers(0, J, m)], axis=1)
     tj[:, 1] = (tj[:, 0] + 1) % J
-    A_true = rng.normal(size=(m, 9, 7))
+    return tw, tj
+
+
+def test_regression_is_exact_for_linear_data():
+    rng = np.random.default_rng(3)
+    tw, tj = _twists_and_joints(rng)
+    A_true = rng.normal(size=(len(tj), 9, 7))
     Q = predict_deformations(A_true, tw, tj)
     A = fit_regression(Q, tw, tj, ridge=0.0)
     assert np.allclose(A, A_true, atol=1e-8)
@@ -459,3 +464,45 @@ def test_registered_pose_model_scenario_end_to_end(tmp_path):
     assert m["registered.template_pose_mean_mm"] < 3.0                       # 1.6 mm at seed 0
     assert m["registered.heldout_scape_mean_mm"] < m["registered.heldout_rigid_mean_mm"]
     assert m["heldout_scape_mean_mm"] > 0                                    # the oracle, unchanged names
+
+
+def test_scaled_regression_recovers_each_instance_scale():
+    from scape_core.model.pose_model import fit_scaled_regression
+
+    rng = np.random.default_rng(3)
+    tw, tj = _twists_and_joints(rng)
+    A_true = 0.1 * rng.normal(size=(len(tj), 9, 7))
+    A_true[:, :, 6] += np.eye(3).ravel()
+    s = 1 + 0.02 * rng.normal(size=len(tw))
+    Q = s[:, None, None, None] * predict_deformations(A_true, tw, tj)
+    g = np.exp(np.log(s).mean())
+    A, scales = fit_scaled_regression(Q, tw, tj, ridge=0.0)
+    assert np.abs(scales - s / g).max() < 1e-5
+    assert np.abs(A - g * A_true).max() < 1e-5
+    # the plain regression cannot separate them
+    assert np.abs(fit_regression(Q, tw, tj, ridge=0.0) - g * A_true).max() > 1e-3
+    with pytest.raises(InputError, match="per-instance scales do not converge"):
+        fit_scaled_regression(np.zeros_like(Q), tw, tj)
+    with pytest.raises(InputError, match="at least"):
+        fit_scaled_regression(Q[: MIN_POSES - 1], tw[: MIN_POSES - 1], tj)
+
+
+def test_each_mesh_own_size_stays_out_of_the_pose_model(learned):
+    """Meshes of one person that differ in size (as registrations do): the per-instance scale
+    finds each one's size, and the model reconstructs the unscaled template pose better than the
+    plain regression does."""
+    from scape_core.model.scape_model import PoseLearningSettings
+
+    X, F, Ys = learned["X"], learned["F"], learned["Ys"]
+    rng = np.random.default_rng(5)
+    f = np.r_[1.0, 1 + 0.02 * rng.normal(size=len(Ys) - 1)]
+    Yf = np.stack([c + fi * (Y - c) for Y, fi in zip(Ys, f) for c in [Y.mean(axis=0)]])
+    scaled = learn_pose_model(X, F, Yf)
+    found = np.array(scaled.settings["instance_scale"]["scales"])
+    rel = f / np.exp(np.log(f).mean())
+    # within a quarter of the 2 % spread applied (the poses' own soft tissue changes size a little too)
+    assert np.abs(found - rel).max() < 0.005, (found, rel)
+    assert np.corrcoef(found, rel)[0, 1] > 0.95
+    plain = learn_pose_model(X, F, Yf, PoseLearningSettings(instance_scale=False))
+    assert plain.settings["instance_scale"]["sd_percent"] == 0.0
+    assert fit_pose(scaled, Ys[0]).mean_error < fit_pose(plain, Ys[0]).mean_error

@@ -73,3 +73,19 @@ def test_the_order_check_measures_chords_not_stretch():
     assert med > 5
     assert same_topology(X, F, V, F) is True
     assert same_topology(X, F, V, _flip_edges(V, F, 0.5, 3)) is False
+
+
+def test_the_order_check_compares_each_edge_with_itself():
+    """A body's edges vary in length (short on the face and hands, long on the legs): a re-cut mesh
+    of such a surface, in the template's order, passes however long its long edges are."""
+    m = trimesh.creation.icosphere(subdivisions=3)
+    X = np.asarray(m.vertices)
+    F = np.asarray(m.faces, np.int64)
+    z = X[:, 2]
+    X[:, :2] *= np.where(z > 0, 1.0, 0.15)[:, None]          # a thin lower half: short edges there
+    X[:, 2] = np.where(z > 0, 6 * z, z)                       # a long upper half: long edges there
+    V = 1.1 * X
+    FV = _flip_edges(V, F, 0.3, 1)
+    med, p95 = edge_ratio_spread(X, F, V, FV)
+    assert 0.5 < med < 1.5 and p95 < 2.5
+    assert same_topology(X, F, V, FV) is False                # accepted, with the template's faces

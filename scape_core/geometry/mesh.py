@@ -63,21 +63,30 @@ def unique_edges(F: np.ndarray) -> np.ndarray:
 
 
 #: a mesh lists the template's vertices in the template's order when the template's edges, measured
-#: on it, are at most this many times its own median edge length (median) and (95th percentile):
-#: registrations stretch skin edges by 0.75-1.45 (5th/95th percentiles, real data); a permuted
-#: vertex order turns edges into chords across the body, tens of edge lengths long
+#: on it, are at most this many times their length in the template (median) and (95th percentile),
+#: the meshes' sizes divided out (:func:`edge_ratio_spread`): registrations stretch skin edges by
+#: 0.75-1.45 (5th/95th percentiles, real data); a permuted vertex order turns edges into chords
+#: across the body, tens of edge lengths long
 SHARED_ORDER_MEDIAN, SHARED_ORDER_P95 = 2.0, 5.0
 
 
 def edge_ratio_spread(X: np.ndarray, F: np.ndarray, V: np.ndarray, FV: np.ndarray) -> tuple[float, float]:
-    """(median, 95th percentile) of the lengths of ``X``'s edges (faces F) measured between the same
-    vertex ids of ``V``, in units of ``V``'s own median edge length (faces FV). About 1 when V lists
-    the same surface points as X in the same order (whatever V's triangulation, pose or scale)."""
+    """(median, 95th percentile) over ``X``'s edges (faces F) of each edge's length measured between
+    the same vertex ids of ``V``, over its length in X, in units of the meshes' relative size (V's
+    median edge length, faces FV, over X's). About 1 when V lists the same surface points as X in
+    the same order, whatever V's triangulation, pose or scale (a pose or a registration stretches
+    edges by tens of percent); chords across the body, far above 1, when it does not. Each edge is
+    compared with itself, so a mesh whose edges vary in length (short on the face, long on the
+    legs) measures about 1 too."""
     own = np.linalg.norm(np.diff(V[unique_edges(FV)], axis=1)[:, 0], axis=1)
-    scale = float(np.median(own)) if len(own) else 0.0
+    E = unique_edges(F)
+    ref = np.linalg.norm(np.diff(X[E], axis=1)[:, 0], axis=1)
+    scale = float(np.median(own) / np.median(ref)) if len(own) and len(ref) and np.median(ref) > 0 else 0.0
     if not scale > 0:
         return float("inf"), float("inf")
-    r = np.linalg.norm(np.diff(V[unique_edges(F)], axis=1)[:, 0], axis=1) / scale
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.linalg.norm(np.diff(V[E], axis=1)[:, 0], axis=1) / (scale * ref)
+    r = np.where(np.isfinite(r), r, np.inf)
     return float(np.median(r)), float(np.percentile(r, 95))
 
 

@@ -29,6 +29,21 @@ and for each of Q's 9 entries ``q^i_k,lm = a_k,lm . f^i``. The ridge regulariser
 twist coefficients of triangles whose joints barely move in the data (twist spread below about
 sqrt(ridge) rad) toward the mean Q. Triangles that share a joint pair share the features, so
 the fit is one 7x7 solve per joint pair with 9 x (triangles) right-hand sides.
+
+**Per-instance scale** (:func:`fit_scaled_regression`, the default of learning): registered
+meshes of one person differ in size by about a percent for reasons that have nothing to do with
+the pose (the registration, breathing, the scanner's calibration). Fitted as they are, those
+sizes leak into the twist coefficients and the constant (a handful of poses cannot tell a joint's
+twist from a mesh that happens to be larger). The regression therefore models
+
+    Q^i_k = s_i (a_k . f^i),   geometric mean of the s_i = 1,
+
+one isotropic scale s_i per instance. A few Gauss-Newton rounds find the scales: linearised as
+Q^i_k / s_i ~ (1 + d_i) C_k + a_k . f^i (C the mean deformation), the regression is eliminated in
+closed form per joint pair and the N relative steps d solve one N x N system, each triangle
+weighted by its area; the regression is then fitted to Q^i / s_i. (Alternating the two fits instead converges slowly: the regression takes
+up part of every scale.) The model predicts bodies at the instances' mean size; the scales say how
+far each instance was from it.
 """
 
 from __future__ import annotations
@@ -170,11 +185,8 @@ def fit_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ri
         raise InputError(f"the pose regression needs at least {MIN_POSES} poses (7 coefficients per entry), got {N}")
     q = Q.reshape(N, m, 9)
     A = np.empty((m, 9, N_FEATURES))
-    pair_key = tri_joints[:, 0] * (tri_joints.max() + 1) + tri_joints[:, 1]
-    keys, inv = np.unique(pair_key, return_inverse=True)
     reg = ridge * N * np.diag([1.0] * 6 + [0.0])
-    for g in range(len(keys)):  # one 7x7 system per joint pair (tens), vectorised over its triangles
-        tri = np.flatnonzero(inv == g)
+    for tri in _joint_pair_groups(tri_joints):  # one 7x7 system per joint pair (tens), over its triangles
         f = features(twists, tri_joints[tri[:1]])[:, 0, :]              # (N, 7)
         M = f.T @ f + reg
         rhs = np.einsum("if,ikp->fkp", f, q[:, tri])                    # (7, |g|, 9)
@@ -187,6 +199,78 @@ def fit_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ri
                              f"(--ridge) or poses that move those joints") from None
         A[tri] = sol.transpose(1, 2, 0)
     return A
+
+
+#: Gauss-Newton rounds of :func:`fit_scaled_regression` (each gains about 30x in the scales).
+SCALE_ROUNDS = 3
+
+
+def fit_scaled_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge: float = 1e-4,
+                          areas: np.ndarray | None = None,
+                          rounds: int = SCALE_ROUNDS) -> tuple[np.ndarray, np.ndarray]:
+    """The regression with one isotropic scale per instance (module docstring, "Per-instance scale").
+
+    Q (N, m, 3, 3), twists (N, J, 3) rad, tri_joints (m, 2), ``ridge`` as :func:`fit_regression`;
+    ``areas`` (m,) m^2, the template's triangle areas, weight each triangle in the scales (default
+    1 each; learning passes them: a body's size is its big triangles', not the many small ones of
+    face and hands, whose shape sliding distorts most) -> (a (m, 9, 7), scales (N,)): the
+    regression at the instances' mean size and each instance's scale relative to it (geometric
+    mean 1). InputError as :func:`fit_regression`, or when a scale
+    step comes out at or below -100 % (deformations that are not a body's)."""
+    N = len(Q)
+    if N < MIN_POSES:
+        raise InputError(f"the pose regression needs at least {MIN_POSES} poses (7 coefficients per entry), got {N}")
+    log_s = np.zeros(N)
+    for _ in range(rounds):
+        delta = _scale_step(Q / np.exp(log_s)[:, None, None, None], twists, tri_joints, ridge, areas)
+        if not (np.isfinite(delta).all() and (delta > -1).all()):
+            step = f"{float(np.nanmin(delta)):.3g}" if np.isfinite(delta).any() else "NaN"
+            raise InputError(f"pose regression: the per-instance scales do not converge (a scale step of {step}); "
+                             f"the meshes' deformations are not a body's")
+        log_s += np.log1p(delta)
+        log_s -= log_s.mean()
+    scales = np.exp(log_s)
+    return fit_regression(Q / scales[:, None, None, None], twists, tri_joints, ridge), scales
+
+
+def _scale_step(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge: float,
+                areas: np.ndarray | None = None) -> np.ndarray:
+    """One Gauss-Newton step (N,) of the relative scales, mean 0: Q^i_k ~ (1 + d_i) C_k + a_k . f^i,
+    C the mean deformation over the instances, the regression a eliminated in closed form per
+    joint pair (its residual projector Pi_g = I - F (F^T F + ridge N)^-1 F^T, N x N), so that
+    (sum_g |C_g|^2 Pi_g) d = sum_g Pi_g (C_g . q_g), each triangle's term weighted by its area."""
+    N, m = Q.shape[:2]
+    q = Q.reshape(N, m, 9)
+    C = q.mean(axis=0)                                                  # (m, 9)
+    a = np.ones(m) if areas is None else np.asarray(areas, np.float64)
+    reg = ridge * N * np.diag([1.0] * 6 + [0.0])
+    H, b = np.zeros((N, N)), np.zeros(N)
+    for tri in _joint_pair_groups(tri_joints):
+        f = features(twists, tri_joints[tri[:1]])[:, 0, :]              # (N, 7)
+        try:
+            Pi = np.eye(N) - f @ np.linalg.solve(f.T @ f + reg, f.T)
+        except np.linalg.LinAlgError:
+            j1, j2 = (int(v) for v in tri_joints[tri[0]])
+            raise InputError(f"pose regression: the twists of joints {j1} and {j2} do not vary across the {N} "
+                             f"poses, so their coefficients are undetermined with ridge={ridge:g}; use a ridge > 0 "
+                             f"(--ridge) or poses that move those joints") from None
+        H += (a[tri, None] * C[tri] ** 2).sum() * Pi
+        b += Pi @ np.einsum("kp,ikp->i", a[tri, None] * C[tri], q[:, tri])
+    # Pi annihilates constants (the features have one), so d is defined up to a constant: pin its mean
+    H += np.full((N, N), np.trace(H) / N / N)
+    try:
+        d = np.linalg.solve(H, b)
+    except np.linalg.LinAlgError:
+        d = np.full(N, np.nan)  # no deformation to scale (all zero): the caller raises
+    return d - d.mean()
+
+
+def _joint_pair_groups(tri_joints: np.ndarray) -> list[np.ndarray]:
+    """The triangles (index arrays) that share a joint pair, so share the regression's features."""
+    pair_key = tri_joints[:, 0] * (tri_joints.max() + 1) + tri_joints[:, 1]
+    _, inv = np.unique(pair_key, return_inverse=True)
+    order = np.argsort(inv, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(inv[order])) + 1)
 
 
 def predict_deformations(A: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray) -> np.ndarray:

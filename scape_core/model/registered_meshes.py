@@ -72,7 +72,7 @@ def same_topology(X: np.ndarray, F: np.ndarray, V: np.ndarray, FV: np.ndarray, w
     med, p95 = edge_ratio_spread(X, F, V, FV)
     if not (med <= SHARED_ORDER_MEDIAN and p95 <= SHARED_ORDER_P95):
         raise InputError(f"{where}: its faces differ from {template}'s and so does its vertex order: the template's "
-                         f"edges measured on it are {med:.1f} (median) and {p95:.1f} (95th percentile) of its own "
-                         f"edge lengths, expected at most {SHARED_ORDER_MEDIAN:g} and {SHARED_ORDER_P95:g} "
+                         f"edges measured on it are {med:.1f} (median) and {p95:.1f} (95th percentile) times their "
+                         f"length in the template (sizes divided out), expected at most {SHARED_ORDER_MEDIAN:g} and {SHARED_ORDER_P95:g} "
                          f"(meshes must be in correspondence: vertex i is the same body point in every mesh)")
     return False

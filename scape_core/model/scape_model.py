@@ -31,7 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from scape_core.errors import InputError
-from scape_core.geometry.mesh import check_triangles
+from scape_core.geometry.mesh import check_triangles, triangle_areas
 from scape_core.settings_groups import check_int, check_number
 from scape_core.validate import check_learned, check_output_file
 from scape_core.io.adapters import vertex_array
@@ -43,6 +43,7 @@ from scape_core.model.pose_model import (
     estimate_deformations,
     features,
     fit_regression,
+    fit_scaled_regression,
     predict_deformations,
     triangle_joints,
 )
@@ -410,7 +411,9 @@ class PoseLearningSettings:
 
     n_parts: rigid parts (16); n_patches, potts, em_iterations, joint_ridge (rad^2), seed: skeleton;
     smoothness (w_s / h^2), identity_weight (eps / h^2): Q estimation; ridge (rad^2): regression;
-    prior_min_sd_deg: the floor on every direction's SD in the learned pose prior
+    instance_scale: fit one isotropic scale per mesh beside the regression (default True; False is
+    the plain regression, where each mesh's own size leaks into the model:
+    :func:`~scape_core.model.pose_model.fit_scaled_regression`); prior_min_sd_deg: the floor on every direction's SD in the learned pose prior
     (:mod:`scape_core.model.pose_prior`, the model's ``pose_prior``).
     """
 
@@ -423,6 +426,7 @@ class PoseLearningSettings:
     smoothness: float = 0.1
     identity_weight: float = 1e-4
     ridge: float = 1e-4
+    instance_scale: bool = True
     prior_min_sd_deg: float = 3.0
 
     def __post_init__(self) -> None:
@@ -430,7 +434,7 @@ class PoseLearningSettings:
         finite number in its range: n_parts >= 2 (the regression needs a joint), n_patches >= 1,
         em_iterations >= 0, seed >= 0 (integers); potts, smoothness, ridge >= 0; joint_ridge and
         identity_weight > 0 (they keep the joint and Q solves positive definite);
-        0 < prior_min_sd_deg <= 180."""
+        0 < prior_min_sd_deg <= 180; instance_scale a bool."""
         flags = {"n_parts": "--parts", "seed": "--seed", "smoothness": "--smoothness", "ridge": "--ridge"}
 
         def w(name: str) -> str:
@@ -445,6 +449,8 @@ class PoseLearningSettings:
         check_number(w("smoothness"), self.smoothness, 0.0)
         check_number(w("identity_weight"), self.identity_weight, 0.0, low_open=True)
         check_number(w("ridge"), self.ridge, 0.0)
+        if not isinstance(self.instance_scale, bool):
+            raise InputError(f"{w('instance_scale')} must be true or false, got {self.instance_scale!r}")
         check_number(w("prior_min_sd_deg"), self.prior_min_sd_deg, 0.0, low_open=True, high=180.0)
 
 
@@ -498,7 +504,10 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     if progress:
         progress(2, 3, steps[2])
     tj = triangle_joints(skel, X, F)
-    A = fit_regression(Q, skel.joint_twists(R), tj, s.ridge)
+    if s.instance_scale:
+        A, scales = fit_scaled_regression(Q, skel.joint_twists(R), tj, s.ridge, areas=triangle_areas(X, F))
+    else:
+        A, scales = fit_regression(Q, skel.joint_twists(R), tj, s.ridge), np.ones(len(Ys))
     check_learned(where, "regression coefficients", A,
                    f"ridge={s.ridge:g} leaves the twist regression singular or overflows")
     prior = learn_pose_prior(R, skel.part_parent, s.prior_min_sd_deg)
@@ -510,6 +519,8 @@ def learn_pose_model(X: np.ndarray, F: np.ndarray, Ys: np.ndarray,
     info = {
         "learning": {k: getattr(s, k) for k in s.__dataclass_fields__},
         "n_instances": int(len(Ys)),
+        "instance_scale": {"sd_percent": round(float(np.std(scales) * 100), 4),
+                           "scales": [round(float(v), 6) for v in scales]},
         "skeleton": {"part_sizes": list(sdiag.part_sizes), "potts_lambda_m2": sdiag.potts_lambda,
                      "em_iterations": sdiag.em_iterations,
                      "largest_patch_rotation_deg": round(sdiag.largest_patch_rotation_deg, 3),
