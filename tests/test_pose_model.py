@@ -112,7 +112,7 @@ def learned(tmp_path_factory):
     assert res.exit_code == 0, res.output
     X, F, Ys, names = load_registered_meshes(out / "pose")
     return {"dir": out, "model_path": model_path, "model": ScapeModel.load(model_path), "X": X, "F": F, "Ys": Ys,
-            "names": names}
+            "names": names, "output": res.output}
 
 
 def test_skeleton_agrees_with_the_ground_truth_parts(learned):
@@ -485,6 +485,13 @@ def test_scaled_regression_recovers_each_instance_scale():
         fit_scaled_regression(np.zeros_like(Q), tw, tj)
     with pytest.raises(InputError, match="at least"):
         fit_scaled_regression(Q[: MIN_POSES - 1], tw[: MIN_POSES - 1], tj)
+
+
+def test_learn_pose_says_how_the_mesh_sizes_vary(learned):
+    m = learned["model"]
+    sc = np.asarray(m.settings["instance_scale"]["scales"])
+    assert len(sc) == N_POSES and abs(np.log(sc).mean()) < 1e-6          # geometric mean 1 (6 digits kept)
+    assert f"mesh sizes beside the pose: standard deviation {100 * np.std(sc):.2f} %" in learned["output"]
 
 
 def test_each_mesh_own_size_stays_out_of_the_pose_model(learned):

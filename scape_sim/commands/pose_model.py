@@ -49,6 +49,11 @@ def learn_pose(
     s = model.settings["seconds"]
     sk = model.settings["skeleton"]
     n_warn = len(sk.get("warnings", []))
+    sc = np.asarray(model.settings["instance_scale"]["scales"])
+    far = int(np.argmax(np.abs(np.log(sc))))
+    typer.echo(f"mesh sizes beside the pose: standard deviation {100 * np.std(sc):.2f} %, farthest {names[far]} "
+               f"({100 * (sc[far] - 1):+.2f} %; each mesh's scale is in the model's settings, instance_scale)",
+               err=True)
     typer.echo(
         f"wrote {out}: {model.n_parts} parts, {model.n_joints} joints, learned from {len(Ys)} meshes in "
         f"{s['total']:.1f} s (skeleton {s['skeleton']:.1f}, Q {s['deformations']:.1f}, regression "
