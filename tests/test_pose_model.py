@@ -485,6 +485,11 @@ def test_scaled_regression_recovers_each_instance_scale():
         fit_scaled_regression(np.zeros_like(Q), tw, tj)
     with pytest.raises(InputError, match="at least"):
         fit_scaled_regression(Q[: MIN_POSES - 1], tw[: MIN_POSES - 1], tj)
+    still = tw.copy()
+    still[:, tj[0, 0]] = 0.0                                  # a joint that never moves, no ridge
+    for fit in (fit_regression, fit_scaled_regression):
+        with pytest.raises(InputError, match=r"twists of joints \d+ and \d+ do not vary .*--ridge"):
+            fit(Q, still, tj, ridge=0.0)
 
 
 def test_learn_pose_says_how_the_mesh_sizes_vary(learned):

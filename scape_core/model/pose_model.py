@@ -41,9 +41,9 @@ twist from a mesh that happens to be larger). The regression therefore models
 one isotropic scale s_i per instance. A few Gauss-Newton rounds find the scales: linearised as
 Q^i_k / s_i ~ (1 + d_i) C_k + a_k . f^i (C the mean deformation), the regression is eliminated in
 closed form per joint pair and the N relative steps d solve one N x N system, each triangle
-weighted by its area; the regression is then fitted to Q^i / s_i. (Alternating the two fits instead converges slowly: the regression takes
-up part of every scale.) The model predicts bodies at the instances' mean size; the scales say how
-far each instance was from it.
+weighted by its area; the regression is then fitted to Q^i / s_i. (Alternating the two fits
+instead converges slowly: the regression takes up part of every scale.) The model predicts
+bodies at the instances' mean size; the scales say how far each instance was from it.
 """
 
 from __future__ import annotations
@@ -193,10 +193,7 @@ def fit_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ri
         try:
             sol = np.linalg.solve(M, rhs.reshape(N_FEATURES, -1)).reshape(N_FEATURES, len(tri), 9)
         except np.linalg.LinAlgError:
-            j1, j2 = (int(v) for v in tri_joints[tri[0]])
-            raise InputError(f"pose regression: the twists of joints {j1} and {j2} do not vary across the {N} "
-                             f"poses, so their coefficients are undetermined with ridge={ridge:g}; use a ridge > 0 "
-                             f"(--ridge) or poses that move those joints") from None
+            raise _undetermined(tri_joints[tri[0]], N, ridge) from None
         A[tri] = sol.transpose(1, 2, 0)
     return A
 
@@ -215,8 +212,8 @@ def fit_scaled_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndar
     1 each; learning passes them: a body's size is its big triangles', not the many small ones of
     face and hands, whose shape sliding distorts most) -> (a (m, 9, 7), scales (N,)): the
     regression at the instances' mean size and each instance's scale relative to it (geometric
-    mean 1). InputError as :func:`fit_regression`, or when a scale
-    step comes out at or below -100 % (deformations that are not a body's)."""
+    mean 1). InputError as :func:`fit_regression`, or when a scale step comes out at or below
+    -100 % or not finite (deformations that are not a body's)."""
     N = len(Q)
     if N < MIN_POSES:
         raise InputError(f"the pose regression needs at least {MIN_POSES} poses (7 coefficients per entry), got {N}")
@@ -250,10 +247,7 @@ def _scale_step(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge
         try:
             Pi = np.eye(N) - f @ np.linalg.solve(f.T @ f + reg, f.T)
         except np.linalg.LinAlgError:
-            j1, j2 = (int(v) for v in tri_joints[tri[0]])
-            raise InputError(f"pose regression: the twists of joints {j1} and {j2} do not vary across the {N} "
-                             f"poses, so their coefficients are undetermined with ridge={ridge:g}; use a ridge > 0 "
-                             f"(--ridge) or poses that move those joints") from None
+            raise _undetermined(tri_joints[tri[0]], N, ridge) from None
         H += (a[tri, None] * C[tri] ** 2).sum() * Pi
         b += Pi @ np.einsum("kp,ikp->i", a[tri, None] * C[tri], q[:, tri])
     # Pi annihilates constants (the features have one), so d is defined up to a constant: pin its mean
@@ -263,6 +257,14 @@ def _scale_step(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge
     except np.linalg.LinAlgError:
         d = np.full(N, np.nan)  # no deformation to scale (all zero): the caller raises
     return d - d.mean()
+
+
+def _undetermined(pair: np.ndarray, N: int, ridge: float) -> InputError:
+    """The error for a joint pair (2,) whose twists do not vary enough across N poses to fit."""
+    j1, j2 = (int(v) for v in pair)
+    return InputError(f"pose regression: the twists of joints {j1} and {j2} do not vary across the {N} poses, so "
+                      f"their coefficients are undetermined with ridge={ridge:g}; use a ridge > 0 (--ridge) or poses "
+                      f"that move those joints")
 
 
 def _joint_pair_groups(tri_joints: np.ndarray) -> list[np.ndarray]:
