@@ -104,7 +104,7 @@ def invoke(*args: str):
     ("ridge", math.nan), ("ridge", math.inf), ("ridge", -1e-4), ("smoothness", math.nan), ("smoothness", -1.0),
     ("n_parts", 1), ("n_parts", 2.5), ("n_parts", True), ("seed", -1), ("seed", 1.5), ("potts", -0.5),
     ("joint_ridge", 0.0), ("identity_weight", 0.0), ("prior_min_sd_deg", 0.0), ("em_iterations", -1),
-    ("n_patches", 0),
+    ("n_patches", 0), ("instance_scale", "yes"), ("instance_scale", 1),
 ])
 def test_pose_learning_settings_refuse_bad_values(field, value):
     with pytest.raises(InputError, match=rf"PoseLearningSettings\.{field}"):

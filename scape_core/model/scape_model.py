@@ -413,8 +413,9 @@ class PoseLearningSettings:
     smoothness (w_s / h^2), identity_weight (eps / h^2): Q estimation; ridge (rad^2): regression;
     instance_scale: fit one isotropic scale per mesh beside the regression (default True; False is
     the plain regression, where each mesh's own size leaks into the model:
-    :func:`~scape_core.model.pose_model.fit_scaled_regression`); prior_min_sd_deg: the floor on every direction's SD in the learned pose prior
-    (:mod:`scape_core.model.pose_prior`, the model's ``pose_prior``).
+    :func:`~scape_core.model.pose_model.fit_scaled_regression`); prior_min_sd_deg: the floor on
+    every direction's SD in the learned pose prior (:mod:`scape_core.model.pose_prior`, the
+    model's ``pose_prior``).
     """
 
     n_parts: int = 16
