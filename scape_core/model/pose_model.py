@@ -219,7 +219,7 @@ def fit_scaled_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndar
         raise InputError(f"the pose regression needs at least {MIN_POSES} poses (7 coefficients per entry), got {N}")
     log_s = np.zeros(N)
     for _ in range(rounds):
-        delta = _scale_step(Q / np.exp(log_s)[:, None, None, None], twists, tri_joints, ridge, areas)
+        delta = _scale_step(Q, np.exp(log_s), twists, tri_joints, ridge, areas)
         if not (np.isfinite(delta).all() and (delta > -1).all()):
             step = f"{float(np.nanmin(delta)):.3g}" if np.isfinite(delta).any() else "NaN"
             raise InputError(f"pose regression: the per-instance scales do not converge (a scale step of {step}); "
@@ -230,15 +230,17 @@ def fit_scaled_regression(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndar
     return fit_regression(Q / scales[:, None, None, None], twists, tri_joints, ridge), scales
 
 
-def _scale_step(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge: float,
+def _scale_step(Q: np.ndarray, scales: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge: float,
                 areas: np.ndarray | None = None) -> np.ndarray:
-    """One Gauss-Newton step (N,) of the relative scales, mean 0: Q^i_k ~ (1 + d_i) C_k + a_k . f^i,
-    C the mean deformation over the instances, the regression a eliminated in closed form per
-    joint pair (its residual projector Pi_g = I - F (F^T F + ridge N)^-1 F^T, N x N), so that
-    (sum_g |C_g|^2 Pi_g) d = sum_g Pi_g (C_g . q_g), each triangle's term weighted by its area."""
+    """One Gauss-Newton step (N,) of the relative scales of q = Q / scales (N,), mean 0:
+    q^i_k ~ (1 + d_i) C_k + a_k . f^i, C the mean of q over the instances, the regression a
+    eliminated in closed form per joint pair (its residual projector Pi_g = I - F (F^T F + ridge N)^-1
+    F^T, N x N), so that (sum_g |C_g|^2 Pi_g) d = sum_g Pi_g (C_g . q_g), each triangle's term
+    weighted by its area. Q is divided group by group, never copied whole."""
     N, m = Q.shape[:2]
-    q = Q.reshape(N, m, 9)
-    C = q.mean(axis=0)                                                  # (m, 9)
+    Qf = Q.reshape(N, m, 9)
+    inv = 1.0 / np.asarray(scales, np.float64)
+    C = np.einsum("i,ikp->kp", inv, Qf) / N                             # (m, 9)
     a = np.ones(m) if areas is None else np.asarray(areas, np.float64)
     reg = ridge * N * np.diag([1.0] * 6 + [0.0])
     H, b = np.zeros((N, N)), np.zeros(N)
@@ -249,7 +251,7 @@ def _scale_step(Q: np.ndarray, twists: np.ndarray, tri_joints: np.ndarray, ridge
         except np.linalg.LinAlgError:
             raise _undetermined(tri_joints[tri[0]], N, ridge) from None
         H += (a[tri, None] * C[tri] ** 2).sum() * Pi
-        b += Pi @ np.einsum("kp,ikp->i", a[tri, None] * C[tri], q[:, tri])
+        b += Pi @ (inv * np.einsum("kp,ikp->i", a[tri, None] * C[tri], Qf[:, tri]))
     # Pi annihilates constants (the features have one), so d is defined up to a constant: pin its mean
     H += np.full((N, N), np.trace(H) / N / N)
     try:

@@ -73,6 +73,7 @@ def same_topology(X: np.ndarray, F: np.ndarray, V: np.ndarray, FV: np.ndarray, w
     if not (med <= SHARED_ORDER_MEDIAN and p95 <= SHARED_ORDER_P95):
         raise InputError(f"{where}: its faces differ from {template}'s and so does its vertex order: the template's "
                          f"edges measured on it are {med:.1f} (median) and {p95:.1f} (95th percentile) times their "
-                         f"length in the template (sizes divided out), expected at most {SHARED_ORDER_MEDIAN:g} and {SHARED_ORDER_P95:g} "
-                         f"(meshes must be in correspondence: vertex i is the same body point in every mesh)")
+                         f"length in the template (sizes divided out), expected at most {SHARED_ORDER_MEDIAN:g} and "
+                         f"{SHARED_ORDER_P95:g} (meshes must be in correspondence: vertex i is the same body point in "
+                         f"every mesh)")
     return False
