@@ -11,6 +11,7 @@ Shapes: none; never imports scape_sim.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import os
 from typing import Any, Callable
@@ -19,6 +20,20 @@ from typing import Any, Callable
 #: siblings' jobs still running, itself included (a shared ``multiprocessing.Value``, set in the
 #: child right after the fork); None in every other process
 _SIBLINGS: Any = None
+
+
+def one_blas_thread(fn: Callable) -> Callable:
+    """Decorator: run ``fn`` with the BLAS libraries' thread pools limited to one thread
+    (threadpoolctl), for code whose BLAS calls are small (thin least squares, matrix-vector
+    products) while its other cores are busy with its own work (a worker thread, forked
+    processes): after each call OpenBLAS's idle threads spin for a while and take that CPU."""
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 def _cpus() -> int:

@@ -115,3 +115,26 @@ def test_cc_template_side_is_kept_on_the_prepared_template(cc_case):
         correlated_correspondence(V * 1.02, F, P, N, hand, cfg, template=pt)
     r4 = correlated_correspondence(V, F, P, N, hand, cfg)      # no template: recomputed from scratch, same answer
     assert np.array_equal(r1.labels_xyz, r4.labels_xyz)
+
+
+def test_candidate_geodesics_in_chunks_equal_one_undirected_search():
+    """The pairwise term's scan geodesics, found DIJKSTRA_CHUNK sources at a time over the
+    symmetric k-NN graph as directed searches, equal one undirected search from all sources
+    gathered at once (the truncation beyond the limit included)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from scape_core.registration import correspondence as corr
+    from scape_core.geometry.pointcloud import knn_graph
+    from scape_core.registration.correspondence import _candidate_geodesics
+
+    Q = np.random.default_rng(5).uniform(size=(900, 3)) * [0.3, 0.3, 0.05]
+    G = knn_graph(Q, 8, 0.1)
+    sources = np.random.default_rng(6).choice(900, 300, replace=False)
+    rows = np.random.default_rng(7).integers(0, 300, (400, 4))
+    cols = np.random.default_rng(8).integers(0, 900, (400, 4))
+    limit = 0.15
+    D = dijkstra(G, directed=False, indices=sources, limit=limit)
+    expect = D[rows[:, :, None], cols[:, None, :]]
+    assert np.isinf(expect).any() and np.isfinite(expect).any()
+    assert corr.DIJKSTRA_CHUNK < len(sources)                  # several chunks, the last one partial
+    assert np.array_equal(_candidate_geodesics(G, sources, limit, rows, cols), expect)

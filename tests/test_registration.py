@@ -17,7 +17,7 @@ from scape_core.registration.config import (
     RegistrationConfig,
 )
 from scape_core.geometry.mesh import check_template
-from scape_core.registration.pipeline import refine_schedule, register_scan
+from scape_core.registration.pipeline import refine, refine_schedule, register_scan
 from scape_core.registration.prepared import PreparedTemplate, bind_markers
 import functools
 
@@ -640,9 +640,12 @@ def test_stiff_passes_on_the_proxy_end_on_the_full_template(body):
         n_levels = len(cfg.levels.stiffness)
         assert len(lv) == 2 * n_levels + 4
         if coarse:
-            assert len(on_proxy) == 3 and "proxy" in r.times
+            # the first pass (its level schedule) and the first three stiff passes run on the proxy
+            assert on_proxy == lv[:n_levels + 3] and "proxy" in r.times
             share = on_proxy[0]["proxy_vertices"] / len(V)
-            assert on_proxy[0]["stiffness"] == pytest.approx(cfg.passes.stiff_stiffness * share)
+            assert [x["stiffness"] for x in on_proxy[:n_levels]] == \
+                pytest.approx([w * share for w in cfg.levels.stiffness])
+            assert on_proxy[n_levels]["stiffness"] == pytest.approx(cfg.passes.stiff_stiffness * share)
             assert lv[n_levels + 3]["stiffness"] == cfg.passes.stiff_stiffness and "proxy_vertices" not in lv[n_levels + 3]
         else:
             assert not on_proxy
@@ -653,6 +656,10 @@ def test_stiff_passes_on_the_proxy_end_on_the_full_template(body):
                          config=RegistrationConfig(passes=PassSchedule(stiff_passes=2, fine_stiff_passes=1,
                                                                        coarse_vertices=2000, refine_passes=0)))
     assert not any("proxy_vertices" in x for x in r.levels)
+    # a first fit on the proxy needs passes on the proxy to go on from it
+    with pytest.raises(InputError, match="proxy"):
+        refine(V, F, P, N, _markers(F, ids, X), RegistrationConfig(passes=PassSchedule(coarse_vertices=0)), r,
+               first_on_proxy=True)
     for bad in ({"coarse_vertices": 50}, {"fine_stiff_passes": -1}):
         with pytest.raises(InputError, match=next(iter(bad))):
             RegistrationConfig(passes=PassSchedule(**bad))
@@ -747,3 +754,23 @@ def test_cli_register_a_scan_that_covers_nothing_names_the_scan_not_an_output(tm
     assert "s1.ply: Correlated Correspondence accepted no markers" in res.output
     assert "cc.json" not in res.output and not (tmp_path / "out" / "s1.cc.json").exists()
     assert (tmp_path / "out" / "s1.unconverged.ply").exists()
+
+
+def test_concurrent_pairs_and_rotations_equal_the_serial_ones(body):
+    """An ICP iteration's closest-point query runs in a worker thread while the rotations are
+    fitted: the pairs (those beyond the distance limit included) and the rotations are exactly
+    the serial ones."""
+    from scape_core.registration.nonrigid import ArapSolver, data_pairs, pairs_and_rotations
+    from scape_core.registration.scan_input import prepare_scan
+
+    V, F, X, ids = body
+    cfg = RegistrationConfig()
+    scan = prepare_scan(*samples(X, F, seed=3), cfg)
+    arap = ArapSolver(V, F, None, cfg.arap.rotation_smoothing)
+    Y = V + 0.3 * (X - V)
+    for _ in range(2):                                   # the second call reuses the worker thread
+        (ok, dn, nq, p), R = pairs_and_rotations(Y, F, scan, 0.01, cfg, arap)
+        ok0, dn0, nq0, p0 = data_pairs(Y, F, scan, 0.01, cfg)
+        assert ok.any() and not ok.all()
+        for a, b in ((ok, ok0), (dn, dn0), (nq, nq0), (p, p0), (R, arap.rotations(Y))):
+            assert np.array_equal(a, b)

@@ -169,7 +169,7 @@ def _scan_geodesics(pt: PreparedTemplate, Q: np.ndarray, hand_markers: MarkerPai
     G = knn_graph(Q, cfg.sampling.knn, 3.0 * cfg.sampling.voxel)
     tq = cKDTree(Q)
     _, hm_scan = tq.query(hand_markers.targets, workers=-1)
-    g_s_hm = dijkstra(G, directed=False, indices=hm_scan).T     # (S, K)
+    g_s_hm = dijkstra(G, directed=True, indices=hm_scan).T      # (S, K); G is symmetric
     g_s_hm = np.where(np.isfinite(g_s_hm), g_s_hm, 10.0)
     gt_mm = pt.geodesics(hm_vert)[:, hm_vert]
     gs_mm = g_s_hm[hm_scan]
@@ -225,6 +225,33 @@ def _unary(geo: _Geodesics, Q: np.ndarray, QN: np.ndarray, hand_markers: MarkerP
     return cand, np.take_along_axis(Cs, cand, axis=1)
 
 
+#: sources per Dijkstra call in :func:`_candidate_geodesics`: its (sources, S) output stays small
+#: enough to be reused from cache rather than written afresh for every source at once
+DIJKSTRA_CHUNK = 128
+
+
+def _candidate_geodesics(G: sp.csr_matrix, sources: np.ndarray, limit: float, rows: np.ndarray,
+                         cols: np.ndarray) -> np.ndarray:
+    """(E, C, C) scan geodesics (m; inf beyond ``limit``) from source ``sources[rows[e, i]]`` to
+    scan point ``cols[e, j]``, over the symmetric graph G (S, S) (:func:`knn_graph`'s, so its
+    shortest paths are run as directed ones: the same distances without a transposed copy).
+    The sources run :data:`DIJKSTRA_CHUNK` at a time, each chunk's rows gathered at once."""
+    E, C = rows.shape
+    out = np.empty((E * C, C))
+    r = rows.ravel()
+    order = np.argsort(r, kind="stable")
+    bounds = np.searchsorted(r[order], np.arange(0, len(sources) + DIJKSTRA_CHUNK, DIJKSTRA_CHUNK))
+    e_of = np.repeat(np.arange(E), C)
+    for c, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+        if lo == hi:
+            continue
+        s0 = c * DIJKSTRA_CHUNK
+        D = dijkstra(G, directed=True, indices=sources[s0:s0 + DIJKSTRA_CHUNK], limit=limit)
+        sel = order[lo:hi]
+        out[sel] = D[(r[sel] - s0)[:, None], cols[e_of[sel]]]
+    return out.reshape(E, C, C)
+
+
 def _pairwise(geo: _Geodesics, V: np.ndarray, Q: np.ndarray, cand: np.ndarray, cfg: CCConfig
               ) -> tuple[np.ndarray, np.ndarray]:
     """The node graph e (E, 2) (each node to its ``sampling.neighbours`` geodesically nearest
@@ -247,12 +274,11 @@ def _pairwise(geo: _Geodesics, V: np.ndarray, Q: np.ndarray, cand: np.ndarray, c
     # search radius of the scan geodesics: enough for 95 % of the node pairs (the rest, long
     # pairs, saturate at the truncation and constrain nothing)
     dmax = float(np.percentile(ge[np.isfinite(ge)], 95)) * 1.5 + 0.03
-    Gs = dijkstra(geo.G, directed=False, indices=uniq, limit=dmax)   # (u, S); beyond the limit: inf
     gt_ab = g_t_nn[e[:, 0], e[:, 1]]                              # (E,)
     et_ab = np.linalg.norm(V[nodes[e[:, 0]]] - V[nodes[e[:, 1]]], axis=1)
-    ga = cand_u[e[:, 0]]                                          # (E, C) rows into Gs
+    ga = cand_u[e[:, 0]]                                          # (E, C) rows into the sources
     gb = cand[e[:, 1]]                                            # (E, C) columns (scan ids)
-    gs_ab = Gs[ga[:, :, None], gb[:, None, :]]                   # (E, C, C)
+    gs_ab = _candidate_geodesics(geo.G, uniq, dmax, ga, gb)      # (E, C, C)
     gs_ab[~np.isfinite(gs_ab)] = 10.0                            # unreached pairs (only these are read)
     es_ab = np.linalg.norm(Q[cand[e[:, 0]]][:, :, None, :] - Q[cand[e[:, 1]]][:, None, :, :], axis=-1)
     pw = cfg.pairwise
@@ -339,7 +365,7 @@ def correlated_correspondence(
     sel = cand[np.arange(k), lab]
     xyz = Q[sel]
     # snap to the nearest raw scan point (the voxel centroid can sit off the surface)
-    _, ii = cKDTree(P).query(xyz, workers=-1)
+    _, ii = cKDTree(P, balanced_tree=False, compact_nodes=False).query(xyz, workers=-1)   # builds ~2x faster
     xyz = P[ii]
     energy = float(U[np.arange(k), lab].sum() + Pw[np.arange(len(e)), lab[e[:, 0]], lab[e[:, 1]]].sum())
     markers = MarkerPairs.from_vertices(F, nodes[accepted], xyz[accepted], weights=conf[accepted],

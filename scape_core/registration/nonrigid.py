@@ -52,6 +52,7 @@ from scape_core.geometry.mesh import (
 from scape_core.geometry.rigid import similarity_transform
 from scape_core.geometry.rotations import nearest_rotation
 from scape_core.geometry.sparse import SparseSPD, TripletPattern
+from scape_core.parallel import one_blas_thread
 from scape_core.registration.anderson import Anderson
 from scape_core.registration.config import RegistrationConfig, RegistrationResult
 from scape_core.registration.geodesics import mls_rigid_deform
@@ -183,13 +184,23 @@ def data_pairs(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_distance: f
     more on meshes of 8,000 vertices or more, else one). Returns ok (n,) bool, dn (n,) signed normal distance (m),
     nq (n, 3) the scan normals (oriented against the mesh when the scan had none), p (n, 3) the
     scan points."""
-    P, N, tree, spacing = scan.points, scan.normals, scan.tree, scan.spacing
-    cos_max = np.cos(np.radians(cfg.data.normal_angle_deg))
-    tang_max = max(cfg.data.tangential_factor * spacing, 0.003)
-    Nx = vertex_normals(X, F)
     if workers is None:             # threads pay for themselves on the full template, not on its proxy
         workers = -1 if len(X) >= 8000 else 1
-    d, idx = tree.query(X, k=1, workers=workers, distance_upper_bound=max_distance)
+    d, idx = scan.tree.query(X, k=1, workers=workers, distance_upper_bound=max_distance)
+    return pairs_from_query(X, F, scan, d, idx, cfg)
+
+
+def pairs_from_query(X: np.ndarray, F: np.ndarray, scan: PreparedScan, d: np.ndarray, idx: np.ndarray,
+                     cfg: RegistrationConfig, Nx: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`data_pairs` from its closest-point query: ``d`` (n,) distances (inf beyond the
+    limit) and ``idx`` (n,) scan point ids of X's vertices (``scan.tree.query``); ``Nx`` (n, 3):
+    X's vertex normals when the caller has them."""
+    P, N, spacing = scan.points, scan.normals, scan.spacing
+    cos_max = np.cos(np.radians(cfg.data.normal_angle_deg))
+    tang_max = max(cfg.data.tangential_factor * spacing, 0.003)
+    if Nx is None:
+        Nx = vertex_normals(X, F)
     ok = np.isfinite(d)
     idx_c = np.where(ok, idx, 0)
     p = P[idx_c]
@@ -211,17 +222,20 @@ def pairs_and_rotations(X: np.ndarray, F: np.ndarray, scan: PreparedScan, max_di
                         cfg: RegistrationConfig, arap: ArapSolver
                         ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
     """:func:`data_pairs` of X (n, 3) and ``arap.rotations(X)`` (n, 3, 3): the two halves of an ICP
-    iteration that depend only on X, computed concurrently when the machine has two cores or more
-    (the k-d tree query releases the GIL, in a worker thread, while this thread fits the
-    rotations). The results do not depend on the concurrency."""
+    iteration that depend only on X. When the machine has two cores or more the closest-point
+    query (which releases the GIL) runs in a worker thread while this thread fits the rotations
+    and X's vertex normals, and the pairs are made from it here afterwards. The results do not
+    depend on the concurrency."""
     global _PAIRS_POOL
     if (os.cpu_count() or 1) < 2:
         return data_pairs(X, F, scan, max_distance, cfg), arap.rotations(X)
     if _PAIRS_POOL is None or _PAIRS_POOL[0] != os.getpid():   # a forked child gets no thread: a new pool
         _PAIRS_POOL = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="scape-data-pairs"))
-    fut = _PAIRS_POOL[1].submit(data_pairs, X, F, scan, max_distance, cfg, 1)
+    fut = _PAIRS_POOL[1].submit(scan.tree.query, X, k=1, workers=1, distance_upper_bound=max_distance)
     R = arap.rotations(X)
-    return fut.result(), R
+    Nx = vertex_normals(X, F)
+    d, idx = fut.result()
+    return pairs_from_query(X, F, scan, d, idx, cfg, Nx), R
 
 
 class LevelSolver:
@@ -440,6 +454,7 @@ def arap_term(X0: np.ndarray, F: np.ndarray, X: np.ndarray, B: sp.csr_matrix | N
     return solver_A, edge_factor
 
 
+@one_blas_thread               # its worker thread's closest-point queries need the second core
 def register(
     template_V: np.ndarray,
     template_F: np.ndarray,
@@ -454,6 +469,7 @@ def register(
     template_checked: bool = False,
     arap_template: "ArapSolver | None" = None,
     template: PreparedTemplate | None = None,
+    initial_is_fit: bool | None = None,
 ) -> RegistrationResult:
     """Deform the template onto a scan.
 
@@ -472,6 +488,10 @@ def register(
     markers: template surface points paired with scan positions (>= 3 for the initial
     similarity alignment; without markers the template must already be roughly aligned).
     initial_vertices (n, 3): start from this instead of the marker-aligned template.
+    initial_is_fit: whether ``initial_vertices`` is a previous fit (default: whenever it is
+    given). A fit gets no markers-only start and has its joints softened; a start that is not a
+    fit (the marker-aligned template carried to another mesh) gets the markers-only start and
+    no softening, as the marker-aligned template does.
     coarse_markers: approximate markers (e.g. Correlated Correspondence) that guide the coarse
     levels and fade out (``config.levels.coarse_marker_fade`` per level) so the data decides the
     fine fit. Returns a :class:`RegistrationResult`; ``converged`` is False (with the residual
@@ -494,11 +514,11 @@ def register(
 
     B = markers.matrix(F, n) if markers is not None and len(markers) else None
     X, scale = initial_shape(X0, F, markers, B, n_fine, initial_vertices, cfg, pt)
-    solver_A, edge_factor = arap_term(X0, F, X, B, scale, cfg, initial_vertices is not None, initial_distortion,
-                                      arap_template)
+    from_fit = initial_vertices is not None if initial_is_fit is None else bool(initial_is_fit)
+    solver_A, edge_factor = arap_term(X0, F, X, B, scale, cfg, from_fit, initial_distortion, arap_template)
     run = LevelSolver(F, solver_A, B, markers, n_fine, cfg, edge_factor)
     t0 = time.perf_counter()
-    if B is not None and run.k_m >= 3 and cfg.levels.marker_only_iterations > 0 and initial_vertices is None:
+    if B is not None and run.k_m >= 3 and cfg.levels.marker_only_iterations > 0 and not from_fit:
         X = run.marker_only(X)
     times["marker_arap"] = time.perf_counter() - t0
 

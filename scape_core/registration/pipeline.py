@@ -18,8 +18,9 @@ from scape_core.geometry.pointcloud import remove_outliers
 from scape_core.registration.config import CCConfig, RegistrationConfig, RegistrationResult
 from scape_core.registration.correspondence import CCResult, correlated_correspondence
 from scape_core.io.adapters import point_arrays
+from scape_core.parallel import one_blas_thread
 from scape_core.registration.markers import MarkerPairs
-from scape_core.registration.nonrigid import ArapSolver, assess_fit, register
+from scape_core.registration.nonrigid import ArapSolver, assess_fit, initial_shape, merged_markers, register
 from scape_core.registration.prepared import PreparedTemplate, bind_markers, prepared_template
 from scape_core.registration.proxy import TemplateProxy
 from scape_core.registration.scan_input import (
@@ -31,6 +32,7 @@ from scape_core.registration.scan_input import (
 log = logging.getLogger(__name__)
 
 
+@one_blas_thread
 def register_scan(
     template_V: np.ndarray,
     template_F: np.ndarray,
@@ -45,7 +47,9 @@ def register_scan(
     progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[RegistrationResult, CCResult | None]:
     """Scenario stage "register one scan": hand markers -> Correlated Correspondence markers ->
-    non-rigid registration. Returns (RegistrationResult, CCResult or None).
+    non-rigid registration (a first pass, on the template's proxy when the stiff passes use one
+    (:func:`first_pass_on_proxy`), then :func:`refine`'s passes). Returns (RegistrationResult,
+    CCResult or None).
 
     template_markers / scan_markers: name -> (3,) positions (scan names must be template names).
     ``config.passes.cc_weight`` scales the CC markers' confidences relative to the hand markers
@@ -83,16 +87,44 @@ def register_scan(
     t0 = time.perf_counter()
     scan = replace(prepare_scan(points, normals, config.updated("scan", remove_outliers=False)), n_removed=n_removed)
     t_prep = time.perf_counter() - t0
-    res = register(template_V, template_F, scan, None, hand, config, coarse_markers=None if cc is None else ccm,
-                   template=pt)
+    proxy = proxy_for(pt, config)
+    if proxy is not None:
+        res = first_pass_on_proxy(pt, proxy, scan, hand, None if cc is None else ccm, config)
+    else:
+        res = register(template_V, template_F, scan, None, hand, config, coarse_markers=None if cc is None else ccm,
+                       template=pt)
     first = n_steps - len(refine_schedule(config))       # the steps done once the first pass is
     if progress:
         progress(first, n_steps, pass_name(config, 0))
     res = refine(template_V, template_F, scan, None, hand, config, res, template_checked=True, template=pt,
                  progress=None if progress is None else
-                 (lambda done, total, what: progress(first + done, first + total, what)))
+                 (lambda done, total, what: progress(first + done, first + total, what)),
+                 first_on_proxy=proxy is not None)
     res = replace(res, times={**res.times, "scan_prep": res.times.get("scan_prep", 0.0) + t_prep})
     return res, cc
+
+
+def first_pass_on_proxy(template: PreparedTemplate, proxy: TemplateProxy, scan: PreparedScan, hand: MarkerPairs,
+                        coarse: MarkerPairs | None, config: RegistrationConfig) -> RegistrationResult:
+    """The first pass of :func:`register_scan` when the stiff passes run on the template's proxy:
+    its start (the markers' similarity and geodesic MLS deformation) is made on the full
+    template, carried to the proxy, and the level schedule runs there, with the hand and coarse
+    markers moved onto the proxy and the stiffness scaled by the proxy's share of the vertices
+    (as the stiff passes on it are). The stiff passes then go on from this fit: their first step
+    would carry a full-template fit to the proxy anyway, so a first pass on the full template
+    would fit detail that is thrown away. Returns the result on the proxy (its vertices (c, 3),
+    its levels carrying ``proxy_vertices``)."""
+    X0, F = template.V, template.F
+    markers, n_fine = merged_markers(hand, coarse)
+    B = markers.matrix(F, len(X0)) if markers is not None and len(markers) else None
+    X, _ = initial_shape(X0, F, markers, B, n_fine, None, config, template)
+    ratio = proxy.n_vertices / len(X0)
+    cfg = config.updated("levels", stiffness=tuple(w * ratio for w in config.levels.stiffness))
+    res = register(proxy.V, proxy.F, scan, None, proxy.markers(hand, X0), cfg,
+                   coarse_markers=proxy.markers(coarse, X0), initial_vertices=proxy.restrict(X), initial_is_fit=False,
+                   template_checked=True)
+    return replace(res, levels=tuple({**lv, "proxy_vertices": proxy.n_vertices} if "level" in lv else lv
+                                     for lv in res.levels))
 
 
 def refine_schedule(config: RegistrationConfig) -> list[RegistrationConfig]:
@@ -132,13 +164,13 @@ class ProxyPasses:
     share of the template's vertices (``ratio``, which scales the passes' stiffness)."""
 
     def __init__(self, proxy: TemplateProxy, X0: np.ndarray, hand: MarkerPairs, start: np.ndarray,
-                 config: RegistrationConfig):
+                 config: RegistrationConfig, start_on_proxy: bool = False, start_distortion: float | None = None):
         self.proxy = proxy
         self.hand = proxy.markers(hand, X0)
         Bc = self.hand.matrix(proxy.F, proxy.n_vertices) if self.hand is not None and len(self.hand) else None
         self.arap = ArapSolver(np.asarray(proxy.V), np.asarray(proxy.F), Bc, config.arap.rotation_smoothing) \
             if config.arap.rest_shape == "template" else None
-        self.X, self.distortion = proxy.restrict(start), None
+        self.X, self.distortion = (start, start_distortion) if start_on_proxy else (proxy.restrict(start), None)
         self.ratio = proxy.n_vertices / len(X0)
 
     def run(self, scan: PreparedScan, cfg: RegistrationConfig) -> RegistrationResult:
@@ -168,11 +200,13 @@ class ProxyPasses:
                        times={**nxt.times, "proxy": t_proxy + time.perf_counter() - t1})
 
 
+@one_blas_thread
 def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray | PreparedScan",
            normals: np.ndarray | None,
            hand: MarkerPairs, config: RegistrationConfig, first: RegistrationResult,
            template_checked: bool = False, template: PreparedTemplate | None = None,
-           progress: Callable[[int, int, str], None] | None = None) -> RegistrationResult:
+           progress: Callable[[int, int, str], None] | None = None,
+           first_on_proxy: bool = False) -> RegistrationResult:
     """Run :func:`refine_schedule`'s passes from the fit ``first`` with the hand markers ``hand``
     only (the CC markers are off: the fit now says more than they do). With the template as the
     ARAP rest shape each pass pulls out more of the slide the CC-driven start left, and each
@@ -185,7 +219,9 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     template already; ``template``: a :class:`PreparedTemplate` of ``(template_V, template_F)``
     that keeps the proxy for the next scan (else one is built for this call). ``progress``:
     optional ``progress(done, total, what)`` after each pass (done = 1, ..., the number of passes;
-    not called when there are none)."""
+    not called when there are none). ``first_on_proxy``: ``first`` is a fit of the proxy
+    (:func:`first_pass_on_proxy`), which the proxy passes go on from (an :class:`InputError`
+    when this config runs no pass on the proxy)."""
     res = first
     scan = points if isinstance(points, PreparedScan) else prepare_scan(points, normals, config)
     X0 = np.asarray(template_V, dtype=np.float64)
@@ -201,7 +237,10 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     B = hand.matrix(F, len(X0)) if hand is not None and len(hand) else None
     arap = ArapSolver(X0, F, B, config.arap.rotation_smoothing) if config.arap.rest_shape == "template" else None
     n_proxy = config.passes.stiff_passes - config.passes.fine_stiff_passes if proxy is not None else 0
-    on_proxy = ProxyPasses(proxy, X0, hand, res.vertices, config) if n_proxy else None
+    if first_on_proxy and not n_proxy:
+        raise InputError("refine: the first fit is on the template's proxy, but this config runs no pass on it "
+                         "(passes.coarse_vertices, stiff_passes, fine_stiff_passes)")
+    on_proxy = ProxyPasses(proxy, X0, hand, res.vertices, config, first_on_proxy, res.distortion) if n_proxy else None
     schedule = refine_schedule(config)
     for p, cfg in enumerate(schedule):
         if p < n_proxy:
