@@ -5,10 +5,12 @@ in the same run. Prints one table per scanner condition and the targets of ISSUE
     python -m benchmarks.bench_registration [--data DIR]
         [--scans 1,2,5,8,10,12,15,18,23,30,40,50] [--conditions noise_free,default] [--no-amberg]
         [--vertices 12500] [--template-cache DIR] [--no-cache]
-        [--config '{"arap": {"rest_shape": "level"}}'] [--oracle-start]
+        [--config '{"arap": {"rest_shape": "level"}}'] [--oracle-start] [--scaling]
 
 The default scans are 12 of the 70 poses: the scripted extremes (arms raised, arms up, akimbo,
 flexing, knees bent, lunge, leg lifted, bend back, head turn) and three random poses.
+``--scaling`` adds a table of ours on the first of them against the scan's point count and the
+template's vertex count (templates of other sizes come from the same keyed cache).
 
 The data set: ``--data`` (a ``scape subjects`` folder, used as given), else the default
 generated one that ``benchmarks.bench_completion`` also learns from (70 poses -- more when
@@ -65,6 +67,9 @@ def parse_args(argv=None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     ap.add_argument("--oracle-start", action="store_true",
                     help="add 'ours_from_truth': the same passes (clicks only) started from the truth carried to "
                          "the template, a diagnosis of how far the objective's own minimum lies from the truth")
+    ap.add_argument("--scaling", action="store_true",
+                    help="add the scaling table: ours on the first of --scans (WBX noise, 1 cm clicks) against "
+                         "the scan's points (1/4, 1/2, all) and the template's vertices (--vertices, 1/2 and 1/4 of it)")
     ap.add_argument("--landmarks", default=None,
                     help="comma-separated landmarks a person clicks (4-10; default scape_sim.markers.DEFAULT_MARKERS)")
     return ap, ap.parse_args(argv)
@@ -265,13 +270,68 @@ def summarise(cond: str, click: float, rows: list[dict], n_template: int) -> dic
     print(f"targets: corr mean < {tgt:.0f} mm: {'PASS' if o['corr_mean_mm'] < tgt else 'FAIL'} ({o['corr_mean_mm']:.1f})"
           + (f"; mesh-to-scan < 1 mm: {'PASS' if o['mesh_to_scan_mean_mm'] < 1 else 'FAIL'} "
              f"({o['mesh_to_scan_mean_mm']:.2f})" if cond == "noise_free" else "")
-          + f"; < 20 s/scan: {'PASS' if o['time_s'] < 20 else 'FAIL'} ({o['time_s']:.1f})")
+          + f"; < 20 s/scan: {'PASS' if o['time_s'] < 20 else 'FAIL'}, < 6 s: {'PASS' if o['time_s'] < 6 else 'FAIL'} "
+            f"({o['time_s']:.1f})")
     if "amberg" in summ:
         bb = summ["amberg"]
         print(f"vs nricp_amberg: corr {o['corr_mean_mm']:.1f} vs {bb['corr_mean_mm']:.1f} mm "
               f"({'better' if o['corr_mean_mm'] < bb['corr_mean_mm'] else 'WORSE'}); speed-up "
-              f"{bb['time_s'] / o['time_s']:.1f}x ({'PASS' if bb['time_s'] / o['time_s'] >= 3 else 'FAIL'} >= 3x)")
+              f"{bb['time_s'] / o['time_s']:.1f}x (>= 3x {'PASS' if bb['time_s'] / o['time_s'] >= 3 else 'FAIL'}; "
+              f">= 6x {'PASS' if bb['time_s'] / o['time_s'] >= 6 else 'FAIL'})")
     return summ
+
+
+def scaling_rows(b: Bench, rig, k: int) -> list[dict]:
+    """Ours on pose ``k`` (scanned, and its template built, by ``rig``, the WBX; 1 cm clicks)
+    against the scan's points (random 1/4 and 1/2 of them, and all) with the run's template, and
+    against the template's size (decimated to 1/2 and 1/4 of ``--vertices``, from the same keyed
+    cache; larger ones do not decimate to a closed manifold from this scan's depth-9
+    reconstruction). Each row registers twice with one prepared template: ``first_s`` includes
+    the per-template work, ``again_s`` is a further scan's time; ``corr_mean_mm`` against the
+    dense GT correspondence of that template."""
+    from argparse import Namespace
+
+    from scape_core.io.mesh import load_mesh
+    from scape_core.registration.pipeline import register_scan
+    from scape_core.registration.prepared import PreparedTemplate
+    from scape_sim import markers as SM
+    from scape_sim.evaluate import registration as EV
+    from scape_sim.scanner import scan_mesh
+
+    gtV, _ = load_mesh(b.data / "pose" / f"pose_{k:03d}.ply")
+    scan, _ = scan_mesh(gtV, b.gtF, rig, seed=k, compute_coverage=False)
+    smk = SM.markers_for_scan(scan.points, b.truth, gtV, names=b.names, click_noise=0.01, seed=k)
+    rng = np.random.default_rng(k)
+    n = len(scan.points)
+    cases = [(f, b.a.vertices) for f in (0.25, 0.5, 1.0)] + [(1.0, b.a.vertices // d) for d in (2, 4)]
+    from scape_core.errors import InputError
+    rows = []
+    for frac, verts in cases:
+        if verts == b.a.vertices:
+            TV, TF, face, bary = b.TV, b.TF, b.face, b.bary
+        else:
+            try:
+                TV, TF, _ = load_template(Namespace(**{**vars(b.a), "vertices": verts}), rig, b.gtV0, b.gtF)
+            except InputError as e:
+                print(f"  (no template of {verts:,} vertices: {e})")
+                continue
+            face, bary, _ = EV.dense_correspondence(TV, b.gtV0, b.gtF)
+        sub = np.sort(rng.choice(n, size=int(round(frac * n)), replace=False)) if frac < 1 else np.arange(n)
+        P, N = scan.points[sub], scan.normals[sub]
+        tmk = SM.markers_for_template(TV, TF, b.truth, b.gtV0, names=b.names, click_noise=0.01, seed=1000)
+        pt = PreparedTemplate(TV, TF)
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            res, _ = register_scan(TV, TF, P, N, tmk, smk, config=b.cfg, cc_config=b.cccfg, template=pt)
+            times.append(time.perf_counter() - t0)
+        m = EV.evaluate_registration(res.vertices, TF, face, bary, gtV, b.gtF, scan.points, scan.normals)
+        rows.append({"scan_points": int(len(sub)), "template_vertices": int(len(TV)), "first_s": times[0],
+                     "again_s": times[1], "corr_mean_mm": m["corr_mean_mm"], "converged": res.converged})
+        r = rows[-1]
+        print(f"  {r['scan_points']:>9,} {r['template_vertices']:>9,} {r['first_s']:>9.1f} {r['again_s']:>9.1f} "
+              f"{r['corr_mean_mm']:>10.2f}", flush=True)
+    return rows
 
 
 def main(argv=None) -> None:
@@ -314,7 +374,7 @@ def main(argv=None) -> None:
     # the per-template work, prepared once and shared by every registration of the run
     b = Bench(a, cfg, cccfg, data, truth, gtV0, gtF, TV, TF, PreparedTemplate(TV, TF), face, bary, names)
     results = {"landmarks": list(names), "template": {**terr, **{k: v for k, v in tdiag.items() if not isinstance(v, dict)}}, "conditions": {}}
-    for cond in a.conditions.split(","):
+    for cond in [c for c in a.conditions.split(",") if c]:
         rig = rig_default.noise_free() if cond == "noise_free" else rig_default
         click = 0.0 if cond == "noise_free" else 0.01
         tmk = SM.markers_for_template(TV, TF, truth, gtV0, names=names, click_noise=click, seed=1000)
@@ -326,6 +386,10 @@ def main(argv=None) -> None:
         results["conditions"][cond] = rows
         results["conditions"][cond + "_summary"] = summarise(cond, click, rows, len(TV))
         print()
+    if a.scaling:
+        print(f"== scaling: ours on pose_{ids[0]:03d}, WBX noise, 1 cm clicks ==")
+        print(f"  {'scan pts':>9} {'template':>9} {'first s':>9} {'again s':>9} {'corr mm':>10}")
+        results["scaling"] = scaling_rows(b, rig_default, ids[0])
     if a.json:
         from scape_core.io.files import write_json
 
