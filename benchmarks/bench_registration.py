@@ -291,6 +291,7 @@ def scaling_rows(b: Bench, rig, k: int) -> list[dict]:
     dense GT correspondence of that template."""
     from argparse import Namespace
 
+    from scape_core.errors import InputError
     from scape_core.io.mesh import load_mesh
     from scape_core.registration.pipeline import register_scan
     from scape_core.registration.prepared import PreparedTemplate
@@ -304,7 +305,6 @@ def scaling_rows(b: Bench, rig, k: int) -> list[dict]:
     rng = np.random.default_rng(k)
     n = len(scan.points)
     cases = [(f, b.a.vertices) for f in (0.25, 0.5, 1.0)] + [(1.0, b.a.vertices // d) for d in (2, 4)]
-    from scape_core.errors import InputError
     rows = []
     for frac, verts in cases:
         if verts == b.a.vertices:
