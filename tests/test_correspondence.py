@@ -74,6 +74,24 @@ def test_cc_markers_are_accurate(cc_case):
     assert r.diagnostics["bp_iterations"] >= 1
 
 
+def test_cc_on_a_prepared_scan_uses_its_points_and_tree(cc_case):
+    """Given a :class:`PreparedScan` (as ``register_scan`` passes it) CC labels and snaps onto
+    its averaged points, with the same accuracy as on the raw scan."""
+    from scape_core.registration.config import RegistrationConfig
+    from scape_core.registration.scan_input import prepare_scan
+
+    V, F, X, P, N, hand = cc_case
+    scan = prepare_scan(P, N, RegistrationConfig())
+    assert len(scan.points) < len(P)
+    r = correlated_correspondence(V, F, scan, None, hand, CCConfig(sampling=CCSampling(n_nodes=150, seed=0)))
+    assert r.accepted.sum() >= 60
+    d, _ = scan.tree.query(r.labels_xyz)
+    assert d.max() == 0.0                                  # every label is one of the prepared points
+    err = np.linalg.norm(r.labels_xyz - X[r.node_vertices], axis=1)[r.accepted]
+    assert np.median(err) < 0.02
+    assert (err > 0.05).mean() < 0.15
+
+
 def test_cc_needs_hand_markers(cc_case):
     V, F, X, P, N, hand = cc_case
     two = MarkerPairs(hand.faces[:2], hand.bary[:2], hand.targets[:2], hand.weights[:2], hand.names[:2])

@@ -273,6 +273,32 @@ def test_outliers_do_not_pull_vertices(body):
     assert r2.levels[-1]["outliers_removed"] == r.levels[-1]["outliers_removed"]
 
 
+def test_prepare_scan_averages_then_drops_isolated_points(body):
+    """``prepare_scan`` averages the scan on ``scan.voxel`` and then drops the isolated averaged
+    points; ``coarser_scan`` averages a prepared scan again for the proxy passes, and gives the
+    scan back when it is that coarse already."""
+    from scape_core.registration.config import ScanPreparation
+    from scape_core.registration.scan_input import coarser_scan, prepare_scan
+
+    V, F, X, ids = body
+    P, N = samples(X, F, seed=6)
+    stray = X.max(0) + 0.2
+    scan = prepare_scan(np.vstack([P, stray]), np.vstack([N, [0.0, 0.0, 1.0]]), RegistrationConfig())
+    assert len(scan.points) < len(P) and scan.n_removed >= 1
+    assert np.linalg.norm(scan.points - stray, axis=1).min() > 0.1
+    assert scan.normals_given and np.allclose(np.linalg.norm(scan.normals, axis=1), 1.0)
+    assert 0.002 < scan.spacing < 0.006
+    raw = prepare_scan(P, None, RegistrationConfig(scan=ScanPreparation(voxel=0.0, remove_outliers=False)))
+    assert len(raw.points) == len(P) and raw.n_removed == 0 and not raw.normals_given
+    c = coarser_scan(scan, 0.008)
+    assert len(c.points) < 0.6 * len(scan.points) and c.spacing > scan.spacing
+    assert c.normals_given and np.allclose(np.linalg.norm(c.normals, axis=1), 1.0)
+    d, _ = scan.tree.query(c.points)
+    assert np.median(d) < 0.004                            # the averages lie on the scan
+    assert coarser_scan(scan, 0.0) is scan and coarser_scan(scan, scan.spacing / 2) is scan
+    assert scan.coarser(0.008) is scan.coarser(0.008)      # built once per voxel size
+
+
 def test_unconverged_is_reported(body):
     V, F, X, ids = body
     P, N = samples(X, F, seed=5)

@@ -53,7 +53,7 @@ from scape_core.registration.config import CCConfig
 from scape_core.registration.geodesics import mls_rigid_deform
 from scape_core.registration.markers import MarkerPairs
 from scape_core.registration.prepared import PreparedTemplate, prepared_template
-from scape_core.registration.scan_input import validate_scan
+from scape_core.registration.scan_input import PreparedScan, validate_scan
 
 log = logging.getLogger(__name__)
 
@@ -132,11 +132,16 @@ class _Geodesics:
 
 def _scan_copy(points, normals, hand_markers: MarkerPairs, cfg: CCConfig):
     """The scan validated, outliers dropped (``sampling.remove_outliers``), normals estimated when
-    not given: P (p, 3), N (p, 3); and its voxel copy Q (S, 3), QN (S, 3) at ``sampling.voxel``."""
-    P, N = validate_scan(points, normals, where="scan")
+    not given: P (p, 3), N (p, 3), a closest-point tree over P; and its voxel copy Q (S, 3),
+    QN (S, 3) at ``sampling.voxel``. ``points`` a :class:`PreparedScan`: its points, normals
+    and tree as they are (its outlier test has run)."""
     if hand_markers is None or len(hand_markers) < 3:
         raise InputError(f"correlated correspondence: needs at least 3 hand markers, got "
                          f"{0 if hand_markers is None else len(hand_markers)}")
+    if isinstance(points, PreparedScan):
+        Q, QN = voxel_downsample(points.points, points.normals, cfg.sampling.voxel)
+        return points.points, points.normals, points.tree, Q, QN
+    P, N = validate_scan(points, normals, where="scan")
     if cfg.sampling.remove_outliers:
         keep = remove_outliers(P)
         P = P[keep]
@@ -145,7 +150,8 @@ def _scan_copy(points, normals, hand_markers: MarkerPairs, cfg: CCConfig):
 
         N = estimate_normals(P)
     Q, QN = voxel_downsample(P, N, cfg.sampling.voxel)
-    return P, N, Q, QN
+    # sliding-midpoint tree without compact nodes: builds ~2x faster, the same neighbours
+    return P, N, cKDTree(P, balanced_tree=False, compact_nodes=False), Q, QN
 
 
 def _template_geodesics(pt: PreparedTemplate, hand_markers: MarkerPairs, cfg: CCConfig):
@@ -312,7 +318,7 @@ def _accept(B: np.ndarray, lab: np.ndarray, e: np.ndarray, Pw: np.ndarray, cfg: 
 def correlated_correspondence(
     template_V: np.ndarray,
     template_F: np.ndarray,
-    points: np.ndarray,
+    points: "np.ndarray | PreparedScan",
     normals: np.ndarray | None,
     hand_markers: MarkerPairs,
     config: CCConfig = CCConfig(),
@@ -320,6 +326,10 @@ def correlated_correspondence(
     template: PreparedTemplate | None = None,
 ) -> CCResult:
     """Correspondence markers between the template and a scan, by joint inference (see module doc).
+
+    ``points`` (p, 3) with ``normals`` (p, 3) or None, or a :class:`PreparedScan` (then
+    ``normals`` and ``sampling.remove_outliers`` are not used: the prepared scan's outlier test,
+    normals and tree serve, as in :func:`~scape_core.registration.register_scan`).
 
     ``prior_vertices`` (n, 3): where each template vertex is expected on the scan (e.g. a first
     registration); with ``config.unary.prior_weight`` > 0 it adds a unary pull and candidates near
@@ -333,7 +343,7 @@ def correlated_correspondence(
     cfg = config
     V = np.asarray(template_V, float)
     F = np.asarray(template_F, np.int64)
-    P, N, Q, QN = _scan_copy(points, normals, hand_markers, cfg)
+    P, N, P_tree, Q, QN = _scan_copy(points, normals, hand_markers, cfg)
     pt = prepared_template(V, F, template)
     times = {"prep": time.perf_counter() - t0}
 
@@ -364,8 +374,8 @@ def correlated_correspondence(
     conf, accepted = _accept(B, lab, e, Pw, cfg)
     sel = cand[np.arange(k), lab]
     xyz = Q[sel]
-    # snap to the nearest raw scan point (the voxel centroid can sit off the surface)
-    _, ii = cKDTree(P, balanced_tree=False, compact_nodes=False).query(xyz, workers=-1)   # builds ~2x faster
+    # snap to the nearest scan point (the voxel centroid can sit off the surface)
+    _, ii = P_tree.query(xyz, workers=-1)
     xyz = P[ii]
     energy = float(U[np.arange(k), lab].sum() + Pw[np.arange(len(e)), lab[e[:, 0]], lab[e[:, 1]]].sum())
     markers = MarkerPairs.from_vertices(F, nodes[accepted], xyz[accepted], weights=conf[accepted],

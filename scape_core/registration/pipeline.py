@@ -14,7 +14,6 @@ from typing import Any, Callable
 import numpy as np
 
 from scape_core.errors import InputError
-from scape_core.geometry.pointcloud import remove_outliers
 from scape_core.registration.config import CCConfig, RegistrationConfig, RegistrationResult
 from scape_core.registration.correspondence import CCResult, correlated_correspondence
 from scape_core.io.adapters import point_arrays
@@ -23,13 +22,13 @@ from scape_core.registration.markers import MarkerPairs
 from scape_core.registration.nonrigid import ArapSolver, assess_fit, initial_shape, merged_markers, register
 from scape_core.registration.prepared import PreparedTemplate, bind_markers, prepared_template
 from scape_core.registration.proxy import TemplateProxy
-from scape_core.registration.scan_input import (
-    PreparedScan,
-    prepare_scan,
-    validate_scan,
-)
+from scape_core.registration.scan_input import PreparedScan, prepare_scan
 
 log = logging.getLogger(__name__)
+
+#: (m) the proxy passes fit the scan averaged on this grid (:meth:`PreparedScan.coarser`): the proxy's
+#: vertices are centimetres apart, and its closest-point queries are the passes' largest cost
+PROXY_SCAN_VOXEL = 0.006
 
 
 @one_blas_thread
@@ -60,14 +59,11 @@ def register_scan(
     :func:`refine_schedule`), ``what`` naming the step then running ("done" at the end).
     """
     n_steps = int(use_cc) + 1 + len(refine_schedule(config))
-    points, normals = validate_scan(points, normals)
     pt = prepared_template(template_V, template_F, template)
-    n_raw = len(points)
-    if config.scan.remove_outliers:             # once, for CC and registration
-        keep = remove_outliers(points)
-        points = points[keep]
-        normals = normals[keep] if normals is not None else None
-    n_removed = n_raw - len(points)
+    # one prepared scan (averaged, outliers dropped, one search tree) for CC and every pass
+    t0 = time.perf_counter()
+    scan = prepare_scan(points, normals, config)
+    t_prep = time.perf_counter() - t0
     hand = bind_markers(template_V, template_F, template_markers, scan_markers, template=pt)
     if len(hand) < 3:
         raise InputError(f"scan markers: {len(hand)} usable markers, need at least 3")
@@ -75,18 +71,11 @@ def register_scan(
     if progress:
         progress(0, n_steps, "Correlated Correspondence" if use_cc else "first pass")
     if use_cc:
-
-        cc = correlated_correspondence(template_V, template_F, points, normals, hand,
-                                       (cc_config or CCConfig()).updated("sampling", remove_outliers=False),
-                                       template=pt)
+        cc = correlated_correspondence(template_V, template_F, scan, None, hand, cc_config or CCConfig(), template=pt)
         ccm = cc.markers
         ccm = MarkerPairs(ccm.faces, ccm.bary, ccm.targets, ccm.weights * config.passes.cc_weight, ccm.names)
         if progress:
             progress(1, n_steps, "first pass")
-    # every pass fits the same voxel-averaged scan with one search tree (CC above used the raw points)
-    t0 = time.perf_counter()
-    scan = replace(prepare_scan(points, normals, config.updated("scan", remove_outliers=False)), n_removed=n_removed)
-    t_prep = time.perf_counter() - t0
     proxy = proxy_for(pt, config)
     if proxy is not None:
         res = first_pass_on_proxy(pt, proxy, scan, hand, None if cc is None else ccm, config)
@@ -120,7 +109,7 @@ def first_pass_on_proxy(template: PreparedTemplate, proxy: TemplateProxy, scan: 
     X, _ = initial_shape(X0, F, markers, B, n_fine, None, config, template)
     ratio = proxy.n_vertices / len(X0)
     cfg = config.updated("levels", stiffness=tuple(w * ratio for w in config.levels.stiffness))
-    res = register(proxy.V, proxy.F, scan, None, proxy.markers(hand, X0), cfg,
+    res = register(proxy.V, proxy.F, scan.coarser(PROXY_SCAN_VOXEL), None, proxy.markers(hand, X0), cfg,
                    coarse_markers=proxy.markers(coarse, X0), initial_vertices=proxy.restrict(X), initial_is_fit=False,
                    template_checked=True)
     return replace(res, levels=tuple({**lv, "proxy_vertices": proxy.n_vertices} if "level" in lv else lv
@@ -244,7 +233,7 @@ def refine(template_V: np.ndarray, template_F: np.ndarray, points: "np.ndarray |
     schedule = refine_schedule(config)
     for p, cfg in enumerate(schedule):
         if p < n_proxy:
-            nxt = on_proxy.run(scan, cfg)
+            nxt = on_proxy.run(scan.coarser(PROXY_SCAN_VOXEL), cfg)
             if p == n_proxy - 1:
                 nxt = on_proxy.back(nxt, X0, F, scan, hand, cfg, t_proxy)
         else:

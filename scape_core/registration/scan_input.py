@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -18,13 +18,19 @@ from scape_core.registration.config import RegistrationConfig
 
 MIN_SCAN_POINTS = 100
 
+#: points per leaf of a prepared scan's search tree: with 64 (scipy's default is 16) the
+#: registration's closest-point queries of a whole template take ~15 % less time, the same
+#: (exact) neighbours
+SCAN_TREE_LEAF = 64
+
 
 @dataclass(frozen=True)
 class PreparedScan:
-    """A scan ready for :func:`register` (see :func:`prepare_scan`): points (p, 3) m after the
-    outlier test and voxel averaging, normals (p, 3) unit (estimated when not given:
-    ``normals_given`` False, then oriented against the fit), the closest-point tree, the median
-    point spacing (m) and how many points the outlier test dropped."""
+    """A scan ready for :func:`register` and :func:`~scape_core.registration.correlated_correspondence`
+    (see :func:`prepare_scan`): points (p, 3) m after voxel averaging and the outlier test, normals
+    (p, 3) unit (estimated when not given: ``normals_given`` False, then oriented against the
+    fit), the closest-point tree, the median point spacing (m) and how many averaged points the
+    outlier test dropped."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -32,31 +38,57 @@ class PreparedScan:
     tree: cKDTree
     spacing: float
     n_removed: int
+    _coarser: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def coarser(self, voxel: float) -> "PreparedScan":
+        """:func:`coarser_scan` of this scan at ``voxel`` (m), built once per voxel size."""
+        hit = self._coarser.get(voxel)
+        if hit is None:
+            hit = self._coarser[voxel] = coarser_scan(self, voxel)
+        return hit
 
 
 def prepare_scan(points: np.ndarray, normals: np.ndarray | None,
                  config: "RegistrationConfig | None" = None) -> PreparedScan:
-    """Validate a scan and apply ``config.scan`` (``remove_outliers``, ``voxel``) once, build its
-    search tree: what every :func:`register` pass over the scan needs."""
+    """Validate a scan and apply ``config.scan`` once (``voxel`` averaging, then the
+    ``remove_outliers`` test on the averaged points), estimate normals when none are given, build
+    its search tree: what every :func:`register` pass over the scan, and Correlated
+    Correspondence, need."""
     cfg = config if config is not None else RegistrationConfig()
     P, N = validate_scan(points, normals)
+    if cfg.scan.voxel > 0:
+        # averaging first: an isolated return is alone in its voxel and stays isolated, and the
+        # outlier test then runs on fewer points
+        P, N = voxel_downsample(P, N, cfg.scan.voxel)
     n_in = len(P)
     if cfg.scan.remove_outliers:
         keep = remove_outliers(P)
         P = P[keep]
         N = N[keep] if N is not None else None
     n_removed = int(n_in - len(P))
-    if cfg.scan.voxel > 0:
-
-        P, N = voxel_downsample(P, N, cfg.scan.voxel)
     normals_given = N is not None
     if N is None:
         N = estimate_normals(P)
     # sliding-midpoint tree without compact nodes: the same (exact) neighbours, ~4x faster to build
     # and ~35 % faster per closest-point query than the default balanced tree on a scan
-    tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
+    tree = cKDTree(P, leafsize=SCAN_TREE_LEAF, balanced_tree=False, compact_nodes=False)
     dnn, _ = tree.query(P[:: max(1, len(P) // 5000)], k=2, workers=-1)
     return PreparedScan(P, N, normals_given, tree, float(np.median(dnn[:, 1])), n_removed)
+
+
+def coarser_scan(scan: PreparedScan, voxel: float) -> PreparedScan:
+    """``scan`` averaged again on a ``voxel`` (m) grid, with its own search tree: what a coarse
+    mesh (the template's proxy) is fitted to, since its vertices are centimetres apart and need
+    no finer target; ``scan`` itself when it is that coarse already (its spacing at least
+    ``voxel``) or ``voxel`` is 0."""
+    if voxel <= 0 or scan.spacing >= voxel:
+        return scan
+    P, N = voxel_downsample(scan.points, scan.normals, voxel)
+    if len(P) < MIN_SCAN_POINTS:
+        return scan
+    tree = cKDTree(P, leafsize=SCAN_TREE_LEAF, balanced_tree=False, compact_nodes=False)
+    dnn, _ = tree.query(P[:: max(1, len(P) // 5000)], k=2, workers=-1)
+    return PreparedScan(P, N, scan.normals_given, tree, float(np.median(dnn[:, 1])), scan.n_removed)
 
 
 def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "scan",
