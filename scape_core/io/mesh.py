@@ -140,7 +140,7 @@ def save_ply(
     body_v = np.empty(n, dtype=dtype_fields)
     for name, arr in props:
         body_v[name] = arr
-    chunks = [body_v.tobytes()]
+    chunks = [body_v]
     if F is not None and len(F):
         F = np.asarray(F, dtype=np.int64)
         header.append(f"element face {F.shape[0]}")
@@ -149,11 +149,12 @@ def save_ply(
         body_f = np.empty(F.shape[0], dtype=fdt)
         body_f["n"] = 3
         body_f["i"] = F
-        chunks.append(body_f.tobytes())
+        chunks.append(body_f)
     header.append("end_header")
-    data = ("\n".join(header) + "\n").encode("ascii") + b"".join(chunks)
-    with atomic_path(path, suffix=".ply") as tmp:
-        tmp.write_bytes(data)
+    with atomic_path(path, suffix=".ply") as tmp, open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        for c in chunks:                        # the records' bytes as they are, no copy
+            f.write(memoryview(c).cast("B"))
 
 
 # ------------------------------------------------------------------------------ PLY reading
