@@ -108,17 +108,17 @@ def save_npz(path: str | os.PathLike, **arrays: Any) -> None:
     fixed timestamp and sorted member names, so the same arrays give the same file
     (the determinism tests compare files byte for byte). ``numpy.load`` reads it.
     """
-    import io as _io
     import zipfile
 
     with atomic_path(path, suffix=".npz") as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
             for name in sorted(arrays):
-                buf = _io.BytesIO()
-                np.lib.format.write_array(buf, np.asanyarray(arrays[name]), allow_pickle=False)
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
                 info.external_attr = 0o644 << 16
-                zf.writestr(info, buf.getvalue())
+                arr = np.asanyarray(arrays[name])
+                # streamed, no in-memory copy; ZIP64 only where the member may pass 2 GiB
+                with zf.open(info, "w", force_zip64=arr.nbytes > 2**31 - 2**24) as member:
+                    np.lib.format.write_array(member, arr, allow_pickle=False)
 
 
 def load_npz(path: str | os.PathLike | bytes | bytearray | memoryview | BinaryIO, required: tuple[str, ...] = (),
