@@ -69,6 +69,12 @@ def prepare_scan(points: np.ndarray, normals: np.ndarray | None,
     normals_given = N is not None
     if N is None:
         N = estimate_normals(P)
+    return _indexed(P, N, normals_given, n_removed)
+
+
+def _indexed(P: np.ndarray, N: np.ndarray, normals_given: bool, n_removed: int) -> PreparedScan:
+    """The :class:`PreparedScan` of points P (p, 3) and unit normals N (p, 3): its search tree
+    and median point spacing (m, from up to 5,000 points' nearest neighbours)."""
     # sliding-midpoint tree without compact nodes: the same (exact) neighbours, ~4x faster to build
     # and ~35 % faster per closest-point query than the default balanced tree on a scan
     tree = cKDTree(P, leafsize=SCAN_TREE_LEAF, balanced_tree=False, compact_nodes=False)
@@ -86,9 +92,7 @@ def coarser_scan(scan: PreparedScan, voxel: float) -> PreparedScan:
     P, N = voxel_downsample(scan.points, scan.normals, voxel)
     if len(P) < MIN_SCAN_POINTS:
         return scan
-    tree = cKDTree(P, leafsize=SCAN_TREE_LEAF, balanced_tree=False, compact_nodes=False)
-    dnn, _ = tree.query(P[:: max(1, len(P) // 5000)], k=2, workers=-1)
-    return PreparedScan(P, N, scan.normals_given, tree, float(np.median(dnn[:, 1])), scan.n_removed)
+    return _indexed(P, N, scan.normals_given, scan.n_removed)
 
 
 def validate_scan(points: np.ndarray, normals: np.ndarray | None, where: str = "scan",
