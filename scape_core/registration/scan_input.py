@@ -38,7 +38,8 @@ class PreparedScan:
     tree: cKDTree
     spacing: float
     n_removed: int
-    _coarser: dict = field(default_factory=dict, compare=False, repr=False)
+    # the coarser copies built so far; not an init field, so dataclasses.replace starts it afresh
+    _coarser: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
     def coarser(self, voxel: float) -> "PreparedScan":
         """:func:`coarser_scan` of this scan at ``voxel`` (m), built once per voxel size."""
