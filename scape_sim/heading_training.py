@@ -44,11 +44,16 @@ FORWARD = np.array([0.0, -1.0, 0.0])
 
 @dataclass(frozen=True)
 class TrainingViews:
-    """images (n, 2, S, S) float32; headings (n,) rad, relative to the sensor; names (n,) of the poses."""
+    """images (n, 2, S, S) float32; headings (n,) rad, relative to the sensor; names (n,) of the poses;
+    markers (n, M, 3) float32 or None: the :data:`scape_sim.mocap.MARKER_NAMES` markers' positions
+    on the true surface in each view's frame (m; :meth:`ViewImage.to_view
+    <scape_core.completion.view_image.ViewImage.to_view>`), the labels of the learned marker
+    estimate (:mod:`scape_core.completion.marker_net`)."""
 
     images: np.ndarray
     headings: np.ndarray
     names: list[str]
+    markers: np.ndarray | None = None
 
 
 def _draw_poses(n: int, rng: np.random.Generator) -> list[tuple[str, object]]:
@@ -102,14 +107,16 @@ def training_views(n: int, seed: int = TRAIN_SEED, workers: int = 0,
         parts += fork_map(_chunk, [(seed, j, sizes[j]) for j in range(a, min(a + batch, len(sizes)))], workers)
         if progress:
             progress(sum(len(p.headings) for p in parts), n, "views")
+    markers = None if any(p.markers is None for p in parts) else np.concatenate([p.markers for p in parts])
     return TrainingViews(np.concatenate([p.images for p in parts]), np.concatenate([p.headings for p in parts]),
-                         [x for p in parts for x in p.names])
+                         [x for p in parts for x in p.names], markers)
 
 
 def _chunk(seed: int, j: int, n: int) -> TrainingViews:
     """One chunk of views: random streams from (seed, j)."""
     from scape_core.completion.view_image import relative_heading, view_image
     from scape_sim.checkset import WORLD
+    from scape_sim.mocap import marker_vertices
     from scape_sim.population import sample_population
     from scape_sim.scanner import load_rig, scan_mesh
     from scape_sim.subjects import Phenotype, body_model
@@ -122,7 +129,8 @@ def _chunk(seed: int, j: int, n: int) -> TrainingViews:
     headings = heading_rng.uniform(0.0, 360.0, size=n)
     base = load_rig("kinect_v1_front")
     rests: dict[int, object] = {}
-    imgs, labels, names = [], [], []
+    imgs, labels, names, marks = [], [], [], []
+    mv = marker_vertices()
     w = WORLD
     for i in range(n):
         k = i % len(people)
@@ -143,14 +151,17 @@ def _chunk(seed: int, j: int, n: int) -> TrainingViews:
         imgs.append(vi.image)
         labels.append(relative_heading(trunk_facing(inst.part_rotations), vi.toward))
         names.append(poses[i][0])
-    return TrainingViews(np.stack(imgs), np.asarray(labels), names)
+        marks.append(vi.to_view(inst.vertices[mv]).astype(np.float32))
+    return TrainingViews(np.stack(imgs), np.asarray(labels), names, np.stack(marks))
 
 
 def save_views(path: str | Path, views: TrainingViews, seed: int) -> None:
     """Write views to an npz (atomically)."""
     from scape_core.io.files import save_npz
 
-    save_npz(path, images=views.images, headings=views.headings, names=np.array(views.names), seed=np.int64(seed))
+    extra = {} if views.markers is None else {"markers": views.markers}
+    save_npz(path, images=views.images, headings=views.headings, names=np.array(views.names), seed=np.int64(seed),
+             **extra)
 
 
 def load_views(path: str | Path) -> TrainingViews:
@@ -159,7 +170,8 @@ def load_views(path: str | Path) -> TrainingViews:
     for key in ("images", "headings", "names"):
         if key not in d:
             raise InputError(f"{path}: no field {key!r}: not a file of training views (scape learn-heading --views-out)")
-    return TrainingViews(d["images"], d["headings"], [str(x) for x in d["names"]])
+    return TrainingViews(d["images"], d["headings"], [str(x) for x in d["names"]],
+                         d["markers"] if "markers" in d else None)
 
 
 def soft_labels(headings: np.ndarray, sigma_bins: float = 0.75) -> np.ndarray:
@@ -182,6 +194,18 @@ def heading_errors_deg(net, images: np.ndarray, headings: np.ndarray) -> np.ndar
         k = net(torch.from_numpy(images)).argmax(1).numpy()
     d = np.angle(np.exp(1j * (k * 2 * np.pi / BINS - headings)))
     return np.degrees(np.abs(d))
+
+
+def augment(xb, rng: np.random.Generator, max_shift: int = 2):
+    """A training batch of view images (b, 2, S, S) torch, half of them (at random) mirrored left
+    to right, then all shifted by one random (dx, dy) of up to ``max_shift`` pixels each way
+    (rolled). Returns (images, flip (b,) bool torch, dx, dy): the labels must follow."""
+    import torch
+
+    flip = torch.from_numpy(rng.random(len(xb)) < 0.5)
+    xb = torch.where(flip[:, None, None, None], xb.flip(-1), xb)
+    dx, dy = (int(v) for v in rng.integers(-max_shift, max_shift + 1, size=2))
+    return torch.roll(xb, shifts=(dy, dx), dims=(-2, -1)), flip, dx, dy
 
 
 def train_network(views: TrainingViews, epochs: int = 30, seed: int = 0, validation: float = 0.1,
@@ -214,12 +238,8 @@ def train_network(views: TrainingViews, epochs: int = 30, seed: int = 0, validat
         total = 0.0
         for a in range(0, len(tr), batch):
             idx = perm[a:a + batch]
-            xb, yb = X[idx], Y[idx]
-            flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
-            xb = torch.where(flip[:, None, None, None], xb.flip(-1), xb)
-            yb = torch.where(flip[:, None], Ym[idx], yb)
-            dx, dy = (int(v) for v in rng.integers(-2, 3, size=2))
-            xb = torch.roll(xb, shifts=(dy, dx), dims=(-2, -1))
+            xb, flip, _, _ = augment(X[idx], rng)
+            yb = torch.where(flip[:, None], Ym[idx], Y[idx])
             loss = -(yb * torch.log_softmax(net(xb), 1)).sum(1).mean()
             opt.zero_grad()
             loss.backward()

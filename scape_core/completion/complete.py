@@ -82,7 +82,7 @@ from scape_core.completion.heading_net import (
     views_all_around,
 )
 from scape_core.completion.hops import hop_settings, part_hop
-from scape_core.completion.objective import completion_objective, standing_warnings
+from scape_core.completion.objective import completion_objective, is_misfit, standing_warnings
 from scape_core.completion.scan_terms import check_scan
 from scape_core.completion.settings import (
     HEADING_SUPPORT_WARN,
@@ -167,17 +167,27 @@ def complete(
     heading = None
     s_init = settings.init
     if (scan is not None and init is None and not markers and s_init.heading_net != "off"
-            and s_init.method == "articulated"):
+            and s_init.method in ("articulated", "learned")):
         # here, before any fork: torch's thread pool does not survive one
         heading = _heading_estimate(scan, sensor_position, views,
                                     None if s_init.heading_net == "auto" else s_init.heading_net)
-    if scan is not None and init is None and not markers and restarts_for(settings, scan[1]) > 1:
-        result = _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, settings, free_space,
-                                   progress, heading)
+    learned = None
+    if scan is not None and init is None and not markers and s_init.method == "learned":
+        learned = _marker_estimate(scan, sensor_position, views,
+                                   None if s_init.marker_net == "auto" else s_init.marker_net)
+
+    def fit(s: CompletionSettings, start: Any) -> Completion:
+        if scan is not None and init is None and not markers and restarts_for(s, scan[1]) > 1:
+            return _best_of_restarts(model, scan, marker_map, fixed_shape, pose_candidates, s, free_space,
+                                     progress, heading, start)
+        return fit_once(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
+                        init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=s,
+                        free_space=free_space, heading=heading, learned_markers=start, progress=progress)
+
+    if learned is None:
+        result = fit(settings, None)
     else:
-        result = fit_once(model, markers, *(scan if scan is not None else (None, None)), marker_map=marker_map,
-                      init=init, fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
-                      free_space=free_space, heading=heading, progress=progress)
+        result = _from_learned_start(fit, settings, learned)
     if source is not None:
         result.diagnostics["scan_normals"] = source
     result = _check_heading(model, result)
@@ -203,6 +213,45 @@ def _heading_estimate(scan: tuple[np.ndarray, np.ndarray], sensor_position: np.n
     return estimate_heading_views(P, N, views, weights)
 
 
+def _from_learned_start(fit: Callable[[CompletionSettings, Any], Completion], s: CompletionSettings,
+                        learned: Any) -> Completion:
+    """``init.method = "learned"``: the whole fit from the learned markers, without retries; when
+    its result leaves the scan unexplained (:func:`~scape_core.completion.objective.is_misfit`),
+    the whole fit again as ``articulated`` starts it (the search, its retries). ``fit(settings,
+    learned)`` runs one whole fit. The result's ``diagnostics["learned_start"]`` says whether the
+    learned start was kept, with its fit's seconds and scan distances."""
+    t0 = time.perf_counter()
+    first = fit(s.merged({"retry": {"runners_up": 0, "search_from_fit": False}}), learned)
+    d = first.diagnostics
+    record = {"markers": len(learned.names), "seconds": time.perf_counter() - t0,
+              "scan_to_model_truncated_mm": d.get("scan_to_model_truncated_mm"),
+              "scan_to_model_tail_ratio": d.get("scan_to_model_tail_ratio"), "kept": not is_misfit(d)}
+    if record["kept"]:
+        return replace(first, diagnostics={**d, "learned_start": record})
+    searched = fit(s.merged({"init": {"method": "articulated"}}), None)
+    diag = {**searched.diagnostics, "learned_start": record,
+            "seconds": searched.diagnostics.get("seconds", 0.0) + record["seconds"]}
+    return replace(searched, diagnostics=diag)
+
+
+def _marker_estimate(scan: tuple[np.ndarray, np.ndarray], sensor_position: np.ndarray | None,
+                     views: Sequence[tuple[np.ndarray, np.ndarray]] | None, weights: str | None) -> Any:
+    """The learned marker estimate of a marker-free scan (``init.method = "learned"``): a single
+    view's from its sensor; a multi-view scan's (the WBX heads) the median over its views
+    (:func:`~scape_core.completion.marker_net.estimate_markers_views`); None for a multi-view
+    scan without views (the fit then searches as ``articulated`` does)."""
+    from scape_core.completion.marker_net import estimate_markers, estimate_markers_views
+
+    P, N = scan
+    if is_single_view(N):
+        if sensor_position is None and views is not None and len(views) == 1:
+            sensor_position = views[0][1]
+        return estimate_markers(P, N, sensor_position, weights)
+    if not views:
+        return None
+    return estimate_markers_views(P, N, views, weights)
+
+
 def _check_heading(model: Any, result: Completion) -> Completion:
     """A marker-free single view started from the learned heading estimate: the final body's
     heading against the estimate (``diagnostics["heading_net_support"]``); a body facing where the
@@ -222,7 +271,8 @@ def _check_heading(model: Any, result: Completion) -> Completion:
 
 def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_map, fixed_shape, pose_candidates,
                       s: CompletionSettings, free_space: Any,
-                      progress: Callable[[int, int, str], None] | None = None, heading: Any = None) -> Completion:
+                      progress: Callable[[int, int, str], None] | None = None, heading: Any = None,
+                      learned: Any = None) -> Completion:
     """``s.restarts.count`` marker-free fits of one scan with seeds s.seed, s.seed + 1, ...; the one with
     the lowest :func:`completion_objective` wins. The fits run in forked worker processes
     (``restart_workers``) where the platform forks, else one after the other; a fit that finishes
@@ -244,7 +294,7 @@ def _best_of_restarts(model: Any, scan: tuple[np.ndarray, np.ndarray], marker_ma
     def fit(seed: int) -> Completion:
         return fit_once(model, None, P, N, marker_map=marker_map, init=None, fixed_shape=fixed_shape,
                     pose_candidates=pose_candidates, settings=s_fit.merged({"seed": seed}), free_space=free_space,
-                    heading=heading)
+                    heading=heading, learned_markers=learned)
 
     # share: a fit that finishes first leaves its CPU to the others (their retries, their searches)
     fits = fork_map(fit, [(k,) for k in seeds], s.restarts.workers, share=True)

@@ -69,12 +69,14 @@ def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndar
          scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None, init: CompletionState | None,
          fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None, settings: CompletionSettings,
          scan_tree: cKDTree | None = None, free_space: Any = None, heading: Any = None,
-         progress: Callable[[int, int, str], None] | None = None) -> Completion:
+         learned_markers: Any = None, progress: Callable[[int, int, str], None] | None = None) -> Completion:
     """:func:`complete` without logging its warnings (the retry and the continuation call it);
     ``free_space``: the scan's :class:`~scape_core.completion.free_space.FreeSpaceMap` (a single view with a
     known sensor position), or None. ``heading``: the scan's learned
     :class:`~scape_core.completion.heading_net.HeadingEstimate` (``complete`` makes it once, before
     any worker process forks: torch's thread pool does not survive a fork), or None.
+    ``learned_markers``: the scan's :class:`~scape_core.completion.marker_net.MarkerEstimate` (made
+    by ``complete`` likewise), the start of ``init.method = "learned"``, or None.
     ``scan_tree``: a k-d tree of ``scan_points`` already built (the retry and the continuation
     refit the same scan many times; an all-around scan's tree takes about 0.15 s to build).
 
@@ -85,7 +87,8 @@ def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndar
     (done = 0 at the start, total at the end; a step the fit turns out not to need is passed over)."""
     fit = CompletionFit(model, markers, scan_points, scan_normals, marker_map=marker_map, init=init,
                         fixed_shape=fixed_shape, pose_candidates=pose_candidates, settings=settings,
-                        scan_tree=scan_tree, free_space=free_space, heading=heading)
+                        scan_tree=scan_tree, free_space=free_space, heading=heading,
+                        learned_markers=learned_markers)
     steps = fit.planned_steps()
 
     def step(name: str) -> None:
@@ -106,6 +109,11 @@ def fit_once(model: Any, markers: Mapping[str, Any] | None, scan_points: np.ndar
                               on_step=step if progress else None)
     step("done")
     return result
+
+
+#: (a)+(b) steps of the pose phase on the learned markers (shape held), and its stopping tolerance
+LEARNED_POSE_STEPS = 6
+LEARNED_TOLERANCE = 1e-3
 
 
 #: the name of the retries' step (:meth:`CompletionFit.planned_steps`)
@@ -172,16 +180,18 @@ class CompletionFit:
                  scan_normals: np.ndarray | None, *, marker_map: Mapping[str, int] | None,
                  init: CompletionState | None, fixed_shape: np.ndarray | None, pose_candidates: np.ndarray | None,
                  settings: CompletionSettings, scan_tree: cKDTree | None = None, free_space: Any = None,
-                 heading: Any = None):
+                 heading: Any = None, learned_markers: Any = None):
         self.t_start = time.perf_counter()
         s = settings
         n = model.n_vertices
         self.model, self.init, self.pose_candidates, self.free_space = model, init, pose_candidates, free_space
         self.heading = heading
+        self.learned_markers = learned_markers
         self.warnings: list[str] = []
         mm = dict(marker_map) if marker_map is not None else marker_map_from_model(model)
         if marker_map is not None:
             mm = validate_marker_map(mm, n)
+        self.marker_map = mm
         self.m_ids, self.Zm, _ = marker_arrays(markers, mm, n)
         self.scan = scan = check_scan(scan_points, scan_normals)
         if scan is not None and len(self.m_ids) and s.weights.scan_marker is not None:
@@ -272,6 +282,8 @@ class CompletionFit:
         at most): (R (L, 3, 3), Y (n, 3) m, beta). Keeps the search's runner-up and
         search-from-a-fit functions for the retries; records ``diagnostics["init_info"]``."""
         s, model, (P, N) = self.settings, self.model, self.scan
+        if s.init.method == "learned" and self.learned_markers is not None:
+            return self.initialise_from_learned_markers(beta)
         pc = self.pose_candidates if self.pose_candidates is not None else pose_candidates_from_model(model)
         if len(P) > INIT_POINTS:                 # the coarse search needs far fewer points than the fit
             keep = np.sort(self.rng.choice(len(P), INIT_POINTS, replace=False))
@@ -293,6 +305,43 @@ class CompletionFit:
                                  f"{info['rigid_score_mm']:.0f} mm): the pose is likely wrong; give a few markers")
         self.diag["init"] = "scan"
         self.diag["init_info"] = info
+        return R, Y, beta
+
+    def initialise_from_learned_markers(self, beta: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The learned start (``init.method = "learned"``): the estimated markers of the model's
+        marker map (:mod:`scape_core.completion.marker_net`) place the model as markers do
+        (:func:`init_from_markers`, then at most ``LEARNED_POSE_STEPS`` steps of the markers-only
+        pose phase, the shape held, each marker weighted by its held-out reliability,
+        :meth:`~scape_core.completion.marker_net.MarkerEstimate.weights`), and are dropped for the
+        scan fit. No search runs, so there are no runners-up to retry from (``complete`` fits
+        again with the search when the whole fit leaves the scan unexplained). Returns (R (L, 3,
+        3), Y (n, 3) m, beta)."""
+        est, mm = self.learned_markers, self.marker_map
+        names = [k for k in est.names if k in mm]
+        if len(names) < self.settings.checks.min_markers:
+            raise InputError(f"init.method 'learned': the model's marker map has {len(names)} of the "
+                             f"{len(est.names)} learned markers (at least {self.settings.checks.min_markers} needed)")
+        pos = dict(zip(est.names, est.positions))
+        rel = dict(zip(est.names, est.weights()))
+        ids = np.array([mm[k] for k in names], np.int64)
+        Z = np.array([pos[k] for k in names], np.float64)
+        saved, (self.m_ids, self.Zm) = (self.m_ids, self.Zm), (ids, Z)
+        try:
+            R = init_from_markers(self.model, ids, Z, prior=self.pose_prior)
+            w = POSE_MARKER_WEIGHT * np.array([rel[k] for k in names])
+            solver = self.model.solver.with_points(ids, w)
+            E_prev = np.inf
+            for _ in range(LEARNED_POSE_STEPS):
+                Y, _, R, E = self.step(solver, ids, w, Z, R, beta, "learned markers: pose", free=False,
+                                       marker_w=POSE_MARKER_WEIGHT)
+                if abs(E_prev - E) <= LEARNED_TOLERANCE * max(abs(E), 1e-30):
+                    break
+                E_prev = E
+        finally:
+            self.m_ids, self.Zm = saved
+        self.diag["init"] = "learned markers"
+        self.diag["init_info"] = {"method": "learned markers", "markers": int(len(ids)), **est.to_dict(),
+                                  "runners_up": 0, "heading_net": None}
         return R, Y, beta
 
     def step(self, solver, ids: np.ndarray, w: np.ndarray, Z: np.ndarray, R: np.ndarray,

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -44,17 +45,18 @@ TEMPLATE_FORWARD = np.array([0.0, -1.0, 0.0])
 DEFAULT_WEIGHTS = "heading_net.npz"
 
 
-def build_network():
+def build_network(outputs: int = BINS, hidden: int = HIDDEN, channels: tuple[int, ...] = CHANNELS):
     """The untrained torch module: conv(5x5, stride 2) then three conv(3x3, stride 2), each with ReLU,
-    (64, 4, 4) -> HIDDEN -> BINS logits."""
+    (64, 4, 4) -> ``hidden`` -> ``outputs`` (the heading's BINS logits; the marker estimate's
+    coordinates, :mod:`scape_core.completion.marker_net`, with its own ``channels``)."""
     import torch.nn as nn
 
     layers: list = []
-    for k, (a, b) in enumerate(zip(CHANNELS[:-1], CHANNELS[1:])):
+    for k, (a, b) in enumerate(zip(channels[:-1], channels[1:])):
         ks = 5 if k == 0 else 3
         layers += [nn.Conv2d(a, b, ks, stride=2, padding=ks // 2), nn.ReLU()]
-    side = SIZE // 2 ** (len(CHANNELS) - 1)
-    layers += [nn.Flatten(), nn.Linear(CHANNELS[-1] * side * side, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, BINS)]
+    side = SIZE // 2 ** (len(channels) - 1)
+    layers += [nn.Flatten(), nn.Linear(channels[-1] * side * side, hidden), nn.ReLU(), nn.Linear(hidden, outputs)]
     return nn.Sequential(*layers)
 
 
@@ -68,30 +70,42 @@ def save_weights(path: str | Path, net, meta: dict) -> None:
 
 def weights_path(path: str | Path | None = None) -> Path:
     """The weights file: ``path``, else ``$SCAPE_HEADING_NET``, else the shipped one."""
+    return weights_file(path, "SCAPE_HEADING_NET", DEFAULT_WEIGHTS)
+
+
+def weights_file(path: str | Path | None, env: str, shipped: str) -> Path:
+    """``path``, else the environment variable ``env``, else ``scape_core/data/<shipped>``."""
     if path:
         return Path(path)
-    env = os.environ.get("SCAPE_HEADING_NET")
-    if env:
-        return Path(env)
-    return Path(str(resources.files("scape_core") / "data" / DEFAULT_WEIGHTS))
+    value = os.environ.get(env)
+    if value:
+        return Path(value)
+    return Path(str(resources.files("scape_core") / "data" / shipped))
 
 
 @lru_cache(maxsize=4)
 def load_network(path: str):
     """(torch module in eval mode, meta dict) from a weights file; InputError naming the file and
     what is wrong."""
+    return load_weights(path, lambda meta: build_network(), "heading network", "scape learn-heading")
+
+
+def load_weights(path: str, build: Callable[[dict], Any], what: str, command: str):
+    """(torch module ``build(meta)`` in eval mode with the file's parameters, meta dict) from a
+    weights file written by :func:`save_weights`; InputError naming the file and what is wrong
+    (``what``: the network's name; ``command``: the one that trains it)."""
     import torch
 
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"{p}: no heading network weights (train them with `scape learn-heading`)")
+        raise InputError(f"{p}: no {what} weights (train them with `{command}`)")
     try:
         d = np.load(p, allow_pickle=False)
         meta = json.loads(str(d["meta"]))
         params = [d[k] for k in sorted(k for k in d.files if k.startswith("p"))]
-    except (OSError, ValueError, KeyError) as e:
-        raise InputError(f"{p}: not a heading network weights file ({e})")
-    net = build_network()
+        net = build(meta)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{p}: not a {what} weights file ({e})")
     shapes = [tuple(q.shape) for q in net.parameters()]
     if [tuple(a.shape) for a in params] != shapes:
         raise InputError(f"{p}: parameter shapes {[a.shape for a in params]} do not match the network's {shapes}")

@@ -134,8 +134,11 @@ class Initialisation:
     """The marker-free start.
 
     method: "articulated" (the hierarchical search over part rotations,
-    :mod:`scape_core.completion.pose_search`) or "candidates" (whole-body pose candidates at the
-    best headings); headings: coarse heading search; fallback_above (m): the whole-body candidate
+    :mod:`scape_core.completion.pose_search`), "candidates" (whole-body pose candidates at the
+    best headings) or "learned" (the learned marker estimate, :mod:`scape_core.completion.marker_net`,
+    places the model; the articulated search runs only when the fit from there leaves the scan
+    unexplained); marker_net: the learned marker estimate's weights, "auto" (the shipped ones, or
+    ``$SCAPE_MARKER_NET``) or a path; headings: coarse heading search; fallback_above (m): the whole-body candidate
     search also runs when the articulated search's two-sided score exceeds this (0: always);
     heading_net: on a single view, the learned heading estimate
     (:mod:`scape_core.completion.heading_net`) chooses the articulated search's trunk headings
@@ -146,11 +149,15 @@ class Initialisation:
     headings: int = 8
     fallback_above: float = 0.1
     heading_net: str = "auto"
+    marker_net: str = "auto"
 
     def __post_init__(self) -> None:
-        if self.method not in ("articulated", "candidates"):
-            raise InputError(f"completion settings: init.method must be 'articulated' or 'candidates', "
+        if self.method not in ("articulated", "candidates", "learned"):
+            raise InputError(f"completion settings: init.method must be 'articulated', 'candidates' or 'learned', "
                              f"got {self.method!r}")
+        if not isinstance(self.marker_net, str) or not self.marker_net:
+            raise InputError(f"completion settings: init.marker_net must be 'auto' or the path of a weights file, "
+                             f"got {self.marker_net!r}")
         check_int("completion settings: init.headings", self.headings, 1)
         check_number("completion settings: init.fallback_above", self.fallback_above)
         if not isinstance(self.heading_net, str) or not self.heading_net:

@@ -33,11 +33,29 @@ DEPTH_SCALE_M = 0.5
 @dataclass(frozen=True)
 class ViewImage:
     """image (2, SIZE, SIZE) float32 (module docstring); toward (3,) unit horizontal direction from
-    the body to the sensor; toward_yaw: its angle about z (rad, from +x)."""
+    the body to the sensor; toward_yaw: its angle about z (rad, from +x); origin (3,) m: the view
+    frame's origin (the points' centroid across and in depth, the lowest point up; depth measured
+    from the points' median depth). :meth:`to_view` and :meth:`from_view` carry points between the
+    world and the view frame (across, up, depth away from the sensor; m)."""
 
     image: np.ndarray
     toward: np.ndarray
     toward_yaw: float
+    origin: np.ndarray
+
+    def axes(self) -> np.ndarray:
+        """(3, 3) rows: the view frame's across (the viewer's right), up (world z) and depth
+        (away from the sensor) unit axes in world coordinates."""
+        look = -self.toward
+        return np.stack([np.cross(look, [0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]), look])
+
+    def to_view(self, X: np.ndarray) -> np.ndarray:
+        """(..., 3) world points (m) -> (..., 3) view-frame coordinates (m)."""
+        return (np.asarray(X, np.float64) - self.origin) @ self.axes().T
+
+    def from_view(self, Y: np.ndarray) -> np.ndarray:
+        """(..., 3) view-frame coordinates (m) -> (..., 3) world points (m)."""
+        return np.asarray(Y, np.float64) @ self.axes() + self.origin
 
 
 def toward_sensor(points: np.ndarray, normals: np.ndarray, sensor_position: np.ndarray | None) -> np.ndarray:
@@ -80,7 +98,9 @@ def view_image(points: np.ndarray, normals: np.ndarray, sensor_position: np.ndar
     img = np.zeros((2, size * size), np.float32)
     img[0, hit] = np.clip(near[hit] / DEPTH_SCALE_M, -1.0, 1.0)
     img[1, hit] = 1.0
-    return ViewImage(img.reshape(2, size, size), toward, float(np.arctan2(toward[1], toward[0])))
+    med = float(np.median(depth))
+    origin = c + look * med + np.array([0.0, 0.0, P[:, 2].min() - c[2]])
+    return ViewImage(img.reshape(2, size, size), toward, float(np.arctan2(toward[1], toward[0])), origin)
 
 
 def relative_heading(facing: np.ndarray, toward: np.ndarray) -> float:

@@ -103,6 +103,10 @@ def complete_cmd(
                                  help="Marker-free scan: run this many whole fits (seeds 0, 1, ...; in parallel on "
                                       "the CPUs) and keep the one the completion objective scores lowest. "
                                       "Default: the settings' (CompletionSettings.restarts.count)."),
+    init: str = typer.Option("articulated", "--init",
+                             help="Marker-free start: 'articulated' (the pose search) or 'learned' (virtual markers "
+                                  "from the learned estimate place the model; the search runs only when that fit "
+                                  "fails; suited to all-around scans, docs/completion.md)."),
 ) -> None:
     """Complete a full mesh from markers and/or a (partial) scan with the SCAPE model."""
     from scape_core.completion.complete import complete
@@ -119,6 +123,8 @@ def complete_cmd(
 
     if scan is None and markers is None:
         raise InputError("give a SCAN and/or --markers")
+    if init not in ("articulated", "learned"):
+        raise InputError(f"--init: expected 'articulated' or 'learned', got {init!r}")
     check_output_file(out)
     m = ScapeModel.load(model)
     Z = read_markers(markers) if markers is not None else None
@@ -152,7 +158,8 @@ def complete_cmd(
     fixed = np.zeros(len(m.shape_basis)) if (mean_shape and m.has_shape_model) else None
     from scape_core.completion.settings import CompletionSettings
 
-    st = CompletionSettings() if restarts is None else CompletionSettings.from_dict({"restarts": {"count": restarts}})
+    st = CompletionSettings().merged({"init": {"method": init}, **({} if restarts is None else
+                                                                   {"restarts": {"count": restarts}})})
     with progress_task("complete", unit="steps") as bar:
         res = complete(m, Z, P, N, marker_map=mm, fixed_shape=fixed, sensor_position=sensor_xyz, views=views,
                        settings=st, progress=bar)
@@ -167,7 +174,9 @@ def complete_cmd(
            + (f", scan coverage {100 * d['coverage']:.0f} %" if "coverage" in d else "")
            + (f", scan normals {d['scan_normals']}" if "scan_normals" in d else "")
            + (f", the best of {len(d['restarts'])} fits (seed {next(r['seed'] for r in d['restarts'] if r['chosen'])})"
-              if d.get("restarts") else ""))
+              if d.get("restarts") else "")
+           + ((", learned start kept" if d["learned_start"]["kept"] else ", learned start failed: searched")
+              if d.get("learned_start") else ""))
     typer.echo(msg)
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)
