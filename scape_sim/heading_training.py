@@ -208,6 +208,34 @@ def augment(xb, rng: np.random.Generator, max_shift: int = 2):
     return torch.roll(xb, shifts=(dy, dx), dims=(-2, -1)), flip, dx, dy
 
 
+def train_loop(net, n_train: int, epochs: int, rng: np.random.Generator, batch_loss: Callable,
+               progress: Callable[[int, int, str], None] | None = None, digits: int = 3) -> None:
+    """Adam (lr 2e-3, weight decay 1e-5) with a cosine schedule over ``epochs`` passes of batches
+    of 64 of the ``n_train`` training views, in an order drawn from rng each pass;
+    ``batch_loss(indices)`` -> the batch's mean loss (a torch scalar). ``progress(epoch, epochs,
+    "epoch loss ...")`` after each pass. Leaves the network in eval mode."""
+    import torch
+
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-5)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    batch = 64
+    for ep in range(epochs):
+        net.train()
+        perm = torch.from_numpy(rng.permutation(n_train))
+        total = 0.0
+        for a in range(0, n_train, batch):
+            idx = perm[a:a + batch]
+            loss = batch_loss(idx)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+        sched.step()
+        if progress:
+            progress(ep + 1, epochs, f"epoch loss {total / n_train:.{digits}f}")
+    net.eval()
+
+
 def train_network(views: TrainingViews, epochs: int = 30, seed: int = 0, validation: float = 0.1,
                   progress: Callable[[int, int, str], None] | None = None):
     """Train :func:`scape_core.completion.heading_net.build_network` on views (soft-label cross
@@ -229,26 +257,13 @@ def train_network(views: TrainingViews, epochs: int = 30, seed: int = 0, validat
     Y = torch.from_numpy(soft_labels(H))
     Ym = torch.from_numpy(soft_labels(-H))                                   # mirrored views
     net = build_network()
-    opt = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-5)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
-    batch = 64
-    for ep in range(epochs):
-        net.train()
-        perm = torch.from_numpy(rng.permutation(len(tr)))
-        total = 0.0
-        for a in range(0, len(tr), batch):
-            idx = perm[a:a + batch]
-            xb, flip, _, _ = augment(X[idx], rng)
-            yb = torch.where(flip[:, None], Ym[idx], Y[idx])
-            loss = -(yb * torch.log_softmax(net(xb), 1)).sum(1).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-        sched.step()
-        if progress:
-            progress(ep + 1, epochs, f"epoch loss {total / len(tr):.3f}")
-    net.eval()
+
+    def batch_loss(idx):
+        xb, flip, _, _ = augment(X[idx], rng)
+        yb = torch.where(flip[:, None], Ym[idx], Y[idx])
+        return -(yb * torch.log_softmax(net(xb), 1)).sum(1).mean()
+
+    train_loop(net, len(tr), epochs, rng, batch_loss, progress, digits=3)
     report = {"train_views": int(len(tr)), "validation_views": int(n_val)}
     if n_val:
         e = heading_errors_deg(net, views.images[val], views.headings[val])

@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from scape_core.errors import InputError
-from scape_sim.heading_training import TrainingViews, augment
+from scape_sim.heading_training import TrainingViews, augment, train_loop
 
 #: smooth-L1 transition (m): quadratic below, linear above
 HUBER_M = 0.02
@@ -81,28 +81,15 @@ def train_marker_network(views: TrainingViews, epochs: int = 40, seed: int = 0, 
     net = build_network(len(names))
     with torch.no_grad():
         net[-1].bias.copy_(Y.mean(0).reshape(-1))
-    opt = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-5)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     loss_fn = torch.nn.SmoothL1Loss(beta=HUBER_M)
-    batch = 64
-    for ep in range(epochs):
-        net.train()
-        order_ep = torch.from_numpy(rng.permutation(len(tr)))
-        total = 0.0
-        for a in range(0, len(tr), batch):
-            idx = order_ep[a:a + batch]
-            xb, flip, dx, dy = augment(X[idx], rng, MAX_SHIFT)
-            yb = Y[idx]
-            yb = torch.where(flip[:, None, None], yb[:, perm] * sign, yb) + torch.tensor([dx * pix, -dy * pix, 0.0])
-            loss = loss_fn(net(xb), yb.reshape(len(idx), -1))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-        sched.step()
-        if progress:
-            progress(ep + 1, epochs, f"epoch loss {total / len(tr):.4f}")
-    net.eval()
+
+    def batch_loss(idx):
+        xb, flip, dx, dy = augment(X[idx], rng, MAX_SHIFT)
+        yb = Y[idx]
+        yb = torch.where(flip[:, None, None], yb[:, perm] * sign, yb) + torch.tensor([dx * pix, -dy * pix, 0.0])
+        return loss_fn(net(xb), yb.reshape(len(idx), -1))
+
+    train_loop(net, len(tr), epochs, rng, batch_loss, progress, digits=4)
     report = {"train_views": int(len(tr)), "validation_views": int(n_val)}
     if n_val:
         e = marker_errors(net, views.images[val], Yall[val]) * 1e3
