@@ -205,9 +205,7 @@ def _heading_estimate(scan: tuple[np.ndarray, np.ndarray], sensor_position: np.n
     all-around scan (or one without views) takes none: its search tries every heading."""
     P, N = scan
     if is_single_view(N):
-        if sensor_position is None and views is not None and len(views) == 1:
-            sensor_position = views[0][1]
-        return estimate_heading(P, N, sensor_position, weights)
+        return estimate_heading(P, N, _view_sensor(sensor_position, views), weights)
     if not views or views_all_around(P, [v[1] for v in views]):
         return None
     return estimate_heading_views(P, N, views, weights)
@@ -244,12 +242,18 @@ def _marker_estimate(scan: tuple[np.ndarray, np.ndarray], sensor_position: np.nd
 
     P, N = scan
     if is_single_view(N):
-        if sensor_position is None and views is not None and len(views) == 1:
-            sensor_position = views[0][1]
-        return estimate_markers(P, N, sensor_position, weights)
+        return estimate_markers(P, N, _view_sensor(sensor_position, views), weights)
     if not views:
         return None
     return estimate_markers_views(P, N, views, weights)
+
+
+def _view_sensor(sensor_position: np.ndarray | None,
+                 views: Sequence[tuple[np.ndarray, np.ndarray]] | None) -> np.ndarray | None:
+    """A single view's sensor position: the given one, else its one view's head, else None."""
+    if sensor_position is None and views is not None and len(views) == 1:
+        return views[0][1]
+    return sensor_position
 
 
 def _check_heading(model: Any, result: Completion) -> Completion:
